@@ -1,0 +1,24 @@
+"""Dataset adapters, found by name. pipeline/ reaches them only through `get` and `names`.
+
+Each adapter is one module in this folder exposing the names of `adapters.base.Adapter`; adapters never
+import each other. To add one: write the module and add its name here.
+"""
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+REGISTRY: dict[str, str] = {
+    "tum": "adapters.tum",
+}
+
+
+def names() -> list[str]:
+    return sorted(REGISTRY)
+
+
+def get(name: str) -> ModuleType:
+    """The adapter module registered as `name`; a clear error listing the known ones otherwise."""
+    if name not in REGISTRY:
+        raise KeyError(f"unknown dataset {name!r}; known: {', '.join(names())}")
+    return importlib.import_module(REGISTRY[name])

@@ -1,0 +1,205 @@
+"""The one interface every adapter implements, and the checked readers they share.
+
+An adapter turns a dataset folder, exactly as downloaded, into `SequenceSource`s: a camera, a list of
+`FrameRef`s (timestamp, source file, optional camera-to-world pose) and a `read(ref)` that decodes one frame
+at native resolution. Everything after that (undistortion, crop/resize, K transform, triplets, the store) is
+done once, in `pipeline/`, the same way for every dataset.
+
+Conventions (also in docs/FORMAT.md): camera frame x right, y down, z forward; poses camera-to-world in
+metres; K in pixels with pixel centres at integer coordinates; depth is z-depth in metres, 0 = unknown.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Protocol
+
+import cv2
+import numpy as np
+
+# Decoded frames larger than this are refused before allocation (untrusted headers).
+MAX_PIXELS = 64_000_000
+
+
+class InputError(Exception):
+    """Bad dataset input. `str()` is one line naming the file (and line)."""
+
+    def __init__(self, path: str | os.PathLike, message: str, line: int | None = None):
+        self.path = str(path)
+        self.line = line
+        self.message = message
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):  # survive pickling across Dask worker processes
+        return InputError, (self.path, self.message, self.line)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Native pinhole camera of a sequence: K (3x3) for an image of `size` = (W, H)."""
+
+    K: np.ndarray
+    size: tuple[int, int]
+    dist: np.ndarray | None = None  # OpenCV order k1 k2 p1 p2 [k3]; None = already rectified
+    approximate: bool = False  # True when K is a guess (e.g. from a field of view)
+    known: bool = True  # False for datasets without intrinsics (Make3D); K is then a placeholder
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One frame as listed by the dataset, before decoding."""
+
+    timestamp: float  # seconds
+    source_rgb: str  # path of the colour file (or `file#index` inside a container)
+    pose: np.ndarray | None = None  # 4x4 camera-to-world, metres; NaN-filled when unknown
+    key: object = None  # adapter-private handle used by `read`
+
+
+@dataclass
+class FrameData:
+    """A decoded frame at native resolution."""
+
+    rgb: np.ndarray  # uint8 (H, W, 3), RGB
+    depth: np.ndarray | None = None  # float32 (H, W), metres, 0 = unknown, registered to rgb
+    depth_full: np.ndarray | None = None  # float32 native ground truth kept unresized (e.g. KITTI velodyne)
+
+
+@dataclass
+class SequenceSource:
+    """Everything pipeline/ needs to ingest one sequence."""
+
+    name: str
+    source: str  # folder or file it was read from
+    camera: Camera
+    environment: str  # "indoor" | "outdoor"
+    fps: float  # native frame rate
+    frames: list[FrameRef]
+    read: Callable[[FrameRef], FrameData]  # thread-safe, one frame
+    has_depth: bool = False
+    has_pose: bool = False
+    splits: dict[int, str] = field(default_factory=dict)  # frame position -> split, where a standard list says
+    default_split: str | None = None  # split of every frame no list names (None: the user's --split)
+    depth_full_size: tuple[int, int] | None = None  # (W, H) when frames carry native `depth_full`
+    sequential: bool = False  # True: frames must be read in order through `read_iter` (video)
+    read_iter: Callable[[list[FrameRef]], Iterator[FrameData]] | None = None
+    extra_attrs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Option:
+    """An adapter-specific CLI option: its name (as in `--name`) and its help line."""
+
+    name: str
+    help: str
+
+
+class Adapter(Protocol):
+    """What every module in adapters/ exposes (as module-level names)."""
+
+    NAME: str
+    VERSION: str
+    ENVIRONMENT: str  # default environment of the dataset
+    DEFAULT_TRIPLET_DT: float  # seconds
+    READS: str  # one line: what files it reads
+    OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
+
+    def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
+
+
+# --- checked readers shared by adapters -------------------------------------------------------------
+
+
+def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode an image file with OpenCV, turning every failure into an InputError naming the file."""
+    path = str(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    if data.size == 0:
+        raise InputError(path, "file is empty")
+    img = cv2.imdecode(data, flags)
+    if img is None:
+        raise InputError(path, "cannot decode image (truncated or not an image)")
+    if img.shape[0] * img.shape[1] > MAX_PIXELS:
+        raise InputError(path, f"image of {img.shape[1]}x{img.shape[0]} is larger than allowed")
+    return img
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """An 8-bit colour image as RGB uint8 (H, W, 3)."""
+    img = read_image(path, cv2.IMREAD_COLOR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_uint16(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np.ndarray:
+    """A single-channel 16-bit image (depth PNGs); refuses 8-bit or colour files and wrong sizes."""
+    img = read_image(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise InputError(path, f"expected a 16-bit single-channel image, got {img.dtype} with shape {img.shape}")
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise InputError(path, f"size {img.shape[1]}x{img.shape[0]} differs from the expected {size[0]}x{size[1]}")
+    return img
+
+
+def read_number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> list[tuple[int, list[str]]]:
+    """Rows of whitespace-separated fields, skipping blank and `#` lines; each row must have `width` fields.
+
+    Returns (line number, fields). Handles CRLF and tabs, as real dataset files have them.
+    """
+    widths = (width,) if isinstance(width, int) else width
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="strict")
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) not in widths:
+            want = " or ".join(str(w) for w in widths)
+            raise InputError(path, f"expected {want} fields, found {len(fields)}", line=n)
+        rows.append((n, fields))
+    return rows
+
+
+def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
+    """float(text), or an InputError naming the file and line."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(path, f"not a number: {text!r}", line=line) from None
+    if not np.isfinite(value):
+        raise InputError(path, f"not a finite number: {text!r}", line=line)
+    return value
+
+
+def check_increasing(path: str | os.PathLike, lines: list[int], stamps: list[float]) -> None:
+    """Timestamps must be strictly increasing; the error names the first offending line."""
+    for i in range(1, len(stamps)):
+        if stamps[i] <= stamps[i - 1]:
+            raise InputError(path, f"timestamps out of order ({stamps[i]:.6f} after {stamps[i - 1]:.6f})", line=lines[i])
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """`fx,fy,cx,cy` as given on the command line."""
+    parts = text.split(",")
+    if len(parts) != 4:
+        raise ValueError(f"--intrinsics wants fx,fy,cx,cy (4 numbers), got {text!r}")
+    try:
+        fx, fy, cx, cy = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--intrinsics wants numbers, got {text!r}") from None
+    return fx, fy, cx, cy
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -1,0 +1,136 @@
+"""TUM RGB-D: sequence folders as unpacked from the benchmark's .tgz.
+
+`rgb/<t>.png`, `depth/<t>.png` (16-bit, metres = value / 5000, 0 = missing), `rgb.txt` and `depth.txt`
+(`timestamp filename`), `groundtruth.txt` (`timestamp tx ty tz qx qy qz qw`, camera-to-world, ~100 Hz), each
+with `#` header lines. Depth is already registered to colour by the sensor driver.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
+                           intrinsics_matrix, parse_float, parse_intrinsics, read_number_rows, read_rgb, read_uint16)
+
+NAME = "tum"
+VERSION = "1"
+ENVIRONMENT = "indoor"
+DEFAULT_TRIPLET_DT = 1 / 3  # the original's 10 frames at 30 Hz
+READS = "rgbd_dataset_freiburg*/ folders: rgb.txt, depth.txt, groundtruth.txt, rgb/*.png, depth/*.png"
+OPTIONS = (Option("intrinsics", "fx,fy,cx,cy for a sequence whose folder name names no freiburg camera"),)
+
+NATIVE_SIZE = (640, 480)
+DEPTH_SCALE = 5000.0
+ASSOCIATE_MAX_DT = 0.02
+GT_MAX_GAP = 0.05
+
+# The benchmark's published calibrations (ROS default K for fr3, whose images are rectified already).
+CALIBRATION = {
+    "freiburg1": ((517.306408, 516.469215, 318.643040, 255.313989), (0.262383, -0.953104, -0.005358, 0.002628, 1.163314)),
+    "freiburg2": ((520.908620, 521.007327, 325.141442, 249.701764), (0.231222, -0.784899, -0.003257, -0.000105, 0.917205)),
+    "freiburg3": ((535.4, 539.2, 320.1, 247.6), None),
+}
+
+
+def camera_for(folder: Path, intrinsics: str | None) -> Camera:
+    """The freiburg camera named by the folder, or --intrinsics; neither is an error."""
+    if intrinsics:
+        return Camera(intrinsics_matrix(*parse_intrinsics(intrinsics)), NATIVE_SIZE)
+    match = re.search(r"freiburg([123])", folder.name)
+    if not match:
+        raise InputError(folder, "no freiburg1/2/3 in the folder name, so the camera is unknown: "
+                                 "pass --intrinsics fx,fy,cx,cy")
+    k, dist = CALIBRATION[f"freiburg{match.group(1)}"]
+    return Camera(intrinsics_matrix(*k), NATIVE_SIZE, None if dist is None else np.array(dist))
+
+
+def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    """rgb.txt / depth.txt: timestamps (strictly increasing) and file names."""
+    rows = read_number_rows(path, 2)
+    stamps = [parse_float(path, n, f[0]) for n, f in rows]
+    check_increasing(path, [n for n, _ in rows], stamps)
+    return np.array(stamps), [f[1] for _, f in rows]
+
+
+def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """groundtruth.txt: timestamps (N,) and rows tx ty tz qx qy qz qw (N, 7)."""
+    rows = read_number_rows(path, 8)
+    values = np.array([[parse_float(path, n, v) for v in f] for n, f in rows]).reshape(-1, 8)
+    check_increasing(path, [n for n, _ in rows], list(values[:, 0]))
+    return values[:, 0], values[:, 1:]
+
+
+def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray, max_gap: float = GT_MAX_GAP) -> np.ndarray:
+    """Camera-to-world (N, 4, 4) at times t: linear in translation, slerp in rotation; NaN across gaps."""
+    out = np.full((len(t), 4, 4), np.nan)
+    if len(gt_t) < 2:
+        return out
+    j = np.clip(np.searchsorted(gt_t, t, side="right"), 1, len(gt_t) - 1)
+    i = j - 1
+    ok = (t >= gt_t[0]) & (t <= gt_t[-1]) & (gt_t[j] - gt_t[i] <= max_gap)
+    i, j, ts = i[ok], j[ok], t[ok]
+    alpha = ((ts - gt_t[i]) / (gt_t[j] - gt_t[i]))[:, None]
+    r0, r1 = Rotation.from_quat(gt[i, 3:]), Rotation.from_quat(gt[j, 3:])
+    rot = r0 * Rotation.from_rotvec((r0.inv() * r1).as_rotvec() * alpha)
+    poses = np.tile(np.eye(4), (len(ts), 1, 1))
+    poses[:, :3, :3] = rot.as_matrix()
+    poses[:, :3, 3] = (1 - alpha) * gt[i, :3] + alpha * gt[j, :3]
+    out[ok] = poses
+    return out
+
+
+def associate(t_rgb: np.ndarray, t_depth: np.ndarray, max_dt: float = ASSOCIATE_MAX_DT) -> np.ndarray:
+    """Index of the nearest depth frame for each rgb frame, -1 where none lies within max_dt."""
+    if len(t_depth) == 0:
+        return np.full(len(t_rgb), -1)
+    j = np.clip(np.searchsorted(t_depth, t_rgb), 1, max(len(t_depth) - 1, 1))
+    cand = np.stack([j - 1, np.minimum(j, len(t_depth) - 1)])
+    best = cand[np.argmin(np.abs(t_depth[cand] - t_rgb), axis=0), np.arange(len(t_rgb))]
+    return np.where(np.abs(t_depth[best] - t_rgb) <= max_dt, best, -1)
+
+
+def load_sequence(folder: Path, intrinsics: str | None = None) -> SequenceSource:
+    camera = camera_for(folder, intrinsics)
+    t_rgb, rgb_files = read_list(folder / "rgb.txt")
+    t_depth, depth_files = read_list(folder / "depth.txt")
+    gt_t, gt = read_groundtruth(folder / "groundtruth.txt")
+    poses = interpolate_poses(gt_t, gt, t_rgb)
+    depth_of = associate(t_rgb, t_depth)
+    frames = [FrameRef(float(t), str(folder / f), poses[k], key=None if depth_of[k] < 0 else str(folder / depth_files[depth_of[k]]))
+              for k, (t, f) in enumerate(zip(t_rgb, rgb_files))]
+
+    def read(ref: FrameRef) -> FrameData:
+        rgb = read_rgb(ref.source_rgb)
+        if rgb.shape[1::-1] != NATIVE_SIZE:
+            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, TUM frames are 640x480")
+        if ref.key is None:
+            return FrameData(rgb, np.zeros(rgb.shape[:2], np.float32))
+        depth = read_uint16(ref.key, NATIVE_SIZE).astype(np.float32) / DEPTH_SCALE
+        return FrameData(rgb, depth)
+
+    return SequenceSource(name=folder.name, source=str(folder), camera=camera, environment=ENVIRONMENT, fps=30.0,
+                          frames=frames, read=read, has_depth=True, has_pose=True)
+
+
+def find_sequences(paths: list[Path]) -> list[Path]:
+    """Each path is a sequence folder (holding rgb.txt) or a folder of them."""
+    found = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if (path / "rgb.txt").is_file():
+            found.append(path)
+        elif path.is_dir():
+            subs = sorted(p for p in path.iterdir() if (p / "rgb.txt").is_file())
+            if not subs:
+                raise InputError(path, "no TUM sequence here (no rgb.txt in it or in its subfolders)")
+            found.extend(subs)
+        else:
+            raise InputError(path, "no such folder")
+    return found
+
+
+def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
+    return [load_sequence(folder, options.get("intrinsics")) for folder in find_sequences(paths)]

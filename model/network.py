@@ -1,0 +1,219 @@
+"""SimVODIS: Mask R-CNN's FPN features shared by detection, a pose branch and a depth branch.
+
+Input: uint8 frames (B, 3, 3, H, W) = [prev, centre, next], RGB, channels first.
+The frozen Mask R-CNN backbone runs once on all 3B frames (upsampled 2x, ImageNet-normalised
+as torchvision's GeneralizedRCNNTransform expects); its FPN levels P2..P6 feed
+  * the pose branch: P2 of [centre, prev, next] concatenated -> 12 numbers -> two 6-DoF poses;
+  * the depth branch: a decoder over P6..P2 of the centre frame -> sigmoid disparity;
+  * Mask R-CNN's own RPN and ROI heads: detections of the centre frame.
+"""
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torchvision.models.detection import MaskRCNN, MaskRCNN_ResNet50_FPN_Weights
+from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
+from torchvision.models.detection.image_list import ImageList
+from torchvision.ops.misc import FrozenBatchNorm2d
+
+from model.geometry import disp_to_depth, transformation_from_parameters
+
+FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
+COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "resnet50"              # "resnet18" only for fast tests (random weights)
+    pretrained: bool = True                 # False must be asked for explicitly: random Mask R-CNN
+    maskrcnn_weights: str = "coco"          # "coco" (torch.hub cache) or a state-dict file path
+    finetune_encoder: bool = False
+    pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)  # released code; paper table: (7, 5, 3, 7)
+    pose_level: str = "p2"                  # "p3": 4x fewer pose-branch MACs
+    scales: int = 1                         # 4 adds disparity heads at 1/2, 1/4, 1/8
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    upsample: float = 2.0                   # encoder input scale (640x192 -> 1280x384)
+
+
+def coco_weights_path() -> str:
+    return os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(COCO_URL))
+
+
+def _load_state_dict(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"Mask R-CNN weights not found at {path}. Download them on a machine with internet:\n"
+            f"  python -c \"import torchvision; torchvision.models.detection.maskrcnn_resnet50_fpn("
+            f"weights='COCO_V1')\"\n"
+            f"(or: curl -L {COCO_URL} -o {coco_weights_path()}), then copy the file to\n"
+            f"{coco_weights_path()} or pass its path as maskrcnn_weights.\n"
+            f"For random weights (tests only) set pretrained=False.")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
+                   weights: str = "coco") -> MaskRCNN:
+    """Mask R-CNN with FrozenBatchNorm (the layout of torchvision's COCO checkpoint)."""
+    fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None,
+                              norm_layer=FrozenBatchNorm2d, trainable_layers=5)
+    model = MaskRCNN(fpn, num_classes=91)
+    if not pretrained:
+        return model
+    if weights == "coco":
+        if backbone != "resnet50":
+            raise ValueError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
+                             "pass a state-dict path or pretrained=False")
+        weights = coco_weights_path()
+    model.load_state_dict(_load_state_dict(weights))
+    return model
+
+
+def _conv_block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout),
+                         nn.ELU(inplace=True))
+
+
+def _disp_head(cin: int) -> nn.Sequential:
+    return nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(cin, 1, 3), nn.Sigmoid())
+
+
+class PoseBranch(nn.Module):
+    """Unpadded convs over the concatenated [centre, prev, next] FPN level -> two 6-vectors."""
+
+    def __init__(self, kernels=(7, 5, 5, 3), channels: int = 256):
+        super().__init__()
+        widths = (3 * channels, 256, 128, 64, 12)
+        layers: list[nn.Module] = []
+        for i, k in enumerate(kernels):
+            layers.append(nn.Conv2d(widths[i], widths[i + 1], k))
+            if i < len(kernels) - 1:
+                layers.append(nn.ReLU(inplace=True))
+        self.net = nn.Sequential(*layers)
+        self.shrink = sum(k - 1 for k in kernels)
+
+    def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """feats (B, 768, h, w) -> axis-angle (B, 2, 3), translation (B, 2, 3)."""
+        if min(feats.shape[-2:]) <= self.shrink:
+            raise ValueError(f"pose feature map {tuple(feats.shape[-2:])} too small for "
+                             f"unpadded kernels (needs > {self.shrink} px); use larger frames")
+        # The 0.01 keeps initial poses near identity so early warps are sensible.
+        out = 0.01 * self.net(feats).mean((2, 3)).view(-1, 2, 6)
+        return out[..., :3], out[..., 3:]
+
+
+class DepthBranch(nn.Module):
+    """Decoder P6 -> P2 with lateral convs, nearest upsampling and concatenation."""
+
+    def __init__(self, channels: int = 256, scales: int = 1):
+        super().__init__()
+        self.scales = scales
+        self.lateral = nn.ModuleList(_conv_block(channels, 128) for _ in FPN_LEVELS)
+        # upconv[i] lifts the running feature to level i (P5..P2); first input is P6's lateral.
+        self.upconv = nn.ModuleList(_conv_block(128 if i == 3 else 256, 128) for i in range(4))
+        self.final = _conv_block(256, 32)
+        self.head = _disp_head(32)
+        # Extra heads at P2, P3, P4 resolution = 1/2, 1/4, 1/8 of the (non-upsampled) frame.
+        self.extra = nn.ModuleList(_disp_head(256) for _ in range(scales - 1))
+
+    def forward(self, feats: dict, size: tuple[int, int]) -> list[torch.Tensor]:
+        """feats: FPN levels of the centre frame; size: output (H, W). Returns disparities
+        full resolution first, then 1/2, 1/4, 1/8 when scales == 4."""
+        x = self.lateral[4](feats["pool"])
+        per_level = {}
+        for i in (3, 2, 1, 0):
+            lat = self.lateral[i](feats[FPN_LEVELS[i]])
+            x = self.upconv[i](F.interpolate(x, size=lat.shape[-2:], mode="nearest"))
+            x = torch.cat([x, lat], 1)
+            per_level[i] = x
+        x = self.final(F.interpolate(x, size=size, mode="nearest"))
+        disps = [self.head(x)]
+        for s, head in enumerate(self.extra):
+            disps.append(head(per_level[s]))
+        return disps
+
+
+class SimVODIS(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.pose_level not in ("p2", "p3"):
+            raise ValueError("pose_level must be 'p2' or 'p3'")
+        if cfg.scales not in (1, 4):
+            raise ValueError("scales must be 1 or 4")
+        self.cfg = cfg
+        self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights)
+        self.maskrcnn.requires_grad_(False)
+        if cfg.finetune_encoder:
+            self.maskrcnn.backbone.requires_grad_(True)
+        channels = self.maskrcnn.backbone.out_channels
+        self.pose = PoseBranch(cfg.pose_kernels, channels)
+        self.depth = DepthBranch(channels, cfg.scales)
+        self.register_buffer("mean", torch.tensor(self.maskrcnn.transform.image_mean).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(self.maskrcnn.transform.image_std).view(1, 3, 1, 1),
+                             persistent=False)
+        self.train()
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        # RPN/ROI heads are never trained here (no box targets); the backbone only if fine-tuned.
+        self.maskrcnn.eval()
+        if self.cfg.finetune_encoder:
+            self.maskrcnn.backbone.train(mode)
+        return self
+
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, 3, 3, H, W) -> normalised float (3B, 3, sH, sW), frame-major per sample."""
+        x = frames.flatten(0, 1).float() / 255.0
+        x = F.interpolate(x, scale_factor=self.cfg.upsample, mode="bilinear", align_corners=False)
+        return (x - self.mean) / self.std
+
+    def encode(self, frames: torch.Tensor) -> tuple[OrderedDict, torch.Tensor]:
+        """One backbone call for all 3B frames; features reshaped to (B, 3, C, h, w)."""
+        images = self.preprocess(frames)
+        with torch.set_grad_enabled(self.cfg.finetune_encoder and torch.is_grad_enabled()):
+            feats = self.maskrcnn.backbone(images)
+        b = frames.shape[0]
+        return OrderedDict((k, v.view(b, 3, *v.shape[1:])) for k, v in feats.items()), images
+
+    def predict_pose(self, feats: dict) -> dict[str, torch.Tensor]:
+        level = feats["0" if self.cfg.pose_level == "p2" else "1"]
+        stacked = torch.cat([level[:, 1], level[:, 0], level[:, 2]], 1)  # [centre, prev, next]
+        axisangle, translation = self.pose(stacked)
+        return {"axisangle": axisangle, "translation": translation,
+                "T": transformation_from_parameters(axisangle.float(), translation.float())}
+
+    def predict_depth(self, feats: dict, size: tuple[int, int]) -> dict[str, object]:
+        disps = self.depth({k: v[:, 1] for k, v in feats.items()}, size)
+        _, depth = disp_to_depth(disps[0].float(), self.cfg.min_depth, self.cfg.max_depth)
+        return {"disp": disps, "depth": depth}
+
+    @torch.no_grad()
+    def detect(self, feats: dict, images: torch.Tensor, size: tuple[int, int]) -> list[dict]:
+        """Centre-frame detections from the shared FPN features, boxes/masks in frame pixels."""
+        b = feats["0"].shape[0]
+        centre = {k: v[:, 1] for k, v in feats.items()}
+        tensors = images.view(b, 3, *images.shape[1:])[:, 1]
+        image_list = ImageList(tensors, [tuple(tensors.shape[-2:])] * b)
+        proposals, _ = self.maskrcnn.rpn(image_list, centre)
+        dets, _ = self.maskrcnn.roi_heads(centre, proposals, image_list.image_sizes)
+        return self.maskrcnn.transform.postprocess(dets, image_list.image_sizes, [size] * b)
+
+    def forward(self, frames: torch.Tensor, detect: bool = True) -> dict[str, object]:
+        """frames uint8 (B, 3, 3, H, W) -> dict with
+        disp: list of (B, 1, h, w) sigmoid disparities (full resolution first),
+        depth: (B, 1, H, W) metres, axisangle/translation: (B, 2, 3),
+        T: (B, 2, 4, 4) float32 = [T_prev_centre, T_next_centre] (centre-camera points into the
+        source camera), detections: list of B dicts (boxes, labels, scores, masks) or None."""
+        size = tuple(frames.shape[-2:])
+        feats, images = self.encode(frames)
+        out: dict[str, object] = {}
+        out.update(self.predict_pose(feats))
+        out.update(self.predict_depth(feats, size))
+        out["detections"] = self.detect(feats, images, size) if detect else None
+        return out

@@ -1,0 +1,305 @@
+"""Ingest: dataset files -> DATA/<dataset>/ (store.zarr, frames.parquet, triplets.parquet, ingest.json).
+
+The work is one task per shard of frames (read, undistort, crop/resize, quantize, write one shard file),
+run on Dask across and within sequences. ingest.json is written last: until it exists the folder is not a
+store, and a rerun keeps the sequences that were finished with the same options and redoes the rest.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+import adapters
+from adapters.base import FrameRef, InputError, SequenceSource
+from pipeline import store
+from pipeline.cluster import dask_client, run_tasks
+from pipeline.normalize import Normalizer
+from pipeline.triplets import select_triplets, static_mask
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class IngestOptions:
+    size: tuple[int, int] = (640, 192)
+    fit: str = "crop"
+    triplet_dt: float | None = None  # None: the adapter's default
+    split: str = "train"  # split of frames no standard list names
+    min_motion: tuple[float, float] = (0.01, 0.5)  # metres, degrees
+    on_error: str = "fail"  # or "skip"
+    overwrite: bool = False
+    workers: int = 2
+    scheduler: str | None = None  # None: threads in this process; "processes": a local cluster; or an address
+    sequences: list[str] | None = None
+    extra: dict = field(default_factory=dict)  # adapter-specific options by name
+
+
+class StoreExistsError(Exception):
+    pass
+
+
+def dataset_dir(out: str | Path, dataset: str) -> Path:
+    return Path(out).expanduser() / dataset
+
+
+def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: IngestOptions | None = None,
+           progress: bool = True) -> dict:
+    """Ingest `paths` with adapter `dataset` into out/<dataset>/; returns the ingest.json content."""
+    options = options or IngestOptions()
+    adapter = adapters.get(dataset)
+    _check_options(adapter, options)
+    target = dataset_dir(out, dataset)
+    _prepare_target(target, options.overwrite)
+    sources = adapter.discover([Path(p).expanduser() for p in paths], options.extra)
+    sources = _select(sources, options.sequences)
+    dt = options.triplet_dt if options.triplet_dt is not None else adapter.DEFAULT_TRIPLET_DT
+    root = zarr.open_group(str(target / "store.zarr"), mode="a")
+    partial = target / "partial"
+    partial.mkdir(parents=True, exist_ok=True)
+    todo = []
+    for src in sources:
+        fingerprint = _fingerprint(adapter, src, options, dt)
+        if not _finished(root, partial, src.name, fingerprint):
+            todo.append((src, fingerprint))
+    t0 = time.time()
+    results = _write_sequences(root, todo, options, dataset, progress)
+    for (src, fingerprint), res in zip(todo, results):
+        _finish(root, partial, src, res, options, dataset, dt, fingerprint, adapter)
+    summary = _finalize(target, root, partial, sources, adapter, options, dt, time.time() - t0)
+    return summary
+
+
+def _check_options(adapter, options: IngestOptions) -> None:
+    allowed = {o.name for o in adapter.OPTIONS}
+    unknown = [k for k, v in options.extra.items() if v not in (None, False, ()) and k not in allowed]
+    if unknown:
+        raise ValueError(f"{adapter.NAME} takes no --{', --'.join(unknown)} (it takes: "
+                         f"{', '.join('--' + a for a in sorted(allowed)) or 'no extra options'})")
+    if options.split not in SPLITS:
+        raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
+    if options.on_error not in ("fail", "skip"):
+        raise ValueError("--on-error must be 'fail' or 'skip'")
+
+
+def _prepare_target(target: Path, overwrite: bool) -> None:
+    if (target / "ingest.json").exists():
+        if not overwrite:
+            raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
+        (target / "ingest.json").unlink()  # first, so an interrupted overwrite never looks complete
+        shutil.rmtree(target)
+    elif overwrite and target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True, exist_ok=True)
+
+
+def _select(sources: list[SequenceSource], names: list[str] | None) -> list[SequenceSource]:
+    if not names:
+        return sources
+    have = {s.name for s in sources}
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise ValueError(f"--sequences names {', '.join(missing)}, not found; found: {', '.join(sorted(have))}")
+    return [s for s in sources if s.name in names]
+
+
+def _fingerprint(adapter, src: SequenceSource, options: IngestOptions, dt: float) -> str:
+    key = {"adapter": adapter.NAME, "version": adapter.VERSION, "source": src.source, "frames": len(src.frames),
+           "size": list(options.size), "fit": options.fit, "dt": dt, "split": options.split,
+           "min_motion": list(options.min_motion), "on_error": options.on_error,
+           "extra": {k: str(v) for k, v in sorted(options.extra.items())}, "format": store.FORMAT_VERSION}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _finished(root: zarr.Group, partial: Path, name: str, fingerprint: str) -> bool:
+    if name not in root:
+        return False
+    attrs = root[name].attrs
+    return attrs.get("fingerprint") == fingerprint and (partial / f"{name}.frames.parquet").is_file() \
+        and (partial / f"{name}.triplets.parquet").is_file()
+
+
+# --- the parallel part: one task per shard ----------------------------------------------------------
+
+
+def _write_sequences(root: zarr.Group, todo: list, options: IngestOptions, dataset: str, progress: bool) -> list:
+    """Create each sequence's arrays, then run the shard tasks; returns per sequence its shard results."""
+    tasks = []
+    for si, (src, _) in enumerate(todo):
+        norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
+        scale = store.depth_scale(src.environment)
+        if src.name in root:
+            del root[src.name]
+        store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale, src.depth_full_size)
+        group_path = str(Path(root.store.root) / src.name)
+        light = replace(src, frames=[])  # each task carries only its own refs
+        for start in range(0, len(src.frames), store.SHARD_FRAMES):
+            refs = src.frames[start:start + store.SHARD_FRAMES]
+            tasks.append((si, start, len(refs), (group_path, light, norm, start, refs, scale, options.on_error)))
+    per_seq = [[] for _ in todo]
+    total = sum(len(src.frames) for src, _ in todo)
+    with dask_client(options.scheduler, options.workers, many=len(todo) > 1) as client:
+        results = run_tasks(client, _shard_task, [t[3] for t in tasks], weights=[t[2] for t in tasks],
+                            total=total, desc=f"ingest {dataset}", progress=progress, workers=options.workers)
+    for (si, start, _, _), res in zip(tasks, results):
+        per_seq[si].append((start, res))
+    return per_seq
+
+
+def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: int, refs: list[FrameRef],
+                scale: float, on_error: str) -> dict:
+    """Read and normalize one shard of frames and write it. Returns digests and the positions kept."""
+    group = zarr.open_group(group_path, mode="r+")
+    rgb, depth, full, kept, errors = [], [], [], [], []
+    frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r) for r in refs)
+    for k, item in enumerate(frames):
+        if isinstance(item, InputError):
+            if on_error != "skip":
+                raise item
+            errors.append(str(item))
+            item = None
+        if item is None:
+            rgb.append(np.zeros(norm.plan.size[::-1] + (3,), np.uint8))
+            depth.append(np.zeros(norm.plan.size[::-1], np.uint16))
+            if src.depth_full_size is not None:
+                full.append(np.zeros(src.depth_full_size[::-1], np.uint16))
+            continue
+        kept.append(start + k)
+        rgb.append(norm.rgb(item.rgb))
+        if src.has_depth:
+            depth.append(store.quantize(None if item.depth is None else norm.depth(item.depth), norm.plan.size[::-1], scale))
+        if src.depth_full_size is not None:
+            full.append(store.quantize(item.depth_full, src.depth_full_size[::-1], scale))
+    slabs = {"rgb": np.stack(rgb)}
+    if src.has_depth:
+        slabs["depth"] = np.stack(depth)
+    if src.depth_full_size is not None:
+        slabs["depth_full"] = np.stack(full)
+    return {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
+
+
+def _read_or_error(src: SequenceSource, ref: FrameRef):
+    try:
+        return src.read(ref)
+    except InputError as exc:
+        return exc
+
+
+# --- per-sequence bookkeeping ----------------------------------------------------------------------
+
+
+def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results: list, options: IngestOptions,
+            dataset: str, dt: float, fingerprint: str, adapter) -> None:
+    shard_results.sort(key=lambda r: r[0])
+    kept = np.array([p for _, r in shard_results for p in r["kept"]], dtype=np.int64)
+    errors = [e for _, r in shard_results for e in r["errors"]]
+    group = root[src.name]
+    digests = [r["digests"] for _, r in shard_results]
+    if len(kept) < len(src.frames):
+        store.move_frames(group, kept)
+        digests = _reread_digests(group)
+    refs = [src.frames[i] for i in kept]
+    timestamps = np.array([r.timestamp for r in refs], np.float64)
+    poses = np.stack([r.pose if r.pose is not None else np.full((4, 4), np.nan) for r in refs]) if src.has_pose and refs else (
+        np.zeros((0, 4, 4)) if src.has_pose else None)
+    norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
+    splits = [src.splits.get(int(i), src.default_split or options.split) for i in kept]
+    triplets, dropped = _triplets(timestamps, poses, splits, dt, options)
+    attrs = {
+        "K": norm.K.tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
+        "size": list(options.size), "fit": options.fit, "crop": list(norm.plan.crop),
+        "distortion": None if src.camera.dist is None else np.asarray(src.camera.dist).tolist(),
+        "intrinsics_known": src.camera.known, "intrinsics_approximate": src.camera.approximate,
+        "environment": src.environment, "fps": src.fps, "source": src.source,
+        "adapter": adapter.NAME, "adapter_version": adapter.VERSION, "triplet_dt": dt,
+        "fingerprint": fingerprint, "skipped_frames": len(errors), **src.extra_attrs,
+    }
+    store.finish_sequence(group, timestamps, poses, digests, attrs)
+    frames_table = pa.table({
+        "dataset": [dataset] * len(refs), "sequence": [src.name] * len(refs),
+        "frame": np.arange(len(refs), dtype=np.int64), "timestamp": timestamps,
+        "source_rgb": [r.source_rgb for r in refs], "split": splits,
+    })
+    triplet_table = pa.table({
+        "dataset": [dataset] * len(triplets), "sequence": [src.name] * len(triplets),
+        "prev": triplets[:, 0], "center": triplets[:, 1], "next": triplets[:, 2],
+        "dt_prev": timestamps[triplets[:, 1]] - timestamps[triplets[:, 0]] if len(triplets) else np.zeros(0),
+        "dt_next": timestamps[triplets[:, 2]] - timestamps[triplets[:, 1]] if len(triplets) else np.zeros(0),
+        "split": [splits[c] for c in triplets[:, 1]], "environment": [src.environment] * len(triplets),
+    })
+    _atomic_parquet(frames_table, partial / f"{src.name}.frames.parquet")
+    _atomic_parquet(triplet_table, partial / f"{src.name}.triplets.parquet")
+    (partial / f"{src.name}.report.json").write_text(json.dumps({"errors": errors, "dropped": dropped}))
+
+
+def _reread_digests(group: zarr.Group) -> list[dict[str, str]]:
+    n = group["rgb"].shape[0]
+    out = []
+    for start in range(0, n, store.SHARD_FRAMES):
+        out.append({name: hashlib.sha256(np.ascontiguousarray(group[name][start:start + store.SHARD_FRAMES]).tobytes()).hexdigest()
+                    for name in ("rgb", "depth", "depth_full") if name in group})
+    return out
+
+
+def _triplets(timestamps: np.ndarray, poses: np.ndarray | None, splits: list[str], dt: float,
+              options: IngestOptions) -> tuple[np.ndarray, dict]:
+    """Triplets by time, without static ones and without ones straddling two splits; counts of what was dropped."""
+    trip = select_triplets(timestamps, dt)
+    dropped = {"static": 0, "split_boundary": 0}
+    if poses is not None and len(trip):
+        static = static_mask(poses, trip, *options.min_motion)
+        dropped["static"] = int(static.sum())
+        trip = trip[~static]
+    if len(trip):
+        s = np.array(splits)
+        same = (s[trip[:, 0]] == s[trip[:, 1]]) & (s[trip[:, 2]] == s[trip[:, 1]])
+        dropped["split_boundary"] = int((~same).sum())
+        trip = trip[same]
+    return trip.reshape(-1, 3), dropped
+
+
+def _atomic_parquet(table: pa.Table, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[SequenceSource], adapter,
+              options: IngestOptions, dt: float, seconds: float) -> dict:
+    names = [s.name for s in sources]
+    for stale in set(root.group_keys()) - set(names):
+        del root[stale]
+    frames = pa.concat_tables([pq.read_table(partial / f"{n}.frames.parquet") for n in names]) if names else None
+    trips = pa.concat_tables([pq.read_table(partial / f"{n}.triplets.parquet") for n in names]) if names else None
+    if frames is None:
+        raise InputError(target, "no sequences to ingest")
+    _atomic_parquet(frames, target / "frames.parquet")
+    _atomic_parquet(trips, target / "triplets.parquet")
+    reports = {n: json.loads((partial / f"{n}.report.json").read_text()) for n in names}
+    summary = {
+        "format_version": store.FORMAT_VERSION, "dataset": target.name, "adapter": adapter.NAME,
+        "adapter_version": adapter.VERSION,
+        "options": {**{k: v for k, v in asdict(options).items() if k not in ("extra", "scheduler", "workers", "overwrite")},
+                    "triplet_dt": dt, "extra": {k: v for k, v in options.extra.items() if v not in (None, False)}},
+        "counts": {"sequences": len(names), "frames": frames.num_rows, "triplets": trips.num_rows,
+                   "skipped_frames": sum(len(r["errors"]) for r in reports.values()),
+                   "dropped_static": sum(r["dropped"]["static"] for r in reports.values()),
+                   "dropped_split_boundary": sum(r["dropped"]["split_boundary"] for r in reports.values())},
+        "sequences": {n: {"frames": root[n].attrs["frames"], "checksums": root[n].attrs["checksums"],
+                          "skipped": reports[n]["errors"][:20]} for n in names},
+        "seconds": round(seconds, 2),
+    }
+    tmp = target / "ingest.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    shutil.rmtree(partial)
+    os.replace(tmp, target / "ingest.json")
+    return summary

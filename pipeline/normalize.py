@@ -1,0 +1,102 @@
+"""Bring every camera to one size: undistort, centre-crop to the target aspect (or not), resize; move K exactly.
+
+Pixel centres sit at integer coordinates. Cropping by (x0, y0) moves the principal point by (-x0, -y0).
+Resizing a width W to w maps a coordinate u to (u + 0.5) * w / W - 0.5 (OpenCV's resize uses the same
+half-pixel convention), so fx' = fx * sx and cx' = (cx + 0.5) * sx - 0.5.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """`640x192` -> (640, 192)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size wants WIDTHxHEIGHT, e.g. 640x192; got {text!r}") from None
+    if w < 16 or h < 16 or w > 8192 or h > 8192:
+        raise ValueError(f"--size {text} is out of range (16 to 8192 pixels a side)")
+    return w, h
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How one native image becomes a stored one."""
+
+    native_size: tuple[int, int]  # W, H
+    crop: tuple[int, int, int, int]  # x0, y0, width, height in native pixels
+    size: tuple[int, int]  # stored W, H
+    fit: str
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        return self.size[0] / self.crop[2], self.size[1] / self.crop[3]
+
+
+def make_plan(native_size: tuple[int, int], size: tuple[int, int], fit: str) -> Plan:
+    """Centre crop to the target aspect ("crop") or take the whole frame ("resize")."""
+    W, H = native_size
+    w, h = size
+    if fit == "resize":
+        return Plan(native_size, (0, 0, W, H), size, fit)
+    if fit != "crop":
+        raise ValueError(f"--fit must be 'crop' or 'resize', got {fit!r}")
+    if W * h >= H * w:  # too wide: keep the full height
+        cw, ch = min(W, round(H * w / h)), H
+    else:
+        cw, ch = W, min(H, round(W * h / w))
+    return Plan(native_size, ((W - cw) // 2, (H - ch) // 2, cw, ch), size, fit)
+
+
+def transform_K(K: np.ndarray, plan: Plan) -> np.ndarray:
+    """K of the stored image, from K of the (undistorted) native one."""
+    x0, y0, _, _ = plan.crop
+    sx, sy = plan.scale
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[0, 2] -= x0
+    out[1, 2] -= y0
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+class Normalizer:
+    """Undistort + crop + resize for one camera; the remap tables are built once per sequence."""
+
+    def __init__(self, K: np.ndarray, native_size: tuple[int, int], dist: np.ndarray | None,
+                 size: tuple[int, int], fit: str):
+        self.plan = make_plan(native_size, size, fit)
+        self.native_K = np.asarray(K, dtype=np.float64)
+        self.K = transform_K(self.native_K, self.plan)
+        self.maps = None
+        if dist is not None and np.any(np.asarray(dist) != 0):
+            # Undistort onto the same K, so the crop/resize formulas above apply unchanged.
+            self.maps = cv2.initUndistortRectifyMap(self.native_K, np.asarray(dist, dtype=np.float64), None,
+                                                    self.native_K, native_size, cv2.CV_32FC1)
+
+    def _prepare(self, img: np.ndarray, interp: int) -> np.ndarray:
+        if self.maps is not None:
+            img = cv2.remap(img, self.maps[0], self.maps[1], interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        x0, y0, cw, ch = self.plan.crop
+        return img[y0:y0 + ch, x0:x0 + cw]
+
+    def rgb(self, img: np.ndarray) -> np.ndarray:
+        img = self._prepare(img, cv2.INTER_LINEAR)
+        if img.shape[1::-1] == self.plan.size:
+            return np.ascontiguousarray(img)
+        shrink = img.shape[1] > self.plan.size[0]
+        return cv2.resize(img, self.plan.size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        # Nearest, never averaged across an edge: a mean of foreground and background depth is nowhere.
+        depth = self._prepare(depth, cv2.INTER_NEAREST)
+        if depth.shape[1::-1] == self.plan.size:
+            return np.ascontiguousarray(depth)
+        return cv2.resize(depth, self.plan.size, interpolation=cv2.INTER_NEAREST_EXACT)

@@ -1,0 +1,121 @@
+"""The frame store (docs/FORMAT.md): one Zarr v3 group per sequence under DATA/<dataset>/store.zarr/.
+
+Every per-frame array is chunked one frame per chunk and grouped into shards of `SHARD_FRAMES` frames. Ingest
+writes one whole shard per task, so a shard file is written once (no read-modify-write), tasks never touch
+the same file, and memory stays bounded by a shard per worker whatever the sequence length.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+
+FORMAT_VERSION = 1
+SHARD_FRAMES = 32
+# Lossless zstd level 1 for rgb and depth: see benchmarks/RESULTS.md (codec) for the measurements behind it.
+CODEC = ZstdCodec(level=1)
+DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
+
+
+def depth_scale(environment: str) -> float:
+    return DEPTH_SCALE[environment]
+
+
+def create_sequence(root: zarr.Group, name: str, capacity: int, size: tuple[int, int], has_depth: bool,
+                    depth_scale: float, full_size: tuple[int, int] | None = None) -> zarr.Group:
+    """An empty sequence group with per-frame arrays for `capacity` frames (cut to size by finish_sequence)."""
+    W, H = size
+    group = root.create_group(name, overwrite=True)
+    cap = max(capacity, 1)
+    _create(group, "rgb", (cap, H, W, 3), "uint8")
+    if has_depth:
+        _create(group, "depth", (cap, H, W), "uint16", {"scale": depth_scale, "unit": "m"})
+    if full_size is not None:
+        fw, fh = full_size
+        _create(group, "depth_full", (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
+    return group
+
+
+def _create(group: zarr.Group, name: str, shape: tuple, dtype: str, attrs: dict | None = None) -> zarr.Array:
+    return group.create_array(name, shape=shape, dtype=dtype, chunks=(1,) + shape[1:],
+                              shards=(SHARD_FRAMES,) + shape[1:], compressors=CODEC, fill_value=0,
+                              attributes=attrs or {}, overwrite=True)
+
+
+def quantize(depth: np.ndarray | None, shape: tuple[int, int], scale: float) -> np.ndarray:
+    """Metres -> uint16 steps of `scale`; missing, non-finite or out-of-range depth becomes 0 (unknown)."""
+    if depth is None:
+        return np.zeros(shape, np.uint16)
+    steps = np.round(np.nan_to_num(np.asarray(depth, np.float64) / scale, nan=0.0, posinf=0.0, neginf=0.0))
+    steps[(steps < 0) | (steps > 65535)] = 0
+    return steps.astype(np.uint16)
+
+
+def write_slab(group: zarr.Group, start: int, slabs: dict[str, np.ndarray]) -> dict[str, str]:
+    """Write whole shards of frames from position `start` (a multiple of SHARD_FRAMES); sha256 of each slab."""
+    digests = {}
+    for name, slab in slabs.items():
+        group[name][start:start + len(slab)] = slab
+        digests[name] = hashlib.sha256(np.ascontiguousarray(slab).tobytes()).hexdigest()
+    return digests
+
+
+def move_frames(group: zarr.Group, keep: np.ndarray) -> None:
+    """Compact the per-frame arrays to the frames at positions `keep` (increasing), one shard at a time."""
+    for name in ("rgb", "depth", "depth_full"):
+        if name not in group:
+            continue
+        arr = group[name]
+        for out in range(0, len(keep), SHARD_FRAMES):
+            src = keep[out:out + SHARD_FRAMES]
+            arr[out:out + len(src)] = arr.get_orthogonal_selection((src,))
+        arr.resize((len(keep),) + arr.shape[1:])
+
+
+def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray | None,
+                    shard_digests: list[dict[str, str]], attrs: dict) -> dict[str, str]:
+    """Cut the arrays to the stored frames, write timestamp (and pose), the attributes and checksums.
+
+    A per-frame array's checksum is sha256 over the concatenated sha256 digests of its shards, in order;
+    timestamp's and pose's are sha256 of their bytes.
+    """
+    n = len(timestamps)
+    for name in ("rgb", "depth", "depth_full"):
+        if name in group and group[name].shape[0] != n:
+            group[name].resize((n,) + group[name].shape[1:])
+    _create(group, "timestamp", (max(n, 1),), "float64").resize((n,))
+    group["timestamp"][:] = timestamps
+    checksums = {}
+    for name in ("rgb", "depth", "depth_full"):
+        if name in group:
+            joined = "".join(d[name] for d in shard_digests)
+            checksums[name] = "sha256:" + hashlib.sha256(joined.encode()).hexdigest()
+    checksums["timestamp"] = "sha256:" + hashlib.sha256(np.asarray(timestamps, np.float64).tobytes()).hexdigest()
+    if poses is not None:
+        _create(group, "pose", (max(n, 1), 4, 4), "float64").resize((n, 4, 4))
+        group["pose"][:] = poses
+        checksums["pose"] = "sha256:" + hashlib.sha256(np.asarray(poses, np.float64).tobytes()).hexdigest()
+    group.attrs.update({**attrs, "frames": n, "checksums": checksums})
+    return checksums
+
+
+def open_store(dataset_dir: str | Path) -> zarr.Group:
+    """The store.zarr group of an ingested dataset folder, refusing one whose ingest did not complete."""
+    dataset_dir = Path(dataset_dir)
+    if not (dataset_dir / "ingest.json").is_file():
+        raise FileNotFoundError(f"{dataset_dir}: no ingest.json, so no complete store here (run or rerun ingest)")
+    return zarr.open_group(str(dataset_dir / "store.zarr"), mode="r")
+
+
+def read_ingest_json(dataset_dir: str | Path) -> dict:
+    return json.loads((Path(dataset_dir) / "ingest.json").read_text())
+
+
+def read_depth(group: zarr.Group, index, name: str = "depth") -> np.ndarray:
+    """Depth in metres (float32) from a sequence group; 0 = unknown."""
+    arr = group[name]
+    return (arr[index].astype(np.float32) * np.float32(arr.attrs["scale"])).astype(np.float32)
