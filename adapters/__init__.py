@@ -10,6 +10,13 @@ from types import ModuleType
 
 REGISTRY: dict[str, str] = {
     "tum": "adapters.tum",
+    "kitti": "adapters.kitti",
+    "kitti-odometry": "adapters.kitti_odometry",
+    "malaga": "adapters.malaga",
+    "scannet": "adapters.scannet",
+    "nyu": "adapters.nyu",
+    "make3d": "adapters.make3d",
+    "7scenes": "adapters.sevenscenes",
 }
 
 

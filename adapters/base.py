@@ -20,6 +20,8 @@ import numpy as np
 
 # Decoded frames larger than this are refused before allocation (untrusted headers).
 MAX_PIXELS = 64_000_000
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 
 
 class InputError(Exception):
@@ -64,6 +66,7 @@ class FrameData:
     rgb: np.ndarray  # uint8 (H, W, 3), RGB
     depth: np.ndarray | None = None  # float32 (H, W), metres, 0 = unknown, registered to rgb
     depth_full: np.ndarray | None = None  # float32 native ground truth kept unresized (e.g. KITTI velodyne)
+    extra_depth: dict[str, np.ndarray] = field(default_factory=dict)  # further native ground truths, by array name
 
 
 @dataclass
@@ -82,7 +85,9 @@ class SequenceSource:
     splits: dict[int, str] = field(default_factory=dict)  # frame position -> split, where a standard list says
     default_split: str | None = None  # split of every frame no list names (None: the user's --split)
     depth_full_size: tuple[int, int] | None = None  # (W, H) when frames carry native `depth_full`
+    extra_depth_sizes: dict[str, tuple[int, int]] = field(default_factory=dict)  # name -> (W, H), as depth_full_size
     sequential: bool = False  # True: frames must be read in order through `read_iter` (video)
+    stills: bool = False  # True: unrelated still images (Make3D, NYU labeled); no triplets are formed
     read_iter: Callable[[list[FrameRef]], Iterator[FrameData]] | None = None
     extra_attrs: dict = field(default_factory=dict)
 
@@ -122,6 +127,9 @@ def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np
         raise InputError(path, f"cannot read: {exc.strerror}") from None
     if data.size == 0:
         raise InputError(path, "file is empty")
+    # Caught here, not by the decoder: libpng would print its own complaint to stderr before failing.
+    if data[:8].tobytes() == PNG_MAGIC and data[-12:].tobytes() != PNG_END:
+        raise InputError(path, "truncated PNG (no IEND chunk at the end)")
     img = cv2.imdecode(data, flags)
     if img is None:
         raise InputError(path, "cannot decode image (truncated or not an image)")
@@ -203,3 +211,44 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int],
+                   depth_to_color: np.ndarray | None = None, depth_dist: np.ndarray | None = None,
+                   color_dist: np.ndarray | None = None) -> np.ndarray:
+    """Depth seen by a depth camera (metres, 0 = none) re-sampled onto a colour camera's pixels (W, H = color_size).
+
+    Back-project each valid depth pixel with K_depth (undoing `depth_dist`), move it by `depth_to_color` (4x4),
+    project it with K_color (applying `color_dist`, so the result sits on the colour camera's raw pixels),
+    and keep the nearest z per colour pixel. Where the colour grid is finer than the depth grid, pixels no point
+    landed on take the nearest z of their neighbours within half the point spacing. The result is colour-frame z.
+    """
+    W, H = color_size
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    pix = np.stack([u, v], axis=-1).astype(np.float64)
+    if depth_dist is not None:
+        rays = cv2.undistortPoints(pix.reshape(-1, 1, 2), K_depth, np.asarray(depth_dist, float)).reshape(-1, 2)
+    else:
+        rays = (pix - K_depth[:2, 2]) / np.array([K_depth[0, 0], K_depth[1, 1]])
+    pts = np.column_stack([rays * z[:, None], z])
+    if depth_to_color is not None:
+        pts = pts @ depth_to_color[:3, :3].T + depth_to_color[:3, 3]
+    pts = pts[pts[:, 2] > 1e-6]
+    if color_dist is not None and len(pts):
+        uv = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), np.asarray(K_color, float),
+                               np.asarray(color_dist, float))[0].reshape(-1, 2)
+    else:
+        uv = (pts[:, :2] / pts[:, 2:]) * np.array([K_color[0, 0], K_color[1, 1]]) + K_color[:2, 2]
+    ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    zbuf = np.full(H * W, np.inf)
+    np.minimum.at(zbuf, vi[inside] * W + ui[inside], pts[inside, 2])
+    zbuf = zbuf.reshape(H, W).astype(np.float32)
+    spacing = max(K_color[0, 0] / K_depth[0, 0], K_color[1, 1] / K_depth[1, 1])
+    radius = max(1, int(round(spacing / 2)))
+    holes = np.isinf(zbuf)
+    nearest = cv2.erode(zbuf, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    zbuf[holes] = nearest[holes]
+    zbuf[np.isinf(zbuf)] = 0.0
+    return zbuf

@@ -61,7 +61,9 @@ def smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
 
 
 def combine_reprojection(reprojection: torch.Tensor, identity: torch.Tensor | None,
-                         min_reprojection: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+                         min_reprojection: bool = True,
+                         generator: torch.Generator | None = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-pixel loss from (B, S, H, W) source errors and optional unwarped-source errors.
 
     Returns (per-pixel loss (B, H, W), mask (B, H, W) of pixels where a warped source won).
@@ -73,19 +75,23 @@ def combine_reprojection(reprojection: torch.Tensor, identity: torch.Tensor | No
         best = reprojection.min(1).values
         return best, torch.ones_like(best, dtype=torch.bool)
     # Tiny noise breaks exact ties (e.g. static textureless regions) in favour of neither side.
-    identity = identity + torch.randn_like(identity) * 1e-5
+    noise = torch.randn(identity.shape, generator=generator, device=identity.device,
+                        dtype=identity.dtype)
+    identity = identity + noise * 1e-5
     both = torch.cat([identity, reprojection], dim=1)
     best, idx = both.min(1)
     return best, idx >= identity.shape[1]
 
 
 def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: torch.Tensor,
-                   cfg: LossConfig) -> dict[str, torch.Tensor]:
+                   cfg: LossConfig, generator: torch.Generator | None = None
+                   ) -> dict[str, torch.Tensor]:
     """Total loss for a batch.
 
     images: float (B, 3, 3, H, W) in [0, 1] ordered [prev, centre, next].
     outputs: network outputs with ``disp`` (list of (B, 1, h, w), full resolution first) and
     ``T`` (B, 2, 4, 4) = [T_prev_centre, T_next_centre].
+    generator: RNG for the auto-mask tie-break noise (the trainer's, so resumes are exact).
     """
     if len(outputs["disp"]) < cfg.scales:
         raise ValueError(f"loss wants {cfg.scales} scales, network gave {len(outputs['disp'])}")
@@ -104,7 +110,8 @@ def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: 
         reproj = torch.cat(
             [photometric_error(warp(s, depth, outputs["T"][:, i], K, inv_K), target,
                                cfg.ssim, cfg.ssim_weight) for i, s in enumerate(sources)], 1)
-        per_pixel, _ = combine_reprojection(reproj, identity, cfg.min_reprojection)
+        per_pixel, _ = combine_reprojection(reproj, identity, cfg.min_reprojection,
+                                            generator)
         photometric = per_pixel.mean()
         color = F.interpolate(target, disp.shape[-2:], mode="area") if disp.shape[-2:] != (h, w) else target
         smooth = smoothness(disp, color)

@@ -5,6 +5,7 @@ The same task functions run unchanged on all three; `run_tasks` drives them with
 from __future__ import annotations
 
 import contextlib
+import logging
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Callable, Iterator, Sequence
 
@@ -25,7 +26,7 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
 
     if mode == "processes":
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          silence_logs="error") as cluster, Client(cluster) as client:
+                          silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
             yield client
     else:
         with Client(mode) as client:

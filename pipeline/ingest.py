@@ -139,7 +139,8 @@ def _write_sequences(root: zarr.Group, todo: list, options: IngestOptions, datas
         scale = store.depth_scale(src.environment)
         if src.name in root:
             del root[src.name]
-        store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale, src.depth_full_size)
+        store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale, src.depth_full_size,
+                              src.extra_depth_sizes)
         group_path = str(Path(root.store.root) / src.name)
         light = replace(src, frames=[])  # each task carries only its own refs
         for start in range(0, len(src.frames), store.SHARD_FRAMES):
@@ -160,6 +161,7 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept."""
     group = zarr.open_group(group_path, mode="r+")
     rgb, depth, full, kept, errors = [], [], [], [], []
+    extra = {name: [] for name in src.extra_depth_sizes}
     frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r) for r in refs)
     for k, item in enumerate(frames):
         if isinstance(item, InputError):
@@ -172,6 +174,8 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
             depth.append(np.zeros(norm.plan.size[::-1], np.uint16))
             if src.depth_full_size is not None:
                 full.append(np.zeros(src.depth_full_size[::-1], np.uint16))
+            for name, slab in extra.items():
+                slab.append(np.zeros(src.extra_depth_sizes[name][::-1], np.uint16))
             continue
         kept.append(start + k)
         rgb.append(norm.rgb(item.rgb))
@@ -179,11 +183,14 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
             depth.append(store.quantize(None if item.depth is None else norm.depth(item.depth), norm.plan.size[::-1], scale))
         if src.depth_full_size is not None:
             full.append(store.quantize(item.depth_full, src.depth_full_size[::-1], scale))
+        for name, slab in extra.items():
+            slab.append(store.quantize(item.extra_depth.get(name), src.extra_depth_sizes[name][::-1], scale))
     slabs = {"rgb": np.stack(rgb)}
     if src.has_depth:
         slabs["depth"] = np.stack(depth)
     if src.depth_full_size is not None:
         slabs["depth_full"] = np.stack(full)
+    slabs.update({name: np.stack(slab) for name, slab in extra.items()})
     return {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
 
 
@@ -213,7 +220,8 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
         np.zeros((0, 4, 4)) if src.has_pose else None)
     norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
     splits = [src.splits.get(int(i), src.default_split or options.split) for i in kept]
-    triplets, dropped = _triplets(timestamps, poses, splits, dt, options)
+    # Stills have made-up timestamps: no two of them are neighbours in time, whatever the step.
+    triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
     attrs = {
         "K": norm.K.tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
         "size": list(options.size), "fit": options.fit, "crop": list(norm.plan.crop),
@@ -230,11 +238,14 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
         "source_rgb": [r.source_rgb for r in refs], "split": splits,
     })
     triplet_table = pa.table({
-        "dataset": [dataset] * len(triplets), "sequence": [src.name] * len(triplets),
+        # Typed string columns: an empty table (stills) must concatenate with the other sequences' tables.
+        "dataset": pa.array([dataset] * len(triplets), pa.string()),
+        "sequence": pa.array([src.name] * len(triplets), pa.string()),
         "prev": triplets[:, 0], "center": triplets[:, 1], "next": triplets[:, 2],
         "dt_prev": timestamps[triplets[:, 1]] - timestamps[triplets[:, 0]] if len(triplets) else np.zeros(0),
         "dt_next": timestamps[triplets[:, 2]] - timestamps[triplets[:, 1]] if len(triplets) else np.zeros(0),
-        "split": [splits[c] for c in triplets[:, 1]], "environment": [src.environment] * len(triplets),
+        "split": pa.array([splits[c] for c in triplets[:, 1]], pa.string()),
+        "environment": pa.array([src.environment] * len(triplets), pa.string()),
     })
     _atomic_parquet(frames_table, partial / f"{src.name}.frames.parquet")
     _atomic_parquet(triplet_table, partial / f"{src.name}.triplets.parquet")
@@ -246,7 +257,7 @@ def _reread_digests(group: zarr.Group) -> list[dict[str, str]]:
     out = []
     for start in range(0, n, store.SHARD_FRAMES):
         out.append({name: hashlib.sha256(np.ascontiguousarray(group[name][start:start + store.SHARD_FRAMES]).tobytes()).hexdigest()
-                    for name in ("rgb", "depth", "depth_full") if name in group})
+                    for name in store.frame_arrays(group)})
     return out
 
 
@@ -299,7 +310,7 @@ def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[Seque
         "seconds": round(seconds, 2),
     }
     tmp = target / "ingest.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.write_text(json.dumps(summary, indent=1, default=str))  # option values may be Paths (--labeled, --calib)
     shutil.rmtree(partial)
     os.replace(tmp, target / "ingest.json")
     return summary

@@ -26,7 +26,8 @@ def depth_scale(environment: str) -> float:
 
 
 def create_sequence(root: zarr.Group, name: str, capacity: int, size: tuple[int, int], has_depth: bool,
-                    depth_scale: float, full_size: tuple[int, int] | None = None) -> zarr.Group:
+                    depth_scale: float, full_size: tuple[int, int] | None = None,
+                    extra_sizes: dict[str, tuple[int, int]] | None = None) -> zarr.Group:
     """An empty sequence group with per-frame arrays for `capacity` frames (cut to size by finish_sequence)."""
     W, H = size
     group = root.create_group(name, overwrite=True)
@@ -37,7 +38,14 @@ def create_sequence(root: zarr.Group, name: str, capacity: int, size: tuple[int,
     if full_size is not None:
         fw, fh = full_size
         _create(group, "depth_full", (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
+    for extra, (fw, fh) in (extra_sizes or {}).items():  # further native ground truths, laid out as depth_full
+        _create(group, extra, (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
     return group
+
+
+def frame_arrays(group: zarr.Group) -> list[str]:
+    """Names of the per-frame image arrays of a sequence group (rgb, depth, depth_full and any extra ones)."""
+    return [name for name in group.array_keys() if name not in ("timestamp", "pose")]
 
 
 def _create(group: zarr.Group, name: str, shape: tuple, dtype: str, attrs: dict | None = None) -> zarr.Array:
@@ -66,7 +74,7 @@ def write_slab(group: zarr.Group, start: int, slabs: dict[str, np.ndarray]) -> d
 
 def move_frames(group: zarr.Group, keep: np.ndarray) -> None:
     """Compact the per-frame arrays to the frames at positions `keep` (increasing), one shard at a time."""
-    for name in ("rgb", "depth", "depth_full"):
+    for name in frame_arrays(group):
         if name not in group:
             continue
         arr = group[name]
@@ -84,13 +92,13 @@ def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray
     timestamp's and pose's are sha256 of their bytes.
     """
     n = len(timestamps)
-    for name in ("rgb", "depth", "depth_full"):
+    for name in frame_arrays(group):
         if name in group and group[name].shape[0] != n:
             group[name].resize((n,) + group[name].shape[1:])
     _create(group, "timestamp", (max(n, 1),), "float64").resize((n,))
     group["timestamp"][:] = timestamps
     checksums = {}
-    for name in ("rgb", "depth", "depth_full"):
+    for name in frame_arrays(group):
         if name in group:
             joined = "".join(d[name] for d in shard_digests)
             checksums[name] = "sha256:" + hashlib.sha256(joined.encode()).hexdigest()

@@ -1,0 +1,254 @@
+"""KITTI raw, synced and rectified: date folders as unpacked from the raw-data zips.
+
+`<date>/calib_cam_to_cam.txt` (`key: numbers` lines; `calib_time:` is a date whose value holds colons),
+`<date>/calib_velo_to_cam.txt` (R, T: velodyne -> unrectified camera 0), and per drive
+`<date>_drive_XXXX_sync/image_0X/timestamps.txt` (`YYYY-MM-DD HH:MM:SS.nnnnnnnnn`, one line per frame) with
+`image_0X/data/%010d.png`, and `velodyne_points/data/%010d.bin` (float32 x y z reflectance). The images are
+rectified already: the camera of image_0X is `P_rect_0X` (K = its left 3x3) at size `S_rect_0X`.
+
+One sequence per drive and camera. No poses. For the frames of the Eigen test split, native-resolution depth
+projected from the velodyne scan goes to `depth_full`; where KITTI's annotated depth maps
+(`proj_depth/groundtruth/image_0X/%010d.png`, uint16, metres = value / 256) were unpacked into the drive
+folder, they go to `depth_annotated`.
+"""
+from __future__ import annotations
+
+import re
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+import manifests
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
+                           parse_float, read_number_rows, read_rgb, read_uint16)
+
+NAME = "kitti"
+VERSION = "1"
+ENVIRONMENT = "outdoor"
+DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
+READS = ("<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_*_sync/image_0X/timestamps.txt + "
+         "data/*.png, velodyne_points/data/*.bin, proj_depth/groundtruth/image_0X/*.png")
+OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
+
+FPS = 10.0
+DRIVE = re.compile(r"^\d{4}_\d\d_\d\d_drive_\d{4}_sync$")
+SIDE = {"l": 2, "r": 3}  # split lists name the colour cameras by side
+TEXT_KEYS = {"calib_time"}  # the only calibration values that are not numbers
+MAX_VELO_BYTES = 64 << 20  # a real scan is ~2 MB; refuse absurd files before reading them
+ANNOTATED_SCALE = 256.0
+
+
+# --- calibration -------------------------------------------------------------------------------------
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """`key: v1 v2 ...` lines as float arrays (calib_time and other text keys left out)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    calib = {}
+    for n, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, value = line.partition(":")  # only the first colon: calib_time's value has more
+        if not sep:
+            raise InputError(path, f"expected `key: values`, found {line.strip()[:40]!r}", line=n)
+        key = key.strip()
+        if key not in TEXT_KEYS:
+            calib[key] = np.array([parse_float(path, n, v) for v in value.split()])
+    return calib
+
+
+def calib_value(calib: dict[str, np.ndarray], path: Path, key: str, count: int) -> np.ndarray:
+    """calib[key], which must hold `count` numbers."""
+    if key not in calib:
+        raise InputError(path, f"no {key} in the calibration")
+    if calib[key].size != count:
+        raise InputError(path, f"{key} has {calib[key].size} numbers, expected {count}")
+    return calib[key]
+
+
+def camera_of(date_dir: Path, cam: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """P_rect_0X (3x4) and the rectified image size (W, H) of camera `cam`."""
+    path = date_dir / "calib_cam_to_cam.txt"
+    calib = read_calib(path)
+    P = calib_value(calib, path, f"P_rect_0{cam}", 12).reshape(3, 4)
+    w, h = calib_value(calib, path, f"S_rect_0{cam}", 2)
+    if w != int(w) or h != int(h) or not (0 < w * h <= 64_000_000):
+        raise InputError(path, f"S_rect_0{cam} is not an image size: {w} {h}")
+    return P, (int(w), int(h))
+
+
+def velo_to_image(date_dir: Path, P_rect: np.ndarray) -> np.ndarray:
+    """3x4 matrix taking homogeneous velodyne points to image pixels x depth: P_rect · R_rect_00 · [R|T]."""
+    cam_path, velo_path = date_dir / "calib_cam_to_cam.txt", date_dir / "calib_velo_to_cam.txt"
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = calib_value(read_calib(cam_path), cam_path, "R_rect_00", 9).reshape(3, 3)
+    velo = read_calib(velo_path)
+    velo_to_cam = np.eye(4)
+    velo_to_cam[:3, :3] = calib_value(velo, velo_path, "R", 9).reshape(3, 3)
+    velo_to_cam[:3, 3] = calib_value(velo, velo_path, "T", 3)
+    return P_rect @ R_rect @ velo_to_cam
+
+
+# --- frames --------------------------------------------------------------------------------------------
+
+
+def read_timestamps(path: Path) -> np.ndarray:
+    """timestamps.txt as seconds since the Unix epoch (float64), strictly increasing."""
+    rows = read_number_rows(path, 2)
+    stamps = []
+    for n, (day, clock) in rows:
+        try:
+            ns = np.datetime64(f"{day}T{clock}", "ns").astype(np.int64)
+        except ValueError:
+            raise InputError(path, f"not a time: {day} {clock!r}", line=n) from None
+        stamps.append(ns / 1e9)
+    check_increasing(path, [n for n, _ in rows], stamps)
+    return np.array(stamps, np.float64)
+
+
+def read_velodyne(path: Path) -> np.ndarray:
+    """A scan as (N, 4) float32 x y z reflectance, little-endian as KITTI writes it."""
+    try:
+        size = Path(path).stat().st_size
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    if size % 16:
+        raise InputError(path, f"size {size} bytes is not a whole number of points (16 bytes each)")
+    if size > MAX_VELO_BYTES:
+        raise InputError(path, f"size {size} bytes is larger than any velodyne scan")
+    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+
+
+def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Sparse z-depth (H, W) float32 of velodyne points seen through P (3x4); 0 where no point lands.
+
+    Points behind the camera are dropped, pixels are the rounded projections (pixel centres at integer
+    coordinates), and where several points land on one pixel the nearest is kept.
+    """
+    W, H = size
+    proj = np.c_[points[:, :3].astype(np.float64), np.ones(len(points))] @ P.T
+    z = proj[:, 2]
+    front = z > 0
+    proj, z = proj[front], z[front]
+    u = np.round(proj[:, 0] / z).astype(np.int64)
+    v = np.round(proj[:, 1] / z).astype(np.int64)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    pixel, z = v[inside] * W + u[inside], z[inside]
+    order = np.lexsort((z, pixel))  # by pixel, nearest first within a pixel
+    pixel, z = pixel[order], z[order]
+    first = np.r_[True, pixel[1:] != pixel[:-1]]
+    depth = np.zeros(H * W, np.float32)
+    depth[pixel[first]] = z[first]
+    return depth.reshape(H, W)
+
+
+# --- standard splits ---------------------------------------------------------------------------------
+
+
+def _split_rows(*parts: str) -> list[list[str]]:
+    return [f for _, f in read_number_rows(manifests.split_file(*parts), 3)]
+
+
+@lru_cache(maxsize=1)
+def eigen_test() -> dict[str, set[int]]:
+    """Drive folder name -> frame indices of camera 2 in the Eigen test split."""
+    out: dict[str, set[int]] = {}
+    for folder, frame, side in _split_rows("eigen", "test_files.txt"):
+        if SIDE[side] == 2:
+            out.setdefault(Path(folder).name, set()).add(int(frame))
+    return out
+
+
+@lru_cache(maxsize=1)
+def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
+    """(drive folder name, camera) -> {frame index: "train" | "val"} of the Eigen-Zhou split."""
+    out: dict[tuple[str, int], dict[int, str]] = {}
+    for split in ("train", "val"):
+        for folder, frame, side in _split_rows("eigen_zhou", f"{split}_files.txt"):
+            out.setdefault((Path(folder).name, SIDE[side]), {})[int(frame)] = split
+    return out
+
+
+# --- sequences -----------------------------------------------------------------------------------------
+
+
+def parse_cameras(value) -> list[int]:
+    """--cameras `2,3` (or a list of ints) -> [2, 3]; the colour cameras only."""
+    if value is None:
+        return [2]
+    items = value.split(",") if isinstance(value, str) else list(value)
+    try:
+        cams = sorted({int(c) for c in items})
+    except ValueError:
+        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
+    if not cams or any(c not in (2, 3) for c in cams):
+        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
+    return cams
+
+
+def load_sequence(drive: Path, cam: int) -> SequenceSource:
+    date_dir = drive.parent
+    P, size = camera_of(date_dir, cam)
+    image_dir = drive / f"image_0{cam}"
+    stamps = read_timestamps(image_dir / "timestamps.txt")
+    frames = [FrameRef(float(t), str(image_dir / "data" / f"{i:010d}.png"), key=i) for i, t in enumerate(stamps)]
+    test = eigen_test().get(drive.name, set()) if cam == 2 else set()
+    test = {i for i in test if i < len(frames)}
+    velo_P = velo_to_image(date_dir, P) if test else None
+    annotated = drive / "proj_depth" / "groundtruth" / f"image_0{cam}"
+    has_annotated = annotated.is_dir()
+
+    def read(ref: FrameRef) -> FrameData:
+        rgb = read_rgb(ref.source_rgb)
+        if rgb.shape[1::-1] != size:
+            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, S_rect_0{cam} says {size[0]}x{size[1]}")
+        data = FrameData(rgb)
+        if velo_P is not None:
+            data.depth_full = np.zeros(size[::-1], np.float32)
+            if ref.key in test:
+                scan = read_velodyne(drive / "velodyne_points" / "data" / f"{ref.key:010d}.bin")
+                data.depth_full = project_depth(scan, velo_P, size)
+        if has_annotated:
+            png = annotated / f"{ref.key:010d}.png"  # KITTI leaves out each drive's first and last 5 frames
+            data.extra_depth["depth_annotated"] = (read_uint16(png, size).astype(np.float32) / ANNOTATED_SCALE
+                                                   if png.is_file() else np.zeros(size[::-1], np.float32))
+        return data
+
+    # A drive of the Eigen test split is test as a whole (both cameras, every frame): no test scene in train.
+    is_test = drive.name in eigen_test()
+    return SequenceSource(
+        name=f"{drive.name}_image_0{cam}", source=str(image_dir), camera=Camera(P[:, :3].copy(), size),
+        environment=ENVIRONMENT, fps=FPS, frames=frames, read=read,
+        splits={} if is_test else dict(eigen_zhou().get((drive.name, cam), {})),
+        default_split="test" if is_test else None,
+        depth_full_size=size if velo_P is not None else None,
+        extra_depth_sizes={"depth_annotated": size} if has_annotated else {},
+        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam})
+
+
+def find_drives(paths: list[Path]) -> list[Path]:
+    """Each path is a drive folder, a date folder, or a root holding date folders."""
+    found = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if not path.is_dir():
+            raise InputError(path, "no such folder")
+        if DRIVE.match(path.name):
+            found.append(path)
+            continue
+        drives = sorted(p for pattern in ("*", "*/*") for p in path.glob(pattern) if DRIVE.match(p.name) and p.is_dir())
+        if not drives:
+            raise InputError(path, "no KITTI raw drive here (no <date>_drive_XXXX_sync folder in it or its subfolders)")
+        found.extend(drives)
+    return sorted(set(found), key=lambda p: p.name)
+
+
+def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
+    cams = parse_cameras(options.get("cameras"))
+    return [load_sequence(drive, cam) for drive in find_drives(paths) for cam in cams]

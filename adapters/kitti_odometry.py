@@ -1,0 +1,166 @@
+"""KITTI odometry: the `dataset/` folder as unpacked from the odometry zips (colour, calibration, poses).
+
+`sequences/XX/image_2/%06d.png` (and image_3), `sequences/XX/calib.txt` (`P0:` ... `P3:`, `Tr:`: 12 numbers
+each, rectified projections of the four cameras in camera 0's frame), `sequences/XX/times.txt` (seconds, one
+line per frame), and for sequences 00-10 `poses/XX.txt`: one row per frame, a 3x4 row-major camera-to-world
+matrix of camera 0 (the first row is the identity, so the world is camera 0 at frame 0).
+
+The poses are camera 0's but the images are camera 2's (or 3's). P_c = K_c [I | t_c] with t_c = K_c^-1 P_c[:, 3]
+(t_x is P_c[0,3]/fx when t_z is 0): a point X in camera 0's frame is X + t_c in camera c's, so camera c's
+camera-to-world pose is pose_0 @ [I | -t_c]. Stored poses are those of the stored camera, in camera 0's world.
+"""
+from __future__ import annotations
+
+import re
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+import manifests
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
+                           parse_float, read_number_rows, read_rgb)
+
+NAME = "kitti-odometry"
+VERSION = "1"
+ENVIRONMENT = "outdoor"
+DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz
+READS = "dataset/sequences/XX/{calib.txt,times.txt,image_2/*.png}, dataset/poses/XX.txt"
+OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
+
+FPS = 10.0
+SEQUENCE = re.compile(r"^\d\d$")
+TEST_LISTS = {"09": "test_files_09.txt", "10": "test_files_10.txt"}  # the pose table's sequences
+ROTATION_TOLERANCE = 1e-3  # the files carry 7 significant digits
+# The KITTI raw drive (and its frame range) each posed sequence was cut from, per the odometry devkit. Several
+# are Eigen test drives (00, 04, 05, 07): kept as an attribute so a mix can keep them out of depth training.
+RAW_DRIVES = {
+    "00": ("2011_10_03_drive_0027_sync", 0, 4540), "01": ("2011_10_03_drive_0042_sync", 0, 1100),
+    "02": ("2011_10_03_drive_0034_sync", 0, 4660), "03": ("2011_09_26_drive_0067_sync", 0, 800),
+    "04": ("2011_09_30_drive_0016_sync", 0, 270), "05": ("2011_09_30_drive_0018_sync", 0, 2760),
+    "06": ("2011_09_30_drive_0020_sync", 0, 1100), "07": ("2011_09_30_drive_0027_sync", 0, 1100),
+    "08": ("2011_09_30_drive_0028_sync", 1100, 5170), "09": ("2011_09_30_drive_0033_sync", 0, 1590),
+    "10": ("2011_09_30_drive_0034_sync", 0, 1200),
+}
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """calib.txt: `P0: 12 numbers` ... `Tr: 12 numbers`, as (3, 4) arrays by key."""
+    calib = {}
+    for n, fields in read_number_rows(path, 13):
+        key = fields[0]
+        if not key.endswith(":"):
+            raise InputError(path, f"expected `KEY: 12 numbers`, found {key!r} first", line=n)
+        calib[key[:-1]] = np.array([parse_float(path, n, v) for v in fields[1:]]).reshape(3, 4)
+    return calib
+
+
+def camera_offset(P: np.ndarray) -> np.ndarray:
+    """Camera c's pose in camera 0's frame (4x4, camera-to-camera-0) from its rectified projection P_c."""
+    t = np.linalg.solve(P[:, :3], P[:, 3])
+    T = np.eye(4)
+    T[:3, 3] = -t
+    return T
+
+
+def read_times(path: Path) -> np.ndarray:
+    rows = read_number_rows(path, 1)
+    stamps = [parse_float(path, n, f[0]) for n, f in rows]
+    check_increasing(path, [n for n, _ in rows], stamps)
+    return np.array(stamps, np.float64)
+
+
+def read_poses(path: Path) -> np.ndarray:
+    """poses/XX.txt: (N, 4, 4) camera-to-world of camera 0; every rotation must be one."""
+    rows = read_number_rows(path, 12)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for k, (n, fields) in enumerate(rows):
+        poses[k, :3] = np.array([parse_float(path, n, v) for v in fields]).reshape(3, 4)
+        R = poses[k, :3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+            raise InputError(path, "the 3x3 part is not a rotation", line=n)
+    return poses
+
+
+@lru_cache(maxsize=None)
+def test_frames(seq: str) -> frozenset[int]:
+    if seq not in TEST_LISTS:
+        return frozenset()
+    return frozenset(int(f[1]) for _, f in read_number_rows(manifests.split_file("odom", TEST_LISTS[seq]), 3))
+
+
+def parse_cameras(value) -> list[int]:
+    """--cameras `2,3` (or a list of ints) -> [2, 3]; the colour cameras only."""
+    if value is None:
+        return [2]
+    items = value.split(",") if isinstance(value, str) else list(value)
+    try:
+        cams = sorted({int(c) for c in items})
+    except ValueError:
+        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
+    if not cams or any(c not in (2, 3) for c in cams):
+        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
+    return cams
+
+
+def load_sequence(folder: Path, cam: int) -> SequenceSource:
+    seq = folder.name
+    calib_path = folder / "calib.txt"
+    calib = read_calib(calib_path)
+    if f"P{cam}" not in calib:
+        raise InputError(calib_path, f"no P{cam}: in the calibration")
+    P = calib[f"P{cam}"]
+    stamps = read_times(folder / "times.txt")
+    image_dir = folder / f"image_{cam}"
+    files = [str(image_dir / f"{i:06d}.png") for i in range(len(stamps))]
+    if not files:
+        raise InputError(folder / "times.txt", "lists no frames")
+    first = read_rgb(files[0])  # the calibration gives no image size; the first frame does
+    size = (first.shape[1], first.shape[0])
+    pose_path = folder.parent.parent / "poses" / f"{seq}.txt"
+    poses = None
+    if pose_path.is_file():
+        poses = read_poses(pose_path)
+        if len(poses) != len(stamps):
+            raise InputError(pose_path, f"{len(poses)} poses for the {len(stamps)} frames of {folder / 'times.txt'}")
+        poses = poses @ camera_offset(P)
+    frames = [FrameRef(float(t), f, None if poses is None else poses[i]) for i, (t, f) in enumerate(zip(stamps, files))]
+
+    def read(ref: FrameRef) -> FrameData:
+        rgb = read_rgb(ref.source_rgb)
+        if rgb.shape[1::-1] != size:
+            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, frame 0 is {size[0]}x{size[1]}")
+        return FrameData(rgb)
+
+    raw = RAW_DRIVES.get(seq)
+    test = test_frames(seq)
+    return SequenceSource(
+        name=f"{seq}_image_{cam}", source=str(image_dir), camera=Camera(P[:, :3].copy(), size),
+        environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_pose=poses is not None,
+        # 09 and 10 are test as a whole: the lists name their frames, the scene rule takes the rest too.
+        splits={i: "test" for i in test if i < len(frames)}, default_split="test" if test else None,
+        extra_attrs={"kitti_sequence": seq, "kitti_camera": cam,
+                     **({"kitti_raw_drive": raw[0], "kitti_raw_frames": list(raw[1:])} if raw else {})})
+
+
+def find_sequences(paths: list[Path]) -> list[Path]:
+    """Each path is the dataset folder (holding sequences/), its sequences/ folder, or one sequence folder."""
+    found = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if not path.is_dir():
+            raise InputError(path, "no such folder")
+        if SEQUENCE.match(path.name) and path.parent.name == "sequences":
+            found.append(path)
+            continue
+        base = path / "sequences" if (path / "sequences").is_dir() else path
+        seqs = sorted(p for p in base.iterdir() if SEQUENCE.match(p.name) and p.is_dir())
+        if not seqs:
+            raise InputError(path, "no KITTI odometry sequence here (no sequences/XX folders)")
+        found.extend(seqs)
+    return sorted(set(found))
+
+
+def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
+    cams = parse_cameras(options.get("cameras"))
+    return [load_sequence(folder, cam) for folder in find_sequences(paths) for cam in cams]

@@ -1,0 +1,95 @@
+"""Make3D: still images with laser depth, for testing depth (no video, so no triplets; no intrinsics).
+
+`Test134/img-<stem>.jpg` (1704 wide x 2272 tall) paired by stem with `Gridlaserdata/depth_sph_corr-<stem>.mat`
+(MATLAB v5) whose `Position3DGrid` is 55 x 305 x 4 (rows along the image height, columns along its width);
+channel 3 (0-based) is depth in metres. `Train400Img` / `Train400Depth` are laid out likewise. The grid is kept
+at its native 305x55 as `depth_full`; nothing is resampled onto the image, since the grid's registration to
+the image is only approximate. Make3D publishes no camera intrinsics: K is a placeholder (recorded as unknown).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import scipy.io
+
+from adapters.base import Camera, FrameData, FrameRef, InputError, SequenceSource, intrinsics_matrix, read_rgb
+
+NAME = "make3d"
+VERSION = "1"
+ENVIRONMENT = "outdoor"
+DEFAULT_TRIPLET_DT = 1.0  # never used: stills form no triplets
+READS = "Test134/img-*.jpg + Gridlaserdata/depth_sph_corr-*.mat; Train400Img/ + Train400Depth/ likewise"
+OPTIONS = ()
+
+GRID_SHAPE = (55, 305, 4)
+DEPTH_CHANNEL = 3
+MAX_MAT_BYTES = 16 * 1024 * 1024  # one grid is ~0.5 MB; refuse anything far larger before parsing it
+# (folder of images, folder of depth, sequence name, split)
+PARTS = (("Test134", "Gridlaserdata", "test134", "test"), ("Train400Img", "Train400Depth", "train400", "train"))
+
+
+def read_grid(path: str | Path) -> np.ndarray:
+    """Position3DGrid's depth channel, (55, 305) float32 metres; non-finite or negative -> 0 (unknown)."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_MAT_BYTES:
+            raise InputError(path, f"{path.stat().st_size} bytes: too large for a Make3D depth grid")
+        mat = scipy.io.loadmat(str(path), variable_names=["Position3DGrid"])
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except InputError:
+        raise
+    except Exception as exc:  # scipy raises ValueError, TypeError, OSError... for a damaged file
+        raise InputError(path, f"not a readable MATLAB v5 .mat file ({type(exc).__name__})") from None
+    grid = mat.get("Position3DGrid")
+    if not isinstance(grid, np.ndarray) or grid.shape != GRID_SHAPE or grid.dtype.kind not in "fiu":
+        got = "no Position3DGrid" if grid is None else f"Position3DGrid of {getattr(grid, 'shape', '?')}"
+        raise InputError(path, f"{got}, expected a numeric 55x305x4 grid")
+    depth = grid[:, :, DEPTH_CHANNEL].astype(np.float32)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+
+
+def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> SequenceSource:
+    images = sorted(img_dir.glob("img-*.jpg"))
+    if not images:
+        raise InputError(img_dir, "no img-*.jpg images")
+    pairs = []
+    for img in images:
+        depth = depth_dir / f"depth_sph_corr-{img.stem[len('img-'):]}.mat"
+        if not depth.is_file():
+            raise InputError(img, f"no depth grid for it ({depth} is missing)")
+        pairs.append((img, depth))
+    first = read_rgb(images[0])
+    size = first.shape[1::-1]
+    W, H = size
+    # Placeholder K (fx = W, about a 53° horizontal field of view, centred): intrinsics_known = False says so.
+    camera = Camera(intrinsics_matrix(float(W), float(W), (W - 1) / 2, (H - 1) / 2), size, known=False)
+    frames = [FrameRef(float(k), str(img), key=str(depth)) for k, (img, depth) in enumerate(pairs)]
+
+    def read(ref: FrameRef) -> FrameData:
+        rgb = read_rgb(ref.source_rgb)
+        if rgb.shape[1::-1] != size:
+            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, the other images are {W}x{H}")
+        return FrameData(rgb, depth_full=read_grid(ref.key))
+
+    return SequenceSource(name=name, source=str(img_dir), camera=camera, environment=ENVIRONMENT, fps=0.0,
+                          frames=frames, read=read, default_split=split, depth_full_size=GRID_SHAPE[1::-1],
+                          stills=True)
+
+
+def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
+    """Each path is the folder holding Test134/ + Gridlaserdata/ and/or Train400Img/ + Train400Depth/."""
+    out = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if not path.is_dir():
+            raise InputError(path, "no such folder")
+        found = [(path / i, path / d, n, s) for i, d, n, s in PARTS if (path / i).is_dir()]
+        if not found:
+            raise InputError(path, "no Make3D here (no Test134/ or Train400Img/ folder)")
+        for img_dir, depth_dir, name, split in found:
+            if not depth_dir.is_dir():
+                raise InputError(depth_dir, f"missing: the depth of {img_dir.name}/")
+            out.append(load_part(img_dir, depth_dir, name, split))
+    return out

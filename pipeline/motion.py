@@ -1,0 +1,133 @@
+"""Image motion of triplets, for sources without poses: tells a moving camera from a standing or frozen one.
+
+Measured on the stored frames (any dataset can use it), at low resolution: the median displacement of
+corners (cv2.goodFeaturesToTrack) tracked from the centre into each neighbour (pyramidal Lucas-Kanade),
+reported in pixels of the stored size. A median ignores the few points on a moving object or a bad track,
+so it follows the camera. A triplet moves when both of its flows reach `min_flow`; SfMLearner's rule of
+one pixel of mean flow is the same idea.
+
+A frozen recording (a hung camera or encoder) repeats one picture while the timestamps go on: such frames are
+near-copies of their predecessor, far below any sensor noise, and their timestamps lie about what they show,
+so every triplet with one among its three frames is dropped as `duplicate`, whatever its flow. (Frames
+between them do not matter: a triplet is its three images and their times.)
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+
+THUMB_WIDTH = 160  # flow is measured at about this width: fast, and still ~0.1 px precise at the stored size
+# Mean absolute grey difference (levels, at the stored size) below which a frame copies its predecessor.
+# A camera standing still differs from frame to frame by its sensor noise even after lossy compression
+# (0.05-0.2 on generated MPEG-4 clips); a repeated picture decodes to the very same pixels (0.0).
+DUPLICATE_MAD = 0.02
+MIN_TRACKS = 8  # fewer tracked corners than this: motion unknown (NaN), and the triplet is not called static
+SHARD = 32
+FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
+
+
+class _Frames:
+    """Grey low-resolution copies of stored frames, read a shard at a time and forgotten once passed."""
+
+    def __init__(self, rgb, n: int):
+        self.rgb, self.n = rgb, n
+        H, W = rgb.shape[1:3]
+        self.factor = max(1, round(W / THUMB_WIDTH))
+        self.thumb_size = (max(1, W // self.factor), max(1, H // self.factor))
+        self.thumbs: dict[int, np.ndarray] = {}
+        self.mad: dict[int, float] = {}  # frame -> mean abs grey difference to frame - 1
+        self.loaded = 0
+        self.last_grey: np.ndarray | None = None
+
+    def scale(self) -> float:
+        return self.rgb.shape[2] / self.thumb_size[0]
+
+    def upto(self, last: int) -> None:
+        """Make frames up to `last` available."""
+        while self.loaded <= last:
+            start = self.loaded
+            slab = np.asarray(self.rgb[start:min(self.n, start + SHARD - start % SHARD)])
+            for k, img in enumerate(slab, start):
+                grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+                if self.last_grey is not None:
+                    self.mad[k] = float(cv2.absdiff(grey, self.last_grey).mean())
+                self.last_grey = grey
+                self.thumbs[k] = grey if self.factor == 1 else cv2.resize(grey, self.thumb_size, interpolation=cv2.INTER_AREA)
+            self.loaded = start + len(slab)
+
+    def forget_before(self, first: int) -> None:
+        for k in [k for k in self.thumbs if k < first]:
+            del self.thumbs[k]
+
+
+def _flow(centre: np.ndarray, other: np.ndarray, points: np.ndarray) -> float:
+    """Median displacement (thumbnail pixels) of `points` tracked from `centre` into `other`."""
+    if points is None or len(points) < MIN_TRACKS:
+        return float("nan")
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(centre, other, points, None, winSize=(15, 15), maxLevel=3,
+                                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    ok = status.ravel() == 1
+    if ok.sum() < MIN_TRACKS:
+        return float("nan")
+    return float(np.median(np.linalg.norm((moved - points).reshape(-1, 2)[ok], axis=1)))
+
+
+def _measure(rgb, n: int, triplets: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, float]]:
+    """Flows to prev and next (stored pixels) of each triplet, and the frame differences it read."""
+    frames = _Frames(rgb, n)
+    flows = np.full((len(triplets), 2), np.nan)
+    if len(triplets) == 0:
+        return flows[:, 0], flows[:, 1], {}
+    frames.upto(int(triplets[0, 0]))
+    for j, (p, c, nx) in enumerate(triplets):
+        frames.forget_before(int(p))
+        frames.upto(int(nx))
+        centre = frames.thumbs[c]
+        points = cv2.goodFeaturesToTrack(centre, maxCorners=150, qualityLevel=0.01, minDistance=4, blockSize=5)
+        flows[j] = _flow(centre, frames.thumbs[p], points), _flow(centre, frames.thumbs[nx], points)
+    return flows[:, 0] * frames.scale(), flows[:, 1] * frames.scale(), frames.mad
+
+
+def measure(rgb, triplets: np.ndarray, workers: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """flow_prev, flow_next (M,) in stored pixels (NaN: too little texture to tell), and duplicate (N,) bool.
+
+    `rgb` is the stored (N, H, W, 3) array (zarr or numpy); it is read shard by shard, in `workers` threads
+    over contiguous runs of triplets (OpenCV and the zstd decoder release the GIL).
+    """
+    n = rgb.shape[0]
+    triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
+    parts = [p for p in np.array_split(np.arange(len(triplets)), max(1, workers)) if len(p)] or [np.arange(0)]
+    with ThreadPoolExecutor(max_workers=len(parts)) as pool:
+        results = list(pool.map(lambda idx: _measure(rgb, n, triplets[idx]), parts))
+    flow_prev = np.concatenate([r[0] for r in results])
+    flow_next = np.concatenate([r[1] for r in results])
+    mad = {k: v for r in results for k, v in r[2].items()}
+    duplicate = np.zeros(n, dtype=bool)
+    for k, v in mad.items():
+        duplicate[k] = v < DUPLICATE_MAD
+    return flow_prev, flow_next, duplicate
+
+
+def filter_triplets(rgb, triplets: np.ndarray, min_flow: float,
+                    workers: int = 2) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, int], dict]:
+    """Drop triplets touching a frozen frame, then those moving less than `min_flow` to either neighbour.
+
+    Returns the kept triplets, their extra triplets.parquet columns (flow_prev, flow_next, stored pixels),
+    the dropped counts {"duplicate", "static"} and sequence attributes (the threshold and a histogram of
+    every candidate's smaller flow, for `inspect`).
+    """
+    if min_flow < 0:
+        raise ValueError(f"--min-flow must be at least 0 pixels, got {min_flow}")
+    triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
+    flow_prev, flow_next, duplicate = measure(rgb, triplets, workers)
+    dup = duplicate[triplets].any(axis=1)
+    smaller = np.fmin(flow_prev, flow_next)
+    static = ~dup & (smaller < min_flow)  # NaN compares False: unknown motion is not called static
+    keep = ~dup & ~static
+    counts, _ = np.histogram(np.clip(smaller[~dup & np.isfinite(smaller)], 0, FLOW_EDGES[-1]), FLOW_EDGES)
+    attrs = {"min_flow": float(min_flow), "duplicate_frames": int(duplicate.sum()),
+             "flow_histogram": {"edges": FLOW_EDGES.round(4).tolist(), "counts": counts.tolist()}}
+    columns = {"flow_prev": flow_prev[keep], "flow_next": flow_next[keep]}
+    return triplets[keep], columns, {"duplicate": int(dup.sum()), "static": int(static.sum())}, attrs

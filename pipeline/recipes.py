@@ -1,0 +1,158 @@
+"""Mix recipes: which datasets (and sequences) a mix draws triplets from, and how many times each.
+
+A recipe is a TOML file (the shipped variants are manifests/recipes/<variant>.toml):
+
+    name = "o"
+    description = "outdoor: KITTI raw and Malaga"
+    drop_test_scenes = true            # leave whole test scenes out instead of refusing the mix
+
+    [[source]]
+    dataset = "kitti"                  # a DATA/<dataset>/ folder
+    sequences = ["2011_09_26_*"]       # optional: names or shell patterns (default: every sequence)
+    repeat = 2                         # or: proportion = 0.3 (share of the mix) or choose = 5000 (a count)
+
+A source with no weight takes every triplet of the split once, as the paper's mixes do.
+"""
+from __future__ import annotations
+
+import fnmatch
+import math
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from adapters.base import InputError
+from manifests import ROOT as MANIFESTS
+
+RECIPES = MANIFESTS / "recipes"
+WEIGHTS = ("repeat", "proportion", "choose")
+TOP_KEYS = {"name", "description", "drop_test_scenes", "source"}
+SOURCE_KEYS = {"dataset", "sequences", *WEIGHTS}
+
+
+@dataclass(frozen=True)
+class Source:
+    dataset: str
+    sequences: tuple[str, ...] | None  # names or fnmatch patterns; None = all
+    weight: str  # one of WEIGHTS
+    value: float
+
+    def matches(self, names: list[str]) -> list[str]:
+        """The sequence names this source selects; a pattern that selects nothing is an error."""
+        if self.sequences is None:
+            return list(names)
+        chosen = []
+        for pattern in self.sequences:
+            hits = fnmatch.filter(names, pattern)
+            if not hits:
+                raise ValueError(f"recipe source {self.dataset!r}: no sequence matches {pattern!r} "
+                                 f"(it has {len(names)}: {', '.join(names[:5])}{', ...' if len(names) > 5 else ''})")
+            chosen += [h for h in hits if h not in chosen]
+        return chosen
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    sources: tuple[Source, ...]
+    drop_test_scenes: bool = False
+    description: str = ""
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "description": self.description, "drop_test_scenes": self.drop_test_scenes,
+                "sources": [{**asdict(s), "sequences": None if s.sequences is None else list(s.sequences)}
+                            for s in self.sources]}
+
+
+def variants() -> list[str]:
+    return sorted(p.stem for p in RECIPES.glob("*.toml"))
+
+
+def variant(name: str) -> Recipe:
+    """A shipped variant (k, o, r, i, a) by name."""
+    path = RECIPES / f"{name}.toml"
+    if not path.is_file():
+        raise ValueError(f"unknown variant {name!r}; shipped: {', '.join(variants())}")
+    return load_recipe(path)
+
+
+def load_recipe(path: str | Path) -> Recipe:
+    """Parse and check a recipe file; every mistake is an InputError naming the file."""
+    path = Path(path).expanduser()
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(path, f"not a valid TOML recipe: {exc}") from None
+    unknown = set(doc) - TOP_KEYS
+    if unknown:
+        raise InputError(path, f"unknown key(s) {', '.join(sorted(unknown))}; a recipe has {', '.join(sorted(TOP_KEYS))}")
+    entries = doc.get("source")
+    if not isinstance(entries, list) or not entries:
+        raise InputError(path, "no [[source]] tables: a recipe names at least one dataset")
+    sources = tuple(_source(path, i, e) for i, e in enumerate(entries, start=1))
+    drop = doc.get("drop_test_scenes", False)
+    if not isinstance(drop, bool):
+        raise InputError(path, "drop_test_scenes must be true or false")
+    recipe = Recipe(str(doc.get("name", path.stem)), sources, drop, str(doc.get("description", "")))
+    _check_proportions(path, recipe)
+    return recipe
+
+
+def _source(path: Path, i: int, entry) -> Source:
+    where = f"[[source]] #{i}"
+    if not isinstance(entry, dict):
+        raise InputError(path, f"{where} is not a table")
+    unknown = set(entry) - SOURCE_KEYS
+    if unknown:
+        raise InputError(path, f"{where}: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(SOURCE_KEYS))}")
+    dataset = entry.get("dataset")
+    if not isinstance(dataset, str) or not dataset or "/" in dataset:
+        raise InputError(path, f"{where}: dataset must be a DATA folder name, got {dataset!r}")
+    seqs = entry.get("sequences")
+    if seqs is not None and (not isinstance(seqs, list) or not seqs or not all(isinstance(s, str) for s in seqs)):
+        raise InputError(path, f"{where}: sequences must be a non-empty list of names or patterns")
+    given = [w for w in WEIGHTS if w in entry]
+    if len(given) > 1:
+        raise InputError(path, f"{where}: give one of {', '.join(WEIGHTS)}, not {' and '.join(given)}")
+    weight = given[0] if given else "repeat"
+    value = entry.get(weight, 1)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise InputError(path, f"{where}: {weight} must be a number >= 0, got {value!r}")
+    if weight == "choose" and not isinstance(value, int):
+        raise InputError(path, f"{where}: choose is a count of triplets (an integer), got {value!r}")
+    if weight == "proportion" and not 0 < value <= 1:
+        raise InputError(path, f"{where}: proportion is a share of the mix in (0, 1], got {value!r}")
+    return Source(dataset, None if seqs is None else tuple(seqs), weight, float(value))
+
+
+def _check_proportions(path: Path, recipe: Recipe) -> None:
+    shares = [s.value for s in recipe.sources if s.weight == "proportion"]
+    if not shares:
+        return
+    total = sum(shares)
+    if len(shares) == len(recipe.sources) and abs(total - 1) > 1e-6:
+        raise InputError(path, f"proportions sum to {total:g}; when every source is a proportion they must sum to 1")
+    if len(shares) < len(recipe.sources) and total >= 1:
+        raise InputError(path, f"proportions sum to {total:g}; with repeat/choose sources beside them they must sum to less than 1")
+
+
+def target_counts(sources: list[Source], available: list[int]) -> list[int]:
+    """How many triplets each source contributes, given how many it has.
+
+    repeat r: round(r * n); choose c: c; proportion p: p * M, where M is the mix size that makes the fixed
+    (repeat/choose) sources the remaining share, or, when every source is a proportion, the number of
+    triplets they have together (the mix is as long as taking everything once, rebalanced).
+    """
+    fixed = [round(s.value * n) if s.weight == "repeat" else int(s.value) if s.weight == "choose" else None
+             for s, n in zip(sources, available)]
+    share = sum(s.value for s in sources if s.weight == "proportion")
+    if share:
+        rest = sum(f for f in fixed if f is not None)
+        total = rest / (1 - share) if rest else sum(n for s, n in zip(sources, available) if s.weight == "proportion")
+        fixed = [f if f is not None else round(s.value * total) for s, f in zip(sources, fixed)]
+    for s, n, t in zip(sources, available, fixed):
+        if t > 0 and n == 0:
+            raise ValueError(f"recipe source {s.dataset!r} asks for {t} triplets but has none in this split")
+    return fixed

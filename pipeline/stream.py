@@ -1,0 +1,243 @@
+"""Stream the triplets of a mix (docs/FORMAT.md, "Mix folder") to a trainer: shuffled, sharded over ranks
+and DataLoader workers, each row exactly once per epoch, resumable mid-epoch, elastic. Semantics in
+docs/STREAM.md.
+
+The epoch's order is one permutation of the rows that depends only on (seed, epoch): shards in a random
+order, then the rows of every `shuffle_shards` consecutive shards shuffled together. Rank r of w takes the
+global positions start + r, start + r + w, ...; a DataLoader worker takes blocks of `batch_size` of its rank's
+positions in turn, so the loader hands out the rank's positions in order whatever the worker count. After n
+samples on each rank the consumed positions are exactly [0, start + n * w): a resume, with any world size,
+goes on from there.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+import zarr
+from torch.utils.data import IterableDataset, get_worker_info
+
+from pipeline import augment
+
+READ_THREADS = 2  # concurrent chunk reads per worker: zarr does one chunk per call, decode releases the GIL
+
+
+class ShardError(OSError):
+    """A mix shard that cannot be read: missing, truncated or failing its checksum."""
+
+
+def epoch_order(triplets: int, shard_triplets: int, seed: int, epoch: int, shuffle: bool = True,
+                shuffle_shards: int = 4) -> np.ndarray:
+    """Row at each global position of the epoch (a permutation of range(triplets)); no world size in it."""
+    if not shuffle:
+        return np.arange(triplets, dtype=np.int64)
+    rng = np.random.default_rng([seed, epoch, 0x53545245])
+    shards = rng.permutation(math.ceil(triplets / shard_triplets))
+    out = []
+    for i in range(0, len(shards), shuffle_shards):
+        rows = np.concatenate([np.arange(s * shard_triplets, min((s + 1) * shard_triplets, triplets))
+                               for s in shards[i:i + shuffle_shards]])
+        out.append(rng.permutation(rows))
+    return np.concatenate(out).astype(np.int64) if out else np.zeros(0, np.int64)
+
+
+def rank_count(triplets: int, start: int, world_size: int, drop_last: bool) -> int:
+    """Samples every rank yields from global position `start` to the end of the epoch."""
+    left = max(triplets - start, 0)
+    return left // world_size if drop_last else -(-left // world_size)
+
+
+def worker_positions(triplets: int, start: int, rank: int, world_size: int, drop_last: bool,
+                     worker: int = 0, num_workers: int = 1, batch_size: int = 1) -> np.ndarray:
+    """Global positions one worker of one rank yields, in order. Positions >= `triplets` are padding."""
+    local = np.arange(rank_count(triplets, start, world_size, drop_last), dtype=np.int64)
+    mine = local[(local // batch_size) % num_workers == worker]
+    return start + rank + mine * world_size
+
+
+class TripletStream(IterableDataset):
+    """The triplets of a mix as dicts: frames uint8 (3, 3, H, W) [prev, center, next], K and inv_K float32
+    (3, 3), index int64 (row of manifest.parquet), pad bool (a repeat that equalizes the ranks: mask it).
+
+    `batch_size` must be the DataLoader's when it has several workers, for state_dict(consumed=n) to be
+    exact. Without `drop_last`, the ranks that are one sample short repeat a row flagged pad=True.
+    """
+
+    def __init__(self, path: str | os.PathLike, shuffle: bool = True, seed: int = 0, augment: bool = False,
+                 rank: int | None = None, world_size: int | None = None, drop_last: bool = False,
+                 batch_size: int = 1, shuffle_shards: int = 4, read_block: int = 8,
+                 storage_options: dict | None = None):
+        super().__init__()
+        if rank is None or world_size is None:
+            dist = torch.distributed.is_available() and torch.distributed.is_initialized()
+            rank = rank if rank is not None else (torch.distributed.get_rank() if dist else 0)
+            world_size = world_size if world_size is not None else (torch.distributed.get_world_size() if dist else 1)
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in a world of {world_size}")
+        if seed < 0 or batch_size < 1 or shuffle_shards < 1 or read_block < 1:
+            raise ValueError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
+        self.path = str(path) if "://" in str(path) else str(Path(path).expanduser())
+        self.storage_options = storage_options or {}
+        self.info = self._read_info()
+        self.triplets = int(self.info["triplets"])
+        self.shard_triplets = int(self.info["shard_triplets"])
+        self.size = tuple(self.info["size"])  # W, H
+        self.shuffle, self.seed, self.augment = shuffle, seed, augment
+        self.rank, self.world_size, self.drop_last = rank, world_size, drop_last
+        self.batch_size, self.shuffle_shards, self.read_block = batch_size, shuffle_shards, read_block
+        self.epoch = 0
+        self.start = 0  # global position this epoch resumes from
+        self._yielded = 0  # samples yielded by the in-process iterator (num_workers=0)
+        self._reader = None
+
+    def _read_info(self) -> dict:
+        import fsspec
+
+        url = f"{self.path.rstrip('/')}/mix.json"
+        try:
+            with fsspec.open(url, "rt", **self.storage_options) as f:
+                info = json.load(f)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{self.path}: no mix.json, so not a complete mix") from None
+        for key in ("triplets", "shard_triplets", "size"):
+            if key not in info:
+                raise ValueError(f"{url}: no {key!r}")
+        if int(info["shard_triplets"]) < 1 or int(info["triplets"]) < 0:
+            raise ValueError(f"{url}: bad triplets / shard_triplets {info['triplets']} / {info['shard_triplets']}")
+        return info
+
+    def __getstate__(self) -> dict:
+        # Worker processes open the store themselves: zarr's event loop and thread pools do not cross processes.
+        return {**self.__dict__, "_reader": None}
+
+    def __len__(self) -> int:
+        return rank_count(self.triplets, self.start, self.world_size, self.drop_last)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Start `epoch` from its beginning, unless it is the epoch a loaded state resumes."""
+        if epoch != self.epoch:
+            self.epoch, self.start, self._yielded = epoch, 0, 0
+
+    def state_dict(self, consumed: int | None = None) -> dict:
+        """Where this epoch stands after each rank consumed `consumed` samples (default: what this process's
+        own iterator yielded, right for num_workers=0). The same on every rank in step."""
+        n = self._yielded if consumed is None else consumed
+        if n < 0:
+            raise ValueError(f"consumed must be >= 0, got {n}")
+        n = min(n, len(self))
+        position = min(self.start + n * self.world_size, self.triplets)
+        return {"seed": self.seed, "epoch": self.epoch, "position": position, "triplets": self.triplets,
+                "world_size": self.world_size}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Resume: the next iteration yields the epoch's rows at positions >= state["position"], with the
+        current world size (which may differ from the saved one)."""
+        if state["seed"] != self.seed or state["triplets"] != self.triplets:
+            raise ValueError(f"state is for seed {state['seed']} over {state['triplets']} triplets, this stream "
+                             f"has seed {self.seed} over {self.triplets}")
+        if not 0 <= state["position"] <= self.triplets:
+            raise ValueError(f"state position {state['position']} outside 0..{self.triplets}")
+        self.epoch, self.start, self._yielded = int(state["epoch"]), int(state["position"]), 0
+
+    def _positions(self, worker: int, num_workers: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, pad) for one worker, in yield order."""
+        order = epoch_order(self.triplets, self.shard_triplets, self.seed, self.epoch, self.shuffle,
+                            self.shuffle_shards)
+        pos = worker_positions(self.triplets, self.start, self.rank, self.world_size, self.drop_last,
+                               worker, num_workers, self.batch_size)
+        pad = pos >= self.triplets
+        # A padding position repeats the row of an earlier position of the epoch (there is at most one a rank).
+        return order[pos % max(self.triplets, 1)], pad
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        if info is None:
+            self._yielded = 0
+            yield from self._iter_worker(0, 1, count=True)
+        else:
+            import cv2
+
+            cv2.setNumThreads(1)  # the workers are the parallelism
+            yield from self._iter_worker(info.id, info.num_workers)
+
+    def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
+        rows, pad = self._positions(worker, num_workers)
+        if self._reader is None:
+            self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets)
+        for i in range(0, len(rows), self.read_block):
+            block = rows[i:i + self.read_block]
+            frames, Ks = self._reader.read(block)
+            for row, f, K, p in zip(block, frames, Ks, pad[i:i + self.read_block]):
+                yield self._sample(int(row), f, K, bool(p))
+                if count:
+                    self._yielded += 1
+
+    def _sample(self, row: int, frames: np.ndarray, K: np.ndarray, pad: bool) -> dict:
+        if self.augment:
+            frames, K = augment.apply(frames, K, augment.draw(self.seed, self.epoch, row))
+        else:
+            frames = np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
+        K = K.astype(np.float32)
+        return {"frames": torch.from_numpy(frames), "K": torch.from_numpy(K),
+                "inv_K": torch.from_numpy(np.linalg.inv(K.astype(np.float64)).astype(np.float32)),
+                "index": torch.tensor(row, dtype=torch.int64), "pad": torch.tensor(pad)}
+
+
+class _Reader:
+    """One process's handle on triplets.zarr: threaded chunk reads, shard checks, K cached per shard."""
+
+    def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int):
+        root = f"{path.rstrip('/')}/triplets.zarr"
+        kwargs = {"storage_options": storage_options} if "://" in root else {}
+        group = zarr.open_group(root, mode="r", **kwargs)
+        self.root, self.rgb, self.K = root, group["rgb"], group["K"]
+        self.S = shard_triplets
+        if self.rgb.shape[0] != triplets or self.rgb.shape[1] != 3 or self.K.shape != (triplets, 3, 3):
+            raise ValueError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
+        if self.rgb.shards is None or self.rgb.shards[0] != shard_triplets:
+            raise ValueError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
+        import fsspec.core
+
+        self.fs, self.fs_root = fsspec.core.url_to_fs(root, **storage_options)
+        self.checked: set[int] = set()
+        self.K_cache: dict[int, np.ndarray] = {}
+        self.pool = ThreadPoolExecutor(READ_THREADS)
+
+    def shard_file(self, shard: int) -> str:
+        key = self.rgb.metadata.encode_chunk_key((shard,) + (0,) * (self.rgb.ndim - 1))
+        return f"{self.fs_root.rstrip('/')}/rgb/{key}"
+
+    def _fail(self, shard: int, row: int, why: str) -> ShardError:
+        lo, hi = shard * self.S, min((shard + 1) * self.S, self.rgb.shape[0]) - 1
+        return ShardError(f"{self.shard_file(shard)}: shard {shard} (rows {lo}-{hi}) {why}, reading row {row}")
+
+    def _row(self, row: int) -> np.ndarray:
+        shard = row // self.S
+        if shard not in self.checked:
+            # zarr reads a missing shard file as fill values: a silent hole in the data, so refuse it.
+            if not self.fs.exists(self.shard_file(shard)):
+                raise self._fail(shard, row, "is missing")
+            self.checked.add(shard)
+        try:
+            return self.rgb[row]
+        except Exception as e:  # whatever the codec raises (checksum, decompression, short read)
+            raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {e})") from e
+
+    def _K(self, row: int) -> np.ndarray:
+        shard = row // self.S
+        if shard not in self.K_cache:
+            if len(self.K_cache) >= 64:
+                self.K_cache.clear()
+            self.K_cache[shard] = self.K[shard * self.S:(shard + 1) * self.S]
+        return self.K_cache[shard][row - shard * self.S]
+
+    def read(self, rows: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Frames (3, H, W, 3) and K (3, 3) of each row."""
+        frames = list(self.pool.map(self._row, (int(r) for r in rows)))
+        return frames, [self._K(int(r)) for r in rows]
