@@ -17,6 +17,8 @@ REGISTRY: dict[str, str] = {
     "nyu": "adapters.nyu",
     "make3d": "adapters.make3d",
     "7scenes": "adapters.sevenscenes",
+    "video": "adapters.video",
+    "folder": "adapters.folder",
 }
 
 

@@ -14,6 +14,7 @@ folder, they go to `depth_annotated`.
 from __future__ import annotations
 
 import re
+from datetime import datetime, timezone
 from functools import lru_cache
 from pathlib import Path
 
@@ -33,6 +34,7 @@ OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 
 FPS = 10.0
 DRIVE = re.compile(r"^\d{4}_\d\d_\d\d_drive_\d{4}_sync$")
+TIME = re.compile(r"^(\d{4})-(\d\d)-(\d\d) (\d\d):(\d\d):(\d\d)(\.\d{1,9})?$")
 SIDE = {"l": 2, "r": 3}  # split lists name the colour cameras by side
 TEXT_KEYS = {"calib_time"}  # the only calibration values that are not numbers
 MAX_VELO_BYTES = 64 << 20  # a real scan is ~2 MB; refuse absurd files before reading them
@@ -103,11 +105,14 @@ def read_timestamps(path: Path) -> np.ndarray:
     rows = read_number_rows(path, 2)
     stamps = []
     for n, (day, clock) in rows:
-        try:
-            ns = np.datetime64(f"{day}T{clock}", "ns").astype(np.int64)
+        match = TIME.match(f"{day} {clock}")
+        try:  # the clock is taken as UTC: only differences matter
+            whole = datetime(*map(int, match.groups()[:6]), tzinfo=timezone.utc).timestamp() if match else None
         except ValueError:
-            raise InputError(path, f"not a time: {day} {clock!r}", line=n) from None
-        stamps.append(ns / 1e9)
+            whole = None
+        if whole is None:
+            raise InputError(path, f"not a time of the form YYYY-MM-DD HH:MM:SS.fraction: {day} {clock}", line=n)
+        stamps.append(whole + float(match.group(7) or 0))
     check_increasing(path, [n for n, _ in rows], stamps)
     return np.array(stamps, np.float64)
 
@@ -134,12 +139,11 @@ def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> n
     W, H = size
     proj = np.c_[points[:, :3].astype(np.float64), np.ones(len(points))] @ P.T
     z = proj[:, 2]
-    front = z > 0
-    proj, z = proj[front], z[front]
-    u = np.round(proj[:, 0] / z).astype(np.int64)
-    v = np.round(proj[:, 1] / z).astype(np.int64)
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    pixel, z = v[inside] * W + u[inside], z[inside]
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN and inf points fail every test below
+        u, v = proj[:, 0] / z, proj[:, 1] / z
+        keep = (z > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+    u, v, z = np.round(u[keep]).astype(np.int64), np.round(v[keep]).astype(np.int64), z[keep]
+    pixel = v * W + u
     order = np.lexsort((z, pixel))  # by pixel, nearest first within a pixel
     pixel, z = pixel[order], z[order]
     first = np.r_[True, pixel[1:] != pixel[:-1]]
@@ -161,7 +165,7 @@ def eigen_test() -> dict[str, set[int]]:
     out: dict[str, set[int]] = {}
     for folder, frame, side in _split_rows("eigen", "test_files.txt"):
         if SIDE[side] == 2:
-            out.setdefault(Path(folder).name, set()).add(int(frame))
+            out.setdefault(folder.rsplit("/", 1)[-1], set()).add(int(frame))
     return out
 
 
@@ -171,7 +175,7 @@ def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
     out: dict[tuple[str, int], dict[int, str]] = {}
     for split in ("train", "val"):
         for folder, frame, side in _split_rows("eigen_zhou", f"{split}_files.txt"):
-            out.setdefault((Path(folder).name, SIDE[side]), {})[int(frame)] = split
+            out.setdefault((folder.rsplit("/", 1)[-1], SIDE[side]), {})[int(frame)] = split
     return out
 
 
@@ -225,7 +229,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
     return SequenceSource(
         name=f"{drive.name}_image_0{cam}", source=str(image_dir), camera=Camera(P[:, :3].copy(), size),
         environment=ENVIRONMENT, fps=FPS, frames=frames, read=read,
-        splits={} if is_test else dict(eigen_zhou().get((drive.name, cam), {})),
+        splits={} if is_test else {i: s for i, s in eigen_zhou().get((drive.name, cam), {}).items() if i < len(frames)},
         default_split="test" if is_test else None,
         depth_full_size=size if velo_P is not None else None,
         extra_depth_sizes={"depth_annotated": size} if has_annotated else {},

@@ -4,9 +4,9 @@ Raw: `<scene>/r-<unix ts>-<n>.ppm` (RGB), `d-<unix ts>-<n>.pgm` (Kinect depth), 
 not read). The depth PGM's header says maxval 65535, which by the PGM rules means big-endian samples, but the
 recorder wrote LITTLE-endian raw disparity (2047 = no return); metres = 351.3 / (1092.5 - raw), clipped to
 [0, 10] as the NYU toolbox does. Depth is the primary stream: one frame per depth frame, with the rgb frame
-nearest in time. The raw depth is on the depth camera's pixels; it is undistorted and registered to the
-(distorted) rgb pixels here with the toolbox's calibration (camera_params.m), so the pipeline's undistortion
-of rgb moves both alike. No poses.
+nearest in time (a depth frame with no rgb frame within 50 ms is left out). The raw depth is on the depth
+camera's pixels; it is undistorted and registered to the (distorted) rgb pixels here with the toolbox's
+calibration (camera_params.m), so the pipeline's undistortion of rgb moves both alike. No poses.
 
 Labeled (`nyu_depth_v2_labeled.mat`, MATLAB v7.3 = HDF5): `images` (N, 3, W, H) uint8 and `depths`
 (N, W, H) metres, axes reversed relative to MATLAB's (H, W, 3, N). Its rgb is already undistorted and its

@@ -17,6 +17,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -50,14 +51,14 @@ class SensHeader:
     frames: int
 
 
-def _take(f, path: Path, n: int, what: str) -> bytes:
+def _take(f: BinaryIO, path: Path, n: int, what: str) -> bytes:
     data = f.read(n)
     if len(data) != n:
         raise InputError(path, f"file is truncated (in the {what})")
     return data
 
 
-def read_sens_header(f, path: Path) -> SensHeader:
+def read_sens_header(f: BinaryIO, path: Path) -> SensHeader:
     version, = struct.unpack("<I", _take(f, path, 4, "header"))
     if version != SENS_VERSION:
         raise InputError(path, f"not a ScanNet .sens file of version {SENS_VERSION} (version field is {version})")
@@ -196,7 +197,8 @@ def load_export(folder: Path) -> SequenceSource:
     def read(ref: FrameRef) -> FrameData:
         rgb = read_rgb(ref.source_rgb)
         if rgb.shape[1::-1] != color_size:
-            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, the scene's colour is {color_size[0]}x{color_size[1]}")
+            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, the scene's colour is "
+                                             f"{color_size[0]}x{color_size[1]}")
         depth = read_uint16(ref.key).astype(np.float32) / np.float32(1000.0)  # the exporter writes millimetres
         return FrameData(rgb, register_depth(depth, K_depth, K_color, color_size, depth_to_color))
 

@@ -74,13 +74,20 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
     return model
 
 
+class _Pad(nn.Module):
+    """Reflection padding by 1; replicate on maps of height or width 1 (P6 of tiny frames),
+    which reflection cannot pad."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.pad(x, (1, 1, 1, 1), mode="reflect" if min(x.shape[-2:]) > 1 else "replicate")
+
+
 def _conv_block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout),
-                         nn.ELU(inplace=True))
+    return nn.Sequential(_Pad(), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout), nn.ELU(inplace=True))
 
 
 def _disp_head(cin: int) -> nn.Sequential:
-    return nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(cin, 1, 3), nn.Sigmoid())
+    return nn.Sequential(_Pad(), nn.Conv2d(cin, 1, 3), nn.Sigmoid())
 
 
 class PoseBranch(nn.Module):
@@ -185,8 +192,9 @@ class SimVODIS(nn.Module):
         level = feats["0" if self.cfg.pose_level == "p2" else "1"]
         stacked = torch.cat([level[:, 1], level[:, 0], level[:, 2]], 1)  # [centre, prev, next]
         axisangle, translation = self.pose(stacked)
-        return {"axisangle": axisangle, "translation": translation,
-                "T": transformation_from_parameters(axisangle.float(), translation.float())}
+        with torch.autocast(stacked.device.type, enabled=False):  # keep rotations in float32
+            T = transformation_from_parameters(axisangle.float(), translation.float())
+        return {"axisangle": axisangle, "translation": translation, "T": T}
 
     def predict_depth(self, feats: dict, size: tuple[int, int]) -> dict[str, object]:
         disps = self.depth({k: v[:, 1] for k, v in feats.items()}, size)

@@ -18,7 +18,10 @@ Entry point for the CLI::
   deterministic iterable.
 * ``val_batches_factory()`` returns validation batches (same format); optional.
 
-Returns {"step", "epoch", "loss", "checkpoint", "run_dir"}. Writes to ``config.run_dir``:
+Checkpoints hold model (without the frozen Mask R-CNN unless finetune_encoder), optimizer,
+scheduler, stream state, step/epoch/position in epoch, config and the loss RNG state.
+Returns {"step", "epoch", "loss", "checkpoint", "run_dir", "model"} (model: the trained
+SimVODIS, unwrapped from DDP). Writes to ``config.run_dir``:
 checkpoints/last.pt (+ epoch_XXX.pt), metrics.jsonl (one object per logged step), val.jsonl,
 epoch_XXX.png (loss curves + validation depth maps), TensorBoard events if installed.
 Under torch.distributed (initialised by the caller) the model is wrapped in DDP, every rank
@@ -106,15 +109,18 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 def loss_for_batch(model: torch.nn.Module, batch: dict, loss_cfg: LossConfig, amp: bool,
-                   generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
-    """Forward + losses; the loss itself always runs in float32 (warping is precision-sensitive)."""
+                   generator: Optional[torch.Generator] = None
+                   ) -> tuple[dict[str, torch.Tensor], dict]:
+    """Forward + losses -> (losses, outputs). The loss always runs in float32: warping and SSIM
+    are precision-sensitive."""
     device = batch["frames"].device
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp and device.type == "cuda"):
         out = model(batch["frames"], detect=False)
     out = {"disp": [d.float() for d in out["disp"]], "T": out["T"].float()}
     images = batch["frames"].float() / 255.0
-    return compute_losses(images, out, batch["K"].float(), batch["inv_K"].float(), loss_cfg,
-                          generator=generator)
+    losses = compute_losses(images, out, batch["K"].float(), batch["inv_K"].float(), loss_cfg,
+                            generator=generator)
+    return losses, out
 
 
 class _Run:
@@ -128,7 +134,8 @@ class _Run:
         self.world = dist.get_world_size() if self.distributed else 1
         self.device = pick_device(cfg.device)
         if self.device.type == "cuda" and self.distributed and self.device.index is None:
-            self.device = torch.device("cuda", self.rank % torch.cuda.device_count())
+            local = os.environ.get("LOCAL_RANK", self.rank % torch.cuda.device_count())
+            self.device = torch.device("cuda", int(local))  # torchrun's per-node GPU index
         torch.manual_seed(cfg.seed)
         self.core = SimVODIS(cfg.model_config()).to(self.device)
         self.model = self.core
@@ -160,7 +167,7 @@ class _Run:
             return path
         stream = self.stream_state(self.samples_in_epoch) if self.stream_state else None
         cfg = dataclasses.asdict(self.cfg)
-        state = {"model": self.core.state_dict(), "optimizer": self.optimizer.state_dict(),
+        state = {"model": self.model_state(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                  "batches_in_epoch": self.batches_in_epoch,
                  "samples_in_epoch": self.samples_in_epoch, "stream": stream, "config": cfg,
@@ -171,9 +178,20 @@ class _Run:
         os.replace(tmp, path)  # never leave a half-written last.pt behind
         return path
 
+    def model_state(self) -> dict:
+        # A frozen Mask R-CNN is rebuilt from its weights source (or the seed, for random
+        # weights); leaving it out keeps checkpoints to the trained branches.
+        state = self.core.state_dict()
+        if self.cfg.finetune_encoder:
+            return state
+        return {k: v for k, v in state.items() if not k.startswith("maskrcnn.")}
+
     def load(self, path: str) -> None:
         state = torch.load(path, map_location=self.device, weights_only=False)
-        self.core.load_state_dict(state["model"])
+        missing, unexpected = self.core.load_state_dict(state["model"], strict=False)
+        if unexpected or any(not k.startswith("maskrcnn.") for k in missing):
+            raise RuntimeError(f"checkpoint {path} does not fit this model: missing {missing}, "
+                               f"unexpected {unexpected}")
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.generator.set_state(state["generator"].cpu())
@@ -193,7 +211,7 @@ class _Run:
         return batches
 
     def train_step(self, batch: dict) -> dict[str, float]:
-        losses = loss_for_batch(self.model, batch, self.loss_cfg, self.cfg.amp, self.generator)
+        losses, _ = loss_for_batch(self.model, batch, self.loss_cfg, self.cfg.amp, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         self.optimizer.step()
@@ -266,14 +284,13 @@ class _Run:
         source = val_factory() if val_factory is not None else ([self.last_batch] if self.last_batch else [])
         for batch in itertools.islice(source, self.cfg.val_batches):
             batch = to_device(batch, self.device)
-            losses = loss_for_batch(self.core, batch, self.loss_cfg, self.cfg.amp, self.generator)
+            losses, out = loss_for_batch(self.core, batch, self.loss_cfg, self.cfg.amp,
+                                         self.generator)
             for k in sums:
                 sums[k] += float(losses[k])
             count += 1
             if len(panels) < self.cfg.val_images:
-                with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                    enabled=self.cfg.amp and self.device.type == "cuda"):
-                    disp = self.core(batch["frames"], detect=False)["disp"][0].float()
+                disp = out["disp"][0]
                 for i in range(min(disp.shape[0], self.cfg.val_images - len(panels))):
                     panels.append(_depth_panel(batch["frames"][i, 1], disp[i, 0]))
         self.core.train()
@@ -324,7 +341,7 @@ def train(config: TrainConfig, train_batches_factory: BatchesFactory,
             run.writer.close()
     loss = run.history[-1]["loss"] if run.history else float("nan")
     return {"step": run.step, "epoch": run.epoch, "loss": loss, "checkpoint": last,
-            "run_dir": config.run_dir}
+            "run_dir": config.run_dir, "model": run.core}
 
 
 # -- helpers --------------------------------------------------------------------------------
@@ -384,8 +401,8 @@ def _report_image(history: list, val_history: list, panels: list, width: int = 9
             if xs:
                 _plot(canvas, xs, ys, xr, yr, colour)
         font = cv2.FONT_HERSHEY_SIMPLEX
-        cv2.putText(canvas, f"{yr[1]:.4f}", (2, 36), font, 0.4, (0, 0, 0), 1)
-        cv2.putText(canvas, f"{yr[0]:.4f}", (2, 276), font, 0.4, (0, 0, 0), 1)
+        cv2.putText(canvas, f"{yr[1]:.4f}", (44, 54), font, 0.4, (0, 0, 0), 1)
+        cv2.putText(canvas, f"{yr[0]:.4f}", (44, 276), font, 0.4, (0, 0, 0), 1)
         cv2.putText(canvas, f"step {int(xr[1])}", (width - 110, 290), font, 0.4, (0, 0, 0), 1)
     cv2.putText(canvas, "loss: train (blue), val (red)", (44, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (0, 0, 0), 1)

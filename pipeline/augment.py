@@ -1,9 +1,25 @@
 """Training augmentation of a triplet: one set of random parameters for its three frames.
 
-Colour jitter follows torchvision's ColorJitter: brightness, contrast and saturation blend the image with
-black, with its mean grey level and with its grey image by a factor in [0.8, 1.2]; hue rotates H in HSV by up
-to 0.1 turn; the four run in a random order. It is done on uint8 with OpenCV (saturating, rounding), which
-differs from torchvision's float path by about one grey level and costs a fraction of it.
+Colour jitter follows torchvision's ColorJitter for brightness, contrast and saturation: they blend the image
+with black, with its mean grey level and with its grey image by a factor in [0.8, 1.2], in a random order with the
+hue step. Each of them is an affine map of RGB, and so is the hue step here, so the four compose into one 3x4
+matrix per frame, applied in a single saturating uint8 pass (cv2.transform): 0.8 ms CPU per jittered
+3 x 640 x 192 triplet against 5.3 ms for the per-op OpenCV chain with an HSV round trip that it replaces
+(benchmarks/RESULTS_stream.md). Two differences from torchvision:
+
+- No clamping between the steps, only once at the end. Where no step's values leave 0..255 the result is
+  torchvision's float path to within one grey level (uint8 rounding, cv2.transform's fixed point); where one
+  does (e.g. brightness 1.2 on a highlight, then contrast 0.8) ours keeps what torchvision clipped (mean
+  difference 0.3-0.4 grey levels on full-range images, up to ~2 for a draw).
+- Hue is a rotation of chroma about the grey axis by hue x 2 pi that keeps luma Y, instead of torchvision's shift
+  of H in HSV, which keeps max(R, G, B) and min(R, G, B) but not luma. The rotation is in the plane of the
+  circular hue atan2(sqrt(3) (G - B), 2R - G - B), where the six HSV primaries and secondaries sit at HSV's own
+  hue angles, so a colour's circular hue angle moves by the drawn amount; on the benchmark's rendered triplets our
+  hue step changes the pixels by 12.2 grey levels on average and torchvision's by 9.9, yet the two results lie 8.9
+  apart: a hue augmentation of the same range and similar strength, not an approximation of torchvision's, and no
+  single affine map can be one (HSV's shift is piecewise linear per hue sector). TensorFlow Addons'
+  adjust_hsv_in_yiq rotates hue the same way, about Y in YIQ. Keeping HSV's hue costs ~4.5 ms per jittered triplet
+  (the affine steps around the HSV round trip).
 
 A horizontal flip mirrors the camera too: a pixel u becomes W - 1 - u, so cx' = W - 1 - cx (pixel centres at
 integer coordinates) and the skew changes sign. The flipped frames are what a camera in the mirror world
@@ -47,35 +63,53 @@ def draw(seed: int, epoch: int, index: int) -> Params:
 
 
 def jitter(frames: np.ndarray, p: Params) -> np.ndarray:
-    """Colour-jittered copy of `frames` (n, H, W, 3) uint8 RGB, the same for every frame."""
-    n, H, W, _ = frames.shape
-    img = np.ascontiguousarray(frames).reshape(n * H, W, 3)  # one tall image: one OpenCV call per op
-    for op in p.order:
-        if op == 0:  # blend with black; never negative, so convertScaleAbs is a plain saturating scale
-            img = cv2.convertScaleAbs(img, alpha=p.brightness)
-        elif op == 1:  # blend with the frame's mean grey level
-            img = np.concatenate([cv2.addWeighted(f, p.contrast, f, 0.0, (1.0 - p.contrast) * _mean_grey(f))
-                                  for f in img.reshape(n, H, W, 3)]).reshape(n * H, W, 3)
-        elif op == 2:  # blend with the grey image: one 3x3 colour matrix
-            img = cv2.transform(img, (p.saturation * np.eye(3) + (1 - p.saturation) * GREY[None]).astype(np.float32))
-        else:
-            img = _hue(img, p.hue)
-    return img.reshape(n, H, W, 3)
+    """Colour-jittered copy of `frames` (n, H, W, 3) uint8 RGB, the same parameters for every frame.
+
+    One affine colour map per frame (`affine`), applied by one saturating cv2.transform pass; the frames share
+    its 3x3 part and differ only in the contrast step's offset (each frame's own mean grey level)."""
+    frames = np.ascontiguousarray(frames)
+    out = np.empty_like(frames)
+    for f, o, m in zip(frames, out, affine(p, [cv2.mean(f)[:3] for f in frames])):
+        cv2.transform(f, m, dst=o)
+    return out
 
 
 GREY = np.array([0.299, 0.587, 0.114])  # ITU-R 601 luma, as torchvision's rgb_to_grayscale
+# RGB -> (Y, c1, c2): luma and the chroma plane of the circular hue atan2(sqrt(3) (G - B), 2R - G - B), in which
+# the six HSV primaries and secondaries sit exactly 60 degrees apart (c1, c2 vanish on grey).
+YC = np.array([GREY, [1.0, -0.5, -0.5], [0.0, np.sqrt(3) / 2, -np.sqrt(3) / 2]])
+_YC_INV = np.linalg.inv(YC)
 
 
-def _mean_grey(frame: np.ndarray) -> float:
-    return float(np.dot(cv2.mean(frame)[:3], GREY))
+def hue_matrix(hue: float) -> np.ndarray:
+    """3x3 RGB map that rotates chroma (c1, c2) by hue x 2 pi and keeps luma Y: a hue shift of `hue` turns."""
+    c, s = np.cos(2 * np.pi * hue), np.sin(2 * np.pi * hue)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return _YC_INV @ R @ YC
 
 
-def _hue(img: np.ndarray, factor: float) -> np.ndarray:
-    # *_FULL maps hue to 0..255 for a full turn, so the shift is a modular lookup table on the H channel.
-    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
-    ramp = np.arange(256)
-    lut = np.stack([(ramp + int(round(factor * 256))) % 256, ramp, ramp], -1).astype(np.uint8).reshape(256, 1, 3)
-    return cv2.cvtColor(cv2.LUT(hsv, lut), cv2.COLOR_HSV2RGB_FULL)
+def affine(p: Params, mean_rgb) -> np.ndarray:
+    """The jitter of `p` as 3x4 float32 matrices [A | b] on RGB (0..255), one per mean colour in `mean_rgb`
+    ((n, 3), or (3,) for one matrix): the frames' mean colours before the jitter.
+
+    The four steps in p.order, composed without clamping in between: brightness f x, contrast
+    f x + (1 - f) g (1, 1, 1) with g the mean grey level of the image so far, exactly GREY . (A mean + b) (the mean
+    colour pushed through the steps before it), saturation f x + (1 - f) Y(x) (1, 1, 1), hue `hue_matrix`."""
+    mean = np.asarray(mean_rgb, dtype=np.float64)
+    means = mean.reshape(-1, 3)
+    A, b = np.eye(3), np.zeros_like(means)  # x -> A x + b[k] for frame k
+    for op in p.order:
+        if op == 0:
+            A, b = p.brightness * A, p.brightness * b
+        elif op == 1:
+            grey = (means @ A.T + b) @ GREY
+            A, b = p.contrast * A, p.contrast * b + (1.0 - p.contrast) * grey[:, None]
+        else:
+            M = (p.saturation * np.eye(3) + (1.0 - p.saturation) * np.outer(np.ones(3), GREY) if op == 2
+                 else hue_matrix(p.hue))
+            A, b = M @ A, b @ M.T
+    out = np.concatenate([np.broadcast_to(A, (len(b), 3, 3)), b[:, :, None]], axis=2).astype(np.float32)
+    return out.reshape(mean.shape[:-1] + (3, 4))
 
 
 def flip_K(K: np.ndarray, width: int) -> np.ndarray:
@@ -93,10 +127,12 @@ def flip_pose(T: np.ndarray) -> np.ndarray:
 
 
 def apply(frames: np.ndarray, K: np.ndarray, p: Params) -> tuple[np.ndarray, np.ndarray]:
-    """Augmented (n, 3, H, W) channels-first frames and their K, from (n, H, W, 3) frames."""
+    """Augmented frames (n, H, W, 3) and their K."""
     if p.jitter:
         frames = jitter(frames, p)
     if p.flip:
-        frames = frames[:, :, ::-1]
-        K = flip_K(K, frames.shape[2])
-    return np.ascontiguousarray(frames.transpose(0, 3, 1, 2)), K
+        n, H, W, _ = frames.shape
+        # cv2.flip mirrors each row of the tall image, i.e. every frame, in one SIMD pass
+        frames = cv2.flip(np.ascontiguousarray(frames).reshape(n * H, W, 3), 1).reshape(n, H, W, 3)
+        K = flip_K(K, W)
+    return frames, K

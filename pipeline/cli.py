@@ -84,14 +84,118 @@ def ingest(
 
 
 @app.command()
-def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> folder.")) -> None:
+def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> folder, or a mix folder.")) -> None:
     """Print a table of what a store holds and write a preview PNG beside it."""
     from pipeline.inspect import inspect_dataset
 
     try:
-        typer.echo(inspect_dataset(path.expanduser()))
+        if (path.expanduser() / "mix.json").is_file():
+            from pipeline.mix import inspect_mix
+
+            typer.echo(inspect_mix(path.expanduser()))
+        else:
+            typer.echo(inspect_dataset(path.expanduser()))
     except USER_ERRORS as exc:
         fail(exc)
+
+
+@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+def mix(
+    variant: Optional[str] = typer.Option(None, help="A shipped variant: k, o (outdoor), r (RGB-D), i (indoor), a (all)."),
+    recipe: Optional[Path] = typer.Option(None, help="A recipe TOML file (datasets, sequences, weights)."),
+    data: str = typer.Option("data", "--data", help="DATA folder (or fsspec URL) holding DATA/<dataset>/ stores."),
+    out: str = typer.Option(..., "--out", help="Mix folder (or fsspec URL) to write."),
+    seed: int = typer.Option(0, help="Shuffle seed: the order is a pure function of it."),
+    split: str = typer.Option("train", help="train, or val for the validation mix."),
+    size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to resize every source to (K follows)."),
+    workers: int = typer.Option(2, help="Workers of the local Dask cluster (or threads)."),
+    scheduler: Optional[str] = typer.Option(None, help="threads | a Dask scheduler address (default: a local cluster)."),
+    storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
+    shard_triplets: int = typer.Option(32, help="Triplets per shard file."),
+    overwrite: bool = typer.Option(False, help="Replace a complete mix at --out."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Mix ingested stores into one shuffled, sharded training set (MIX/: triplets.zarr, manifest.parquet, mix.json)."""
+    import json
+
+    from pipeline.mix import mix as run_mix
+    from pipeline.normalize import parse_size
+    from pipeline.recipes import variant as shipped
+
+    try:
+        if (variant is None) == (recipe is None):
+            raise ValueError("give one of --variant NAME or --recipe FILE")
+        try:
+            options = json.loads(storage_options) if storage_options else None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--storage-options is not JSON: {exc}") from None
+        summary = run_mix(shipped(variant) if variant else recipe, data, out, seed=seed, split=split, workers=workers, scheduler=scheduler,
+                          size=parse_size(size) if size else None, storage_options=options,
+                          shard_triplets=shard_triplets, overwrite=overwrite, progress=not quiet)
+    except USER_ERRORS as exc:
+        fail(exc)
+    counts = ", ".join(f"{k} {v}" for k, v in summary["counts"]["datasets"].items())
+    typer.echo(f"{out}: {summary['triplets']} triplets ({counts}) in {summary['shards']} shards, "
+               f"{summary['size'][0]}x{summary['size'][1]}")
+
+
+@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+def train(
+    mix: Optional[str] = typer.Option(None, "--mix", help="Training mix folder (or fsspec URL)."),
+    val_mix: Optional[str] = typer.Option(None, "--val-mix", help="Validation mix, evaluated every epoch."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run folder: checkpoints, metrics.jsonl, epoch PNGs."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this folder from its last checkpoint."),
+    epochs: int = typer.Option(25, help="Epochs (the paper's 25)."),
+    batch_size: int = typer.Option(4, help="Triplets per step and process."),
+    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: x0.1 every 15 epochs)."),
+    max_steps: Optional[int] = typer.Option(None, help="Stop after this many steps (short runs)."),
+    seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
+    workers: int = typer.Option(2, help="DataLoader worker processes per training process."),
+    device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
+    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (small machines)."),
+    maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path."),
+    no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
+    finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
+    pose_level: str = typer.Option("p2", help="FPN level of the pose branch: p2 (the paper) or p3 (cheaper)."),
+    pose_kernels: str = typer.Option("7,5,5,3", help="Pose branch kernel sizes (the paper's table: 7,5,3,7)."),
+    scales: int = typer.Option(1, help="Loss scales: 1 (the paper) or 4 (ablation)."),
+    no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
+    no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
+    no_ssim: bool = typer.Option(False, "--no-ssim", help="Ablation: L1 only."),
+    storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL mixes."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Train SimVODIS from a mix (CPU or CUDA; DDP under torchrun)."""
+    import json
+
+    from model.train import TrainConfig
+    from pipeline.training import load_run, train_from_mix
+
+    try:
+        if resume is not None:
+            mix_path, val_path, workers, config = load_run(resume)
+            config.resume, config.progress = True, not quiet
+            if max_steps is not None:
+                config.max_steps = max_steps
+        else:
+            if not mix or not out:
+                raise ValueError("give --mix MIX and --out RUN (or --resume RUN)")
+            kernels = tuple(int(k) for k in pose_kernels.split(","))
+            if len(kernels) != 4:
+                raise ValueError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
+            mix_path, val_path = mix, val_mix
+            config = TrainConfig(run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr,
+                                 max_steps=max_steps, seed=seed, device=device, backbone=backbone,
+                                 pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
+                                 finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level,
+                                 scales=scales, no_automask=no_automask, no_min_reprojection=no_min_reprojection,
+                                 no_ssim=no_ssim, progress=not quiet)
+        options = json.loads(storage_options) if storage_options else None
+        result = train_from_mix(mix_path, config, val_path, workers=workers, storage_options=options)
+    except USER_ERRORS as exc:
+        fail(exc)
+    typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
+               f"checkpoint {result['checkpoint']}")
 
 
 @app.command()

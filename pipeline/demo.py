@@ -1,7 +1,12 @@
-"""`simvodis-data demo`: the whole pipeline on a generated sequence, no download needed."""
+"""`simvodis-data demo`: the whole pipeline on a generated sequence, no download needed.
+
+Render a room in TUM RGB-D's layout, ingest it, mix it as variant r, stream a few augmented batches and
+train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded).
+"""
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -9,13 +14,55 @@ from pipeline.ingest import IngestOptions, ingest
 from pipeline.inspect import inspect_dataset
 from pipeline.scenegen.tum import write_tum
 
+DEMO_SIZE = (320, 96)
 
-def run_demo(out: Path | None, frames: int = 48, echo: Callable[[str], None] = print) -> Path:
-    """Generate, ingest and inspect; returns the demo folder."""
+
+def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print) -> Path:
+    """Generate, ingest, inspect, mix, stream and train; returns the demo folder."""
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
     echo(f"demo folder: {root}")
-    echo(f"rendering {frames} frames of a generated room in TUM RGB-D layout ...")
+    echo(f"[1/5] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
     seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
-    ingest("tum", [seq], root / "data", IngestOptions(triplet_dt=0.2, overwrite=True))
+    echo("[2/5] ingest tum")
+    # 320x96 rather than the paper's 640x192, so that the CPU training steps below take seconds, not minutes
+    ingest("tum", [seq], root / "data", IngestOptions(size=DEMO_SIZE, triplet_dt=0.2, overwrite=True))
     echo(inspect_dataset(root / "data" / "tum"))
+    mix_dir = mix_demo(root, echo)
+    stream_demo(mix_dir, echo)
+    train_demo(root, mix_dir, steps, echo)
     return root
+
+
+def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
+    from pipeline.mix import inspect_mix, mix
+    from pipeline.recipes import variant
+
+    echo("[3/5] mix --variant r")
+    mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
+    echo(inspect_mix(root / "mixes" / "r"))
+    return root / "mixes" / "r"
+
+
+def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) -> None:
+    from pipeline.stream import TripletStream
+
+    echo("[4/5] stream: TripletStream(augment=True) through a DataLoader")
+    stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=4)
+    start, n = time.perf_counter(), 0
+    for i, batch in enumerate(stream.loader(num_workers=0)):
+        n += len(batch["index"])
+        if i < batches:
+            echo(f"  batch {i}: frames {tuple(batch['frames'].shape)} {batch['frames'].dtype}, "
+                 f"K {tuple(batch['K'].shape)}, index {batch['index'].tolist()}")
+    echo(f"  {n} triplets in {time.perf_counter() - start:.2f} s ({n / (time.perf_counter() - start):.0f} triplets/s)")
+
+
+def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None]) -> None:
+    from model.train import TrainConfig
+    from pipeline.training import train_from_mix
+
+    echo(f"[5/5] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
+    config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
+                         backbone="resnet18", pretrained=False, pose_level="p3", log_every=1)
+    result = train_from_mix(str(mix_dir), config, workers=0)
+    echo(f"  run folder {result['run_dir']}: step {result['step']}, loss {result['loss']:.4f}")

@@ -21,7 +21,7 @@ import zarr
 
 import adapters
 from adapters.base import FrameRef, InputError, SequenceSource
-from pipeline import store
+from pipeline import motion, store
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer
 from pipeline.triplets import select_triplets, static_mask
@@ -62,7 +62,9 @@ def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: Inge
     _prepare_target(target, options.overwrite)
     sources = adapter.discover([Path(p).expanduser() for p in paths], options.extra)
     sources = _select(sources, options.sequences)
-    dt = options.triplet_dt if options.triplet_dt is not None else adapter.DEFAULT_TRIPLET_DT
+    # An adapter whose default step depends on its options (video: --environment) has default_triplet_dt.
+    default_dt = getattr(adapter, "default_triplet_dt", lambda extra: adapter.DEFAULT_TRIPLET_DT)
+    dt = options.triplet_dt if options.triplet_dt is not None else default_dt(options.extra)
     root = zarr.open_group(str(target / "store.zarr"), mode="a")
     partial = target / "partial"
     partial.mkdir(parents=True, exist_ok=True)
@@ -222,6 +224,11 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
     splits = [src.splits.get(int(i), src.default_split or options.split) for i in kept]
     # Stills have made-up timestamps: no two of them are neighbours in time, whatever the step.
     triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
+    motion_columns, motion_attrs = {}, {}
+    if src.min_flow is not None:  # no poses: static and frozen stretches are told from the stored images
+        triplets, motion_columns, more, motion_attrs = motion.filter_triplets(group["rgb"], triplets, src.min_flow,
+                                                                             options.workers)
+        dropped = {**dropped, "static": dropped["static"] + more["static"], "duplicate": more["duplicate"]}
     attrs = {
         "K": norm.K.tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
         "size": list(options.size), "fit": options.fit, "crop": list(norm.plan.crop),
@@ -229,7 +236,7 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
         "intrinsics_known": src.camera.known, "intrinsics_approximate": src.camera.approximate,
         "environment": src.environment, "fps": src.fps, "source": src.source,
         "adapter": adapter.NAME, "adapter_version": adapter.VERSION, "triplet_dt": dt,
-        "fingerprint": fingerprint, "skipped_frames": len(errors), **src.extra_attrs,
+        "fingerprint": fingerprint, "skipped_frames": len(errors), **src.extra_attrs, **motion_attrs,
     }
     store.finish_sequence(group, timestamps, poses, digests, attrs)
     frames_table = pa.table({
@@ -246,6 +253,7 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
         "dt_next": timestamps[triplets[:, 2]] - timestamps[triplets[:, 1]] if len(triplets) else np.zeros(0),
         "split": pa.array([splits[c] for c in triplets[:, 1]], pa.string()),
         "environment": pa.array([src.environment] * len(triplets), pa.string()),
+        **{name: pa.array(values, pa.float64()) for name, values in motion_columns.items()},
     })
     _atomic_parquet(frames_table, partial / f"{src.name}.frames.parquet")
     _atomic_parquet(triplet_table, partial / f"{src.name}.triplets.parquet")
@@ -304,7 +312,8 @@ def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[Seque
         "counts": {"sequences": len(names), "frames": frames.num_rows, "triplets": trips.num_rows,
                    "skipped_frames": sum(len(r["errors"]) for r in reports.values()),
                    "dropped_static": sum(r["dropped"]["static"] for r in reports.values()),
-                   "dropped_split_boundary": sum(r["dropped"]["split_boundary"] for r in reports.values())},
+                   "dropped_split_boundary": sum(r["dropped"]["split_boundary"] for r in reports.values()),
+                   "dropped_duplicate": sum(r["dropped"].get("duplicate", 0) for r in reports.values())},
         "sequences": {n: {"frames": root[n].attrs["frames"], "checksums": root[n].attrs["checksums"],
                           "skipped": reports[n]["errors"][:20]} for n in names},
         "seconds": round(seconds, 2),

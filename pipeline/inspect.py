@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
+from pipeline import motion
 from pipeline.store import open_store, read_depth, read_ingest_json
 
 
@@ -78,10 +79,61 @@ def preview(path: str | Path, count: int = 3, out: str | Path | None = None) -> 
     return out
 
 
+def motion_histogram(path: str | Path, out: str | Path | None = None) -> Path | None:
+    """A PNG histogram of each triplet's smaller flow to a neighbour (log axis, stored pixels), with the
+    --min-flow threshold as a red line; None when triplets.parquet has no flow columns (datasets with poses)."""
+    path = Path(path).expanduser()
+    if "flow_prev" not in pq.read_schema(path / "triplets.parquet").names:
+        return None
+    root = open_store(path)
+    groups = [root[n] for n in sorted(root.group_keys()) if "flow_histogram" in root[n].attrs]
+    if groups:  # every candidate triplet, the dropped ones too, as ingest counted them
+        counts = np.sum([g.attrs["flow_histogram"]["counts"] for g in groups], axis=0)
+        edges = np.array(groups[0].attrs["flow_histogram"]["edges"])
+        threshold = float(groups[0].attrs["min_flow"])
+    else:  # kept triplets only
+        t = pq.read_table(path / "triplets.parquet", columns=["flow_prev", "flow_next"])
+        smaller = np.fmin(t.column("flow_prev").to_numpy(), t.column("flow_next").to_numpy())
+        edges, threshold = motion.FLOW_EDGES, float("nan")
+        counts = np.histogram(np.clip(smaller[np.isfinite(smaller)], 0, edges[-1]), edges)[0]
+    W, H, left, bottom, top = 720, 300, 40, 40, 30
+    img = np.full((H, W, 3), 255, np.uint8)
+    bin_w = (W - left - 10) / len(counts)
+    tall = max(int(counts.max()), 1)
+
+    def x_of(value: float) -> int:  # bins are equal widths on screen: the first is [0, e1), the rest log-spaced
+        if value < edges[1]:
+            return int(left + bin_w * value / edges[1])
+        i = 1 + np.log(value / edges[1]) / np.log(edges[2] / edges[1])
+        return int(left + bin_w * min(i, len(counts)))
+
+    for i, c in enumerate(counts):
+        x0, y0 = int(left + i * bin_w), int(H - bottom - (H - bottom - top) * c / tall)
+        colour = (170, 170, 170) if edges[i + 1] <= threshold else (200, 120, 40)  # BGR: grey dropped, blue kept
+        cv2.rectangle(img, (x0 + 1, y0), (int(x0 + bin_w) - 1, H - bottom), colour, -1)
+    cv2.line(img, (left, H - bottom), (W - 10, H - bottom), (0, 0, 0), 1)
+    for tick in (0.1, 1, 10, 100):
+        cv2.line(img, (x_of(tick), H - bottom), (x_of(tick), H - bottom + 5), (0, 0, 0), 1)
+        cv2.putText(img, f"{tick:g}", (x_of(tick) - 8, H - bottom + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    if np.isfinite(threshold):
+        cv2.line(img, (x_of(threshold), top - 10), (x_of(threshold), H - bottom), (0, 0, 255), 2)
+    title = (f"smaller flow to a neighbour (stored px), {int(counts.sum())} triplets; max bar {tall}; "
+             + (f"--min-flow {threshold:g} (red)" if np.isfinite(threshold) else "kept triplets only"))
+    cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1)
+    out = Path(out) if out else path / "motion.png"
+    cv2.imwrite(str(out), img)
+    return out
+
+
 def inspect_dataset(path: str | Path) -> str:
     """The text `simvodis-data inspect` prints for a dataset folder (and the preview it writes)."""
     info = read_ingest_json(path)
     c = info["counts"]
     head = (f"{info['dataset']}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets "
             f"(dropped: {c['dropped_static']} static, {c['skipped_frames']} unreadable frames skipped)")
-    return "\n".join([head, format_table(describe_dataset(path)), f"preview: {preview(path)}"])
+    lines = [head, format_table(describe_dataset(path)), f"preview: {preview(path)}"]
+    hist = motion_histogram(path)
+    if hist is not None:
+        lines.append(f"motion histogram: {hist} ({c.get('dropped_duplicate', 0)} triplets with a repeated frame "
+                     f"dropped, not in it)")
+    return "\n".join(lines)

@@ -30,7 +30,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from adapters.base import InputError
 from manifests import split_file
@@ -40,9 +40,10 @@ from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, varian
 
 FORMAT_VERSION = 1
 SHARD_TRIPLETS = 32
-# Lossless zstd level 1: see benchmarks/RESULTS_mix.md (codec) for the measurement behind the choice.
-CODEC = ZstdCodec(level=1)
-CODEC_NAME = "zstd level 1 (lossless)"
+# Lossless: Blosc zstd level 1 on bit planes stores real frames ~20 % smaller than plain zstd 1 at about the same
+# write and read speed, and crc32c lets a reader tell a damaged chunk. See benchmarks/RESULTS_mix.md (codec).
+CODEC = [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1), Crc32cCodec()]
+CODEC_NAME = "blosc zstd level 1 bitshuffle + crc32c (lossless)"
 SPLITS = ("train", "val")
 MANIFEST_COLUMNS = ["index", "dataset", "sequence", "prev", "center", "next", "environment", "shard"]
 OUR_NAMES = {"triplets.zarr", "manifest.parquet", "mix.json", "partial"}
@@ -217,17 +218,13 @@ CHECKED_META = pd.DataFrame({"entry": pd.Series(dtype="int64"), "dataset": pd.Se
                              "sel": pd.Series(dtype="uint64")})
 
 
-def _recipe_label(recipe: Recipe, origin: str | None) -> str:
-    return f"variant {recipe.name}" if origin == "variant" else f"recipe {recipe.name}"
-
-
-def _as_recipe(recipe: str | Path | Recipe) -> tuple[Recipe, str]:
+def _as_recipe(recipe: str | Path | Recipe) -> Recipe:
+    """A Recipe, a shipped variant's name, or a recipe file."""
     if isinstance(recipe, Recipe):
-        return recipe, "recipe"
-    text = str(recipe)
-    if (RECIPES / f"{text}.toml").is_file() and not Path(text).exists():
-        return variant(text), "variant"
-    return load_recipe(text), "recipe"
+        return recipe
+    if (RECIPES / f"{recipe}.toml").is_file() and not Path(recipe).exists():
+        return variant(str(recipe))
+    return load_recipe(recipe)
 
 
 def _checked(df: pd.DataFrame, entry: int, info_url: str, dataset: str, offsets: dict, lengths: dict,
@@ -266,8 +263,9 @@ def _expand(df: pd.DataFrame, base: dict[int, int], threshold: dict[int, int], o
     """Each triplet repeated by its weight (the seeded lowest-`sel` ones get the one extra copy), with its order key."""
     entry = df["entry"].to_numpy()
     copies = np.array([base[e] for e in entry], np.int64) if len(df) else np.zeros(0, np.int64)
-    thr = np.array([threshold.get(e, -1) for e in entry], np.int64) if len(df) else np.zeros(0, np.int64)
-    copies += (thr >= 0) & (df["sel"].to_numpy(np.uint64) <= thr.astype(np.uint64))
+    has = np.array([e in threshold for e in entry], bool)
+    thr = np.array([threshold.get(e, 0) for e in entry], np.uint64)
+    copies += has & (df["sel"].to_numpy(np.uint64) <= thr)
     rows = np.repeat(np.arange(len(df)), copies)
     out = df.iloc[rows].drop(columns=["sel"]).reset_index(drop=True)
     copy = np.arange(len(rows)) - np.repeat(np.cumsum(copies) - copies, copies)
@@ -278,12 +276,12 @@ def _expand(df: pd.DataFrame, base: dict[int, int], threshold: dict[int, int], o
 def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split: str = "train",
              size: tuple[int, int] | None = None, storage_options: dict | None = None) -> MixPlan:
     """Select, check, weight and order the triplets of a mix (runs on the current Dask scheduler)."""
-    recipe, origin = _as_recipe(recipe)
+    recipe = _as_recipe(recipe)
     so = storage_options or {}
     data = str(data)
     if split not in SPLITS:
         raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
-    label = _recipe_label(recipe, origin)
+    label = f"{recipe.kind} {recipe.name}"
     infos = {s.dataset: None for s in recipe.sources}
     for ds in infos:
         infos[ds] = open_source(data, ds, so, label)
@@ -362,15 +360,13 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
                  dropped: list[str]) -> MixPlan:
     """Sizes, K per triplet and the source checksums of the sequences the mix uses."""
     pairs = ordered[["dataset", "sequence"]].drop_duplicates().sort_values(["dataset", "sequence"])
-    groups, Ks, sizes, sources = [], [], [], {}
-    for ds, q in pairs.itertuples(index=False):
-        info = infos[ds]
-        url = _join(info.url, "store.zarr", q)
-        attrs, shape = _sequence_meta(url, so, info.lengths[q])
-        groups.append(url)
-        Ks.append(np.array(attrs["K"], np.float64))
-        sizes.append(tuple(attrs["size"]))
-        entry = sources.setdefault(ds, {"ingest_json": info.ingest_sha, "sequences": {}})
+    groups = [_join(infos[ds].url, "store.zarr", q) for ds, q in pairs.itertuples(index=False)]
+    metas = _sequence_metas(groups, so, [infos[ds].lengths[q] for ds, q in pairs.itertuples(index=False)])
+    Ks = [np.array(attrs["K"], np.float64) for attrs in metas]
+    sizes = [tuple(attrs["size"]) for attrs in metas]
+    sources: dict = {}
+    for (ds, q), attrs in zip(pairs.itertuples(index=False), metas):
+        entry = sources.setdefault(ds, {"ingest_json": infos[ds].ingest_sha, "sequences": {}})
         entry["sequences"][q] = attrs.get("checksums", {}).get("rgb")
     if size is None and len(set(sizes)) > 1:
         found = sorted({f"{w}x{h}" for w, h in sizes})
@@ -388,23 +384,48 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
                    dropped, any(s != target for s in sizes))
 
 
-def _sequence_meta(url: str, so: dict, frames: int) -> tuple[dict, tuple]:
-    """Attributes of a source sequence, checked against its rgb array before anything is allocated."""
+def _sequence_metas(urls: list[str], so: dict, frames: list[int]) -> list[dict]:
+    """Attributes of source sequences, checked against their rgb arrays before anything is allocated.
+
+    Reads the Zarr v3 metadata documents (zarr.json) themselves, all in one fsspec `cat`: thousands of
+    sequences (ScanNet) cost one batch of small reads, concurrent on object stores.
+    """
+    if not urls:
+        return []
+    fs, _ = _fs(urls[0], so)
+    paths = [fsspec.core.strip_protocol(p) for u in urls for p in (_join(u, "zarr.json"), _join(u, "rgb", "zarr.json"))]
+    blobs = fs.cat(paths, on_error="return")
+    out = []
+    for url, n, i in zip(urls, frames, range(0, len(paths), 2)):
+        group, rgb = (_metadata(url, blobs.get(paths[i + k])) for k in (0, 1))
+        attrs = group.get("attributes") or {}
+        size = attrs.get("size")
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and 16 <= v <= 8192 for v in size)):
+            raise InputError(url, f"attribute size {size!r} is not [W, H] within 16..8192")
+        try:
+            K = np.array(attrs.get("K"), dtype=np.float64)
+        except (TypeError, ValueError):
+            K = np.zeros(0)
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            raise InputError(url, "attribute K is not a finite 3x3 matrix")
+        want = [n, size[1], size[0], 3]
+        if rgb.get("data_type") != "uint8" or rgb.get("shape") != want:
+            raise InputError(_join(url, "rgb"), f"is {rgb.get('data_type')} {rgb.get('shape')}, expected uint8 {want} "
+                                                "(frames.parquet and attribute size)")
+        out.append(attrs)
+    return out
+
+
+def _metadata(url: str, blob) -> dict:
+    if not isinstance(blob, bytes):
+        raise InputError(url, f"not a readable Zarr v3 node ({blob!r})")
     try:
-        group = zarr.open_group(url, mode="r", **_zarr_kw(url, so))
-        attrs, rgb = dict(group.attrs), group["rgb"]
-    except (FileNotFoundError, KeyError, ValueError) as exc:
-        raise InputError(url, f"not a readable sequence group: {exc}") from None
-    size = attrs.get("size")
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and 16 <= v <= 8192 for v in size)):
-        raise InputError(url, f"attribute size {size!r} is not [W, H] within 16..8192")
-    K = np.array(attrs.get("K"), dtype=np.float64) if attrs.get("K") is not None else None
-    if K is None or K.shape != (3, 3) or not np.isfinite(K).all():
-        raise InputError(url, "attribute K is not a finite 3x3 matrix")
-    want = (frames, size[1], size[0], 3)
-    if rgb.dtype != np.uint8 or tuple(rgb.shape) != want:
-        raise InputError(url, f"rgb is {rgb.dtype} {tuple(rgb.shape)}, expected uint8 {want} (frames.parquet and attribute size)")
-    return attrs, want
+        doc = json.loads(blob)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise InputError(url, "zarr.json is not valid JSON") from None
+    if not isinstance(doc, dict) or doc.get("zarr_format") != 3:
+        raise InputError(url, "not a Zarr v3 node")
+    return doc
 
 
 # --- materializing: one task per output shard -------------------------------------------------------------
@@ -468,11 +489,9 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
     rgb_out = zarr.open_array(_join(out, "triplets.zarr", "rgb"), mode="r+", **kw)
     K_out = zarr.open_array(_join(out, "triplets.zarr", "K"), mode="r+", **kw)
     stop = start + len(refs)
-    if fs.exists(mpath):
+    if fs.exists(mpath) and _verified(json.loads(fs.cat_file(mpath)), fp, rgb_out, K_out, start, stop):
         done = json.loads(fs.cat_file(mpath))
-        if done.get("fingerprint") == fp and done.get("rgb") == _sha(np.ascontiguousarray(rgb_out[start:stop]).tobytes()) \
-                and done.get("K") == _sha(np.ascontiguousarray(K_out[start:stop]).tobytes()):
-            return {"rgb": done["rgb"], "K": done["K"], "kept": True}
+        return {"rgb": done["rgb"], "K": done["K"], "kept": True}
     W, H = size
     block = np.empty((len(refs), 3, H, W, 3), np.uint8)
     for sid in np.unique(refs[:, 0]):
@@ -485,11 +504,27 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
         for j in range(3):
             block[rows, j] = frames[np.searchsorted(want, refs[rows, 1 + j])]
     K = np.ascontiguousarray(K, np.float32)
+    for key in (("rgb", "c", str(shard), "0", "0", "0", "0"), ("K", "c", str(shard), "0", "0")):
+        # A left-over file (damaged, or cut off mid-write) would be read and merged by zarr: start clean.
+        path = _fs(_join(out, "triplets.zarr", *key), so)[1]
+        if fs.exists(path):
+            fs.rm(path)
     rgb_out[start:stop] = block
     K_out[start:stop] = K
     result = {"fingerprint": fp, "rgb": _sha(block.tobytes()), "K": _sha(K.tobytes())}
     _put(marker, json.dumps(result).encode(), so)
     return {"rgb": result["rgb"], "K": result["K"], "kept": False}
+
+
+def _verified(done: dict, fp: str, rgb: zarr.Array, K: zarr.Array, start: int, stop: int) -> bool:
+    """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
+    if done.get("fingerprint") != fp:
+        return False
+    try:
+        return done.get("rgb") == _sha(np.ascontiguousarray(rgb[start:stop]).tobytes()) \
+            and done.get("K") == _sha(np.ascontiguousarray(K[start:stop]).tobytes())
+    except Exception:  # whatever a damaged shard raises on decode (checksum, truncation): rebuild it
+        return False
 
 
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -510,7 +545,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     if not 1 <= shard_triplets <= 4096:
         raise ValueError("--shard-triplets must be within 1..4096")
     t0 = time.time()
-    resolved, origin = _as_recipe(recipe)
+    resolved = _as_recipe(recipe)
     with dask_client(scheduler or "processes", workers) as client, \
             dask.config.set(scheduler="threads", num_workers=workers) if client is None else contextlib.nullcontext():
         plan = plan_mix(resolved, data, seed, split, size, so)

@@ -7,7 +7,7 @@ so it follows the camera. A triplet moves when both of its flows reach `min_flow
 one pixel of mean flow is the same idea.
 
 A frozen recording (a hung camera or encoder) repeats one picture while the timestamps go on: such frames are
-near-copies of their predecessor, far below any sensor noise, and their timestamps lie about what they show,
+near-copies of their predecessor, below any sensor noise, and their timestamps lie about what they show,
 so every triplet with one among its three frames is dropped as `duplicate`, whatever its flow. (Frames
 between them do not matter: a triplet is its three images and their times.)
 """
@@ -18,11 +18,14 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-THUMB_WIDTH = 160  # flow is measured at about this width: fast, and still ~0.1 px precise at the stored size
-# Mean absolute grey difference (levels, at the stored size) below which a frame copies its predecessor.
-# A camera standing still differs from frame to frame by its sensor noise even after lossy compression
-# (0.05-0.2 on generated MPEG-4 clips); a repeated picture decodes to the very same pixels (0.0).
-DUPLICATE_MAD = 0.02
+THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenths of a stored pixel precise
+# Mean absolute grey difference (levels, stored frames) to the previous frame below which a frame repeats it.
+# Generated MPEG-4 clips (tests): a repeated picture decodes to 0.0-0.11 (the encoder refines its first copy), moving
+# frames differ by 10-45. A camera standing still under a lossy codec falls in between (0.03-0.15, as the
+# codec discards the sensor noise; 1-2 at keyframes) and so mostly counts as repeated too: dropped either way,
+# only the reason differs. Uncompressed frames of a standing camera keep their noise (2+ levels): static.
+DUPLICATE_MAD = 0.3
+MAX_CORNERS = 32  # enough for a stable median; LK's cost grows with them (benchmarks/RESULTS_video.md)
 MIN_TRACKS = 8  # fewer tracked corners than this: motion unknown (NaN), and the triplet is not called static
 SHARD = 32
 FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
@@ -31,14 +34,15 @@ FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram
 class _Frames:
     """Grey low-resolution copies of stored frames, read a shard at a time and forgotten once passed."""
 
-    def __init__(self, rgb, n: int):
+    def __init__(self, rgb, n: int, first: int):
         self.rgb, self.n = rgb, n
         H, W = rgb.shape[1:3]
         self.factor = max(1, round(W / THUMB_WIDTH))
         self.thumb_size = (max(1, W // self.factor), max(1, H // self.factor))
         self.thumbs: dict[int, np.ndarray] = {}
         self.mad: dict[int, float] = {}  # frame -> mean abs grey difference to frame - 1
-        self.loaded = 0
+        start = max(0, first - 1)  # one frame early: `first` is then compared with its predecessor
+        self.loaded = start - start % SHARD
         self.last_grey: np.ndarray | None = None
 
     def scale(self) -> float:
@@ -46,13 +50,13 @@ class _Frames:
 
     def upto(self, last: int) -> None:
         """Make frames up to `last` available."""
-        while self.loaded <= last:
+        while self.loaded <= min(last, self.n - 1):
             start = self.loaded
             slab = np.asarray(self.rgb[start:min(self.n, start + SHARD - start % SHARD)])
             for k, img in enumerate(slab, start):
                 grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
                 if self.last_grey is not None:
-                    self.mad[k] = float(cv2.absdiff(grey, self.last_grey).mean())
+                    self.mad[k] = cv2.norm(grey, self.last_grey, cv2.NORM_L1) / grey.size
                 self.last_grey = grey
                 self.thumbs[k] = grey if self.factor == 1 else cv2.resize(grey, self.thumb_size, interpolation=cv2.INTER_AREA)
             self.loaded = start + len(slab)
@@ -66,8 +70,8 @@ def _flow(centre: np.ndarray, other: np.ndarray, points: np.ndarray) -> float:
     """Median displacement (thumbnail pixels) of `points` tracked from `centre` into `other`."""
     if points is None or len(points) < MIN_TRACKS:
         return float("nan")
-    moved, status, _ = cv2.calcOpticalFlowPyrLK(centre, other, points, None, winSize=(15, 15), maxLevel=3,
-                                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(centre, other, points, None, winSize=(9, 9), maxLevel=3,
+                                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02))
     ok = status.ravel() == 1
     if ok.sum() < MIN_TRACKS:
         return float("nan")
@@ -76,16 +80,15 @@ def _flow(centre: np.ndarray, other: np.ndarray, points: np.ndarray) -> float:
 
 def _measure(rgb, n: int, triplets: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, float]]:
     """Flows to prev and next (stored pixels) of each triplet, and the frame differences it read."""
-    frames = _Frames(rgb, n)
     flows = np.full((len(triplets), 2), np.nan)
     if len(triplets) == 0:
         return flows[:, 0], flows[:, 1], {}
-    frames.upto(int(triplets[0, 0]))
+    frames = _Frames(rgb, n, int(triplets[0, 0]))
     for j, (p, c, nx) in enumerate(triplets):
         frames.forget_before(int(p))
         frames.upto(int(nx))
         centre = frames.thumbs[c]
-        points = cv2.goodFeaturesToTrack(centre, maxCorners=150, qualityLevel=0.01, minDistance=4, blockSize=5)
+        points = cv2.goodFeaturesToTrack(centre, maxCorners=MAX_CORNERS, qualityLevel=0.01, minDistance=4, blockSize=5)
         flows[j] = _flow(centre, frames.thumbs[p], points), _flow(centre, frames.thumbs[nx], points)
     return flows[:, 0] * frames.scale(), flows[:, 1] * frames.scale(), frames.mad
 
@@ -124,7 +127,8 @@ def filter_triplets(rgb, triplets: np.ndarray, min_flow: float,
     flow_prev, flow_next, duplicate = measure(rgb, triplets, workers)
     dup = duplicate[triplets].any(axis=1)
     smaller = np.fmin(flow_prev, flow_next)
-    static = ~dup & (smaller < min_flow)  # NaN compares False: unknown motion is not called static
+    # fmin: a side whose motion is unknown (NaN) does not count; both unknown compares False, so not static.
+    static = ~dup & (smaller < min_flow)
     keep = ~dup & ~static
     counts, _ = np.histogram(np.clip(smaller[~dup & np.isfinite(smaller)], 0, FLOW_EDGES[-1]), FLOW_EDGES)
     attrs = {"min_flow": float(min_flow), "duplicate_frames": int(duplicate.sum()),

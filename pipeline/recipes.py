@@ -18,7 +18,7 @@ from __future__ import annotations
 import fnmatch
 import math
 import tomllib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from adapters.base import InputError
@@ -57,9 +57,11 @@ class Recipe:
     sources: tuple[Source, ...]
     drop_test_scenes: bool = False
     description: str = ""
+    kind: str = "recipe"  # "variant" for the shipped ones (it names them in messages)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "description": self.description, "drop_test_scenes": self.drop_test_scenes,
+        return {"name": self.name, "kind": self.kind, "description": self.description,
+                "drop_test_scenes": self.drop_test_scenes,
                 "sources": [{**asdict(s), "sequences": None if s.sequences is None else list(s.sequences)}
                             for s in self.sources]}
 
@@ -73,7 +75,7 @@ def variant(name: str) -> Recipe:
     path = RECIPES / f"{name}.toml"
     if not path.is_file():
         raise ValueError(f"unknown variant {name!r}; shipped: {', '.join(variants())}")
-    return load_recipe(path)
+    return replace(load_recipe(path), kind="variant")
 
 
 def load_recipe(path: str | Path) -> Recipe:

@@ -23,9 +23,9 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from pipeline import augment
+from pipeline import augment as augmentation
 
-READ_THREADS = 2  # concurrent chunk reads per worker: zarr does one chunk per call, decode releases the GIL
+REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
 
 
 class ShardError(OSError):
@@ -108,7 +108,7 @@ class TripletStream(IterableDataset):
         for key in ("triplets", "shard_triplets", "size"):
             if key not in info:
                 raise ValueError(f"{url}: no {key!r}")
-        if int(info["shard_triplets"]) < 1 or int(info["triplets"]) < 0:
+        if not (1 <= int(info["shard_triplets"]) and 0 <= int(info["triplets"]) < 2**40):
             raise ValueError(f"{url}: bad triplets / shard_triplets {info['triplets']} / {info['shard_triplets']}")
         return info
 
@@ -145,6 +145,12 @@ class TripletStream(IterableDataset):
             raise ValueError(f"state position {state['position']} outside 0..{self.triplets}")
         self.epoch, self.start, self._yielded = int(state["epoch"]), int(state["position"]), 0
 
+    def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
+        """A DataLoader with this stream's batch size (which resuming relies on) and spawned workers."""
+        if num_workers:
+            kwargs.setdefault("multiprocessing_context", "spawn")
+        return torch.utils.data.DataLoader(self, batch_size=self.batch_size, num_workers=num_workers, **kwargs)
+
     def _positions(self, worker: int, num_workers: int) -> tuple[np.ndarray, np.ndarray]:
         """(rows, pad) for one worker, in yield order."""
         order = epoch_order(self.triplets, self.shard_triplets, self.seed, self.epoch, self.shuffle,
@@ -168,31 +174,32 @@ class TripletStream(IterableDataset):
 
     def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
         rows, pad = self._positions(worker, num_workers)
-        if self._reader is None:
-            self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets)
+        if self._reader is None or self._reader.pid != os.getpid():  # a forked worker opens its own too
+            self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets, self.size)
         for i in range(0, len(rows), self.read_block):
             block = rows[i:i + self.read_block]
             frames, Ks = self._reader.read(block)
             for row, f, K, p in zip(block, frames, Ks, pad[i:i + self.read_block]):
-                yield self._sample(int(row), f, K, bool(p))
-                if count:
+                sample = self._sample(int(row), f, K, bool(p))
+                if count:  # counted when handed out, so state_dict() right after next() includes it
                     self._yielded += 1
+                yield sample
 
     def _sample(self, row: int, frames: np.ndarray, K: np.ndarray, pad: bool) -> dict:
         if self.augment:
-            frames, K = augment.apply(frames, K, augment.draw(self.seed, self.epoch, row))
-        else:
-            frames = np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
+            frames, K = augmentation.apply(frames, K, augmentation.draw(self.seed, self.epoch, row))
         K = K.astype(np.float32)
-        return {"frames": torch.from_numpy(frames), "K": torch.from_numpy(K),
+        # Channels first as a view: the batch collation copies once anyway, so a transposing copy here is waste.
+        return {"frames": torch.from_numpy(frames).permute(0, 3, 1, 2), "K": torch.from_numpy(K),
                 "inv_K": torch.from_numpy(np.linalg.inv(K.astype(np.float64)).astype(np.float32)),
                 "index": torch.tensor(row, dtype=torch.int64), "pad": torch.tensor(pad)}
 
 
 class _Reader:
-    """One process's handle on triplets.zarr: threaded chunk reads, shard checks, K cached per shard."""
+    """One process's handle on triplets.zarr: chunk reads (threaded for URLs), shard checks, K cached per shard."""
 
-    def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int):
+    def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int,
+                 size: tuple[int, int]):
         root = f"{path.rstrip('/')}/triplets.zarr"
         kwargs = {"storage_options": storage_options} if "://" in root else {}
         group = zarr.open_group(root, mode="r", **kwargs)
@@ -200,14 +207,18 @@ class _Reader:
         self.S = shard_triplets
         if self.rgb.shape[0] != triplets or self.rgb.shape[1] != 3 or self.K.shape != (triplets, 3, 3):
             raise ValueError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
+        if tuple(self.rgb.shape[2:]) != (size[1], size[0], 3):
+            raise ValueError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
         if self.rgb.shards is None or self.rgb.shards[0] != shard_triplets:
             raise ValueError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
         import fsspec.core
 
         self.fs, self.fs_root = fsspec.core.url_to_fs(root, **storage_options)
+        self.pid = os.getpid()
         self.checked: set[int] = set()
         self.K_cache: dict[int, np.ndarray] = {}
-        self.pool = ThreadPoolExecutor(READ_THREADS)
+        # Threads hide an object store's latency; on local files they only contend for the GIL.
+        self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if "://" in root else None
 
     def shard_file(self, shard: int) -> str:
         key = self.rgb.metadata.encode_chunk_key((shard,) + (0,) * (self.rgb.ndim - 1))
@@ -227,17 +238,26 @@ class _Reader:
         try:
             return self.rgb[row]
         except Exception as e:  # whatever the codec raises (checksum, decompression, short read)
-            raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {e})") from e
+            why = " ".join(str(e).split())  # one line
+            raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {why})") from e
 
     def _K(self, row: int) -> np.ndarray:
         shard = row // self.S
         if shard not in self.K_cache:
             if len(self.K_cache) >= 64:
                 self.K_cache.clear()
-            self.K_cache[shard] = self.K[shard * self.S:(shard + 1) * self.S]
+            Ks = self.K[shard * self.S:(shard + 1) * self.S]
+            # a missing K chunk reads as zeros too: a real K has fx, fy > 0 and a last row (0, 0, 1)
+            bad = ~(np.isfinite(Ks).all(axis=(1, 2)) & (Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)
+                    & (Ks[:, 2] == np.array([0, 0, 1], Ks.dtype)).all(axis=1))
+            if bad.any():
+                raise ShardError(f"{self.root}/K: row {shard * self.S + int(np.argmax(bad))} holds no valid K "
+                                 f"(chunk {shard} missing or damaged), reading row {row}")
+            self.K_cache[shard] = Ks
         return self.K_cache[shard][row - shard * self.S]
 
     def read(self, rows: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Frames (3, H, W, 3) and K (3, 3) of each row."""
-        frames = list(self.pool.map(self._row, (int(r) for r in rows)))
-        return frames, [self._K(int(r)) for r in rows]
+        rows = [int(r) for r in rows]
+        frames = list(self.pool.map(self._row, rows)) if self.pool else [self._row(r) for r in rows]
+        return frames, [self._K(r) for r in rows]

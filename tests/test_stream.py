@@ -162,23 +162,74 @@ def test_augmentation_is_seeded_and_balanced():
     assert len({d.order for d in draws}) > 12
 
 
-def test_jitter_matches_torchvision():
+def _torchvision_jitter(base: np.ndarray, p) -> tuple[np.ndarray, bool]:
+    """torchvision's float path (clamping after each step) on 0..255 values, and whether any step clamped."""
     import torchvision.transforms.functional as TF
 
-    rng = np.random.default_rng(0)
-    base = cv2_smooth(rng, (3, 48, 64, 3))
     ops = [TF.adjust_brightness, TF.adjust_contrast, TF.adjust_saturation, TF.adjust_hue]
-    for k in range(12):
-        p = augment.draw(7, 0, k)
-        ours = augment.jitter(base, p)
+    ref = torch.from_numpy(base.transpose(0, 3, 1, 2).copy()).float() / 255
+    clamped = False
+    for op in p.order:
+        ref = torch.stack([ops[op](f, (p.brightness, p.contrast, p.saturation, p.hue)[op]) for f in ref])
+        clamped |= bool(ref.min() <= 0 or ref.max() >= 1)
+    return ref.numpy().transpose(0, 2, 3, 1) * 255, clamped
+
+
+def test_jitter_matches_torchvision():
+    """Brightness, contrast and saturation (hue forced to 0) are torchvision's to within a grey level wherever no
+    step of torchvision's clamps; where steps clamp (we clamp once, at the end) the difference stays small."""
+    import dataclasses
+
+    rng = np.random.default_rng(0)
+    full = cv2_smooth(rng, (3, 48, 64, 3))
+    mid = (64 + full // 2).astype(np.uint8)  # 64..191: no step of any draw leaves 0..255
+    means = []
+    for k in range(16):
+        p = dataclasses.replace(augment.draw(7, 0, k), hue=0.0)
+        ours = augment.jitter(mid, p)
         for i in range(3):  # the same parameters for each frame of the triplet
-            np.testing.assert_array_equal(ours[i], augment.jitter(base[i:i + 1], p)[0])
-        ref = torch.from_numpy(base.transpose(0, 3, 1, 2).copy()).float() / 255  # torchvision's exact path
-        for op in p.order:
-            ref = torch.stack([ops[op](f, (p.brightness, p.contrast, p.saturation, p.hue)[op]) for f in ref])
-        diff = np.abs(ours - ref.numpy().transpose(0, 2, 3, 1) * 255)
-        assert diff.mean() < 1.5 and np.percentile(diff, 99) <= 6, (p, diff.mean(), diff.max())
-    assert np.abs(augment.jitter(base, augment.draw(7, 0, 0)).astype(int) - base).mean() > 2
+            np.testing.assert_array_equal(ours[i], augment.jitter(mid[i:i + 1], p)[0])
+        ref, clamped = _torchvision_jitter(mid, p)
+        assert not clamped
+        diff = np.abs(ours - ref)
+        assert diff.max() <= 1.0, (p, diff.max())  # rounding to uint8 and cv2.transform's fixed point
+        ours, (ref, _) = augment.jitter(full, p), _torchvision_jitter(full, p)
+        means.append(np.abs(ours - ref).mean())
+        assert means[-1] < 2.5, (p, means[-1])  # full range: clamped highlights differ, the rest does not
+    assert np.mean(means) < 0.6
+    assert np.abs(augment.jitter(full, augment.draw(7, 0, 0)).astype(int) - full).mean() > 2  # visible
+
+
+def _circular_hue(rgb: np.ndarray) -> np.ndarray:
+    rgb = rgb.astype(np.float64)
+    return np.arctan2(np.sqrt(3) * (rgb[..., 1] - rgb[..., 2]), 2 * rgb[..., 0] - rgb[..., 1] - rgb[..., 2])
+
+
+def test_hue_is_a_chroma_rotation_keeping_luma():
+    """Hue rotates chroma about the grey axis by hue x 2 pi and keeps luma Y (not torchvision's HSV shift)."""
+    import dataclasses
+
+    for h in (-0.25, 1 / 3, 0.1):
+        M = augment.hue_matrix(h)
+        np.testing.assert_allclose(augment.GREY @ M, augment.GREY, atol=1e-12)  # luma kept
+        np.testing.assert_allclose(M @ np.ones(3), np.ones(3), atol=1e-12)  # grey stays grey
+    # a third of a turn takes red's chroma to green's and green's to blue's, as HSV's hue does
+    C = augment.YC[1:]
+    np.testing.assert_allclose(C @ augment.hue_matrix(1 / 3), C[:, [1, 2, 0]], atol=1e-12)
+    # on uint8 frames, through jitter (brightness, contrast, saturation 1: only the hue step acts)
+    colours = np.array([[180, 100, 60], [60, 160, 90], [90, 80, 170], [150, 90, 140], [128, 128, 128]], np.uint8)
+    frames = np.repeat(np.repeat(colours[None, :, None], 4, axis=2), 3, axis=0)  # (3, 5, 4, 3): 3 equal frames
+    for h in (0.1, -0.1, 0.04):
+        p = dataclasses.replace(augment.draw(0, 0, 0), jitter=True, brightness=1.0, contrast=1.0, saturation=1.0,
+                                hue=h)
+        out = augment.jitter(frames, p)
+        assert all(np.array_equal(out[0], out[i]) for i in (1, 2))  # same parameters for the three frames
+        y_in, y_out = frames.astype(float) @ augment.GREY, out.astype(float) @ augment.GREY
+        assert np.abs(y_out - y_in).max() <= 1.0  # luma kept, to uint8 rounding
+        turn = (_circular_hue(out) - _circular_hue(frames) + np.pi) % (2 * np.pi) - np.pi
+        np.testing.assert_allclose(turn[:, :4], 2 * np.pi * h, atol=np.radians(1.0))  # the chromatic colours
+        np.testing.assert_array_equal(out[:, 4], frames[:, 4])  # grey untouched
+        assert np.abs(out.astype(int) - frames).mean() > 5  # a visible change
 
 
 def cv2_smooth(rng, shape):
@@ -196,9 +247,9 @@ def scene_mix(tmp_path_factory):
     """One rendered triplet (known poses and depth) stored 8 times, K off-centre so a wrong cx shows."""
     from pipeline.scenegen.render import indoor_path, render, room_scene
 
-    W, H = 128, 48
-    K = np.array([[70.0, 0, 50.0], [0, 70.0, 20.0], [0, 0, 1]])
-    poses = indoor_path(np.array([1.0, 1.6, 2.2]))
+    W, H = 256, 96  # the smallest size at which the scene's texture is not aliased
+    K = np.array([[140.0, 0, 80.0], [0, 140.0, 40.0], [0, 0, 1]])
+    poses = indoor_path(np.array([2.0, 2.1, 2.2]))
     scene = room_scene(0)
     shots = [render(scene, K, (W, H), c2w) for c2w in poses]
     frames = np.stack([np.stack([rgb for rgb, _ in shots])] * 8)
@@ -215,6 +266,9 @@ def test_flip_keeps_geometry(scene_mix):
         errs = [photometric_error(frames[1], *warp_into(frames[i], depth, K, poses[1], poses[i])) for i in (0, 2)]
         return float(np.mean(errs))
 
+    unflipped = TripletStream(path, augment=False).__iter__().__next__()["frames"].numpy().transpose(0, 2, 3, 1)
+    plain = error(unflipped, depth, K0, poses)
+    assert plain < 5.0  # the stored geometry itself passes
     seen = set()
     for s in TripletStream(path, seed=0, augment=True):
         p = augment.draw(0, 0, int(s["index"]))
@@ -223,13 +277,13 @@ def test_flip_keeps_geometry(scene_mix):
         frames = s["frames"].numpy().transpose(0, 2, 3, 1)
         K = s["K"].numpy().astype(np.float64)
         if p.flip:
-            np.testing.assert_allclose(K[0, 2], 128 - 1 - K0[0, 2])
+            np.testing.assert_allclose(K[0, 2], 256 - 1 - K0[0, 2])
             mirrored = [augment.flip_pose(c2w) for c2w in poses]
-            assert error(frames, depth[:, ::-1], K, mirrored) < 3.0
-            assert error(frames, depth[:, ::-1], K0, mirrored) > 8.0  # cx not mirrored: caught
-            assert error(frames, depth[:, ::-1], K, poses) > 8.0  # pose not mirrored: caught
+            assert abs(error(frames, depth[:, ::-1], K, mirrored) - plain) < 0.1
+            assert error(frames, depth[:, ::-1], K0, mirrored) > 2 * plain  # cx not mirrored: caught
+            assert error(frames, depth[:, ::-1], K, poses) > 5 * plain  # pose not mirrored: caught
         else:
-            assert error(frames, depth, K, poses) < 3.0
+            assert abs(error(frames, depth, K, poses) - plain) < 0.1
         seen.add(p.flip)
     assert seen == {True, False}
 
@@ -283,7 +337,7 @@ def test_resume_in_new_process_same_and_other_world(mix):
 def test_dataloader_spawn_workers_and_consumed(mix):
     path, frames, _ = mix
     ds = TripletStream(path, seed=4, augment=True, batch_size=3)
-    loader = torch.utils.data.DataLoader(ds, batch_size=3, num_workers=2, multiprocessing_context="spawn")
+    loader = ds.loader(num_workers=2)  # batch_size 3, spawn
     first = []
     for k, batch in enumerate(loader):
         assert batch["frames"].dtype == torch.uint8 and batch["frames"].shape == (3, 3, 3, 12, 16)
@@ -364,6 +418,15 @@ def test_corrupt_shard_names_shard_and_row(mix, tmp_path, damage):
         list(TripletStream(bad, shuffle=False))
 
 
+def test_missing_K_chunk_is_an_error(mix, tmp_path):
+    path, _, _ = mix
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    (bad / "triplets.zarr" / "K" / "c" / "1" / "0" / "0").unlink()
+    with pytest.raises(ShardError, match=r"K: row 4 holds no valid K .* reading row 4"):
+        list(TripletStream(bad, shuffle=False))
+
+
 def test_corrupt_shard_in_worker_raises(mix, tmp_path):
     path, _, _ = mix
     bad = tmp_path / "bad"
@@ -373,3 +436,91 @@ def test_corrupt_shard_in_worker_raises(mix, tmp_path):
                                          multiprocessing_context="spawn", timeout=60)
     with pytest.raises(Exception, match=r"shard 0 \(rows 0-3\)"):
         list(loader)
+
+
+@pytest.fixture(scope="session")
+def tum_mix(tum_store, tmp_path_factory):
+    """A mix made by pipeline/mix.py from the generated TUM store (640x192), shards of 8."""
+    from pipeline.mix import mix
+
+    root = tmp_path_factory.mktemp("tum_mix")
+    (root / "t.toml").write_text('name = "t"\n[[source]]\ndataset = "tum"\n')
+    mix(root / "t.toml", tum_store.parent, root / "mix", seed=3, scheduler="threads", shard_triplets=8,
+        progress=False)
+    return root / "mix"
+
+
+def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
+    from pipeline.store import read_depth
+    from pipeline.warp import photometric_error, warp_into
+
+    manifest = pq.read_table(tum_mix / "manifest.parquet").to_pandas()
+    store = zarr.open_group(str(tum_store / "store.zarr"), mode="r")
+    rows, checked = [], set()
+    for rank in range(2):
+        for s in TripletStream(tum_mix, seed=1, augment=True, rank=rank, world_size=2):
+            i = int(s["index"])
+            rows += [] if s["pad"] else [i]
+            p = augment.draw(1, 0, i)
+            if p.jitter or p.flip in checked:
+                continue
+            # the source frames, depth and poses of this row, mirrored when the stream flipped it
+            m = manifest.iloc[i]
+            group = store[m.sequence]
+            poses = [group["pose"][int(m[k])] for k in ("prev", "center", "next")]
+            depth = read_depth(group, int(m.center))
+            frames = s["frames"].numpy().transpose(0, 2, 3, 1)
+            stored = np.stack([group["rgb"][int(m[k])] for k in ("prev", "center", "next")])
+            np.testing.assert_array_equal(frames, stored[:, :, ::-1] if p.flip else stored)
+            K = s["K"].numpy().astype(np.float64)
+
+            def error(poses, depth):
+                return np.mean([photometric_error(frames[1], *warp_into(frames[j], depth, K, poses[1], poses[j]))
+                                for j in (0, 2)])
+
+            if p.flip:
+                unmirrored = error(poses, depth[:, ::-1])
+                poses, depth = [augment.flip_pose(c2w) for c2w in poses], depth[:, ::-1]
+            err = error(poses, depth)
+            assert err < 4.0, (p.flip, err)
+            if p.flip:
+                assert unmirrored > 2 * err, (err, unmirrored)
+            checked.add(p.flip)
+    assert checked == {True, False}
+    assert sorted(rows) == manifest["index"].tolist()
+
+
+@pytest.fixture(scope="session")
+def s3(tmp_path_factory):
+    """A local S3-compatible endpoint on loopback (moto's server) with a bucket."""
+    moto_server = pytest.importorskip("moto.server")
+    s3fs = pytest.importorskip("s3fs")
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    options = {"key": "testing", "secret": "testing",
+               "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}", "region_name": "us-east-1"}}
+    fs = s3fs.S3FileSystem(**options)
+    fs.call_s3("create_bucket", Bucket="stream")  # (s3fs's mkdir sends a us-east-1 location constraint, refused)
+    yield fs, options
+    server.stop()
+
+
+def test_stream_from_s3(mix, s3):
+    path, frames, K = mix
+    fs, options = s3
+    fs.put(str(path), "stream/mix", recursive=True)
+    rows = []
+    for rank in range(2):
+        for s in TripletStream("s3://stream/mix", seed=2, rank=rank, world_size=2, storage_options=options):
+            i = int(s["index"])
+            np.testing.assert_array_equal(s["frames"].numpy(), frames[i].transpose(0, 3, 1, 2))
+            rows += [] if s["pad"] else [i]
+    assert sorted(rows) == list(range(len(frames)))
+    fs.rm("stream/mix/triplets.zarr/rgb/c/3/0/0/0/0")
+    with pytest.raises(ShardError, match=r"shard 3 \(rows 12-15\) is missing"):
+        list(TripletStream("s3://stream/mix", shuffle=False, storage_options=options))

@@ -41,7 +41,8 @@ def write_make3d(root: str | Path, test: int = 3, train: int = 0, image_size: tu
     root = Path(root)
     scene = street_scene(seed)
     K_img, K_grid = _K(image_size), _K(GRID_SIZE)
-    for count, img_dir, depth_dir, offset in ((test, "Test134", "Gridlaserdata", 0), (train, "Train400Img", "Train400Depth", 50)):
+    parts = ((test, "Test134", "Gridlaserdata", 0), (train, "Train400Img", "Train400Depth", 50))
+    for count, img_dir, depth_dir, offset in parts:
         if not count:
             continue
         (root / img_dir).mkdir(parents=True, exist_ok=True)

@@ -88,26 +88,27 @@ def make_clip(segments: list[tuple[str, float]], fps: float = 10.0, size: tuple[
                 environment)
 
 
-def write_video(path: str | Path, clip: Clip, fourcc: str = "mp4v") -> Path:
-    """The clip as a video file (OpenCV's MPEG-4 part 2 encoder by default)."""
+def write_video(path: str | Path, clip: Clip, fourcc: str = "mp4v", frames: list[np.ndarray] | None = None) -> Path:
+    """The clip as a video file (OpenCV's MPEG-4 part 2 encoder by default); `frames`: clip.frames() already made."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), clip.fps, clip.size)
     if not writer.isOpened():
         raise RuntimeError(f"{path}: OpenCV cannot write {fourcc}")
     try:
-        for rgb in clip.frames():
+        for rgb in clip.frames() if frames is None else frames:
             writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     finally:
         writer.release()
     return path
 
 
-def write_folder(folder: str | Path, clip: Clip, names: str = "ms", ext: str = "png") -> Path:
-    """The clip as images: names "ms" (unix milliseconds), "s" (unix seconds with 6 decimals) or "index"."""
+def write_folder(folder: str | Path, clip: Clip, names: str = "ms", ext: str = "png",
+                 frames: list[np.ndarray] | None = None) -> Path:
+    """The clip as images named "ms" (unix milliseconds), "s" (unix seconds, 6 decimals) or "index" (frame_<k>)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for k, rgb in enumerate(clip.frames()):
+    for k, rgb in enumerate(clip.frames() if frames is None else frames):
         t = T0 + clip.timestamps[k]
         stem = {"ms": f"{round(t * 1000):d}", "s": f"{t:.6f}", "index": f"frame_{k}"}[names]
         cv2.imwrite(str(folder / f"{stem}.{ext}"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

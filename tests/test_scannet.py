@@ -1,0 +1,180 @@
+"""ScanNet: .sens streaming, depth registration, the warp test, the exporter's folders, bad input, the CLI."""
+from __future__ import annotations
+
+import json
+import struct
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import zarr
+from typer.testing import CliRunner
+
+from adapters import scannet
+from adapters.base import InputError, register_depth
+from pipeline.cli import app
+from pipeline.ingest import IngestOptions, ingest
+from pipeline.scenegen.render import indoor_path, render, room_scene
+from pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
+from pipeline.warp import triplet_error
+
+COLOR, DEPTH = (324, 242), (160, 120)  # a quarter of ScanNet's sizes: the format takes any
+SCENE = "scene0000_00"
+LOST = 10
+
+
+def cli(*args) -> object:
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="session")
+def scannet_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scannet")
+    write_scannet(root, frames=12, name=SCENE, color_size=COLOR, depth_size=DEPTH, lost=[LOST])
+    return root
+
+
+@pytest.fixture(scope="session")
+def scannet_store(scannet_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("scannet_data")
+    res = cli("ingest", "scannet", scannet_root / "scans", "--out", out, "--size", "256x96", "--triplet-dt", "0.1", "--quiet")
+    assert res.exit_code == 0, res.stderr
+    assert "12 frames" in res.stdout
+    return out / "scannet"
+
+
+def shifted(dx: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = dx
+    return T
+
+
+def test_cli_store_layout(scannet_store):
+    summary = json.loads((scannet_store / "ingest.json").read_text())
+    assert summary["adapter"] == "scannet" and summary["counts"]["frames"] == 12
+    group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
+    assert group["rgb"].shape == (12, 96, 256, 3) and group["depth"].shape == (12, 96, 256)
+    assert group.attrs["native_size"] == list(COLOR) and group.attrs["environment"] == "indoor"
+    np.testing.assert_allclose(group.attrs["native_K"], scaled_K(K_COLOR, COLOR_SIZE, COLOR), atol=1e-4)
+    frames = pq.read_table(scannet_store / "frames.parquet").to_pandas()
+    assert frames.source_rgb[3].endswith(f"{SCENE}.sens#3")
+
+
+def test_timestamps_and_lost_pose(scannet_store):
+    group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
+    t = group["timestamp"][:]
+    assert t[0] == pytest.approx(T0_US * 1e-6)  # the colour timestamps, microseconds -> seconds
+    np.testing.assert_allclose(np.diff(t), 1 / 30, atol=2e-6)
+    poses = group["pose"][:]
+    assert np.isnan(poses[LOST]).all()  # -inf in the file: tracking lost
+    np.testing.assert_allclose(poses[LOST - 1], indoor_path([(LOST - 1) / 30])[0], atol=1e-5)
+
+
+def test_warp_with_registered_depth(scannet_store):
+    group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
+    trips = pq.read_table(scannet_store / "triplets.parquet").to_pandas()
+    trips = trips[(trips.prev > LOST) | (trips.next < LOST)]  # triplets away from the frame without pose
+    assert len(trips) >= 3
+    for row in trips.itertuples():
+        good = triplet_error(group, row.prev, row.center, row.next)
+        bad = triplet_error(group, row.prev, row.center, row.next, pose_offset=shifted(0.05))
+        assert good < 4.0, f"warp error {good:.2f} grey levels with the true pose"
+        assert bad > 3 * good and bad > 8.0, f"a 5 cm pose error gives only {bad:.2f} (true pose {good:.2f})"
+
+
+def test_depth_is_registered_to_colour(scannet_root):
+    src = scannet.discover([scannet_root / "scans" / SCENE], {})[0]
+    frame = src.read(src.frames[7])
+    K = scaled_K(K_COLOR, COLOR_SIZE, COLOR)
+    _, truth = render(room_scene(0), K, COLOR, indoor_path([7 / 30])[0])
+    both = (frame.depth > 0) & (truth > 0)
+    assert both.mean() > 0.9  # the depth camera covers nearly all of the colour view
+    rel = np.abs(frame.depth[both] - truth[both]) / truth[both]
+    assert np.median(rel) < 0.002 and np.mean(rel < 0.02) > 0.95
+    assert frame.rgb.shape == (COLOR[1], COLOR[0], 3)
+
+
+def test_register_depth_moves_between_cameras():
+    """A depth camera 8 cm right of the colour camera, with another K: registration lands on the colour view."""
+    c2w = indoor_path([0.5])[0]
+    Kc, Kd = scaled_K(K_COLOR, COLOR_SIZE, COLOR), scaled_K(K_DEPTH, DEPTH_SIZE, DEPTH)
+    depth_to_color = np.eye(4)
+    depth_to_color[0, 3] = 0.08  # the depth camera's centre sits at x = +8 cm in the colour camera's frame
+    _, raw = render(room_scene(0), Kd, DEPTH, c2w @ depth_to_color)
+    _, truth = render(room_scene(0), Kc, COLOR, c2w)
+    registered = register_depth(raw, Kd, Kc, COLOR, depth_to_color)
+    both = (registered > 0) & (truth > 0)
+    rel = np.abs(registered[both] - truth[both]) / truth[both]
+    assert both.mean() > 0.85 and np.median(rel) < 0.002 and np.mean(rel < 0.02) > 0.95
+    naive = cv2.resize(raw, COLOR, interpolation=cv2.INTER_NEAREST)  # ignoring the offset is clearly worse
+    assert np.mean(np.abs(naive - truth)[truth > 0] / truth[truth > 0] < 0.02) < 0.9 * np.mean(rel < 0.02)
+
+
+def test_index_reads_headers_only(scannet_root):
+    sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
+    header, index = scannet.index_sens(sens)
+    assert header.frames == 12 and header.color_size == COLOR and header.depth_size == DEPTH
+    assert header.depth_shift == 1000.0
+    # Every frame's blobs lie back to back after its 96-byte header, up to the end of the file.
+    ends = [c_off + c_bytes + d_bytes for _, _, c_off, c_bytes, _, d_bytes in index]
+    assert ends[-1] == sens.stat().st_size
+    assert all(index[i + 1][2] == ends[i] + scannet.FRAME_HEADER.size for i in range(11))
+
+
+def test_exporter_folders(tmp_path):
+    write_scannet(tmp_path, frames=4, name="scene0001_00", color_size=COLOR, depth_size=DEPTH, lost=[2], export=True)
+    ingest("scannet", [tmp_path / "scans"], tmp_path / "out", IngestOptions(size=(256, 96)), progress=False)
+    group = zarr.open_group(str(tmp_path / "out" / "scannet" / "store.zarr"), mode="r")["scene0001_00"]
+    np.testing.assert_allclose(group["timestamp"][:], np.arange(4) / 30)
+    poses = group["pose"][:]
+    assert np.isnan(poses[2]).all() and np.allclose(poses[3], indoor_path([3 / 30])[0], atol=1e-5)
+    assert (group["depth"][1] > 0).mean() > 0.9
+
+
+def _fails(args, where: str, what: str, out) -> None:
+    res = cli(*args)
+    assert res.exit_code == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert where in lines[0] and what in lines[0], lines[0]
+    assert not (out / "scannet" / "ingest.json").exists()
+
+
+@pytest.mark.parametrize("cut", [40, 400, 5000])
+def test_truncated_sens(scannet_root, tmp_path, cut):
+    sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
+    broken = tmp_path / "scans" / SCENE / f"{SCENE}.sens"
+    broken.parent.mkdir(parents=True)
+    data = sens.read_bytes()
+    broken.write_bytes(data[:cut] if cut < 1000 else data[:-cut])
+    _fails(["ingest", "scannet", tmp_path / "scans", "--out", tmp_path / "out", "--quiet"], str(broken), "truncated",
+           tmp_path / "out")
+
+
+def test_bad_sens_header_and_corrupt_depth(scannet_root, tmp_path):
+    data = bytearray((scannet_root / "scans" / SCENE / f"{SCENE}.sens").read_bytes())
+    wrong = tmp_path / "v3.sens"
+    wrong.write_bytes(struct.pack("<I", 3) + data[4:])
+    with pytest.raises(InputError, match="version"):
+        scannet.discover([wrong], {})
+    # Damage the first frame's zlib depth: reading that frame names the file and frame.
+    src = scannet.discover([scannet_root / "scans" / SCENE], {})[0]
+    _, _, d_off, d_bytes = src.frames[0].key
+    data[d_off:d_off + 16] = b"\x00" * 16
+    bad = tmp_path / "bad.sens"
+    bad.write_bytes(bytes(data))
+    src = scannet.discover([bad], {})[0]
+    with pytest.raises(InputError, match=r"bad\.sens#0: depth"):
+        src.read(src.frames[0])
+
+
+def test_pose_with_15_numbers(tmp_path):
+    root = tmp_path / "raw"
+    write_scannet(root, frames=2, name="scene0002_00", color_size=(64, 48), depth_size=(32, 24), export=True)
+    pose = root / "scans" / "scene0002_00" / "pose" / "1.txt"
+    rows = pose.read_text().splitlines()
+    rows[3] = " ".join(rows[3].split()[:3])  # 15 numbers: the last row lost one
+    pose.write_text("\n".join(rows) + "\n")
+    _fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
+           tmp_path / "out")

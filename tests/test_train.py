@@ -1,0 +1,171 @@
+import json
+import os
+import socket
+
+import cv2
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from model.synthetic import plane_batch
+from model.train import TrainConfig, train
+
+H, W = 32, 64
+
+
+def _config(run_dir, **kw) -> TrainConfig:
+    base = dict(run_dir=str(run_dir), backbone="resnet18", pretrained=False,
+                pose_kernels=(3, 3, 3, 3), lr=1e-4, log_every=1, progress=False,
+                keep_epoch_checkpoints=False, val_images=2)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _batches(n, batch_size=1, offset=0):
+    return [{k: v for k, v in plane_batch(batch_size, H, W, seed=offset + i,
+                                          motion=(0.2, 0.0, 0.5)).items()
+             if k in ("frames", "K", "inv_K", "index")} for i in range(n)]
+
+
+def _metrics(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def _trainable(run_dir):
+    state = torch.load(os.path.join(run_dir, "checkpoints", "last.pt"), weights_only=False)
+    return {k: v for k, v in state["model"].items() if k.startswith(("pose.", "depth."))}, state
+
+
+def test_short_run_lowers_photometric_loss_and_writes_outputs(tmp_path):
+    batch = _batches(1, batch_size=2)
+    result = train(_config(tmp_path, epochs=1), lambda epoch, state: batch * 8,
+                   val_batches_factory=lambda: batch)
+    records = _metrics(tmp_path)
+    assert [r["step"] for r in records] == list(range(1, 9)) and result["step"] == 8
+    first, last = records[0]["photometric"], records[-1]["photometric"]
+    assert last <= 0.8 * first, (first, last)
+    assert all(0.0 <= r["data_wait_frac"] <= 1.0 and r["examples_per_s"] > 0 for r in records)
+    png = cv2.imread(str(tmp_path / "epoch_000.png"))
+    assert png is not None and png.shape[1] == 960 and png.shape[0] > 300
+    with open(tmp_path / "val.jsonl") as f:
+        assert json.loads(f.readline())["val_loss"] > 0
+    _, state = _trainable(tmp_path)
+    assert state["step"] == 8 and state["epoch"] == 1
+    assert state["config"]["backbone"] == "resnet18"
+    assert state["scheduler"]["last_epoch"] == 1
+    assert not any(k.startswith("maskrcnn.") for k in state["model"])
+
+
+class _Stream:
+    """Stands in for TripletStream: resumes from its own state, raises KeyboardInterrupt on cue."""
+
+    def __init__(self, batches, interrupt_at=None):
+        self.batches, self.interrupt_at = batches, interrupt_at
+        self.start, self.epoch, self.loaded = 0, 0, []
+
+    def set_epoch(self, epoch):
+        self.epoch, self.start = epoch, 0
+
+    def state_dict(self, consumed):
+        return {"epoch": self.epoch, "consumed": consumed}
+
+    def load_state_dict(self, state):
+        self.loaded.append(state)
+        self.start = state["consumed"]
+
+    def __iter__(self):
+        for i in range(self.start, len(self.batches)):
+            if self.interrupt_at is not None and i == self.interrupt_at:
+                raise KeyboardInterrupt
+            yield self.batches[i]
+
+
+def _factory(stream):
+    def make(epoch, state):
+        stream.set_epoch(epoch)
+        if state is not None:
+            stream.load_state_dict(state)
+        return stream
+    return make
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    # 3 batches per epoch, 5 steps: crosses an epoch boundary (and a StepLR step).
+    run = tmp_path_factory.mktemp("full")
+    train(_config(run, epochs=2, max_steps=5, lr_step=1), lambda e, s: _batches(3))
+    return _trainable(run)[0]
+
+
+def test_resume_after_max_steps_matches_uninterrupted(tmp_path, uninterrupted):
+    cfg = dict(epochs=2, lr_step=1)
+    train(_config(tmp_path, max_steps=2, **cfg), lambda e, s: _batches(3))
+    assert _trainable(tmp_path)[1]["step"] == 2
+    train(_config(tmp_path, max_steps=5, **cfg), lambda e, s: _batches(3))
+    params, state = _trainable(tmp_path)
+    assert state["step"] == 5 and state["epoch"] == 1
+    assert [r["step"] for r in _metrics(tmp_path)] == [1, 2, 3, 4, 5]
+    for k, v in uninterrupted.items():
+        assert torch.equal(v, params[k]), k
+
+
+def test_resume_after_keyboard_interrupt_uses_stream_state(tmp_path, uninterrupted):
+    cfg = dict(epochs=2, lr_step=1)
+    stream = _Stream(_batches(3), interrupt_at=1)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path, max_steps=5, **cfg), _factory(stream),
+              stream_state=stream.state_dict)
+    state = _trainable(tmp_path)[1]
+    assert state["step"] == 1 and state["stream"] == {"epoch": 0, "consumed": 1}
+    stream = _Stream(_batches(3))
+    train(_config(tmp_path, max_steps=5, **cfg), _factory(stream), stream_state=stream.state_dict)
+    assert stream.loaded == [{"epoch": 0, "consumed": 1}]
+    params, state = _trainable(tmp_path)
+    assert state["step"] == 5
+    for k, v in uninterrupted.items():
+        assert torch.equal(v, params[k]), k
+
+
+def _ddp_worker(rank, world, port, run_dir, out_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        # Each rank sees different data, as with a rank-sharded stream.
+        batches = _batches(2, offset=10 * rank)
+        model = train(_config(run_dir, epochs=1, max_steps=2, device="cpu"),
+                      lambda e, s: batches)["model"]
+        params = [p.detach() for p in model.parameters() if p.requires_grad]
+        torch.save(params, os.path.join(out_dir, f"rank{rank}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_processes_keep_params_identical(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run_dir = tmp_path / "run"
+    mp.spawn(_ddp_worker, args=(2, port, str(run_dir), str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    assert len(ranks[0]) > 0
+    for a, b in zip(*ranks):
+        assert torch.equal(a, b)
+    # Only rank 0 logs, once per step.
+    assert [r["step"] for r in _metrics(run_dir)] == [1, 2]
+
+
+def test_config_switches_reach_model_and_loss():
+    cfg = _config("unused", no_automask=True, no_min_reprojection=True, no_ssim=True, scales=4,
+                  pose_level="p3", pose_kernels=(7, 5, 3, 7), finetune_encoder=True)
+    loss, model = cfg.loss_config(), cfg.model_config()
+    assert (loss.automask, loss.min_reprojection, loss.ssim, loss.scales) == (False, False, False, 4)
+    assert loss.smoothness_weight == 1e-3
+    assert (model.scales, model.pose_level, model.pose_kernels) == (4, "p3", (7, 5, 3, 7))
+    assert model.finetune_encoder and not model.pretrained
+    defaults = TrainConfig(run_dir="unused")
+    assert (defaults.lr, defaults.batch_size, defaults.lr_step, defaults.lr_gamma,
+            defaults.epochs) == (2e-5, 4, 15, 0.1, 25)
+    assert defaults.pretrained and defaults.maskrcnn_weights == "coco"
