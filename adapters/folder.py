@@ -11,7 +11,7 @@ Timestamps:
 Every image must have the first one's size: the first one that differs is named in the error (sizes are read
 from the file headers before any decoding, so a mixed folder fails before the ingest starts).
 
-The camera comes from --intrinsics, --calib or --fov (adapters.base.user_camera); static and frozen
+The camera comes from --intrinsics, --calib or --fov (adapters.recording.user_camera); static and frozen
 stretches are found from the images (pipeline/motion.py, --min-flow), as there are no poses.
 """
 from __future__ import annotations
@@ -23,15 +23,14 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, read_rgb,
-                           user_camera)
+from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, read_rgb)
+from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
+                                user_camera)
 
 NAME = "folder"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
-TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
-DEFAULT_MIN_FLOW = 1.0  # stored pixels; the video adapter's, measured in benchmarks/RESULTS_video.md
 READS = "folders of images (.png .jpg .tif ...), sorted by name; times from the names or --fps"
 OPTIONS = (
     Option("intrinsics", "fx,fy,cx,cy in source pixels"),
@@ -46,26 +45,6 @@ NUMBER = re.compile(r"^\d+(\.\d+)?$")
 # Unit (seconds per count) -> the counts that are unix times between 1973 and 2103 in that unit.
 TIME_UNITS = ((1.0, 1e8, 4.2e9), (1e-3, 1e11, 4.2e12), (1e-6, 1e14, 4.2e15), (1e-9, 1e17, 4.2e18))
 EXIF_ORIENTATION = 274  # values 5 to 8 turn the picture by 90 degrees, and OpenCV's decoder applies them
-
-
-def environment_of(options: dict) -> str:
-    env = options.get("environment") or ENVIRONMENT
-    if env not in TRIPLET_DT:
-        raise ValueError(f"--environment must be indoor or outdoor, got {env!r}")
-    return env
-
-
-def default_triplet_dt(options: dict) -> float:
-    """The triplet step when --triplet-dt is not given: it depends on --environment."""
-    return TRIPLET_DT[environment_of(options)]
-
-
-def min_flow_of(options: dict) -> float:
-    value = options.get("min_flow")
-    value = DEFAULT_MIN_FLOW if value is None else float(value)
-    if not np.isfinite(value) or value < 0:
-        raise ValueError(f"--min-flow must be 0 or more pixels, got {value}")
-    return value
 
 
 def natural_key(text: str) -> list:

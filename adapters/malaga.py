@@ -23,7 +23,8 @@ NAME = "malaga"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # two frames at 20 Hz: the motion of KITTI's 0.1 s step at the same driving speeds
-READS = "malaga-urban-dataset-extract-XX/: *_rectified_<W>x<H>_Images/img_CAMERA1_<t>_left.jpg, camera_params_rectified_a=0_<W>x<H>.txt"
+READS = ("malaga-urban-dataset-extract-XX/: *_rectified_<W>x<H>_Images/img_CAMERA1_<t>_left.jpg, "
+         "camera_params_rectified_a=0_<W>x<H>.txt")
 OPTIONS = ()
 
 FPS = 20.0
@@ -101,7 +102,8 @@ def simvodis_splits() -> dict[str, dict[int, str]]:
     """
     out: dict[str, dict[int, str]] = {}
     for split in ("train", "val"):
-        for _, (folder, frame, _) in read_number_rows(manifests.split_file("simvodis", "malaga", f"{split}_files.txt"), 3):
+        path = manifests.split_file("simvodis", "malaga", f"{split}_files.txt")
+        for _, (folder, frame, _) in read_number_rows(path, 3):
             out.setdefault(Path(folder).name.removesuffix("_left"), {})[int(frame)] = split
     return out
 

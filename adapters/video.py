@@ -15,7 +15,7 @@ the listing, which makes a wrong seek visible: one that lands past its frame is 
 start (correct, and slow, but only for files whose index misleads the seek), and a listed frame the decoder
 never produces is an InputError for that frame (`--on-error skip` skips it).
 
-The camera comes from --intrinsics, --calib or --fov (adapters.base.user_camera). There are no poses, so
+The camera comes from --intrinsics, --calib or --fov (adapters.recording.user_camera). There are no poses, so
 static and frozen stretches are found from the images (pipeline/motion.py, --min-flow).
 """
 from __future__ import annotations
@@ -30,16 +30,14 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, user_camera)
+from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource)
+from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
+                                user_camera)
 
 NAME = "video"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
-TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
-# Median corner flow (stored pixels) to each neighbour below which a triplet is static; see
-# benchmarks/RESULTS_video.md for the measurements on generated clips behind it.
-DEFAULT_MIN_FLOW = 1.0
 READS = "video files (.mp4 .mov .mkv .avi .webm ...), or folders of them; one sequence per file"
 OPTIONS = (
     Option("intrinsics", "fx,fy,cx,cy in source pixels"),
@@ -52,26 +50,6 @@ EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", 
               ".flv", ".3gp", ".ogv"}
 TIME_TOLERANCE = 1e-4  # seconds: listed and decoded times come from the same container timestamps
 AHEAD_BYTES = 256 << 20  # a shard of decoded frames up to this size is decoded ahead (1080p: 200 MB)
-
-
-def environment_of(options: dict) -> str:
-    env = options.get("environment") or ENVIRONMENT
-    if env not in TRIPLET_DT:
-        raise ValueError(f"--environment must be indoor or outdoor, got {env!r}")
-    return env
-
-
-def default_triplet_dt(options: dict) -> float:
-    """The triplet step when --triplet-dt is not given: it depends on --environment."""
-    return TRIPLET_DT[environment_of(options)]
-
-
-def min_flow_of(options: dict) -> float:
-    value = options.get("min_flow")
-    value = DEFAULT_MIN_FLOW if value is None else float(value)
-    if not np.isfinite(value) or value < 0:
-        raise ValueError(f"--min-flow must be 0 or more pixels, got {value}")
-    return value
 
 
 def _open(path: str, raw: bool = False) -> cv2.VideoCapture:

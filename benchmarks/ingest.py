@@ -3,7 +3,7 @@
     python benchmarks/ingest.py [--frames 400] [--long 2000] [--workers 2]
 
 The limit is the work ingest cannot avoid, on the same frames with the same number of threads: decode the
-source PNGs, undistort, crop/resize, compress with the store's codec. Ours is the full `ingest` (Zarr
+source PNGs, undistort, crop/resize, compress with the store's codec (Blosc LZ4 bitshuffle). Ours is the full `ingest` (Zarr
 shards, manifests, checksums). Peak RSS is measured in a fresh process per length.
 """
 from __future__ import annotations
@@ -65,12 +65,13 @@ def limit_fps(seq: Path, workers: int) -> float:
     """Decode + undistort + crop/resize + compress, nothing else, with `workers` threads."""
     src = tum.load_sequence(seq)
     norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, (640, 192), "crop")
-    zstd = numcodecs.Zstd(level=1)  # the same compressor zarr's ZstdCodec runs
+    # the compressor the store's BloscCodec runs (lz4, bit planes), by element size
+    blosc = {n: numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=n) for n in (1, 2)}
 
     def one(ref):
         rgb = norm.rgb(read_rgb(ref.source_rgb))
         depth = norm.depth(read_uint16(ref.key).astype(np.float32) / 5000.0)
-        return len(zstd.encode(rgb)) + len(zstd.encode(np.round(depth * 5000).astype(np.uint16)))
+        return len(blosc[1].encode(rgb)) + len(blosc[2].encode(np.round(depth * 5000).astype(np.uint16)))
 
     t0 = time.perf_counter()
     with ThreadPoolExecutor(workers) as pool:
@@ -97,8 +98,9 @@ def codec_table(frames: list[np.ndarray]) -> list[dict]:
     """Bytes per frame and encode/decode MB/s of the candidate rgb codecs, on 640x192 frames."""
     x = np.stack(frames)
     rows = []
-    for name, comp in [("none", None), ("zstd-1 (chosen)", ZstdCodec(level=1)), ("zstd-3", ZstdCodec(level=3)),
-                       ("blosc-lz4-bitshuffle", BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"))]:
+    for name, comp in [("none", None), ("zstd-1", ZstdCodec(level=1)), ("zstd-3", ZstdCodec(level=3)),
+                       ("blosc-lz4-bitshuffle (chosen)", BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")),
+                       ("blosc-zstd1-bitshuffle", BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"))]:
         d = tempfile.mkdtemp()
         arr = zarr.create_array(d, shape=x.shape, dtype="uint8", chunks=(1,) + x.shape[1:], shards=x.shape,
                                 compressors=comp)

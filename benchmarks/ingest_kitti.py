@@ -4,9 +4,10 @@
 
 Builds (once, in --tree) a generated KITTI raw tree at the real 1242x375: --rendered frames of one drive are
 rendered, tiled in time to --frames and the drive copied under the other names, two of them Eigen test drives
-(so velodyne projection into depth_full is part of the work). Then ingests it with IngestOptions(scheduler="processes", workers=1 and 2) at 640x192 and reports,
-per worker count, the best of --repeats runs: end-to-end frames/s (including the local cluster's start) and
-frames/s once the cluster is up (end-to-end minus the measured start of an idle cluster of that size).
+(so velodyne projection into depth_full is part of the work). Then ingests it with
+IngestOptions(scheduler="processes", workers=1 and 2) at 640x192 and reports, per worker count, the best of
+--repeats runs: end-to-end frames/s (including the local cluster's start) and frames/s once the cluster is up
+(end-to-end minus the measured start of an idle cluster of that size).
 """
 from __future__ import annotations
 
@@ -96,6 +97,7 @@ def main() -> None:
     parser.add_argument("--rendered", type=int, default=64, help="distinct frames rendered (tiled to --frames)")
     parser.add_argument("--tree", type=Path, default=Path(tempfile.gettempdir()) / "simvodis-bench-kitti")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--workers", default="1,2", help="worker counts, in the order run (1 and 2 are needed)")
     args = parser.parse_args()
     names = build_tree(args.tree, args.drives, args.frames, args.rendered)
     print(f"tree: {len(names)} drives x {args.frames} frames (camera 2), {os.cpu_count()} CPUs, "
@@ -103,7 +105,7 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="simvodis-bench-out-"))
     rates = {}
     try:
-        for workers in (1, 2):
+        for workers in (int(w) for w in args.workers.split(",")):
             wall, start, frames = measure(args.tree, out, workers, args.repeats)
             rates[workers] = (frames / wall, frames / max(wall - start, 1e-9))
             print(f"workers={workers}: {frames} frames in {wall:.2f} s = {rates[workers][0]:.1f} frames/s end to end; "

@@ -26,7 +26,7 @@ def adapter_list() -> str:
     lines = []
     for name in adapters.names():
         a = adapters.get(name)
-        extra = ", ".join(f"--{o.name}" for o in a.OPTIONS) or "none"
+        extra = ", ".join("--" + o.name.replace("_", "-") for o in a.OPTIONS) or "none"
         lines.append(f"{name:15s} {a.ENVIRONMENT:8s} triplet step {a.DEFAULT_TRIPLET_DT:.3f} s  reads: {a.READS}\n"
                      f"{'':15s} options: {extra}")
     return "\n".join(lines)
@@ -80,7 +80,8 @@ def ingest(
         fail(exc)
     c = summary["counts"]
     typer.echo(f"{out / dataset}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
-               f"dropped {c['dropped_static']} static triplets, skipped {c['skipped_frames']} bad frames")
+               f"dropped {c['dropped_static']} static and {c.get('dropped_duplicate', 0)} repeated-frame triplets, "
+               f"skipped {c['skipped_frames']} bad frames")
 
 
 @app.command()
@@ -201,7 +202,7 @@ def train(
 @app.command()
 def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo in (default: a temporary one)."),
          frames: int = typer.Option(48, help="Frames of the generated sequence.")) -> None:
-    """Generate a small TUM-format sequence (no download) and run the pipeline on it."""
+    """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train."""
     from pipeline.demo import run_demo
 
     run_demo(out, frames, echo=typer.echo)

@@ -34,13 +34,13 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
 
 
 def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int], total: int, desc: str,
-              progress: bool = True, workers: int = 2) -> list:
+              progress: bool = True, workers: int = 2, unit: str = "frame") -> list:
     """fn(*a) for every a in args, results in input order; the bar advances by each task's weight.
 
     The first failure cancels what has not started and is raised as it was raised in the task.
     """
     results = [None] * len(args)
-    bar = tqdm(total=total, desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
     try:
         if client is None:
             with ThreadPoolExecutor(max_workers=workers) as pool:

@@ -85,8 +85,9 @@ def _check_options(adapter, options: IngestOptions) -> None:
     allowed = {o.name for o in adapter.OPTIONS}
     unknown = [k for k, v in options.extra.items() if v not in (None, False, ()) and k not in allowed]
     if unknown:
-        raise ValueError(f"{adapter.NAME} takes no --{', --'.join(unknown)} (it takes: "
-                         f"{', '.join('--' + a for a in sorted(allowed)) or 'no extra options'})")
+        flag = lambda name: "--" + name.replace("_", "-")
+        raise ValueError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
+                         f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
     if options.split not in SPLITS:
         raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
     if options.on_error not in ("fail", "skip"):

@@ -282,9 +282,14 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     if split not in SPLITS:
         raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
     label = f"{recipe.kind} {recipe.name}"
-    infos = {s.dataset: None for s in recipe.sources}
-    for ds in infos:
-        infos[ds] = open_source(data, ds, so, label)
+    infos, missing = {}, []
+    for ds in dict.fromkeys(s.dataset for s in recipe.sources):
+        try:
+            infos[ds] = open_source(data, ds, so, label)
+        except FileNotFoundError as exc:  # name every dataset still to ingest, not only the first
+            missing.append(str(exc))
+    if missing:
+        raise FileNotFoundError("\n".join(missing))
     names = _select(recipe, infos)
     eigen = _eigen_test_drives()
     leaks = {(s.dataset, q): why for s, seqs in zip(recipe.sources, names) for q in seqs
@@ -560,7 +565,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
             args.append((out, so, s, s * S, r, plan.K[s * S:(s + 1) * S], {int(i): plan.groups[i] for i in np.unique(r[:, 0])},
                          plan.size, fp))
         results = run_tasks(client, _shard_task, args, weights=[1] * len(args), total=len(args),
-                            desc=f"mix {resolved.name} (shards)", progress=progress, workers=workers)
+                            desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
     buf = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
     _put(_join(out, "manifest.parquet"), buf.getvalue().to_pybytes(), so)
@@ -589,11 +594,6 @@ def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, resul
 
 
 # --- inspect ---------------------------------------------------------------------------------------------------
-
-
-def is_mix(path: str | Path, storage_options: dict | None = None) -> bool:
-    fs, root = _fs(str(path), storage_options or {})
-    return fs.exists(_join(root, "mix.json"))
 
 
 def inspect_mix(path: str | Path, storage_options: dict | None = None) -> str:

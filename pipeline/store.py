@@ -12,12 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 FORMAT_VERSION = 1
 SHARD_FRAMES = 32
-# Lossless zstd level 1 for rgb and depth: see benchmarks/RESULTS.md (codec) for the measurements behind it.
-CODEC = ZstdCodec(level=1)
+# Lossless Blosc LZ4 on bit planes, then a CRC32C per chunk: on real frames 0.80 of the raw bytes (zstd 1: 0.93)
+# at half zstd 1's encode time; the CRC lets a reader tell a damaged chunk. benchmarks/RESULTS.md has the figures.
+CODEC = [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCodec()]
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
 
 
@@ -58,8 +59,9 @@ def quantize(depth: np.ndarray | None, shape: tuple[int, int], scale: float) -> 
     """Metres -> uint16 steps of `scale`; missing, non-finite or out-of-range depth becomes 0 (unknown)."""
     if depth is None:
         return np.zeros(shape, np.uint16)
-    steps = np.round(np.nan_to_num(np.asarray(depth, np.float64) / scale, nan=0.0, posinf=0.0, neginf=0.0))
-    steps[(steps < 0) | (steps > 65535)] = 0
+    # float32 is exact here: 65535 steps need 16 of its 24 mantissa bits
+    steps = np.rint(np.asarray(depth, np.float32) * np.float32(1.0 / scale))
+    steps[~((steps >= 0) & (steps <= 65535))] = 0  # also catches NaN and inf
     return steps.astype(np.uint16)
 
 

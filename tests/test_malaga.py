@@ -82,7 +82,8 @@ def test_params_file_as_published(tmp_path):
     np.testing.assert_allclose(malaga.read_params(path, (1024, 768)),
                                [[795.11588, 0, 517.12973], [0, 795.11588, 395.59665], [0, 0, 1]])
     path.write_text("[CAMERA_LEFT]\nresolution=[800 600]\ncx=404.0076\ncy=309.05989\nfx=621.18428 // px\nfy=621.18428\n")
-    np.testing.assert_allclose(malaga.read_params(path, (800, 600)), [[621.18428, 0, 404.0076], [0, 621.18428, 309.05989], [0, 0, 1]])
+    np.testing.assert_allclose(malaga.read_params(path, (800, 600)),
+                               [[621.18428, 0, 404.0076], [0, 621.18428, 309.05989], [0, 0, 1]])
     with pytest.raises(InputError, match="resolution"):
         malaga.read_params(path, (1024, 768))
 

@@ -263,9 +263,10 @@ def test_sizes_must_agree_or_be_resized(data, tmp_path):
 
 
 def test_missing_dataset_names_what_to_ingest(data):
-    with pytest.raises(FileNotFoundError, match=r"variant a needs .*kitti|variant a needs .*malaga") as err:
+    with pytest.raises(FileNotFoundError) as err:
         plan_mix(variant("a"), data.parent / "empty")
-    assert "simvodis-data ingest" in str(err.value)
+    for ds in ("kitti", "malaga", "scannet", "nyu", "tum"):
+        assert f"variant a needs {data.parent / 'empty' / ds}, which does not exist: run `simvodis-data ingest {ds}" in str(err.value)
     with pytest.raises(FileNotFoundError, match=r"variant o needs .*/malaga, which does not exist: run `simvodis-data ingest malaga"):
         plan_mix(variant("o"), data)
 

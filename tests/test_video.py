@@ -18,7 +18,8 @@ from typer.testing import CliRunner
 
 from adapters import folder as folder_adapter
 from adapters import video as video_adapter
-from adapters.base import InputError, read_calibration, user_camera
+from adapters.base import InputError
+from adapters.recording import read_calibration, user_camera
 from pipeline import motion
 from pipeline.cli import app
 from pipeline.ingest import IngestOptions, ingest

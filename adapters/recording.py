@@ -1,0 +1,164 @@
+"""What custom recordings (video files, image folders) share: the camera the user describes, the
+environment-dependent triplet step and the motion-filter threshold. Used by the video and folder adapters,
+which may not import each other.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from adapters.base import Camera, InputError, intrinsics_matrix, parse_intrinsics
+
+TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
+DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)
+DEFAULT_ENVIRONMENT = "outdoor"
+
+
+def environment_of(options: dict) -> str:
+    env = options.get("environment") or DEFAULT_ENVIRONMENT
+    if env not in TRIPLET_DT:
+        raise ValueError(f"--environment must be indoor or outdoor, got {env!r}")
+    return env
+
+
+def default_triplet_dt(options: dict) -> float:
+    """The triplet step when --triplet-dt is not given: it depends on --environment."""
+    return TRIPLET_DT[environment_of(options)]
+
+
+def min_flow_of(options: dict) -> float:
+    value = options.get("min_flow")
+    value = DEFAULT_MIN_FLOW if value is None else float(value)
+    if not np.isfinite(value) or value < 0:
+        raise ValueError(f"--min-flow must be 0 or more pixels, got {value}")
+    return value
+
+
+MAX_CALIB_BYTES = 1_000_000
+CALIB_KEYS = {  # names OpenCV's calibration sample, ROS camera_info files and plain JSON use
+    "K": ("camera_matrix", "K"), "dist": ("distortion_coefficients", "dist", "D"),
+    "width": ("image_width", "width"), "height": ("image_height", "height"),
+}
+
+
+def user_camera(size: tuple[int, int], options: dict, source: str | os.PathLike) -> Camera:
+    """The camera of frames of `size` (W, H) from exactly one of the options intrinsics, calib, fov."""
+    given = [k for k in ("intrinsics", "calib", "fov") if options.get(k) is not None]
+    if not given:
+        raise InputError(source, "the camera is unknown: pass --intrinsics fx,fy,cx,cy (source pixels), "
+                                 "--calib FILE (OpenCV YAML/XML or JSON) or --fov DEGREES (horizontal, approximate)")
+    if len(given) > 1:
+        raise ValueError(f"give one of --intrinsics, --calib, --fov, not {' and '.join('--' + g for g in given)}")
+    if given[0] == "intrinsics":
+        K = intrinsics_matrix(*parse_intrinsics(options["intrinsics"]))
+        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(f"--intrinsics wants positive focal lengths, got {options['intrinsics']!r}")
+        return Camera(K, size)
+    if given[0] == "calib":
+        K, dist, calib_size = read_calibration(options["calib"])
+        if calib_size is not None and calib_size != tuple(size):
+            raise InputError(options["calib"], f"calibrated for {calib_size[0]}x{calib_size[1]} images, but "
+                                               f"{source} is {size[0]}x{size[1]}")
+        return Camera(K, size, dist)
+    fov = float(options["fov"])
+    if not 1.0 <= fov <= 179.0:
+        raise ValueError(f"--fov is the horizontal field of view in degrees (1 to 179), got {fov}")
+    W, H = size
+    f = (W / 2) / np.tan(np.radians(fov) / 2)  # the image spans W pixels edge to edge
+    print(f"warning: {source}: K from --fov {fov:g} is approximate (square pixels, principal point at the "
+          f"centre); pass --intrinsics or --calib for exact geometry", file=sys.stderr)
+    return Camera(intrinsics_matrix(f, f, (W - 1) / 2, (H - 1) / 2), size, approximate=True)
+
+
+def read_calibration(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int] | None]:
+    """K (3x3), distortion (k1 k2 p1 p2 [k3 ...]; None when absent or zero) and the image size, where given.
+
+    Reads OpenCV FileStorage YAML/XML (`camera_matrix`, `distortion_coefficients`, `image_width`,
+    `image_height`, as cv::calibrateCamera samples and ROS camera_info files write them) or JSON with the
+    same names or `K`, `dist`, `width`, `height`. K may be 3x3 or 9 numbers.
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise InputError(path, "file is missing")
+    if path.stat().st_size > MAX_CALIB_BYTES:
+        raise InputError(path, f"{path.stat().st_size} bytes is too large for a calibration file")
+    values = _calib_json(path) if path.suffix.lower() == ".json" else _calib_filestorage(path)
+    K = values.get("K")
+    if K is None:
+        raise InputError(path, "no camera matrix in it (camera_matrix or K)")
+    if len(K) != 9:
+        raise InputError(path, f"the camera matrix has {len(K)} numbers, not 9")
+    K = np.array(K, dtype=np.float64).reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.all(K[1:, 0] == 0) and K[2, 1] == 0 and K[2, 2] == 1):
+        raise InputError(path, f"not a camera matrix [[fx s cx] [0 fy cy] [0 0 1]]: {K.ravel().tolist()}")
+    dist = values.get("dist")
+    if dist is not None and len(dist) not in (4, 5, 8, 12, 14):
+        raise InputError(path, f"{len(dist)} distortion coefficients; OpenCV takes 4, 5, 8, 12 or 14")
+    dist = None if dist is None or not np.any(dist) else np.array(dist, dtype=np.float64)
+    size = None
+    if values.get("width") is not None or values.get("height") is not None:
+        w, h = (values.get(k) or [0] for k in ("width", "height"))
+        if len(w) != 1 or len(h) != 1 or w[0] < 1 or h[0] < 1 or w[0] != int(w[0]) or h[0] != int(h[0]):
+            raise InputError(path, "image_width and image_height must be positive whole numbers")
+        size = (int(w[0]), int(h[0]))
+    return K, dist, size
+
+
+def _calib_json(path: Path) -> dict[str, list[float]]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+    if not isinstance(data, dict):
+        raise InputError(path, "expected a JSON object with K (and dist)")
+    out = {}
+    for name, keys in CALIB_KEYS.items():
+        key = next((k for k in keys if k in data), None)
+        if key is not None:
+            flat = np.array(data[key], dtype=object).ravel().tolist() if isinstance(data[key], list) else [data[key]]
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in flat):
+                raise InputError(path, f"{key} must hold numbers only")
+            out[name] = [float(v) for v in flat]
+    return out
+
+
+def _calib_filestorage(path: Path) -> dict[str, list[float]]:
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:  # a parse error reaches Python as SystemError caused by cv2.error
+        text = str(exc.__cause__ or exc)
+        match = re.search(r"\((\d+)\): (.+?)'?\s*$", text)
+        raise InputError(path, f"not OpenCV YAML/XML: {match.group(2) if match else text.strip()}",
+                         line=int(match.group(1)) if match else None) from None
+    if not fs.isOpened():
+        raise InputError(path, "cannot read as OpenCV YAML/XML")
+    try:
+        out = {}
+        for name, keys in CALIB_KEYS.items():
+            node = next((fs.getNode(k) for k in keys if not fs.getNode(k).empty()), None)
+            if node is not None:
+                out[name] = _node_numbers(path, node)
+        return out
+    finally:
+        fs.release()
+
+
+def _node_numbers(path: Path, node) -> list[float]:
+    """Numbers of a FileStorage node: a number, a list, or a matrix map (rows, cols, [dt,] data)."""
+    if node.isMap():
+        node = node.getNode("data")
+    items = [node.at(i) for i in range(node.size())] if node.isSeq() else [node]
+    if not all(it.isReal() or it.isInt() for it in items):
+        raise InputError(path, f"{node.name() or 'a calibration entry'} must hold numbers only")
+    values = [it.real() for it in items]
+    if not all(np.isfinite(v) for v in values):
+        raise InputError(path, "calibration numbers must be finite")
+    return values
