@@ -211,6 +211,20 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     return fx, fy, cx, cy
 
 
+def parse_cameras(value) -> list[int]:
+    """KITTI's --cameras `2,3` (or a list of ints) -> [2, 3]: the colour cameras only (raw and odometry)."""
+    if value is None:
+        return [2]
+    items = value.split(",") if isinstance(value, str) else list(value)
+    try:
+        cams = sorted({int(c) for c in items})
+    except ValueError:
+        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
+    if not cams or any(c not in (2, 3) for c in cams):
+        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
+    return cams
+
+
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 

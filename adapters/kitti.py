@@ -22,7 +22,7 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           parse_float, read_number_rows, read_rgb, read_uint16)
+                           parse_cameras, parse_float, read_number_rows, read_rgb, read_uint16)
 
 NAME = "kitti"
 VERSION = "1"
@@ -180,20 +180,6 @@ def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
 
 
 # --- sequences -----------------------------------------------------------------------------------------
-
-
-def parse_cameras(value) -> list[int]:
-    """--cameras `2,3` (or a list of ints) -> [2, 3]; the colour cameras only."""
-    if value is None:
-        return [2]
-    items = value.split(",") if isinstance(value, str) else list(value)
-    try:
-        cams = sorted({int(c) for c in items})
-    except ValueError:
-        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
-    if not cams or any(c not in (2, 3) for c in cams):
-        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
-    return cams
 
 
 def load_sequence(drive: Path, cam: int) -> SequenceSource:

@@ -19,7 +19,7 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           parse_float, read_number_rows, read_rgb)
+                           parse_cameras, parse_float, read_number_rows, read_rgb)
 
 NAME = "kitti-odometry"
 VERSION = "1"
@@ -87,20 +87,6 @@ def test_frames(seq: str) -> frozenset[int]:
     if seq not in TEST_LISTS:
         return frozenset()
     return frozenset(int(f[1]) for _, f in read_number_rows(manifests.split_file("odom", TEST_LISTS[seq]), 3))
-
-
-def parse_cameras(value) -> list[int]:
-    """--cameras `2,3` (or a list of ints) -> [2, 3]; the colour cameras only."""
-    if value is None:
-        return [2]
-    items = value.split(",") if isinstance(value, str) else list(value)
-    try:
-        cams = sorted({int(c) for c in items})
-    except ValueError:
-        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
-    if not cams or any(c not in (2, 3) for c in cams):
-        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
-    return cams
 
 
 def load_sequence(folder: Path, cam: int) -> SequenceSource:

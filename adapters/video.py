@@ -3,14 +3,14 @@
 Listing is one pass over the container in OpenCV's raw-stream mode (CAP_PROP_FORMAT = -1), where grab()
 reads packets without decoding them; CAP_PROP_POS_MSEC is each packet's presentation time. Packets come in
 decode order, so the times are sorted; frame k is the k-th in presentation order, as CAP_PROP_POS_FRAMES
-counts. The pass costs almost nothing next to decoding (benchmarks/RESULTS_video.md).
+counts. The pass costs almost nothing next to decoding (benchmarks/RESULTS.md, Video ingest).
 
 Decoding is streamed a shard (32 frames) at a time; the whole file is never in memory. A shard task takes
 the capture the previous shard's task parked where it stopped (waiting for it if that task runs in this
 process), decodes its shard ahead and parks the capture again, so one file is decoded once, in order, while
 normalizing and writing run in parallel. Otherwise it seeks with CAP_PROP_POS_FRAMES: OpenCV goes back 16
 frames and FFmpeg to the keyframe before that, then decodes forward, so a seek costs about 16 frames plus
-half a GOP of extra decoding (benchmarks/RESULTS_video.md). Every decoded frame's time is checked against
+half a GOP of extra decoding (benchmarks/RESULTS.md, Video ingest). Every decoded frame's time is checked against
 the listing, which makes a wrong seek visible: one that lands past its frame is redone by decoding from the
 start (correct, and slow, but only for files whose index misleads the seek), and a listed frame the decoder
 never produces is an InputError for that frame (`--on-error skip` skips it).

@@ -1,5 +1,5 @@
 """Video ingest: throughput against decode-only of the same file, the motion filter's share, the listing
-pass, the cost of seeking, and the flows behind the default --min-flow. Writes benchmarks/RESULTS_video.md.
+pass, the cost of seeking, and the flows behind the default --min-flow. Prints the section for benchmarks/RESULTS.md (Video ingest); --out FILE also writes it.
 
     python benchmarks/ingest_video.py [--size 1280x720] [--seconds 10] [--reps 3] [--work DIR]
 
@@ -28,7 +28,6 @@ from pipeline.normalize import parse_size
 from pipeline.scenegen.video import make_clip, write_video
 from pipeline.triplets import select_triplets
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS_video.md"
 
 
 def rendered_clip(seconds: float):
@@ -267,6 +266,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--work", type=Path, default=None, help="folder for the clips and stores (default: temporary)")
     ap.add_argument("--no-flows", action="store_true", help="skip the --min-flow measurements")
+    ap.add_argument("--out", type=Path, default=None, help="also write the results section to this file")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="video-bench-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -281,7 +281,8 @@ def main() -> None:
     flows = [] if args.no_flows else flow_calibration(work)
     text = write_results(tps, flows, args.reps, load)
     print(text)
-    RESULTS.write_text(text)
+    if args.out:
+        Path(args.out).write_text(text)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Streaming loader benchmark: TripletStream against the research-loader way and against the limit.
 
-    python benchmarks/stream.py [--triplets 512] [--workers 2] [--batch 8] [--out benchmarks/RESULTS_stream.md]
+    python benchmarks/stream.py [--triplets 512] [--workers 2] [--batch 8] [--out benchmarks/RESULTS.md, Streaming loader]
     python benchmarks/stream.py --micro-only   # the colour-jitter micro-benchmark alone
 
 Same triplets at 640x192 (rendered indoor and street frames), same worker count and batch size, one run:

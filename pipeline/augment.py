@@ -5,7 +5,7 @@ with black, with its mean grey level and with its grey image by a factor in [0.8
 hue step. Each of them is an affine map of RGB, and so is the hue step here, so the four compose into one 3x4
 matrix per frame, applied in a single saturating uint8 pass (cv2.transform): 0.8 ms CPU per jittered
 3 x 640 x 192 triplet against 5.3 ms for the per-op OpenCV chain with an HSV round trip that it replaces
-(benchmarks/RESULTS_stream.md). Two differences from torchvision:
+(benchmarks/RESULTS.md, Streaming loader). Two differences from torchvision:
 
 - No clamping between the steps, only once at the end. Where no step's values leave 0..255 the result is
   torchvision's float path to within one grey level (uint8 rounding, cv2.transform's fixed point); where one

@@ -27,6 +27,7 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
     if mode == "processes":
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                           silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+            client.run(_one_core)
             yield client
     else:
         with Client(mode) as client:
@@ -68,3 +69,12 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
     finally:
         bar.close()
     return results
+
+
+def _one_core() -> None:
+    """A local worker process is one core of parallelism: keep OpenCV and Zarr from adding threads of their own."""
+    import cv2
+    import zarr
+
+    cv2.setNumThreads(1)
+    zarr.config.set({"threading.max_workers": 1})

@@ -41,7 +41,7 @@ from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, varian
 FORMAT_VERSION = 1
 SHARD_TRIPLETS = 32
 # Lossless: Blosc zstd level 1 on bit planes stores real frames ~20 % smaller than plain zstd 1 at about the same
-# write and read speed, and crc32c lets a reader tell a damaged chunk. See benchmarks/RESULTS_mix.md (codec).
+# write and read speed, and crc32c lets a reader tell a damaged chunk. See benchmarks/RESULTS.md (Mix, codec).
 CODEC = [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1), Crc32cCodec()]
 CODEC_NAME = "blosc zstd level 1 bitshuffle + crc32c (lossless)"
 SPLITS = ("train", "val")

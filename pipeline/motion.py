@@ -25,7 +25,7 @@ THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenth
 # codec discards the sensor noise; 1-2 at keyframes) and so mostly counts as repeated too: dropped either way,
 # only the reason differs. Uncompressed frames of a standing camera keep their noise (2+ levels): static.
 DUPLICATE_MAD = 0.3
-MAX_CORNERS = 32  # enough for a stable median; LK's cost grows with them (benchmarks/RESULTS_video.md)
+MAX_CORNERS = 32  # enough for a stable median; LK's cost grows with them (benchmarks/RESULTS.md, Video ingest)
 MIN_TRACKS = 8  # fewer tracked corners than this: motion unknown (NaN), and the triplet is not called static
 SHARD = 32
 FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
