@@ -31,3 +31,44 @@ def tum_store(tum_sequence, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("data")
     ingest("tum", [tum_sequence], out, IngestOptions(triplet_dt=0.1), progress=False)
     return out / "tum"
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """A local S3-compatible endpoint on loopback (moto's server) with buckets `mixes` and `stream`."""
+    import socket
+
+    import s3fs
+    from moto.server import ThreadedMotoServer
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    options = {"key": "testing", "secret": "testing",
+               "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}", "region_name": "us-east-1"}}
+    fs = s3fs.S3FileSystem(**options)
+    for bucket in ("mixes", "stream"):
+        fs.call_s3("create_bucket", Bucket=bucket)  # s3fs's mkdir sends a location constraint moto refuses
+    yield fs, options
+    server.stop()
+
+
+def cli(*args):
+    """The CLI in-process (typer's runner), arguments as strings."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def assert_cli_fails(args, where: str, what: str, store: Path) -> None:
+    """A user error: exit code 2, one `error:` line naming `where` and saying `what`, and no complete store."""
+    res = cli(*args)
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert where in lines[0] and what in lines[0], lines[0]
+    assert not (store / "ingest.json").exists()

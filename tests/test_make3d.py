@@ -9,17 +9,14 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 import zarr
-from typer.testing import CliRunner
+from conftest import assert_cli_fails, cli
 
 from adapters import make3d
-from pipeline.cli import app
 from pipeline.scenegen.make3d import write_make3d
 
 IMAGE = (96, 128)  # W, H: a small portrait still (the real ones are 1704x2272)
 
 
-def cli(*args) -> object:
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture(scope="session")
@@ -69,12 +66,7 @@ def test_grid_orientation(make3d_root):
 
 
 def _fails(args, where: str, what: str, out) -> None:
-    res = cli(*args)
-    assert res.exit_code == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert where in lines[0] and what in lines[0], lines[0]
-    assert not (out / "make3d" / "ingest.json").exists()
+    assert_cli_fails(args, where, what, out / "make3d")
 
 
 @pytest.mark.parametrize("damage,what", [("garbage", "not a readable MATLAB"), ("empty", "not a readable MATLAB"),

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 from collections import Counter
 from pathlib import Path
 
@@ -376,26 +375,6 @@ def test_cli_mix_and_inspect(data, tmp_path):
     assert not (tmp_path / "x" / "mix.json").exists()
     res = runner.invoke(app, ["mix", "--variant", "nope", "--out", str(tmp_path / "y")])
     assert res.exit_code == 2 and "unknown variant" in res.output
-
-
-@pytest.fixture(scope="session")
-def s3(tmp_path_factory):
-    """A local S3-compatible endpoint on loopback (moto's server), with a bucket."""
-    moto_server = pytest.importorskip("moto.server")
-    s3fs = pytest.importorskip("s3fs")
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    options = {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}",
-                                                                        "region_name": "us-east-1"}}
-    boto3 = pytest.importorskip("boto3")
-    boto3.client("s3", aws_access_key_id="testing", aws_secret_access_key="testing",
-                 **options["client_kwargs"]).create_bucket(Bucket="mixes")
-    fs = s3fs.S3FileSystem(**options)
-    yield fs, options
-    server.stop()
 
 
 def test_s3_sources_and_output(s3, data, tmp_path):

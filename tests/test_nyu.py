@@ -9,12 +9,11 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 import zarr
-from typer.testing import CliRunner
+from conftest import assert_cli_fails, cli
 
 from adapters import nyu
 from adapters.base import InputError, read_rgb
 from manifests import split_file
-from pipeline.cli import app
 from pipeline.scenegen.nyu import labeled_frames, write_nyu_labeled, write_nyu_raw, write_pgm16_le
 from pipeline.scenegen.render import indoor_path, render, room_scene
 
@@ -23,8 +22,6 @@ LABELED_SIZE = (64, 48)  # the .mat format takes any size; the real file is 640x
 DISTINCT = 7
 
 
-def cli(*args) -> object:
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture(scope="session")
@@ -139,12 +136,7 @@ def test_real_splits_mat_matches_shipped_list(real_samples):
 
 
 def _fails(args, where: str, what: str, out) -> None:
-    res = cli(*args)
-    assert res.exit_code == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert where in lines[0] and what in lines[0], lines[0]
-    assert not (out / "nyu" / "ingest.json").exists()
+    assert_cli_fails(args, where, what, out / "nyu")
 
 
 @pytest.mark.parametrize("damage", ["size", "truncated", "ascii"])

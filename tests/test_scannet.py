@@ -9,11 +9,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from typer.testing import CliRunner
+from conftest import assert_cli_fails, cli
 
 from adapters import scannet
 from adapters.base import InputError, register_depth
-from pipeline.cli import app
 from pipeline.ingest import IngestOptions, ingest
 from pipeline.scenegen.render import indoor_path, render, room_scene
 from pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
@@ -24,8 +23,6 @@ SCENE = "scene0000_00"
 LOST = 10
 
 
-def cli(*args) -> object:
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture(scope="session")
@@ -133,12 +130,7 @@ def test_exporter_folders(tmp_path):
 
 
 def _fails(args, where: str, what: str, out) -> None:
-    res = cli(*args)
-    assert res.exit_code == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert where in lines[0] and what in lines[0], lines[0]
-    assert not (out / "scannet" / "ingest.json").exists()
+    assert_cli_fails(args, where, what, out / "scannet")
 
 
 @pytest.mark.parametrize("cut", [40, 400, 5000])

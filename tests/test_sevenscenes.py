@@ -9,16 +9,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from typer.testing import CliRunner
+from conftest import assert_cli_fails, cli
 
 from adapters import sevenscenes
-from pipeline.cli import app
 from pipeline.scenegen.sevenscenes import format_number, write_7scenes
 from pipeline.warp import triplet_error
 
 
-def cli(*args) -> object:
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture(scope="session")
@@ -106,12 +103,7 @@ def test_real_samples_ingest(real_samples, tmp_path):
 
 
 def _fails(args, where: str, what: str, out) -> None:
-    res = cli(*args)
-    assert res.exit_code == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert where in lines[0] and what in lines[0], lines[0]
-    assert not (out / "7scenes" / "ingest.json").exists()
+    assert_cli_fails(args, where, what, out / "7scenes")
 
 
 def test_pose_with_15_numbers(real_samples, tmp_path):

@@ -490,26 +490,6 @@ def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
     assert sorted(rows) == manifest["index"].tolist()
 
 
-@pytest.fixture(scope="session")
-def s3(tmp_path_factory):
-    """A local S3-compatible endpoint on loopback (moto's server) with a bucket."""
-    moto_server = pytest.importorskip("moto.server")
-    s3fs = pytest.importorskip("s3fs")
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    options = {"key": "testing", "secret": "testing",
-               "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}", "region_name": "us-east-1"}}
-    fs = s3fs.S3FileSystem(**options)
-    fs.call_s3("create_bucket", Bucket="stream")  # (s3fs's mkdir sends a us-east-1 location constraint, refused)
-    yield fs, options
-    server.stop()
-
-
 def test_stream_from_s3(mix, s3):
     path, frames, K = mix
     fs, options = s3
