@@ -18,7 +18,7 @@ import math
 import os
 import re
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -121,6 +121,7 @@ class SourceInfo:
     lengths: dict[str, int]  # sequence -> frames
     splits: np.ndarray  # int8 split code per frame, sequences concatenated
     test_sequences: set[str]
+    raw_drives: dict[str, str] = field(default_factory=dict)  # sequence -> KITTI raw drive it was cut from
 
     @property
     def sequences(self) -> list[str]:
@@ -159,7 +160,20 @@ def open_source(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo
         raise InputError(frames_url, "frame column is not 0..N-1 in every sequence")
     test = set(frames.loc[frames["split"] == "test", "sequence"].unique())
     return SourceInfo(dataset, url, ingest, "sha256:" + _sha(raw), dict(zip(lengths.index, offsets.tolist())),
-                      {k: int(v) for k, v in lengths.items()}, frames["split"].map(SPLIT_CODES).to_numpy(np.int8), test)
+                      {k: int(v) for k, v in lengths.items()}, frames["split"].map(SPLIT_CODES).to_numpy(np.int8), test,
+                      _raw_drives(fs, path, ingest, list(lengths.index)))
+
+
+def _raw_drives(fs, path: str, ingest: dict, sequences: list[str]) -> dict[str, str]:
+    """KITTI odometry sequences are cut from raw drives (00, 04, 05, 07 from Eigen test drives): which one each."""
+    if ingest.get("adapter") != "kitti-odometry":
+        return {}
+    out = {}
+    for seq in sequences:
+        attrs = json.loads(fs.cat_file(_join(path, "store.zarr", seq, "zarr.json"))).get("attributes", {})
+        if attrs.get("kitti_raw_drive"):
+            out[seq] = attrs["kitti_raw_drive"]
+    return out
 
 
 # --- the leakage guard ---------------------------------------------------------------------------------
@@ -180,6 +194,8 @@ def test_scene_reason(info: SourceInfo, sequence: str, eigen: set[str]) -> str |
     for drive in eigen:
         if drive in sequence:
             return f"Eigen test drive {drive}"
+        if drive in info.raw_drives.get(sequence, ""):
+            return f"cut from Eigen test drive {drive}"
     for drive, odo in ODOMETRY_TEST_DRIVES.items():
         if drive in sequence:
             return f"raw drive of KITTI odometry test sequence {odo}"

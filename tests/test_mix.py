@@ -235,6 +235,23 @@ def test_guard_names_odometry_and_its_raw_drives():
     raw = mixmod.SourceInfo("kitti", "x", {}, "", {}, {}, np.zeros(0, np.int8), set())
     assert "odometry test sequence 09" in mixmod.test_scene_reason(raw, "2011_09_30_drive_0033_sync_image_02", eigen)
     assert mixmod.test_scene_reason(raw, "2011_09_30_drive_0028_sync_image_02", eigen) is None
+    # odometry 00 is cut from Eigen test drive 2011_10_03_drive_0027; 08 from a training drive
+    odo = mixmod.SourceInfo("kitti-odometry", "x", {}, "", {}, {}, np.zeros(0, np.int8), set(),
+                            {"00_image_2": "2011_10_03_drive_0027_sync", "08_image_2": "2011_09_30_drive_0028_sync"})
+    assert "cut from Eigen test drive 2011_10_03_drive_0027" in mixmod.test_scene_reason(odo, "00_image_2", eigen)
+    assert mixmod.test_scene_reason(odo, "08_image_2", eigen) is None
+
+
+def test_raw_drives_read_from_odometry_stores(tmp_path):
+    import fsspec
+
+    seq = tmp_path / "store.zarr" / "00_image_2"
+    seq.mkdir(parents=True)
+    (seq / "zarr.json").write_text(json.dumps({"attributes": {"kitti_raw_drive": "2011_10_03_drive_0027_sync"}}))
+    fs = fsspec.filesystem("file")
+    assert mixmod._raw_drives(fs, str(tmp_path), {"adapter": "kitti-odometry"}, ["00_image_2"]) == \
+        {"00_image_2": "2011_10_03_drive_0027_sync"}
+    assert mixmod._raw_drives(fs, str(tmp_path), {"adapter": "kitti"}, ["00_image_2"]) == {}
 
 
 def test_val_mix_takes_val_triplets_only(data, tmp_path):
