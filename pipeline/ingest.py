@@ -20,10 +20,10 @@ import pyarrow.parquet as pq
 import zarr
 
 import adapters
-from adapters.base import FrameRef, InputError, SequenceSource
+from adapters.base import FrameData, FrameRef, InputError, SequenceSource
 from pipeline import motion, store
 from pipeline.cluster import dask_client, run_tasks
-from pipeline.normalize import Normalizer
+from pipeline.normalize import Normalizer, make_plan, transform_K
 from pipeline.triplets import select_triplets, static_mask
 
 SPLITS = ("train", "val", "test")
@@ -163,8 +163,9 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
                 scale: float, on_error: str) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept."""
     group = zarr.open_group(group_path, mode="r+")
-    rgb, depth, full, kept, errors = [], [], [], [], []
-    extra = {name: [] for name in src.extra_depth_sizes}
+    shapes = _frame_shapes(src, norm)
+    slabs = {name: [] for name in shapes}
+    kept, errors = [], []
     frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r) for r in refs)
     for k, item in enumerate(frames):
         if isinstance(item, InputError):
@@ -172,29 +173,40 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
                 raise item
             errors.append(str(item))
             item = None
-        if item is None:
-            rgb.append(np.zeros(norm.plan.size[::-1] + (3,), np.uint8))
-            depth.append(np.zeros(norm.plan.size[::-1], np.uint16))
-            if src.depth_full_size is not None:
-                full.append(np.zeros(src.depth_full_size[::-1], np.uint16))
-            for name, slab in extra.items():
-                slab.append(np.zeros(src.extra_depth_sizes[name][::-1], np.uint16))
-            continue
-        kept.append(start + k)
-        rgb.append(norm.rgb(item.rgb))
-        if src.has_depth:
-            depth.append(store.quantize(None if item.depth is None else norm.depth(item.depth), norm.plan.size[::-1], scale))
-        if src.depth_full_size is not None:
-            full.append(store.quantize(item.depth_full, src.depth_full_size[::-1], scale))
-        for name, slab in extra.items():
-            slab.append(store.quantize(item.extra_depth.get(name), src.extra_depth_sizes[name][::-1], scale))
-    slabs = {"rgb": np.stack(rgb)}
-    if src.has_depth:
-        slabs["depth"] = np.stack(depth)
-    if src.depth_full_size is not None:
-        slabs["depth_full"] = np.stack(full)
-    slabs.update({name: np.stack(slab) for name, slab in extra.items()})
+        if item is None:  # keeps the shard aligned; _finish compacts skipped frames away
+            stored = {name: np.zeros(shape, dtype) for name, (shape, dtype) in shapes.items()}
+        else:
+            kept.append(start + k)
+            stored = _stored_frame(item, src, norm, scale)
+        for name, arr in stored.items():
+            slabs[name].append(arr)
+    slabs = {name: np.stack(frames) for name, frames in slabs.items()}
     return {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
+
+
+def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tuple, type]]:
+    """Per stored array of the sequence: the shape and dtype of one frame."""
+    W, H = norm.plan.size
+    shapes = {"rgb": ((H, W, 3), np.uint8)}
+    if src.has_depth:
+        shapes["depth"] = ((H, W), np.uint16)
+    native = {"depth_full": src.depth_full_size} if src.depth_full_size is not None else {}
+    for name, (w, h) in {**native, **src.extra_depth_sizes}.items():
+        shapes[name] = ((h, w), np.uint16)
+    return shapes
+
+
+def _stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: float) -> dict[str, np.ndarray]:
+    """One decoded frame as the arrays the store holds: normalized rgb and depth, native ground truths as they are."""
+    out = {"rgb": norm.rgb(item.rgb)}
+    if src.has_depth:
+        depth = None if item.depth is None else norm.depth(item.depth)
+        out["depth"] = store.quantize(depth, norm.plan.size[::-1], scale)
+    native = {"depth_full": (src.depth_full_size, item.depth_full)} if src.depth_full_size is not None else {}
+    native.update({name: (size, item.extra_depth.get(name)) for name, size in src.extra_depth_sizes.items()})
+    for name, (size, depth) in native.items():
+        out[name] = store.quantize(depth, size[::-1], scale)
+    return out
 
 
 def _read_or_error(src: SequenceSource, ref: FrameRef):
@@ -221,7 +233,7 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
     timestamps = np.array([r.timestamp for r in refs], np.float64)
     poses = np.stack([r.pose if r.pose is not None else np.full((4, 4), np.nan) for r in refs]) if src.has_pose and refs else (
         np.zeros((0, 4, 4)) if src.has_pose else None)
-    norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
+    plan = make_plan(src.camera.size, options.size, options.fit)  # K and crop only: no remap tables needed here
     splits = [src.splits.get(int(i), src.default_split or options.split) for i in kept]
     # Stills have made-up timestamps: no two of them are neighbours in time, whatever the step.
     triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
@@ -231,8 +243,8 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
                                                                              options.workers)
         dropped = {**dropped, "static": dropped["static"] + more["static"], "duplicate": more["duplicate"]}
     attrs = {
-        "K": norm.K.tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
-        "size": list(options.size), "fit": options.fit, "crop": list(norm.plan.crop),
+        "K": transform_K(src.camera.K, plan).tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
+        "size": list(options.size), "fit": options.fit, "crop": list(plan.crop),
         "distortion": None if src.camera.dist is None else np.asarray(src.camera.dist).tolist(),
         "intrinsics_known": src.camera.known, "intrinsics_approximate": src.camera.approximate,
         "environment": src.environment, "fps": src.fps, "source": src.source,
