@@ -147,9 +147,13 @@ def main() -> None:
     try:
         short = long_sequence(work / "raw", args.frames)
         limit = limit_fps(short, args.workers)
+        # The first ingest in a process also pays pyarrow's lazy import of pandas (~0.3 s, once per process);
+        # the second is the steady rate a long or multi-sequence ingest runs at. Both are printed.
+        first = ours_fps(short, work / "out", args.workers)
         ours = ours_fps(short, work / "out", args.workers)
         print(f"throughput, {args.frames} frames 640x480 -> 640x192, {args.workers} workers: "
-              f"limit {limit:.1f} frames/s, ingest {ours:.1f} frames/s, ratio {ours / limit:.2f}")
+              f"limit {limit:.1f} frames/s, ingest {ours:.1f} frames/s, ratio {ours / limit:.2f} "
+              f"(first ingest in the process: {first:.1f} frames/s, ratio {first / limit:.2f})")
         rss_short = peak_rss_mb(short, work / "out_rss")
         longer = long_sequence(work / "raw_long", args.long)
         rss_long = peak_rss_mb(longer, work / "out_rss")
@@ -163,7 +167,7 @@ def main() -> None:
             real = cv2.cvtColor(cv2.imread(str(REAL_COLOUR)), cv2.COLOR_BGR2RGB)[144:336]
             print("\ncodecs on the real TUM colour frame, cropped to 640x192 (16 copies):")
             print_table(codec_table([real.copy() for _ in range(16)]))
-        print(json.dumps({"limit_fps": limit, "ours_fps": ours, "rss_short_mb": rss_short, "rss_long_mb": rss_long}))
+        print(json.dumps({"limit_fps": limit, "ours_fps": ours, "first_fps": first, "rss_short_mb": rss_short, "rss_long_mb": rss_long}))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
