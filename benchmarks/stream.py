@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 import psutil
 import zarr
-from zarr.codecs import ZstdCodec
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -376,8 +375,10 @@ def main() -> None:
         triplets = triplet_list(frames, args.triplets)
         jpegs = dump_jpegs(tmp / "jpeg", frames)
         rows = []
-        for codec_name, codec in (("zstd level 1", ZstdCodec(level=1)), ("none", None)):
-            mix = write_mix(tmp / f"mix_{codec_name.split()[0]}", frames, triplets, args.shard_triplets, codec)
+        from pipeline.mix import CODEC
+
+        for codec_name, codec in (("Blosc zstd 1 bitshuffle + crc32c (the mix's)", CODEC), ("none", None)):
+            mix = write_mix(tmp / f"mix_{len(rows)}", frames, triplets, args.shard_triplets, codec)
             shards = -(-args.triplets // args.shard_triplets)
             lim = limit(mix, shards, args.workers, args.shard_triplets)
             plain = through_loader(TripletStream(mix, seed=0, augment=False, batch_size=args.batch), args.workers,

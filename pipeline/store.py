@@ -11,18 +11,17 @@ import json
 import os
 from pathlib import Path
 
-import google_crc32c
-import numcodecs
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
+
+from pipeline import shards
 
 FORMAT_VERSION = 1
 SHARD_FRAMES = 32
 # Lossless Blosc LZ4 on bit planes, then a CRC32C per chunk: on real frames 0.80 of the raw bytes (zstd 1: 0.93)
 # at half zstd 1's encode time; the CRC lets a reader tell a damaged chunk. benchmarks/RESULTS.md has the figures.
 CODEC = [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCodec()]
-_EMPTY = np.iinfo(np.uint64).max  # a shard index entry for a chunk that is not stored
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
 
 
@@ -80,50 +79,14 @@ def write_slab(group: zarr.Group, start: int, slabs: dict[str, np.ndarray]) -> d
 
 
 def _write_shard(arr: zarr.Array, start: int, slab: np.ndarray) -> None:
-    """One shard file, encoded here rather than by Zarr's sharding write.
-
-    Zarr's write spends ~3.5 ms of Python per 640x192 frame on per-chunk bookkeeping, holding the GIL, so two
-    ingest threads scaled 1.45x; Blosc and CRC32C release it. The bytes are exactly what Zarr's sharding codec
-    reads (chunks, then the index of (offset, nbytes) uint64 pairs and its CRC32C at the end).
-    """
+    """One whole shard file, encoded by pipeline/shards.py (Zarr's own write holds the GIL ~3.5 ms a frame)."""
     if start % SHARD_FRAMES or len(slab) > SHARD_FRAMES or start + len(slab) > arr.shape[0]:
         raise ValueError(f"{arr.path}: write of {len(slab)} frames at {start} is not one shard")
-    blosc = _blosc_for(arr)
-    index = np.full((SHARD_FRAMES, 2), _EMPTY, dtype="<u8")
-    parts, offset = [], 0
-    for k, frame in enumerate(slab):
-        chunk = blosc.encode(frame)
-        parts += [chunk, _crc(chunk)]
-        index[k] = (offset, len(chunk) + 4)
-        offset += len(chunk) + 4
-    parts += [index.tobytes(), _crc(index)]
-    key = arr.metadata.encode_chunk_key((start // SHARD_FRAMES,) + (0,) * (arr.ndim - 1))
-    path = Path(arr.store.root) / arr.path / key
+    path = Path(arr.store.root) / shards.shard_key(arr, start // SHARD_FRAMES)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(b"".join(parts))
+    tmp.write_bytes(shards.encode(shards.layout(arr), slab))
     os.replace(tmp, path)  # a shard file is never seen half written
-
-
-def _crc(data) -> bytes:
-    return np.uint32(google_crc32c.value(data)).tobytes()
-
-
-def _blosc_for(arr: zarr.Array) -> numcodecs.Blosc:
-    """The Blosc compressor of an array created by _create, after checking its codecs are the ones encoded here."""
-    (sharding,) = arr.metadata.codecs
-    if not isinstance(sharding, ShardingCodec) or sharding.index_location.value != "end" \
-            or tuple(sharding.chunk_shape) != (1,) + arr.shape[1:] or len(sharding.codecs) != 3 \
-            or not isinstance(sharding.codecs[0], BytesCodec) or not isinstance(sharding.codecs[2], Crc32cCodec) \
-            or [type(c) for c in sharding.index_codecs] != [BytesCodec, Crc32cCodec]:
-        raise ValueError(f"{arr.path}: not laid out as this version writes it (docs/FORMAT.md)")
-    blosc = sharding.codecs[1]
-    return numcodecs.Blosc(cname=blosc.cname.value, clevel=blosc.clevel, shuffle=_SHUFFLE[blosc.shuffle.value],
-                           typesize=arr.dtype.itemsize)
-
-
-_SHUFFLE = {"noshuffle": numcodecs.Blosc.NOSHUFFLE, "shuffle": numcodecs.Blosc.SHUFFLE,
-            "bitshuffle": numcodecs.Blosc.BITSHUFFLE}
 
 
 def move_frames(group: zarr.Group, keep: np.ndarray) -> None:

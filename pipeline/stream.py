@@ -24,6 +24,7 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline import augment as augmentation
+from pipeline import shards
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
 
@@ -216,6 +217,11 @@ class _Reader:
         self.fs, self.fs_root = fsspec.core.url_to_fs(root, **storage_options)
         self.pid = os.getpid()
         self.checked: set[int] = set()
+        self.indexes: dict[int, np.ndarray] = {}
+        try:  # a mix written by this version: its shards are read here, not through Zarr (pipeline/shards.py)
+            self.layout = shards.layout(self.rgb)
+        except shards.NotNative:
+            self.layout = None
         self.K_cache: dict[int, np.ndarray] = {}
         # Threads hide an object store's latency; on local files they only contend for the GIL.
         self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if "://" in root else None
@@ -230,16 +236,49 @@ class _Reader:
 
     def _row(self, row: int) -> np.ndarray:
         shard = row // self.S
+        try:
+            if self.layout is None:
+                self._check_exists(shard, row)
+                return self.rgb[row]
+            index = self._index(shard, row)
+            offset, nbytes = (int(v) for v in index[row - shard * self.S])
+            out = np.zeros(self.rgb.shape[1:], np.uint8)
+            if offset == shards.EMPTY:  # Zarr leaves out a chunk equal to the fill value
+                return out
+            data = self.fs.cat_file(self.shard_file(shard), start=offset, end=offset + nbytes)
+            if len(data) != nbytes:
+                raise ValueError(f"short read ({len(data)} of {nbytes} bytes)")
+            return shards.decode_chunk(self.layout, data, out)
+        except ShardError:
+            raise
+        except Exception as e:  # whatever the codec or the file system raises (checksum, decompression, short read)
+            why = " ".join(str(e).split())  # one line
+            raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {why})") from e
+
+    def _check_exists(self, shard: int, row: int) -> None:
         if shard not in self.checked:
             # zarr reads a missing shard file as fill values: a silent hole in the data, so refuse it.
             if not self.fs.exists(self.shard_file(shard)):
                 raise self._fail(shard, row, "is missing")
             self.checked.add(shard)
-        try:
-            return self.rgb[row]
-        except Exception as e:  # whatever the codec raises (checksum, decompression, short read)
-            why = " ".join(str(e).split())  # one line
-            raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {why})") from e
+
+    def _index(self, shard: int, row: int) -> np.ndarray:
+        if shard not in self.indexes:
+            if len(self.indexes) >= 4096:  # 0.5 kB each at 32 triplets a shard
+                self.indexes.clear()
+            path = self.shard_file(shard)
+            try:
+                size = self.fs.size(path)
+            except FileNotFoundError:
+                raise self._fail(shard, row, "is missing") from None
+            if size < self.layout.index_bytes:
+                raise ValueError(f"{size} bytes, too short for its index")
+            index = shards.decode_index(self.layout, self.fs.cat_file(path, start=size - self.layout.index_bytes, end=size))
+            ends = index[:, 0] + index[:, 1]
+            if (index[:, 0] != shards.EMPTY).any() and ends[index[:, 0] != shards.EMPTY].max() > size - self.layout.index_bytes:
+                raise ValueError("index points past the chunks")
+            self.indexes[shard] = index
+        return self.indexes[shard]
 
     def _K(self, row: int) -> np.ndarray:
         shard = row // self.S
