@@ -64,10 +64,15 @@ class FrameRef:
 class FrameData:
     """A decoded frame at native resolution."""
 
-    rgb: np.ndarray  # uint8 (H, W, 3), RGB
+    rgb: np.ndarray  # uint8 (H, W, 3), RGB; BGR where `bgr` is set
     depth: np.ndarray | None = None  # float32 (H, W), metres, 0 = unknown, registered to rgb
     depth_full: np.ndarray | None = None  # float32 native ground truth kept unresized (e.g. KITTI velodyne)
     extra_depth: dict[str, np.ndarray] = field(default_factory=dict)  # further native ground truths, by array name
+    # A decoder's own channel order, left for ingest to swap after resizing: a 1080p frame has 17x the pixels.
+    bgr: bool = False
+
+    def as_rgb(self) -> np.ndarray:
+        return cv2.cvtColor(self.rgb, cv2.COLOR_BGR2RGB) if self.bgr else self.rgb
 
 
 @dataclass

@@ -20,10 +20,11 @@ import re
 from functools import partial
 from pathlib import Path
 
+import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, read_rgb)
+from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, read_image)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 user_camera)
 
@@ -101,10 +102,10 @@ def timestamps(folder: Path, images: list[Path], fps: float | None) -> tuple[lis
 
 
 def read_frame(size: tuple[int, int], ref: FrameRef) -> FrameData:
-    rgb = read_rgb(ref.source_rgb)
-    if rgb.shape[1::-1] != size:
-        raise InputError(ref.source_rgb, f"image of {rgb.shape[1]}x{rgb.shape[0]}, the folder's are {size[0]}x{size[1]}")
-    return FrameData(rgb)
+    bgr = read_image(ref.source_rgb, cv2.IMREAD_COLOR)
+    if bgr.shape[1::-1] != size:
+        raise InputError(ref.source_rgb, f"image of {bgr.shape[1]}x{bgr.shape[0]}, the folder's are {size[0]}x{size[1]}")
+    return FrameData(bgr, bgr=True)
 
 
 def load_folder(folder: Path, name: str, images: list[Path], options: dict) -> SequenceSource:

@@ -194,7 +194,7 @@ def _decode(cap: cv2.VideoCapture, holds_one: bool, pending: list[FrameRef], siz
             yield InputError(ref.source_rgb, f"frame of {bgr.shape[1]}x{bgr.shape[0]}, the video's are "
                                              f"{size[0]}x{size[1]}")
         else:
-            yield FrameData(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            yield FrameData(bgr, bgr=True)
         if not pending:
             return
     for ref in pending:  # the file ended early

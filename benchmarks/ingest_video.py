@@ -132,6 +132,7 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     import zarr
 
     from pipeline import store
+    from pipeline.ingest import _stored_frame
     from pipeline.normalize import Normalizer
 
     src = video.discover([path], {"intrinsics": ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))})[0]
@@ -139,18 +140,37 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     cpu = lambda fn: timed(fn)[1:]
     t_read, decoded = cpu(lambda: [f for a in range(0, 96, 32) for f in src.read_iter(refs[a:a + 32])])
     norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, (640, 192), "crop")
-    t_norm, small = cpu(lambda: np.stack([norm.rgb(f.rgb) for f in decoded]))
+    t_norm, small = cpu(lambda: np.stack([_stored_frame(f, src, norm, 1 / 256)["rgb"] for f in decoded]))
     root = zarr.open_group(str(store_dir / "breakdown.zarr"), mode="w")
     group = store.create_sequence(root, "s", 96, (640, 192), False, 1 / 256)
-    t_write, _ = cpu(lambda: [store.write_slab(group, a, {"rgb": small[a:a + 32]}) for a in range(0, 96, 32)])
     t_sha, _ = cpu(lambda: hashlib.sha256(small.tobytes()).hexdigest())
+    t_write, _ = cpu(lambda: [store.write_slab(group, a, {"rgb": small[a:a + 32]}) for a in range(0, 96, 32)])
+    t_thumbs, saved = cpu(lambda: {a: motion.thumbnails(small[a:a + 32]) for a in range(0, 96, 32)})
+    for a, (thumbs, _) in saved.items():
+        np.save(motion.SavedShards.path(store_dir, a), thumbs)
+    shards = motion.SavedShards(group["rgb"], store_dir, {a: mad for a, (_, mad) in saved.items()})
     trip = select_triplets(np.array([f.timestamp for f in refs]), 1 / 3)
-    t_motion, _ = cpu(lambda: motion.filter_triplets(group["rgb"], trip, 1.0, workers=1))
+    t_motion, _ = cpu(lambda: motion.filter_triplets(group["rgb"], trip, 1.0, workers=1, shards=shards))
     t_dec, _ = cpu(lambda: decode_only(path, 96))
     per = lambda t: 1000 * t / 96
-    return {"decode only (read())": per(t_dec), "adapter: decode + RGB (3 shards, parked)": per(t_read),
-            "store: crop/resize": per(t_norm), "store: zstd + Zarr shard write": per(t_write),
-            "store: sha256": per(t_sha), "motion filter (read back, corners, LK)": per(t_motion)}
+    return {"decode only (read())": per(t_dec), "adapter: decode, BGR (3 shards, parked)": per(t_read),
+            "store: crop/resize, then BGR -> RGB": per(t_norm),
+            "store: shard write (Blosc LZ4 + CRC32C, sha256)": per(t_write), "of which sha256": per(t_sha),
+            "motion: grey thumbnails and frame differences (in the shard task)": per(t_thumbs),
+            "motion: corners + LK on the thumbnails (after the shards)": per(t_motion)}
+
+
+def bound(tp: dict, cores: int) -> float:
+    """The best ingest / decode-only ratio this machine allows: decoding one file is serial (at best the
+    decode-only wall time), and every step of ingest needs its CPU (the single-thread breakdown, decoding
+    at decode-only's CPU) on `cores` cores."""
+    n, (d_w, d_c, _) = tp["frames"], tp["decode"]
+    b = tp["breakdown"]
+    steps = ("store: crop/resize, then BGR -> RGB", "store: shard write (Blosc LZ4 + CRC32C, sha256)",
+             "motion: grey thumbnails and frame differences (in the shard task)",
+             "motion: corners + LK on the thumbnails (after the shards)")
+    cpu = d_c + n * sum(b[k] for k in steps) / 1000
+    return d_w / max(d_w, cpu / cores)
 
 
 def flow_calibration(work: Path) -> list[dict]:
@@ -166,14 +186,14 @@ def flow_calibration(work: Path) -> list[dict]:
             "environment": env}), progress=False)
         import zarr
         g = zarr.open_group(str(out / "video" / "store.zarr"), mode="r")[path.stem]
-        trip = select_triplets(g["timestamp"][:], video.TRIPLET_DT[env])
+        trip = select_triplets(g["timestamp"][:], video.default_triplet_dt({"environment": env}))
         fp, fn, dup = motion.measure(g["rgb"], trip)
         smaller = np.fmin(fp, fn)
         moved = [np.abs(clip.poses[trip[:, 1]] - clip.poses[trip[:, s]]).max(axis=(1, 2)) > 1e-9 for s in (0, 2)]
         moving = moved[0] & moved[1]
         still = (clip.state[trip] == "stop").all(axis=1)
         rows.append({"env": env, "speed_mps": (0.3 if env == "indoor" else 8.0) * speed,
-                     "dt": video.TRIPLET_DT[env], "moving": smaller[moving], "still": smaller[still],
+                     "dt": video.default_triplet_dt({"environment": env}), "moving": smaller[moving], "still": smaller[still],
                      "dup_frames": int(dup.sum())})
     return rows
 
@@ -193,6 +213,9 @@ def size_rows(tp: dict) -> list[str]:
         f"| listing: decoding grab() pass (for comparison) | {g_w:.3f} | {n / g_w:.0f} | |", "",
         f"- **ingest / decode-only throughput: {d_w / i_w:.2f}** (wall; target at least 0.7); by CPU seconds "
         f"{d_c / i_c:.2f}.",
+        f"- the most this machine allows ({os.cpu_count()} cores; decode-only's CPU plus the other steps' CPU "
+        f"below, over the cores): **{bound(tp, os.cpu_count()):.2f}**; ingest reaches "
+        f"{d_w / i_w / bound(tp, os.cpu_count()):.2f} of that.",
         f"- **motion filter: {100 * tp['motion_best'] / i_w:.0f} % of ingest time** in the best run "
         f"({tp['motion_best']:.2f} s; all runs {', '.join(f'{100 * m:.0f} %' for m in tp['motion_share'])}; "
         "target under 20 %).",

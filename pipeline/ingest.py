@@ -14,6 +14,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -74,7 +75,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: Inge
         if not _finished(root, partial, src.name, fingerprint):
             todo.append((src, fingerprint))
     t0 = time.time()
-    results = _write_sequences(root, todo, options, dataset, progress)
+    results = _write_sequences(root, partial, todo, options, dataset, progress)
     for (src, fingerprint), res in zip(todo, results):
         _finish(root, partial, src, res, options, dataset, dt, fingerprint, adapter)
     summary = _finalize(target, root, partial, sources, adapter, options, dt, time.time() - t0)
@@ -134,7 +135,8 @@ def _finished(root: zarr.Group, partial: Path, name: str, fingerprint: str) -> b
 # --- the parallel part: one task per shard ----------------------------------------------------------
 
 
-def _write_sequences(root: zarr.Group, todo: list, options: IngestOptions, dataset: str, progress: bool) -> list:
+def _write_sequences(root: zarr.Group, partial: Path, todo: list, options: IngestOptions, dataset: str,
+                     progress: bool) -> list:
     """Create each sequence's arrays, then run the shard tasks; returns per sequence its shard results."""
     tasks = []
     for si, (src, _) in enumerate(todo):
@@ -146,9 +148,13 @@ def _write_sequences(root: zarr.Group, todo: list, options: IngestOptions, datas
                               src.extra_depth_sizes)
         group_path = str(Path(root.store.root) / src.name)
         light = replace(src, frames=[])  # each task carries only its own refs
+        thumbs = _thumbs_dir(partial, src)
+        if thumbs is not None:
+            thumbs.mkdir(exist_ok=True)
         for start in range(0, len(src.frames), store.SHARD_FRAMES):
             refs = src.frames[start:start + store.SHARD_FRAMES]
-            tasks.append((si, start, len(refs), (group_path, light, norm, start, refs, scale, options.on_error)))
+            tasks.append((si, start, len(refs), (group_path, light, norm, start, refs, scale, options.on_error,
+                                                 thumbs and str(thumbs))))
     per_seq = [[] for _ in todo]
     total = sum(len(src.frames) for src, _ in todo)
     with dask_client(options.scheduler, options.workers, many=len(todo) > 1) as client:
@@ -159,9 +165,15 @@ def _write_sequences(root: zarr.Group, todo: list, options: IngestOptions, datas
     return per_seq
 
 
+def _thumbs_dir(partial: Path, src: SequenceSource) -> Path | None:
+    """Where shard tasks leave the motion filter's thumbnails (sources without poses only)."""
+    return partial / f"{src.name}.thumbs" if src.min_flow is not None else None
+
+
 def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: int, refs: list[FrameRef],
-                scale: float, on_error: str) -> dict:
-    """Read and normalize one shard of frames and write it. Returns digests and the positions kept."""
+                scale: float, on_error: str, thumbs_dir: str | None = None) -> dict:
+    """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
+    `thumbs_dir`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
     group = zarr.open_group(group_path, mode="r+")
     shapes = _frame_shapes(src, norm)
     slabs = {name: [] for name in shapes}
@@ -181,7 +193,11 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
         for name, arr in stored.items():
             slabs[name].append(arr)
     slabs = {name: np.stack(frames) for name, frames in slabs.items()}
-    return {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
+    result = {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
+    if thumbs_dir is not None:
+        thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
+        np.save(motion.SavedShards.path(Path(thumbs_dir), start), thumbs)
+    return result
 
 
 def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tuple, type]]:
@@ -198,7 +214,8 @@ def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tupl
 
 def _stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: float) -> dict[str, np.ndarray]:
     """One decoded frame as the arrays the store holds: normalized rgb and depth, native ground truths as they are."""
-    out = {"rgb": norm.rgb(item.rgb)}
+    rgb = norm.rgb(item.rgb)
+    out = {"rgb": cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb}
     if src.has_depth:
         depth = None if item.depth is None else norm.depth(item.depth)
         out["depth"] = store.quantize(depth, norm.plan.size[::-1], scale)
@@ -239,8 +256,11 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
     triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
     motion_columns, motion_attrs = {}, {}
     if src.min_flow is not None:  # no poses: static and frozen stretches are told from the stored images
+        # Thumbnails the shard tasks saved line up with the stored frames unless frames were skipped.
+        saved = motion.SavedShards(group["rgb"], _thumbs_dir(partial, src),
+                                   {start: r["mad"] for start, r in shard_results}) if len(kept) == len(src.frames) else None
         triplets, motion_columns, more, motion_attrs = motion.filter_triplets(group["rgb"], triplets, src.min_flow,
-                                                                             options.workers)
+                                                                             options.workers, saved)
         dropped = {**dropped, "static": dropped["static"] + more["static"], "duplicate": more["duplicate"]}
     attrs = {
         "K": transform_K(src.camera.K, plan).tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),

@@ -31,35 +31,77 @@ SHARD = 32
 FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
 
 
-class _Frames:
-    """Grey low-resolution copies of stored frames, read a shard at a time and forgotten once passed."""
+def thumbnails(frames: np.ndarray, before: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Grey thumbnails (n, h, w) of stored RGB frames (n, H, W, 3), and each frame's mean absolute grey
+    difference (stored pixels) to the frame before it: `before` (RGB) for the first, NaN without it."""
+    W = frames.shape[2]
+    factor = max(1, round(W / THUMB_WIDTH))
+    size = (max(1, W // factor), max(1, frames.shape[1] // factor))
+    last = None if before is None else cv2.cvtColor(before, cv2.COLOR_RGB2GRAY)
+    thumbs, mad = [], np.full(len(frames), np.nan)
+    for k, img in enumerate(frames):
+        grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        if last is not None:
+            mad[k] = cv2.norm(grey, last, cv2.NORM_L1) / grey.size
+        last = grey
+        thumbs.append(grey if factor == 1 else cv2.resize(grey, size, interpolation=cv2.INTER_AREA))
+    return np.stack(thumbs) if thumbs else np.zeros((0, size[1], size[0]), np.uint8), mad
 
-    def __init__(self, rgb, n: int, first: int):
-        self.rgb, self.n = rgb, n
-        H, W = rgb.shape[1:3]
-        self.factor = max(1, round(W / THUMB_WIDTH))
-        self.thumb_size = (max(1, W // self.factor), max(1, H // self.factor))
+
+class StoredShards:
+    """Thumbnails and frame differences of a shard, computed from the stored frames (read back)."""
+
+    def __init__(self, rgb):
+        self.rgb = rgb
+
+    def load(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        slab = np.asarray(self.rgb[max(0, start - 1):stop])  # one frame early: `start` is compared with it
+        return thumbnails(slab[1:], slab[0]) if start > 0 else thumbnails(slab)
+
+
+class SavedShards:
+    """Thumbnails that ingest's shard tasks saved while they had the frames (`thumbnails` of each shard, in
+    folder/<start>.npy, and its differences in `mad`); only the difference across each shard's first frame is
+    left to compute, from two stored frames. Saves reading back and converting every frame."""
+
+    def __init__(self, rgb, folder, mad: dict[int, np.ndarray]):
+        self.rgb, self.folder, self.mad = rgb, folder, mad
+
+    @staticmethod
+    def path(folder, start: int):
+        return folder / f"{start:09d}.npy"
+
+    def load(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        thumbs = np.load(self.path(self.folder, start), allow_pickle=False)
+        mad = self.mad[start].copy()
+        if len(thumbs) != stop - start or len(mad) != stop - start:
+            raise ValueError(f"{self.path(self.folder, start)}: {len(thumbs)} thumbnails for frames {start}-{stop - 1}")
+        if start > 0:
+            mad[0] = thumbnails(np.asarray(self.rgb[start:start + 1]), np.asarray(self.rgb[start - 1]))[1][0]
+        return thumbs, mad
+
+
+class _Frames:
+    """Thumbnails of the frames a run of triplets needs, loaded a shard at a time and forgotten once passed."""
+
+    def __init__(self, shards, n: int, first: int, scale: float):
+        self.shards, self.n, self.scale = shards, n, scale
         self.thumbs: dict[int, np.ndarray] = {}
         self.mad: dict[int, float] = {}  # frame -> mean abs grey difference to frame - 1
         start = max(0, first - 1)  # one frame early: `first` is then compared with its predecessor
         self.loaded = start - start % SHARD
-        self.last_grey: np.ndarray | None = None
-
-    def scale(self) -> float:
-        return self.rgb.shape[2] / self.thumb_size[0]
 
     def upto(self, last: int) -> None:
         """Make frames up to `last` available."""
         while self.loaded <= min(last, self.n - 1):
             start = self.loaded
-            slab = np.asarray(self.rgb[start:min(self.n, start + SHARD - start % SHARD)])
-            for k, img in enumerate(slab, start):
-                grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-                if self.last_grey is not None:
-                    self.mad[k] = cv2.norm(grey, self.last_grey, cv2.NORM_L1) / grey.size
-                self.last_grey = grey
-                self.thumbs[k] = grey if self.factor == 1 else cv2.resize(grey, self.thumb_size, interpolation=cv2.INTER_AREA)
-            self.loaded = start + len(slab)
+            stop = min(self.n, start + SHARD)
+            thumbs, mad = self.shards.load(start, stop)
+            for k in range(start, stop):
+                self.thumbs[k] = thumbs[k - start]
+                if np.isfinite(mad[k - start]):
+                    self.mad[k] = float(mad[k - start])
+            self.loaded = stop
 
     def forget_before(self, first: int) -> None:
         for k in [k for k in self.thumbs if k < first]:
@@ -78,32 +120,36 @@ def _flow(centre: np.ndarray, other: np.ndarray, points: np.ndarray) -> float:
     return float(np.median(np.linalg.norm((moved - points).reshape(-1, 2)[ok], axis=1)))
 
 
-def _measure(rgb, n: int, triplets: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, float]]:
+def _measure(shards, n: int, scale: float, triplets: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, float]]:
     """Flows to prev and next (stored pixels) of each triplet, and the frame differences it read."""
     flows = np.full((len(triplets), 2), np.nan)
     if len(triplets) == 0:
         return flows[:, 0], flows[:, 1], {}
-    frames = _Frames(rgb, n, int(triplets[0, 0]))
+    frames = _Frames(shards, n, int(triplets[0, 0]), scale)
     for j, (p, c, nx) in enumerate(triplets):
         frames.forget_before(int(p))
         frames.upto(int(nx))
         centre = frames.thumbs[c]
         points = cv2.goodFeaturesToTrack(centre, maxCorners=MAX_CORNERS, qualityLevel=0.01, minDistance=4, blockSize=5)
         flows[j] = _flow(centre, frames.thumbs[p], points), _flow(centre, frames.thumbs[nx], points)
-    return flows[:, 0] * frames.scale(), flows[:, 1] * frames.scale(), frames.mad
+    return flows[:, 0] * scale, flows[:, 1] * scale, frames.mad
 
 
-def measure(rgb, triplets: np.ndarray, workers: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def measure(rgb, triplets: np.ndarray, workers: int = 2,
+            shards: StoredShards | SavedShards | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """flow_prev, flow_next (M,) in stored pixels (NaN: too little texture to tell), and duplicate (N,) bool.
 
-    `rgb` is the stored (N, H, W, 3) array (zarr or numpy); it is read shard by shard, in `workers` threads
-    over contiguous runs of triplets (OpenCV and the zstd decoder release the GIL).
+    `rgb` is the stored (N, H, W, 3) array (zarr or numpy). Thumbnails come from `shards` (default: read back
+    from `rgb` shard by shard), in `workers` threads over contiguous runs of triplets (OpenCV and the
+    decompressor release the GIL).
     """
-    n = rgb.shape[0]
+    n, W = rgb.shape[0], rgb.shape[2]
+    shards = shards or StoredShards(rgb)
+    scale = W / max(1, W // max(1, round(W / THUMB_WIDTH)))
     triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
     parts = [p for p in np.array_split(np.arange(len(triplets)), max(1, workers)) if len(p)] or [np.arange(0)]
     with ThreadPoolExecutor(max_workers=len(parts)) as pool:
-        results = list(pool.map(lambda idx: _measure(rgb, n, triplets[idx]), parts))
+        results = list(pool.map(lambda idx: _measure(shards, n, scale, triplets[idx]), parts))
     flow_prev = np.concatenate([r[0] for r in results])
     flow_next = np.concatenate([r[1] for r in results])
     mad = {k: v for r in results for k, v in r[2].items()}
@@ -113,8 +159,8 @@ def measure(rgb, triplets: np.ndarray, workers: int = 2) -> tuple[np.ndarray, np
     return flow_prev, flow_next, duplicate
 
 
-def filter_triplets(rgb, triplets: np.ndarray, min_flow: float,
-                    workers: int = 2) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, int], dict]:
+def filter_triplets(rgb, triplets: np.ndarray, min_flow: float, workers: int = 2,
+                    shards: StoredShards | SavedShards | None = None) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, int], dict]:
     """Drop triplets touching a frozen frame, then those moving less than `min_flow` to either neighbour.
 
     Returns the kept triplets, their extra triplets.parquet columns (flow_prev, flow_next, stored pixels),
@@ -124,7 +170,7 @@ def filter_triplets(rgb, triplets: np.ndarray, min_flow: float,
     if min_flow < 0:
         raise ValueError(f"--min-flow must be at least 0 pixels, got {min_flow}")
     triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
-    flow_prev, flow_next, duplicate = measure(rgb, triplets, workers)
+    flow_prev, flow_next, duplicate = measure(rgb, triplets, workers, shards)
     dup = duplicate[triplets].any(axis=1)
     smaller = np.fmin(flow_prev, flow_next)
     # fmin: a side whose motion is unknown (NaN) does not count; both unknown compares False, so not static.

@@ -110,12 +110,12 @@ def test_shards_decode_exactly_the_frames_of_a_plain_pass(clip_files):
         got = list(src.read_iter(src.frames[a:b]))
         assert len(got) == b - a
         for k, item in enumerate(got):
-            assert np.array_equal(item.rgb, plain[a + k]), (a, b, k)
-    assert np.array_equal(src.read(src.frames[17]).rgb, plain[17])
+            assert np.array_equal(item.as_rgb(), plain[a + k]), (a, b, k)
+    assert np.array_equal(src.read(src.frames[17]).as_rgb(), plain[17])
     # A seek that lands past its frame (as with a misleading index: here, a wrong frame number) is caught by
     # the times and redone from the start.
     misled = [replace(f, key=f.key + 10) for f in src.frames[40:43]]
-    assert all(np.array_equal(item.rgb, plain[40 + k]) for k, item in enumerate(src.read_iter(misled)))
+    assert all(np.array_equal(item.as_rgb(), plain[40 + k]) for k, item in enumerate(src.read_iter(misled)))
 
 
 def test_a_listed_frame_the_decoder_never_gives_is_an_input_error(clip_files):
@@ -172,6 +172,20 @@ def check_motion_filter(clip, store: Path, expect_static: bool) -> None:
 
 def test_video_keeps_moving_triplets_and_drops_the_stop_and_the_freeze(clip, video_store):
     check_motion_filter(clip, video_store, expect_static=False)
+
+
+def test_thumbnails_saved_during_ingest_measure_what_the_stored_frames_do(clip, video_store):
+    """Ingest measures motion on thumbnails its shard tasks kept; reading the stored frames back gives the
+    same flows and the same frozen frames (the store is lossless)."""
+    trips = pq.read_table(video_store / "triplets.parquet").to_pandas()
+    g = zarr.open_group(str(video_store / "store.zarr"), mode="r")[trips.sequence[0]]
+    candidates = select_triplets(g["timestamp"][:], 1 / 3)
+    flow_prev, flow_next, duplicate = motion.measure(g["rgb"], candidates)
+    kept = {tuple(t): i for i, t in enumerate(candidates.tolist())}
+    rows = [kept[tuple(t)] for t in trips[["prev", "center", "next"]].to_numpy().tolist()]
+    np.testing.assert_array_equal(trips.flow_prev.to_numpy(), flow_prev[rows])
+    np.testing.assert_array_equal(trips.flow_next.to_numpy(), flow_next[rows])
+    assert int(duplicate.sum()) == g.attrs["duplicate_frames"]
 
 
 def test_folder_keeps_moving_triplets_and_tells_static_from_frozen(clip, folder_store):
