@@ -268,7 +268,8 @@ NOTES = """## Notes
   It is a per-step figure: with another `--triplet-dt` or `--size`, flows scale with them.
 - Where the time goes: see the per-step tables. Decoding grows with the source's resolution; the store's
   steps (crop/resize aside) and the motion filter work on the stored 640x192 frames and do not, so the
-  ratio to decode-only improves with larger sources, and the motion filter's share falls.
+  motion filter's share falls with larger sources. OpenCV's area resampling by 3 (1080p -> 640x192) costs
+  2.6 ms a frame against 0.16 ms by 2 (720p).
 - Listing reads packets only (raw-stream grab()), about a hundred times faster than a decoding grab() pass.
 - Seeking: OpenCV's CAP_PROP_POS_FRAMES seek goes back 16 frames and to the keyframe before, then decodes
   forward (about 22 extra frames per 32-frame shard with this encoder's 12-frame GOP). Instead, a shard task
@@ -276,9 +277,18 @@ NOTES = """## Notes
   (in the same process) goes on from there while the first one normalizes and writes: decoding of one file
   is then serial, the rest parallel. The row "every shard seeking" shows the alternative. Every seek is
   verified against the listed frame times, and redone from the start if it lands past its frame.
-- The decode-only baseline is one capture reading every frame (FFmpeg's own threads included). Ingest does
-  that decoding and everything after it on the same two cores; the per-step tables show the store's steps
-  alone cost about as much CPU as decoding a 720p frame, which bounds the ratio on two cores.
+- The decode-only baseline is one capture reading every frame, with FFmpeg's own threads: on this 2-core
+  machine it keeps ~1.5 cores busy (CPU s above the wall s). Ingest does that decoding and everything after it
+  on the same two cores, so it cannot beat max(decode-only wall, (decode-only CPU + the other steps' CPU) / cores):
+  the "most this machine allows" line. That bound is under the 0.7 target here at both sizes, so the target
+  cannot be met on this machine; with more cores it lifts towards 1 (decoding stays serial, the other steps
+  spread). Ingest reached 0.83-0.91 of the bound in the runs so far; the rest is contention (decoding in ingest costs ~0.8 CPU s more
+  per 300 1080p frames than alone, as the other worker's crop/resize shares the caches and cores).
+- Motion: the shard tasks make the grey thumbnails and frame differences while they hold the stored frames,
+  so the motion pass after the shards only tracks corners on thumbnails (before: it read back and converted
+  every stored frame, 21 % of ingest at 720p).
+- Frames stay in the decoder's BGR order until they are cropped and resized (FrameData.bgr): the channel swap
+  then touches 640x192 pixels instead of 1920x1080.
 """
 
 
