@@ -17,7 +17,7 @@ import pytest
 import torch
 import zarr
 from hypothesis import given, settings, strategies as st
-from zarr.codecs import Crc32cCodec, ZstdCodec
+from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
 from pipeline import augment
 from pipeline.stream import (ShardError, TripletStream, epoch_order, rank_count, worker_positions)
@@ -25,13 +25,13 @@ from pipeline.stream import (ShardError, TripletStream, epoch_order, rank_count,
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def write_mix(root: Path, frames: np.ndarray, K: np.ndarray, S: int, environments=None) -> Path:
+def write_mix(root: Path, frames: np.ndarray, K: np.ndarray, S: int, environments=None, compressors=None) -> Path:
     """A mix folder written straight from the contract in docs/FORMAT.md ("Mix folder")."""
     M, _, H, W, _ = frames.shape
     root.mkdir(parents=True, exist_ok=True)
     group = zarr.open_group(str(root / "triplets.zarr"), mode="w")
     rgb = group.create_array("rgb", shape=frames.shape, dtype="uint8", chunks=(1, 3, H, W, 3),
-                             shards=(S, 3, H, W, 3), compressors=[ZstdCodec(level=1), Crc32cCodec()],
+                             shards=(S, 3, H, W, 3), compressors=[ZstdCodec(level=1), Crc32cCodec()] if compressors is None else compressors,
                              attributes={"shard_triplets": S})
     rgb[:] = frames
     group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3))[:] = K
@@ -397,6 +397,24 @@ def test_ddp_two_processes(mix, tmp_path):
     assert not rows[0] & rows[1]
     manifest = pq.read_table(path / "manifest.parquet")["index"].to_pylist()
     assert sorted(rows[0] | rows[1]) == sorted(manifest)
+
+
+@pytest.mark.parametrize("codecs, native", [
+    ([BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"), Crc32cCodec()], True),  # pipeline/mix.py's
+    ([], True),  # uncompressed, no checksum
+    ([GzipCodec(level=1), Crc32cCodec()], False),  # not a chain pipeline/shards.py decodes: read through Zarr
+])
+def test_every_codec_chain_streams_the_stored_frames(tmp_path, codecs, native):
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (9, 3, 12, 16, 3), dtype=np.uint8)
+    frames[4] = 0  # equal to the fill value: Zarr leaves the chunk out of the shard
+    K = np.tile(np.array([[20, 0, 7.5], [0, 20, 5.5], [0, 0, 1]], np.float32), (9, 1, 1))
+    ds = TripletStream(write_mix(tmp_path / "m", frames, K, 4, compressors=codecs), shuffle=False)
+    got = list(ds)
+    layout = ds._reader.layout  # None: read through Zarr
+    assert (layout is not None) == native
+    assert not native or (layout.compressor is None) == (codecs == [])
+    np.testing.assert_array_equal(np.stack([g["frames"].permute(0, 2, 3, 1).numpy() for g in got]), frames)
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garble", "remove"])

@@ -149,6 +149,26 @@ def test_flow_is_measured_in_stored_pixels():
     assert sum(attrs["flow_histogram"]["counts"]) == 3
 
 
+def test_saved_thumbnails_see_a_frozen_frame_at_a_shard_boundary(tmp_path):
+    """Shard tasks see only their own frames: the difference across a shard's first frame comes from the store,
+    so a frame repeating the last one of the previous shard is still a duplicate, as when reading back."""
+    rng = np.random.default_rng(2)
+    big = cv2.resize(rng.integers(0, 256, (60, 240, 3), dtype=np.uint8), (1400, 250), interpolation=cv2.INTER_CUBIC)
+    rgb = np.stack([np.clip(big[20:212, 4 * k:4 * k + 640] + rng.normal(0, 2.0, (192, 640, 3)), 0, 255).astype(np.uint8)
+                    for k in range(70)])
+    rgb[motion.SHARD] = rgb[motion.SHARD - 1]  # frozen across the boundary
+    mad = {}
+    for start in range(0, len(rgb), motion.SHARD):
+        thumbs, mad[start] = motion.thumbnails(rgb[start:start + motion.SHARD])
+        np.save(motion.SavedShards.path(tmp_path, start), thumbs)
+    trip = np.array([[k - 10, k, k + 10] for k in range(10, 60)])
+    saved = motion.measure(rgb, trip, shards=motion.SavedShards(rgb, tmp_path, mad))
+    back = motion.measure(rgb, trip)
+    assert saved[2][motion.SHARD] and saved[2].sum() == 1
+    for a, b in zip(saved, back):
+        np.testing.assert_array_equal(a, b)
+
+
 def check_motion_filter(clip, store: Path, expect_static: bool) -> None:
     info = json.loads((store / "ingest.json").read_text())
     trips = pq.read_table(store / "triplets.parquet").to_pandas()
