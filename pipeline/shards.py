@@ -100,14 +100,19 @@ def encode(lay: Layout, items: np.ndarray) -> bytes:
     return b"".join(parts)
 
 
-def decode_index(lay: Layout, tail: bytes) -> np.ndarray:
-    """(chunks, 2) offsets and sizes from the last lay.index_bytes bytes of a shard file; ValueError if damaged."""
+def decode_index(lay: Layout, tail: bytes, file_size: int) -> np.ndarray:
+    """(chunks, 2) offsets and sizes from the last lay.index_bytes bytes of a shard file of `file_size` bytes;
+    ValueError if damaged."""
     if len(tail) != lay.index_bytes:
         raise ValueError(f"shard index is {len(tail)} bytes, expected {lay.index_bytes}")
     body = memoryview(tail)[:-4]
     if crc(body) != tail[-4:]:
         raise ValueError("shard index fails its CRC32C")
-    return np.frombuffer(body, "<u8").reshape(lay.chunks, 2)
+    index = np.frombuffer(body, "<u8").reshape(lay.chunks, 2)
+    stored = index[:, 0] != EMPTY
+    if (index[stored, 0] + index[stored, 1] > file_size - lay.index_bytes).any():
+        raise ValueError("shard index points past the chunks")
+    return index
 
 
 def decode_chunk(lay: Layout, data: bytes, out: np.ndarray) -> np.ndarray:

@@ -263,7 +263,8 @@ class _Reader:
             self.checked.add(shard)
 
     def _index(self, shard: int, row: int) -> np.ndarray:
-        if shard not in self.indexes:
+        index = self.indexes.get(shard)  # one lookup: read threads may clear the cache meanwhile
+        if index is None:
             if len(self.indexes) >= 4096:  # 0.5 kB each at 32 triplets a shard
                 self.indexes.clear()
             path = self.shard_file(shard)
@@ -271,14 +272,9 @@ class _Reader:
                 size = self.fs.size(path)
             except FileNotFoundError:
                 raise self._fail(shard, row, "is missing") from None
-            if size < self.layout.index_bytes:
-                raise ValueError(f"{size} bytes, too short for its index")
-            index = shards.decode_index(self.layout, self.fs.cat_file(path, start=size - self.layout.index_bytes, end=size))
-            ends = index[:, 0] + index[:, 1]
-            if (index[:, 0] != shards.EMPTY).any() and ends[index[:, 0] != shards.EMPTY].max() > size - self.layout.index_bytes:
-                raise ValueError("index points past the chunks")
-            self.indexes[shard] = index
-        return self.indexes[shard]
+            tail = self.fs.cat_file(path, start=max(0, size - self.layout.index_bytes), end=size)
+            index = self.indexes[shard] = shards.decode_index(self.layout, tail, size)
+        return index
 
     def _K(self, row: int) -> np.ndarray:
         shard = row // self.S
