@@ -154,7 +154,7 @@ def _write_sequences(root: zarr.Group, partial: Path, todo: list, options: Inges
         for start in range(0, len(src.frames), store.SHARD_FRAMES):
             refs = src.frames[start:start + store.SHARD_FRAMES]
             tasks.append((si, start, len(refs), (group_path, light, norm, start, refs, scale, options.on_error,
-                                                 thumbs and str(thumbs))))
+                                                 None if thumbs is None else str(thumbs))))
     per_seq = [[] for _ in todo]
     total = sum(len(src.frames) for src, _ in todo)
     with dask_client(options.scheduler, options.workers, many=len(todo) > 1) as client:

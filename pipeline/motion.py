@@ -31,11 +31,15 @@ SHARD = 32
 FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
 
 
+def _factor(width: int) -> int:
+    return max(1, round(width / THUMB_WIDTH))
+
+
 def thumbnails(frames: np.ndarray, before: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Grey thumbnails (n, h, w) of stored RGB frames (n, H, W, 3), and each frame's mean absolute grey
     difference (stored pixels) to the frame before it: `before` (RGB) for the first, NaN without it."""
     W = frames.shape[2]
-    factor = max(1, round(W / THUMB_WIDTH))
+    factor = _factor(W)
     size = (max(1, W // factor), max(1, frames.shape[1] // factor))
     last = None if before is None else cv2.cvtColor(before, cv2.COLOR_RGB2GRAY)
     thumbs, mad = [], np.full(len(frames), np.nan)
@@ -145,7 +149,7 @@ def measure(rgb, triplets: np.ndarray, workers: int = 2,
     """
     n, W = rgb.shape[0], rgb.shape[2]
     shards = shards or StoredShards(rgb)
-    scale = W / max(1, W // max(1, round(W / THUMB_WIDTH)))
+    scale = W / max(1, W // _factor(W))  # stored pixels per thumbnail pixel
     triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
     parts = [p for p in np.array_split(np.arange(len(triplets)), max(1, workers)) if len(p)] or [np.arange(0)]
     with ThreadPoolExecutor(max_workers=len(parts)) as pool:

@@ -242,9 +242,9 @@ class _Reader:
                 return self.rgb[row]
             index = self._index(shard, row)
             offset, nbytes = (int(v) for v in index[row - shard * self.S])
-            out = np.zeros(self.rgb.shape[1:], np.uint8)
             if offset == shards.EMPTY:  # Zarr leaves out a chunk equal to the fill value
-                return out
+                return np.zeros(self.rgb.shape[1:], np.uint8)
+            out = np.empty(self.rgb.shape[1:], np.uint8)
             data = self.fs.cat_file(self.shard_file(shard), start=offset, end=offset + nbytes)
             if len(data) != nbytes:
                 raise ValueError(f"short read ({len(data)} of {nbytes} bytes)")
