@@ -97,7 +97,7 @@ def move_frames(group: zarr.Group, keep: np.ndarray) -> None:
         arr = group[name]
         for out in range(0, len(keep), SHARD_FRAMES):
             src = keep[out:out + SHARD_FRAMES]
-            arr[out:out + len(src)] = arr.get_orthogonal_selection((src,))
+            _write_shard(arr, out, arr.get_orthogonal_selection((src,)))
         arr.resize((len(keep),) + arr.shape[1:])
 
 
