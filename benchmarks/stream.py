@@ -7,8 +7,10 @@ Same triplets at 640x192 (rendered indoor and street frames), same worker count 
   baseline  a map-style Dataset over pre-dumped JPEG files (one per frame, a cam.txt per scene read per
             sample), PIL decode, torchvision ColorJitter (p = 0.5, one draw per triplet), random flip,
             ToTensor, through a shuffling DataLoader: the monodepth2 / SfMLearner way.
-  limit     reading and decoding the same triplets from the mix store (whole shards, the cheapest access),
-            no augmentation, no framework: a process pool of the same size.
+  limit     reading and decoding the same triplets from the mix store (whole shards through Zarr, the
+            cheapest access through the library), no augmentation, no framework: a process pool of the same size.
+  floor     the same, without Zarr: each shard file in one read, every chunk CRC-checked and decoded
+            (pipeline/shards.py): what reading the triplets cannot go below.
   ours      TripletStream(augment=True) through a DataLoader.
 Throughput is counted from the first batch on (worker start-up excluded); CPU seconds are those of the main
 process and its workers over the same span; peak memory is the sum over main + workers of the proportional
@@ -136,6 +138,19 @@ def _limit_open(path: str) -> None:
 def _limit_read(shard: int) -> int:
     S = _LIMIT_RGB.shards[0]
     return len(_LIMIT_RGB[shard * S:(shard + 1) * S])
+
+
+def _floor_read(shard: int) -> int:
+    """The decoding floor: the shard file in one read, each chunk CRC-checked and decoded, no Zarr."""
+    from pipeline import shards
+
+    lay = shards.layout(_LIMIT_RGB)
+    data = (Path(_LIMIT_RGB.store.root) / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
+    index = shards.decode_index(lay, data[-lay.index_bytes:], len(data))
+    out = np.empty(_LIMIT_RGB.shape[1:], np.uint8)
+    for offset, nbytes in index[index[:, 0] != shards.EMPTY]:
+        shards.decode_chunk(lay, data[int(offset):int(offset + nbytes)], out)
+    return int((index[:, 0] != shards.EMPTY).sum())
 
 
 # --- colour-jitter micro-benchmark --------------------------------------------------------------------------
@@ -340,13 +355,13 @@ def through_loader(dataset, workers: int, batch: int, shuffle: bool | None) -> d
     return {"triplets": n, "seconds": wall, "cpu": cpu, "rss": peak}
 
 
-def limit(path: Path, shards: int, workers: int, S: int) -> dict:
+def limit(path: Path, shards: int, workers: int, S: int, read=_limit_read) -> dict:
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_limit_open, initargs=(str(path / "triplets.zarr"),)) as pool:
-        list(pool.map(_limit_read, range(min(workers, shards))))  # warm: started, zarr imported, store open
+        list(pool.map(read, range(min(workers, shards))))  # warm: started, zarr imported, store open
         meter = Meter()
         meter.start()
-        n = sum(pool.map(_limit_read, range(shards)))
+        n = sum(pool.map(read, range(shards)))
         wall, cpu, peak = meter.stop()
     return {"triplets": n, "seconds": wall, "cpu": cpu, "rss": peak}
 
@@ -381,11 +396,12 @@ def main() -> None:
             mix = write_mix(tmp / f"mix_{len(rows)}", frames, triplets, args.shard_triplets, codec)
             shards = -(-args.triplets // args.shard_triplets)
             lim = limit(mix, shards, args.workers, args.shard_triplets)
+            floor = limit(mix, shards, args.workers, args.shard_triplets, _floor_read)
             plain = through_loader(TripletStream(mix, seed=0, augment=False, batch_size=args.batch), args.workers,
                                    args.batch, None)
             ours = through_loader(TripletStream(mix, seed=0, augment=True, batch_size=args.batch), args.workers,
                                   args.batch, None)
-            rows.append((codec_name, lim, plain, ours))
+            rows.append((codec_name, lim, floor, plain, ours))
         base = through_loader(JpegTriplets(jpegs, triplets), args.workers, args.batch, True)
         report = format_report(args, base, rows, jpegs) + "\n" + format_micro(micro_jitter(frames))
         print(report)
@@ -408,15 +424,16 @@ def format_report(args, base: dict, rows: list, jpegs: Path) -> str:
            f"Load average at the end: {' '.join(f'{v:.1f}' for v in psutil.getloadavg())}.", "",
            "| reader | triplets/s | CPU ms/triplet | peak PSS MiB |", "| --- | --- | --- | --- |",
            line("baseline (JPEG + PIL + torchvision)", base)]
-    for codec_name, lim, plain, ours in rows:
-        out += [line(f"limit, mix codec {codec_name}", lim), line(f"ours, augment=False, {codec_name}", plain),
-                line(f"ours, augment=True, {codec_name}", ours)]
+    for codec_name, lim, floor, plain, ours in rows:
+        out += [line(f"limit, mix codec {codec_name}", lim), line(f"decoding floor, {codec_name}", floor),
+                line(f"ours, augment=False, {codec_name}", plain), line(f"ours, augment=True, {codec_name}", ours)]
     out.append("")
     rate = lambda r: r["triplets"] / r["seconds"]  # noqa: E731
-    for codec_name, lim, plain, ours in rows:
+    for codec_name, lim, floor, plain, ours in rows:
         out.append(f"- {codec_name}: ours / baseline = {rate(ours) / rate(base):.2f}x, ours / limit = "
                    f"{rate(ours) / rate(lim):.2f} (without augmentation {rate(plain) / rate(lim):.2f}); CPU ms/triplet "
-                   f"ours / limit = {ours['cpu'] / ours['triplets'] / (lim['cpu'] / lim['triplets']):.2f}")
+                   f"ours / limit = {ours['cpu'] / ours['triplets'] / (lim['cpu'] / lim['triplets']):.2f}; "
+                   f"ours / decoding floor = {rate(ours) / rate(floor):.2f}")
     return "\n".join(out) + "\n"
 
 
