@@ -123,6 +123,15 @@ class Adapter(Protocol):
 # --- checked readers shared by adapters -------------------------------------------------------------
 
 
+def input_folders(paths: list[Path]) -> Iterator[Path]:
+    """The input paths, expanded, each of which must be a folder: an InputError names the first that is not."""
+    for path in paths:
+        path = Path(path).expanduser()
+        if not path.is_dir():
+            raise InputError(path, "no such folder")
+        yield path
+
+
 def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode an image file with OpenCV, turning every failure into an InputError naming the file."""
     path = str(path)

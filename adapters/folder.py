@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, read_image)
+from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
+                           read_image)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 user_camera)
 
@@ -125,10 +126,7 @@ def load_folder(folder: Path, name: str, images: list[Path], options: dict) -> S
 def find_folders(paths: list[Path]) -> list[tuple[Path, list[Path]]]:
     """Each path is a folder of images, or a folder of such folders (each one sequence)."""
     found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         images = list_images(path)
         if images:
             found.append((path, images))

@@ -22,7 +22,7 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           parse_cameras, parse_float, read_number_rows, read_rgb, read_uint16)
+                           input_folders, parse_cameras, parse_float, read_number_rows, read_rgb, read_uint16)
 
 NAME = "kitti"
 VERSION = "1"
@@ -225,10 +225,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
 def find_drives(paths: list[Path]) -> list[Path]:
     """Each path is a drive folder, a date folder, or a root holding date folders."""
     found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         if DRIVE.match(path.name):
             found.append(path)
             continue

@@ -19,7 +19,7 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           parse_cameras, parse_float, read_number_rows, read_rgb)
+                           input_folders, parse_cameras, parse_float, read_number_rows, read_rgb)
 
 NAME = "kitti-odometry"
 VERSION = "1"
@@ -132,10 +132,7 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
 def find_sequences(paths: list[Path]) -> list[Path]:
     """Each path is the dataset folder (holding sequences/), its sequences/ folder, or one sequence folder."""
     found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         if SEQUENCE.match(path.name) and path.parent.name == "sequences":
             found.append(path)
             continue

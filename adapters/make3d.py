@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from adapters.base import Camera, FrameData, FrameRef, InputError, SequenceSource, intrinsics_matrix, read_rgb
+from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
+                           read_rgb)
 
 NAME = "make3d"
 VERSION = "1"
@@ -81,10 +82,7 @@ def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> Sequence
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     """Each path is the folder holding Test134/ + Gridlaserdata/ and/or Train400Img/ + Train400Depth/."""
     out = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         found = [(path / i, path / d, n, s) for i, d, n, s in PARTS if (path / i).is_dir()]
         if not found:
             raise InputError(path, "no Make3D here (no Test134/ or Train400Img/ folder)")

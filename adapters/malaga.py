@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 import manifests
-from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, intrinsics_matrix, parse_float,
-                           read_number_rows, read_rgb)
+from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
+                           parse_float, read_number_rows, read_rgb)
 
 NAME = "malaga"
 VERSION = "1"
@@ -128,10 +128,7 @@ def load_sequence(extract: Path) -> SequenceSource:
 def find_extracts(paths: list[Path]) -> list[Path]:
     """Each path is an extract folder or a folder of them."""
     found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         if EXTRACT.match(path.name):
             found.append(path)
             continue

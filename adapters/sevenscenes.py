@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, intrinsics_matrix, parse_float,
-                           read_number_rows, read_rgb, read_uint16)
+from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
+                           parse_float, read_number_rows, read_rgb, read_uint16)
 
 NAME = "7scenes"
 VERSION = "1"
@@ -111,10 +111,7 @@ def load_scene(scene: Path) -> list[SequenceSource]:
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     """Each path is a seq-XX folder, a scene folder (holding seq-XX/), or the folder of scenes."""
     out = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
-            raise InputError(path, "no such folder")
+    for path in input_folders(paths):
         if _SEQ.match(path.name):
             out.append(load_sequence(path, scene_splits(path.parent).get(int(path.name[4:]))))
         elif _seq_folders(path):
