@@ -1,7 +1,11 @@
 """The store's own shard writer must produce files that Zarr reads back exactly."""
+import tempfile
+
 import numpy as np
 import pytest
 import zarr
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline import store
 
@@ -45,3 +49,29 @@ def test_writes_that_are_not_one_shard_are_refused(tmp_path):
         store.write_slab(group, 5, {"rgb": np.zeros((4, 8, 16, 3), np.uint8)})
     with pytest.raises(ValueError, match="not one shard"):
         store.write_slab(group, 32, {"rgb": np.zeros((16, 8, 16, 3), np.uint8)})  # past the 40 frames
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 70), seed=st.integers(0, 2**16), zero=st.sets(st.integers(0, 69), max_size=5))
+def test_any_sequence_length_and_content_reads_back(n, seed, zero):
+    """Whatever the length (partial last shards) and content (fill-value frames), Zarr reads what was written."""
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (n, 4, 6, 3), dtype=np.uint8)
+    depth = rng.integers(0, 65536, (n, 4, 6), dtype=np.uint16)
+    for k in zero:
+        if k < n:
+            rgb[k], depth[k] = 0, 0
+    times = np.cumsum(rng.uniform(0.01, 0.1, n))
+    poses = rng.normal(size=(n, 4, 4))
+    with tempfile.TemporaryDirectory() as tmp:
+        root = zarr.open_group(tmp, mode="w")
+        group = store.create_sequence(root, "s", n, (6, 4), True, 1 / 5000)
+        digests = [store.write_slab(group, a, {"rgb": rgb[a:a + 32], "depth": depth[a:a + 32]})
+                   for a in range(0, n, store.SHARD_FRAMES)]
+        checksums = store.finish_sequence(group, times, poses, digests, {})
+        back = zarr.open_group(f"{tmp}/s", mode="r")
+        np.testing.assert_array_equal(back["rgb"][:], rgb)
+        np.testing.assert_array_equal(back["depth"][:], depth)
+        np.testing.assert_array_equal(back["timestamp"][:], times)
+        np.testing.assert_array_equal(back["pose"][:], poses)
+        assert back.attrs["checksums"] == checksums
