@@ -132,6 +132,24 @@ def input_folders(paths: list[Path]) -> Iterator[Path]:
         yield path
 
 
+def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: str) -> list[Path]:
+    """Each path is a folder that `holds` says is one of the dataset's, or a folder of them (sorted by name);
+    `none_here` is the error for a folder that is neither."""
+    found = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if holds(path):
+            found.append(path)
+        elif path.is_dir():
+            subs = sorted(p for p in path.iterdir() if holds(p))
+            if not subs:
+                raise InputError(path, none_here)
+            found.extend(subs)
+        else:
+            raise InputError(path, "no such folder")
+    return found
+
+
 def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode an image file with OpenCV, turning every failure into an InputError naming the file."""
     path = str(path)

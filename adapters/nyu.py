@@ -21,8 +21,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, intrinsics_matrix,
-                           read_rgb, register_depth)
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders,
+                           intrinsics_matrix, read_rgb, register_depth)
 from manifests import split_file
 
 NAME = "nyu"
@@ -204,22 +204,8 @@ def load_labeled(path: Path) -> SequenceSource:
 
 def find_scenes(paths: list[Path]) -> list[Path]:
     """Each path is a scene folder (holding d-*.pgm) or a folder of them."""
-    def is_scene(p: Path) -> bool:
-        return p.is_dir() and any(_NAME.match(q.name) for q in p.glob("d-*.pgm"))
-
-    found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if is_scene(path):
-            found.append(path)
-        elif path.is_dir():
-            subs = sorted(p for p in path.iterdir() if is_scene(p))
-            if not subs:
-                raise InputError(path, "no NYU raw scene here (no d-*.pgm in it or in its subfolders)")
-            found.extend(subs)
-        else:
-            raise InputError(path, "no such folder")
-    return found
+    return find_folders(paths, lambda p: p.is_dir() and any(_NAME.match(q.name) for q in p.glob("d-*.pgm")),
+                        "no NYU raw scene here (no d-*.pgm in it or in its subfolders)")
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:

@@ -13,7 +13,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           intrinsics_matrix, parse_float, parse_intrinsics, read_number_rows, read_rgb, read_uint16)
+                           find_folders, intrinsics_matrix, parse_float, parse_intrinsics, read_number_rows, read_rgb,
+                           read_uint16)
 
 NAME = "tum"
 VERSION = "1"
@@ -117,19 +118,8 @@ def load_sequence(folder: Path, intrinsics: str | None = None) -> SequenceSource
 
 def find_sequences(paths: list[Path]) -> list[Path]:
     """Each path is a sequence folder (holding rgb.txt) or a folder of them."""
-    found = []
-    for path in paths:
-        path = Path(path).expanduser()
-        if (path / "rgb.txt").is_file():
-            found.append(path)
-        elif path.is_dir():
-            subs = sorted(p for p in path.iterdir() if (p / "rgb.txt").is_file())
-            if not subs:
-                raise InputError(path, "no TUM sequence here (no rgb.txt in it or in its subfolders)")
-            found.extend(subs)
-        else:
-            raise InputError(path, "no such folder")
-    return found
+    return find_folders(paths, lambda p: (p / "rgb.txt").is_file(),
+                        "no TUM sequence here (no rgb.txt in it or in its subfolders)")
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
