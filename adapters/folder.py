@@ -27,20 +27,15 @@ from PIL import Image, UnidentifiedImageError
 from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
                            read_image)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                user_camera)
+                                recording_options, user_camera)
 
 NAME = "folder"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "folders of images (.png .jpg .tif ...), sorted by name; times from the names or --fps"
-OPTIONS = (
-    Option("intrinsics", "fx,fy,cx,cy in source pixels"),
-    Option("calib", "OpenCV YAML/XML (camera_matrix, distortion_coefficients) or JSON (K, dist)"),
-    Option("fov", "horizontal field of view in degrees (approximate K, principal point at the centre)"),
+OPTIONS = recording_options(
     Option("fps", "frame rate: frame k is at k / fps seconds (needed when names are not times)"),
-    Option("environment", "indoor | outdoor (default outdoor): depth scale and triplet step"),
-    Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})"),
 )
 EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"}
 NUMBER = re.compile(r"^\d+(\.\d+)?$")

@@ -13,11 +13,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from adapters.base import Camera, InputError, intrinsics_matrix, parse_intrinsics
+from adapters.base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
 DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)
 DEFAULT_ENVIRONMENT = "outdoor"
+
+
+def recording_options(*own: Option) -> tuple[Option, ...]:
+    """The options of a custom-recording adapter: how the camera is described, the adapter's `own`, then the
+    environment and the motion-filter threshold."""
+    return (
+        Option("intrinsics", "fx,fy,cx,cy in source pixels"),
+        Option("calib", "OpenCV YAML/XML (camera_matrix, distortion_coefficients) or JSON (K, dist)"),
+        Option("fov", "horizontal field of view in degrees (approximate K, principal point at the centre)"),
+        *own,
+        Option("environment", "indoor | outdoor (default outdoor): depth scale and triplet step"),
+        Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})"),
+    )
 
 
 def environment_of(options: dict) -> str:

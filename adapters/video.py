@@ -30,22 +30,16 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource)
+from adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                user_camera)
+                                recording_options, user_camera)
 
 NAME = "video"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "video files (.mp4 .mov .mkv .avi .webm ...), or folders of them; one sequence per file"
-OPTIONS = (
-    Option("intrinsics", "fx,fy,cx,cy in source pixels"),
-    Option("calib", "OpenCV YAML/XML (camera_matrix, distortion_coefficients) or JSON (K, dist)"),
-    Option("fov", "horizontal field of view in degrees (approximate K, principal point at the centre)"),
-    Option("environment", "indoor | outdoor (default outdoor): depth scale and triplet step"),
-    Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})"),
-)
+OPTIONS = recording_options()
 EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts", ".wmv",
               ".flv", ".3gp", ".ogv"}
 TIME_TOLERANCE = 1e-4  # seconds: listed and decoded times come from the same container timestamps
