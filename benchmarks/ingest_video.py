@@ -125,6 +125,13 @@ def throughput(work: Path, path: Path, K: np.ndarray, size: tuple[int, int], rep
             "motion_share": [r[3] / r[0] for r in ing], "motion_best": i[3], "counts": i[2]["counts"]}
 
 
+# The steps ingest adds to decoding, as the breakdown table names them.
+NORMALIZE = "store: crop/resize, then BGR -> RGB"
+WRITE = "store: shard write (Blosc LZ4 + CRC32C, sha256)"
+THUMBS = "motion: grey thumbnails and frame differences (in the shard task)"
+TRACK = "motion: corners + LK on the thumbnails (after the shards)"
+
+
 def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     """CPU ms per frame of each ingest step, measured alone on one thread (the first 96 frames)."""
     import hashlib
@@ -154,10 +161,8 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     t_dec, _ = cpu(lambda: decode_only(path, 96))
     per = lambda t: 1000 * t / 96
     return {"decode only (read())": per(t_dec), "adapter: decode, BGR (3 shards, parked)": per(t_read),
-            "store: crop/resize, then BGR -> RGB": per(t_norm),
-            "store: shard write (Blosc LZ4 + CRC32C, sha256)": per(t_write), "of which sha256": per(t_sha),
-            "motion: grey thumbnails and frame differences (in the shard task)": per(t_thumbs),
-            "motion: corners + LK on the thumbnails (after the shards)": per(t_motion)}
+            NORMALIZE: per(t_norm), WRITE: per(t_write), "of which sha256": per(t_sha), THUMBS: per(t_thumbs),
+            TRACK: per(t_motion)}
 
 
 def bound(tp: dict, cores: int) -> float:
@@ -165,11 +170,7 @@ def bound(tp: dict, cores: int) -> float:
     decode-only wall time), and every step of ingest needs its CPU (the single-thread breakdown, decoding
     at decode-only's CPU) on `cores` cores."""
     n, (d_w, d_c, _) = tp["frames"], tp["decode"]
-    b = tp["breakdown"]
-    steps = ("store: crop/resize, then BGR -> RGB", "store: shard write (Blosc LZ4 + CRC32C, sha256)",
-             "motion: grey thumbnails and frame differences (in the shard task)",
-             "motion: corners + LK on the thumbnails (after the shards)")
-    cpu = d_c + n * sum(b[k] for k in steps) / 1000
+    cpu = d_c + n * sum(tp["breakdown"][k] for k in (NORMALIZE, WRITE, THUMBS, TRACK)) / 1000
     return d_w / max(d_w, cpu / cores)
 
 
