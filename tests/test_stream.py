@@ -417,11 +417,15 @@ def test_every_codec_chain_streams_the_stored_frames(tmp_path, codecs, native):
     np.testing.assert_array_equal(np.stack([g["frames"].permute(0, 2, 3, 1).numpy() for g in got]), frames)
 
 
+def copy_of(mix, tmp_path) -> Path:
+    """A copy of the mix fixture to damage."""
+    shutil.copytree(mix[0], tmp_path / "bad")
+    return tmp_path / "bad"
+
+
 @pytest.mark.parametrize("damage", ["truncate", "garble", "remove"])
 def test_corrupt_shard_names_shard_and_row(mix, tmp_path, damage):
-    path, _, _ = mix
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    bad = copy_of(mix, tmp_path)
     shard = bad / "triplets.zarr" / "rgb" / "c" / "2" / "0" / "0" / "0" / "0"
     size = shard.stat().st_size
     if damage == "truncate":
@@ -437,18 +441,14 @@ def test_corrupt_shard_names_shard_and_row(mix, tmp_path, damage):
 
 
 def test_missing_K_chunk_is_an_error(mix, tmp_path):
-    path, _, _ = mix
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    bad = copy_of(mix, tmp_path)
     (bad / "triplets.zarr" / "K" / "c" / "1" / "0" / "0").unlink()
     with pytest.raises(ShardError, match=r"K: row 4 holds no valid K .* reading row 4"):
         list(TripletStream(bad, shuffle=False))
 
 
 def test_corrupt_shard_in_worker_raises(mix, tmp_path):
-    path, _, _ = mix
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    bad = copy_of(mix, tmp_path)
     os.truncate(bad / "triplets.zarr" / "rgb" / "c" / "0" / "0" / "0" / "0" / "0", 100)
     loader = torch.utils.data.DataLoader(TripletStream(bad), batch_size=2, num_workers=1,
                                          multiprocessing_context="spawn", timeout=60)
