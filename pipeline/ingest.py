@@ -60,8 +60,9 @@ def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: Inge
     adapter = adapters.get(dataset)
     _check_options(adapter, options)
     target = dataset_dir(out, dataset)
-    _prepare_target(target, options.overwrite)
-    sources = adapter.discover([Path(p).expanduser() for p in paths], options.extra)
+    inputs = [Path(p).expanduser() for p in paths]
+    _prepare_target(target, options.overwrite, inputs)
+    sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     # An adapter whose default step depends on its options (video: --environment) has default_triplet_dt.
     default_dt = getattr(adapter, "default_triplet_dt", lambda extra: adapter.DEFAULT_TRIPLET_DT)
@@ -95,15 +96,48 @@ def _check_options(adapter, options: IngestOptions) -> None:
         raise ValueError("--on-error must be 'fail' or 'skip'")
 
 
-def _prepare_target(target: Path, overwrite: bool) -> None:
-    if (target / "ingest.json").exists():
-        if not overwrite:
-            raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
-        (target / "ingest.json").unlink()  # first, so an interrupted overwrite never looks complete
-        shutil.rmtree(target)
-    elif overwrite and target.exists():
-        shutil.rmtree(target)
+# What ingest writes at DATA/<dataset>/ (ingest.json.tmp and *.tmp are its temporaries): nothing else is removed.
+OWNED = {"store.zarr", "frames.parquet", "triplets.parquet", "ingest.json", "ingest.json.tmp", "frames.tmp",
+         "triplets.tmp", "partial", "preview.png", "motion.png"}
+PARTIAL_SUFFIXES = (".frames.parquet", ".triplets.parquet", ".report.json", ".frames.tmp", ".triplets.tmp",
+                    ".report.json.tmp", ".thumbs")
+
+
+def _prepare_target(target: Path, overwrite: bool, inputs: list[Path]) -> None:
+    """Make `target` ready for an ingest, removing only what an ingest wrote there; refuse anything else."""
+    _refuse_inputs_inside(target, inputs)
+    _refuse_foreign(target)
+    if (target / "ingest.json").exists() and not overwrite:
+        raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
+    if overwrite and target.exists():
+        if (target / "ingest.json").exists():
+            (target / "ingest.json").unlink()  # first, so an interrupted overwrite never looks complete
+        for name in sorted(OWNED & {p.name for p in target.iterdir()}):
+            path = target / name
+            shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
     target.mkdir(parents=True, exist_ok=True)
+
+
+def _refuse_inputs_inside(target: Path, inputs: list[Path]) -> None:
+    where = target.resolve()
+    for path in inputs:
+        if path.resolve().is_relative_to(where):
+            raise ValueError(f"{path}: input lies inside the output folder {target}; give another --out")
+
+
+def _refuse_foreign(target: Path) -> None:
+    """A file ingest did not write, at the target or in its partial/, is the user's: stop rather than touch it."""
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise ValueError(f"{target}: exists and is not a folder")
+    foreign = sorted(p.name for p in target.iterdir() if p.name not in OWNED)
+    partial = target / "partial"
+    if partial.is_dir():
+        foreign += sorted(f"partial/{p.name}" for p in partial.iterdir() if not p.name.endswith(PARTIAL_SUFFIXES))
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ValueError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
 
 
 def _select(sources: list[SequenceSource], names: list[str] | None) -> list[SequenceSource]:
@@ -325,6 +359,15 @@ def _atomic_parquet(table: pa.Table, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _remove_partial(partial: Path) -> None:
+    """partial/ holds only what ingest wrote (checked at the start): remove those, and the folder once empty."""
+    for path in partial.iterdir():
+        if path.name.endswith(PARTIAL_SUFFIXES):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    if not any(partial.iterdir()):
+        partial.rmdir()
+
+
 def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[SequenceSource], adapter,
               options: IngestOptions, dt: float, seconds: float) -> dict:
     names = [s.name for s in sources]
@@ -353,6 +396,6 @@ def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[Seque
     }
     tmp = target / "ingest.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1, default=str))  # option values may be Paths (--labeled, --calib)
-    shutil.rmtree(partial)
+    _remove_partial(partial)
     os.replace(tmp, target / "ingest.json")
     return summary
