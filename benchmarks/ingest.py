@@ -31,7 +31,7 @@ from pipeline.ingest import IngestOptions, ingest  # noqa: E402
 from pipeline.normalize import Normalizer  # noqa: E402
 from pipeline.scenegen.tum import write_tum  # noqa: E402
 
-REAL_COLOUR = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "tum" / "TUM_color.png"
+REAL_COLOUR = Path(__file__).resolve().parents[1] / "tests" / "data" / "real" / "tum" / "TUM_color.png"
 
 
 def long_sequence(root: Path, frames: int, unique: int = 16) -> Path:

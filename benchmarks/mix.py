@@ -36,7 +36,7 @@ from pipeline.cluster import dask_client  # noqa: E402
 from pipeline.ingest import IngestOptions, ingest  # noqa: E402
 from pipeline.scenegen.tum import write_tum  # noqa: E402
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples"
+REAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 SIZE = (640, 192)
 
 

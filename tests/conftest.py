@@ -5,13 +5,13 @@ from pathlib import Path
 
 import pytest
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real-samples"
+REAL = Path(__file__).resolve().parent / "data" / "real"  # the project's own copies (see its README)
 
 
 @pytest.fixture(scope="session")
 def real_samples() -> Path:
     if not REAL.is_dir():
-        pytest.fail(f"real sample files expected at {REAL} (../shared/real-samples beside the checkout)")
+        pytest.fail(f"real sample files expected at {REAL}; they ship with the repository")
     return REAL
 
 
