@@ -19,24 +19,12 @@ from typing import Callable, Iterator, Protocol
 import cv2
 import numpy as np
 
+from pipeline.errors import InputError  # noqa: F401  (re-exported: adapters raise it)
+
 # Decoded frames larger than this are refused before allocation (untrusted headers).
 MAX_PIXELS = 64_000_000
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
-
-
-class InputError(Exception):
-    """Bad dataset input. `str()` is one line naming the file (and line)."""
-
-    def __init__(self, path: str | os.PathLike, message: str, line: int | None = None):
-        self.path = str(path)
-        self.line = line
-        self.message = message
-        where = f"{self.path}:{line}" if line is not None else self.path
-        super().__init__(f"{where}: {message}")
-
-    def __reduce__(self):  # survive pickling across Dask worker processes
-        return InputError, (self.path, self.message, self.line)
 
 
 @dataclass(frozen=True)

@@ -175,16 +175,22 @@ class SimVODIS(nn.Module):
         return self
 
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 (B, 3, 3, H, W) -> normalised float (3B, 3, sH, sW), frame-major per sample."""
-        x = frames.flatten(0, 1).float() / 255.0
+        """uint8 (..., 3, H, W) -> normalised float (N, 3, sH, sW), leading dimensions flattened in order."""
+        x = frames.reshape(-1, *frames.shape[-3:]).float() / 255.0
         x = F.interpolate(x, scale_factor=self.cfg.upsample, mode="bilinear", align_corners=False)
         return (x - self.mean) / self.std
 
-    def encode(self, frames: torch.Tensor) -> tuple[OrderedDict, torch.Tensor]:
-        """One backbone call for all 3B frames; features reshaped to (B, 3, C, h, w)."""
+    def encode_frames(self, frames: torch.Tensor) -> tuple[OrderedDict, torch.Tensor]:
+        """The frozen backbone on single frames: uint8 (N, 3, H, W) -> FPN levels (N, C, h, w) and the
+        network's input images. Inference encodes each frame once and builds triplets from these."""
         images = self.preprocess(frames)
         with torch.set_grad_enabled(self.cfg.finetune_encoder and torch.is_grad_enabled()):
             feats = self.maskrcnn.backbone(images)
+        return feats, images
+
+    def encode(self, frames: torch.Tensor) -> tuple[OrderedDict, torch.Tensor]:
+        """One backbone call for all 3B frames; features reshaped to (B, 3, C, h, w)."""
+        feats, images = self.encode_frames(frames)
         b = frames.shape[0]
         return OrderedDict((k, v.view(b, 3, *v.shape[1:])) for k, v in feats.items()), images
 
@@ -197,7 +203,12 @@ class SimVODIS(nn.Module):
         return {"axisangle": axisangle, "translation": translation, "T": T}
 
     def predict_depth(self, feats: dict, size: tuple[int, int]) -> dict[str, object]:
-        disps = self.depth({k: v[:, 1] for k, v in feats.items()}, size)
+        """Depth of the centre frame of triplet features (B, 3, C, h, w)."""
+        return self.depth_of_frames({k: v[:, 1] for k, v in feats.items()}, size)
+
+    def depth_of_frames(self, frame_feats: dict, size: tuple[int, int]) -> dict[str, object]:
+        """Depth needs only the frame itself: FPN levels (N, C, h, w) -> disp (list) and depth (N, 1, H, W)."""
+        disps = self.depth(frame_feats, size)
         _, depth = disp_to_depth(disps[0].float(), self.cfg.min_depth, self.cfg.max_depth)
         return {"disp": disps, "depth": depth}
 

@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 import adapters
-from adapters.base import InputError
+from pipeline.errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS.")

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from adapters.base import InputError
+from pipeline.errors import InputError
 from manifests import split_file
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import make_plan, transform_K

@@ -21,7 +21,7 @@ import tomllib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from adapters.base import InputError
+from pipeline.errors import InputError
 from manifests import ROOT as MANIFESTS
 
 RECIPES = MANIFESTS / "recipes"

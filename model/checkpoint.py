@@ -1,0 +1,113 @@
+"""A trained SimVODIS from a run folder or a checkpoint file, for evaluation and inference.
+
+A checkpoint holds the trained branches and the training configuration; the frozen Mask R-CNN is rebuilt from
+its weights source (torchvision's COCO cache or a state-dict file), or, for random weights, from the run's seed:
+the trainer seeds torch right before building the network, so the same seed rebuilds the same weights.
+Checkpoints are loaded with `weights_only=True`: a file that needs pickled code is refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from model.network import SimVODIS
+from model.train import TrainConfig
+from pipeline.errors import InputError
+
+RUN_FILE = "run.json"
+LAST = Path("checkpoints") / "last.pt"
+MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "finetune_encoder", "pose_kernels", "pose_level",
+                "scales", "min_depth", "max_depth")
+
+
+@dataclass
+class Trained:
+    model: SimVODIS          # in eval mode, on the requested device
+    config: TrainConfig      # the configuration the checkpoint was trained with
+    path: Path               # the checkpoint file
+    step: int
+    epoch: int
+
+
+def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None = None) -> Path:
+    """The checkpoint file named by exactly one of a run folder (its last checkpoint) or a file."""
+    if (run is None) == (checkpoint is None):
+        raise ValueError("give one of --run RUN or --checkpoint FILE")
+    if checkpoint is not None:
+        path = Path(checkpoint).expanduser()
+        if not path.is_file():
+            raise InputError(path, "no such checkpoint file")
+        return path
+    folder = Path(run).expanduser()
+    if not folder.is_dir():
+        raise InputError(folder, "no such run folder")
+    path = folder / LAST
+    if not path.is_file():
+        raise InputError(folder, f"run folder without a checkpoint ({LAST} is missing; has it trained a step?)")
+    return path
+
+
+def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Trained:
+    """Build the network a checkpoint was trained as and load its weights; one-line InputErrors for files
+    that are not such a checkpoint, or whose weights do not fit the configuration they name."""
+    path = Path(path)
+    state = _read(path)
+    config = _config(path, state)
+    _check_run_config(path, config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)  # as the trainer did: random Mask R-CNN weights come from the seed
+        model = SimVODIS(config.model_config())
+    missing, unexpected = model.load_state_dict(state["model"], strict=False)
+    if unexpected or any(not k.startswith("maskrcnn.") for k in missing):
+        shown = ", ".join((unexpected or [k for k in missing if not k.startswith("maskrcnn.")])[:3])
+        raise InputError(path, f"checkpoint of another model config: its weights do not fit its configuration ({shown})")
+    model.to(device).eval()
+    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)))
+
+
+def _read(path: Path) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch reports unpickling, truncation and zip errors with many types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(path, f"not a loadable SimVODIS checkpoint ({first[:160]})") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise InputError(path, "not a SimVODIS checkpoint (no model weights and config)")
+    return state
+
+
+def _config(path: Path, state: dict) -> TrainConfig:
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    raw = state["config"]
+    if not isinstance(raw, dict) or "run_dir" not in raw:
+        raise InputError(path, "checkpoint without a training configuration")
+    try:
+        config = TrainConfig(**{k: v for k, v in raw.items() if k in fields})
+    except TypeError as exc:
+        raise InputError(path, f"checkpoint configuration unreadable: {exc}") from None
+    config.pose_kernels = tuple(config.pose_kernels)
+    return config
+
+
+def _check_run_config(path: Path, config: TrainConfig) -> None:
+    """A checkpoint inside a run folder must be of the model that run.json describes."""
+    run_file = path.parent.parent / RUN_FILE
+    if path.parent.name != "checkpoints" or not run_file.is_file():
+        return
+    try:
+        run = json.loads(run_file.read_text())["config"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(run_file, f"unreadable run file ({exc})") from None
+    mine = dataclasses.asdict(config)
+    differ = [k for k in MODEL_FIELDS if k in run and _norm(run[k]) != _norm(mine[k])]
+    if differ:
+        raise InputError(path, "checkpoint of another model config than its run's run.json "
+                               f"({', '.join(f'{k}: {mine[k]!r} vs {run[k]!r}' for k in differ)})")
+
+
+def _norm(value):
+    return list(value) if isinstance(value, (list, tuple)) else value
