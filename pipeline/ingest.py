@@ -22,7 +22,7 @@ import zarr
 
 import adapters
 from adapters.base import FrameData, FrameRef, InputError, SequenceSource
-from pipeline import motion, store
+from pipeline import durable, motion, store
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer, make_plan, transform_K
 from pipeline.triplets import select_triplets, static_mask
@@ -112,10 +112,17 @@ def _prepare_target(target: Path, overwrite: bool, inputs: list[Path]) -> None:
     if overwrite and target.exists():
         if (target / "ingest.json").exists():
             (target / "ingest.json").unlink()  # first, so an interrupted overwrite never looks complete
-        for name in sorted(OWNED & {p.name for p in target.iterdir()}):
-            path = target / name
+        for path in sorted(p for p in target.iterdir() if _owned(p.name)):
             shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
     target.mkdir(parents=True, exist_ok=True)
+
+
+def _owned(name: str) -> bool:
+    return name in OWNED or durable.temp_of(name) in OWNED
+
+
+def _owned_partial(name: str) -> bool:
+    return name.endswith(PARTIAL_SUFFIXES) or (durable.temp_of(name) or "").endswith(PARTIAL_SUFFIXES)
 
 
 def _refuse_inputs_inside(target: Path, inputs: list[Path]) -> None:
@@ -131,10 +138,10 @@ def _refuse_foreign(target: Path) -> None:
         return
     if not target.is_dir():
         raise ValueError(f"{target}: exists and is not a folder")
-    foreign = sorted(p.name for p in target.iterdir() if p.name not in OWNED)
+    foreign = sorted(p.name for p in target.iterdir() if not _owned(p.name))
     partial = target / "partial"
     if partial.is_dir():
-        foreign += sorted(f"partial/{p.name}" for p in partial.iterdir() if not p.name.endswith(PARTIAL_SUFFIXES))
+        foreign += sorted(f"partial/{p.name}" for p in partial.iterdir() if not _owned_partial(p.name))
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise ValueError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
@@ -362,7 +369,7 @@ def _atomic_parquet(table: pa.Table, path: Path) -> None:
 def _remove_partial(partial: Path) -> None:
     """partial/ holds only what ingest wrote (checked at the start): remove those, and the folder once empty."""
     for path in partial.iterdir():
-        if path.name.endswith(PARTIAL_SUFFIXES):
+        if _owned_partial(path.name):
             shutil.rmtree(path) if path.is_dir() else path.unlink()
     if not any(partial.iterdir()):
         partial.rmdir()

@@ -57,3 +57,23 @@ def test_an_input_inside_the_target_is_refused(tum_sequence, tmp_path, overwrite
     with pytest.raises(ValueError, match="inside the output folder"):
         ingest("tum", [raw], tmp_path, IngestOptions(triplet_dt=0.1, overwrite=overwrite), progress=False)
     assert (raw / "rgb.txt").is_file()
+
+
+def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
+    from pipeline import durable
+
+    path = durable.write_text(tmp_path / "ingest.json", "{}")
+    assert path.read_text() == "{}" and [p.name for p in tmp_path.iterdir()] == ["ingest.json"]
+    tmp = durable.temp_name(tmp_path / "ingest.json")
+    assert tmp.parent == tmp_path and durable.temp_of(tmp.name) == "ingest.json" and durable.temp_of("notes.tmp") is None
+    assert durable.temp_name(path) != tmp  # unique per call: two writers never share one
+
+
+def test_a_crash_left_temp_of_ingest_is_not_a_user_file(tum_sequence, tmp_path):
+    from pipeline import durable
+
+    target = tmp_path / "tum"
+    target.mkdir()
+    durable.temp_name(target / "ingest.json").write_text("half")
+    info = ingest("tum", [tum_sequence], tmp_path, IngestOptions(triplet_dt=0.1, overwrite=True), progress=False)
+    assert info["counts"]["frames"] == 40 and (target / "ingest.json").is_file()
