@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 
@@ -34,7 +36,8 @@ class Trained:
 
 
 def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None = None) -> Path:
-    """The checkpoint file named by exactly one of a run folder (its last checkpoint) or a file."""
+    """The checkpoint file named by exactly one of a run folder (its newest checkpoint that loads, see
+    `newest_loadable`) or a file."""
     if (run is None) == (checkpoint is None):
         raise ValueError("give one of --run RUN or --checkpoint FILE")
     if checkpoint is not None:
@@ -45,10 +48,36 @@ def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None
     folder = Path(run).expanduser()
     if not folder.is_dir():
         raise InputError(folder, "no such run folder")
-    path = folder / LAST
-    if not path.is_file():
+    found = newest_loadable(folder)
+    if found is None:
         raise InputError(folder, f"run folder without a checkpoint ({LAST} is missing; has it trained a step?)")
-    return path
+    return found[0]
+
+
+def newest_loadable(run: str | Path, warn: Callable[[str], None] | None = None) -> tuple[Path, dict] | None:
+    """(path, state) of a run folder's newest checkpoint that loads: checkpoints/last.pt, else the other
+    checkpoints/*.pt newest first, each file passed over named in a one-line warning (stderr by default).
+    None when the run has no checkpoint; an InputError when it has some and none loads."""
+    warn = warn or (lambda line: print(line, file=sys.stderr))
+    folder = Path(run).expanduser() / LAST.parent
+    last = folder / LAST.name
+    others = sorted((p for p in folder.glob("*.pt") if p.name != LAST.name and p.is_file()),
+                    key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    candidates = ([last] if last.is_file() else []) + others
+    problems = []
+    for path in candidates:
+        try:
+            state = _read(path)
+        except InputError as exc:
+            problems.append(exc)
+            continue
+        for problem in problems:
+            warn(f"warning: {problem}; using {path.name}, the newest checkpoint that loads")
+        return path, state
+    if problems:
+        raise InputError(problems[0].path, f"{problems[0].message}; no checkpoint of this run loads "
+                                           f"({len(problems)} tried), move them away to start over")
+    return None
 
 
 def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Trained:

@@ -9,9 +9,11 @@ Entry point for the CLI::
 
 * ``train_batches_factory(epoch, resume_state)`` returns the batches of one epoch for this
   process (a DataLoader over TripletStream, or any iterable of batch dicts with ``frames`` uint8
-  (B, 3, 3, H, W), ``K``/``inv_K`` float (B, 3, 3), ``index`` int64 (B,)). ``resume_state`` is
-  None except for the first epoch after a resume, when it is the dict ``stream_state`` returned
-  at checkpoint time: hand it to ``TripletStream.load_state_dict`` after ``set_epoch(epoch)``.
+  (B, 3, 3, H, W), ``K``/``inv_K`` float (B, 3, 3), ``index`` int64 (B,), optionally ``pad`` bool
+  (B,): rows that only even out the ranks, left out of the step, see ``drop_padding``).
+  ``resume_state`` is None except for the first epoch after a resume, when it is the dict
+  ``stream_state`` returned at checkpoint time: hand it to ``TripletStream.load_state_dict`` after
+  ``set_epoch(epoch)``.
 * ``stream_state(consumed)`` is called when checkpointing with the number of samples this process
   consumed in the current epoch (e.g. ``lambda n: stream.state_dict(consumed=n)``). Without it
   the trainer resumes mid-epoch by skipping the batches already used, which is exact for any
@@ -19,11 +21,17 @@ Entry point for the CLI::
 * ``val_batches_factory()`` returns validation batches (same format); optional.
 
 Checkpoints hold model (without the frozen Mask R-CNN unless finetune_encoder), optimizer,
-scheduler, stream state, step/epoch/position in epoch, config and the loss RNG state.
-Returns {"step", "epoch", "loss", "checkpoint", "run_dir", "model"} (model: the trained
-SimVODIS, unwrapped from DDP). Writes to ``config.run_dir``:
-checkpoints/last.pt (+ epoch_XXX.pt), metrics.jsonl (one object per logged step), val.jsonl,
-epoch_XXX.png (loss curves + validation depth maps), TensorBoard events if installed.
+scheduler, stream state, step/epoch/position in epoch, config and the loss RNG state, as plain
+data (model/checkpoint.py reads them with ``weights_only=True``). Each is written whole or not at
+all (pipeline/durable.py): at every epoch end, every ``checkpoint_every`` steps, at ``max_steps``,
+and when SIGINT or SIGTERM stops the run between two steps (``train`` then raises ``Stopped``).
+A resume starts from the newest checkpoint that loads and cuts metrics.jsonl and val.jsonl back to
+it, so the logs of a resumed run read as those of an uninterrupted one.
+Returns {"step", "epoch", "loss" (of the last step), "checkpoint", "run_dir", "model"} (model: the
+trained SimVODIS, unwrapped from DDP). Writes to ``config.run_dir``: checkpoints/last.pt
+(+ epoch_XXX.pt), metrics.jsonl (one object per logged step: every ``log_every``-th, the last of
+each epoch and of the run), val.jsonl, epoch_XXX.png (loss curves + validation depth maps),
+TensorBoard events if installed.
 Under torch.distributed (initialised by the caller) the model is wrapped in DDP, every rank
 trains on its own batches and only rank 0 writes files.
 """
@@ -33,9 +41,13 @@ import dataclasses
 import itertools
 import json
 import os
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Iterable, Optional
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Optional
 
 import cv2
 import numpy as np
@@ -46,8 +58,14 @@ from tqdm import tqdm
 
 from model.losses import LossConfig, compute_losses
 from model.network import ModelConfig, SimVODIS
+from pipeline import durable
+from pipeline.errors import InputError
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
+LAST = "last.pt"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+RESUME_KEYS = ("model", "optimizer", "scheduler", "generator", "step", "epoch", "batches_in_epoch",
+               "samples_in_epoch", "stream", "history", "val_history")
 
 
 @dataclass
@@ -59,11 +77,12 @@ class TrainConfig:
     lr_step: int = 15                   # StepLR step size (epochs)
     lr_gamma: float = 0.1
     max_steps: Optional[int] = None     # stop (and checkpoint) after this many optimiser steps
+    checkpoint_every: Optional[int] = None  # also save last.pt every this many steps
     seed: int = 0
     device: str = "auto"                # auto (cuda if available) | cpu | cuda | cuda:N
     amp: bool = True                    # bf16 autocast, CUDA only
     log_every: int = 10
-    resume: bool = True                 # continue from run_dir/checkpoints/last.pt if present
+    resume: bool = True                 # continue from the newest loadable checkpoint if present
     keep_epoch_checkpoints: bool = True
     val_batches: int = 8                # validation batches per epoch (at most)
     val_images: int = 4                 # depth maps in each epoch's PNG
@@ -98,6 +117,14 @@ class TrainConfig:
                           min_depth=self.min_depth, max_depth=self.max_depth)
 
 
+class Stopped(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run between two steps, after it saved its checkpoint."""
+
+    def __init__(self, signum: int, step: int, checkpoint: str):
+        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; saved {checkpoint}")
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -108,8 +135,23 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
+def drop_padding(batch: dict) -> tuple[dict, float]:
+    """(the batch without its `pad` rows, loss weight). Pad rows repeat a row only to give every rank the
+    same number of samples (docs/STREAM.md); dropping them before the forward pass keeps them out of the
+    loss and out of BatchNorm's batch statistics. A batch of padding alone still runs, with weight 0, so
+    that every DDP rank takes the step."""
+    pad = batch.get("pad")
+    if pad is None or not bool(pad.any()):
+        return batch, 1.0
+    if bool(pad.all()):
+        return batch, 0.0
+    keep = ~pad
+    return {k: v[keep] if torch.is_tensor(v) and v.shape[:1] == pad.shape else v
+            for k, v in batch.items()}, 1.0
+
+
 def loss_for_batch(model: torch.nn.Module, batch: dict, loss_cfg: LossConfig, amp: bool,
-                   generator: Optional[torch.Generator] = None
+                   generator: Optional[torch.Generator] = None, weight: float = 1.0
                    ) -> tuple[dict[str, torch.Tensor], dict]:
     """Forward + losses -> (losses, outputs). The loss always runs in float32: warping and SSIM
     are precision-sensitive."""
@@ -120,6 +162,8 @@ def loss_for_batch(model: torch.nn.Module, batch: dict, loss_cfg: LossConfig, am
     images = batch["frames"].float() / 255.0
     losses = compute_losses(images, out, batch["K"].float(), batch["inv_K"].float(), loss_cfg,
                             generator=generator)
+    if weight != 1.0:
+        losses = {k: v * weight for k, v in losses.items()}
     return losses, out
 
 
@@ -154,14 +198,40 @@ class _Run:
         self.history: list[dict] = []     # logged train losses, for the PNG curves
         self.val_history: list[dict] = []
         self.last_batch: Optional[dict] = None
+        self.pending: Optional[tuple[dict, dict]] = None  # the last step's losses while not logged
+        self.stop_signal = 0              # set by a SIGINT/SIGTERM handler: stop after this step
+        self.whole = False                # the state is one a checkpoint may hold (not mid-step)
+        self.bar = None
         self.ckpt_dir = os.path.join(cfg.run_dir, "checkpoints")
         self.writer = None
         if self.rank == 0:
             os.makedirs(self.ckpt_dir, exist_ok=True)
-            self.writer = _tensorboard(cfg.run_dir)
+
+    def start(self) -> None:
+        """Resume from the newest checkpoint that loads (if asked and there is one), cut the logs back to
+        it, remove the temp files a killed write left, open the TensorBoard writer."""
+        if self.cfg.resume:
+            from model.checkpoint import newest_loadable  # not at the top: model.checkpoint imports this module
+
+            found = newest_loadable(self.cfg.run_dir, warn=None if self.rank == 0 else lambda line: None)
+            if found is not None:
+                self.load(*found)
+        if self.rank == 0:
+            for folder in (self.cfg.run_dir, self.ckpt_dir):
+                _remove_stale_temps(folder)
+            self.cut_logs()
+            self.writer = _tensorboard(self.cfg.run_dir, purge_step=self.step + 1)
+        self.whole = True
+
+    @contextmanager
+    def busy(self) -> Iterator[None]:
+        """A stretch in which the state is between two consistent ones: an interrupt here saves nothing."""
+        self.whole = False
+        yield
+        self.whole = True
 
     # -- checkpoints -------------------------------------------------------------------------
-    def save(self, name: str = "last.pt") -> str:
+    def save(self, name: str = LAST) -> str:
         path = os.path.join(self.ckpt_dir, name)
         if self.rank != 0:
             return path
@@ -173,9 +243,13 @@ class _Run:
                  "samples_in_epoch": self.samples_in_epoch, "stream": stream, "config": cfg,
                  "generator": self.generator.get_state(), "history": self.history,
                  "val_history": self.val_history}
-        tmp = path + ".tmp"
-        torch.save(state, tmp)
-        os.replace(tmp, path)  # never leave a half-written last.pt behind
+        tmp = durable.temp_name(path)
+        try:
+            torch.save(state, tmp)
+            durable.replace(tmp, path)  # fsync, rename, fsync the folder: whole or absent, even after a power loss
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
         return path
 
     def model_state(self) -> dict:
@@ -186,13 +260,19 @@ class _Run:
             return state
         return {k: v for k, v in state.items() if not k.startswith("maskrcnn.")}
 
-    def load(self, path: str) -> None:
-        state = torch.load(path, map_location=self.device, weights_only=False)
-        missing, unexpected = self.core.load_state_dict(state["model"], strict=False)
-        if unexpected or any(not k.startswith("maskrcnn.") for k in missing):
-            raise RuntimeError(f"checkpoint {path} does not fit this model: missing {missing}, "
-                               f"unexpected {unexpected}")
-        self.optimizer.load_state_dict(state["optimizer"])
+    def load(self, path: Path, state: dict) -> None:
+        absent = [k for k in RESUME_KEYS if k not in state]
+        if absent:
+            raise InputError(path, f"checkpoint without {', '.join(absent)}: not one this trainer can resume")
+        try:
+            missing, unexpected = self.core.load_state_dict(state["model"], strict=False)
+            wrong = unexpected + [k for k in missing if not k.startswith("maskrcnn.")]
+            if wrong:
+                raise RuntimeError(f"weights {', '.join(wrong[:3])} do not fit")
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0][:200]
+            raise InputError(path, f"checkpoint of another model config than this run's ({first})") from None
         self.scheduler.load_state_dict(state["scheduler"])
         self.generator.set_state(state["generator"].cpu())
         self.step, self.epoch = state["step"], state["epoch"]
@@ -200,6 +280,18 @@ class _Run:
         self.samples_in_epoch = state["samples_in_epoch"]
         self.resume_stream = state["stream"]
         self.history, self.val_history = state["history"], state["val_history"]
+
+    def cut_logs(self) -> None:
+        """metrics.jsonl back to the steps up to the loaded checkpoint (a killed run may have logged past it,
+        its last line maybe half written), val.jsonl to the validations the checkpoint holds: the run then
+        appends what follows, and no line stands twice."""
+        metrics = os.path.join(self.cfg.run_dir, "metrics.jsonl")
+        if os.path.exists(metrics):
+            kept = [line for line, record in _jsonl_lines(metrics) if record.get("step", self.step + 1) <= self.step]
+            durable.write_text(metrics, "".join(kept))
+        val = os.path.join(self.cfg.run_dir, "val.jsonl")
+        if os.path.exists(val):
+            durable.write_text(val, "".join(json.dumps(r) + "\n" for r in self.val_history))
 
     # -- one epoch ---------------------------------------------------------------------------
     def epoch_batches(self, factory: BatchesFactory) -> Iterable[dict]:
@@ -210,51 +302,74 @@ class _Run:
             return itertools.islice(batches, self.batches_in_epoch, None)
         return batches
 
-    def train_step(self, batch: dict) -> dict[str, float]:
-        losses, _ = loss_for_batch(self.model, batch, self.loss_cfg, self.cfg.amp, self.generator)
-        self.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        self.optimizer.step()
-        return {k: v.detach() for k, v in losses.items()}
-
-    def run_epoch(self, factory: BatchesFactory) -> bool:
-        """Train until the epoch's batches run out (True) or max_steps is reached (False)."""
-        batches = self.epoch_batches(factory)
-        total = _len_or_none(batches)
-        bar = tqdm(total=total, initial=0, desc=f"epoch {self.epoch}",
-                   disable=not self.cfg.progress or self.rank != 0, dynamic_ncols=True)
-        window = {"wait": 0.0, "time": 0.0, "examples": 0}
-        tick = time.perf_counter()
-        for batch in batches:
-            got = time.perf_counter()
-            batch = to_device(batch, self.device)
-            losses = self.train_step(batch)
+    def train_step(self, batch: dict) -> tuple[dict[str, torch.Tensor], int]:
+        """One optimiser step -> (losses, samples consumed, padding included: the stream counts those)."""
+        n = int(batch["frames"].shape[0])
+        batch, weight = drop_padding(batch)
+        batch = to_device(batch, self.device)
+        with self.busy():
+            losses, _ = loss_for_batch(self.model, batch, self.loss_cfg, self.cfg.amp, self.generator,
+                                       weight)
+            self.optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            self.optimizer.step()
             self.step += 1
             self.batches_in_epoch += 1
-            n = int(batch["frames"].shape[0])
             self.samples_in_epoch += n
-            self.last_batch = batch
-            done = time.perf_counter()
-            window["wait"] += got - tick
-            window["time"] += done - tick
-            window["examples"] += n * self.world
-            tick = done
-            bar.update(1)
-            if self.step % self.cfg.log_every == 0:
-                self.log(losses, window, bar)
-                window = {"wait": 0.0, "time": 0.0, "examples": 0}
-            if self.reached_max_steps():
-                # Stop before fetching another batch; if the epoch happens to be exhausted
-                # too, the resumed run finds no batches left and closes the epoch.
-                bar.close()
-                return False
-        bar.close()
+        self.last_batch = batch
+        return {k: v.detach() for k, v in losses.items()}, n
+
+    def run_epoch(self, factory: BatchesFactory) -> bool:
+        """Train until the epoch's batches run out (True), or max_steps or a stop signal ends the run (False)."""
+        batches = self.epoch_batches(factory)
+        self.bar = tqdm(total=_len_or_none(batches), initial=0, desc=f"epoch {self.epoch}",
+                        disable=not self.cfg.progress or self.rank != 0, dynamic_ncols=True)
+        window = {"wait": 0.0, "time": 0.0, "examples": 0}
+        it = iter(batches)
+        try:
+            tick = time.perf_counter()
+            batch = next(it, None)
+            while batch is not None:
+                got = time.perf_counter()
+                losses, n = self.train_step(batch)
+                done = time.perf_counter()
+                window["wait"] += got - tick
+                window["time"] += done - tick
+                window["examples"] += n * self.world
+                tick = done
+                self.bar.update(1)
+                ends = self.reached_max_steps()
+                # Peek to know whether this was the epoch's last step (which is logged); not past
+                # max_steps, whose resumed run must find the next batch unread.
+                batch = None if ends else next(it, None)
+                stop = self.stop_agreed()
+                self.pending = (losses, window)
+                if self.step % self.cfg.log_every == 0 or ends or stop or batch is None:
+                    self.log(losses, window)
+                    window = {"wait": 0.0, "time": 0.0, "examples": 0}
+                every = self.cfg.checkpoint_every
+                if every and self.step % every == 0 and not (ends or stop):
+                    self.save()
+                if ends or stop:
+                    return False
+        finally:
+            self.bar.close()
+            del it  # a DataLoader's workers shut down here, before a checkpoint is written
         return True
 
     def reached_max_steps(self) -> bool:
         return self.cfg.max_steps is not None and self.step >= self.cfg.max_steps
 
-    def log(self, losses: dict, window: dict, bar) -> None:
+    def stop_agreed(self) -> bool:
+        """Whether a stop signal reached this process or, under DDP, any rank: all ranks stop after one step."""
+        if self.distributed:
+            on = self.device if dist.get_backend() == "nccl" else torch.device("cpu")
+            flag = torch.tensor([self.stop_signal], device=on)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            self.stop_signal = int(flag.item())
+        return bool(self.stop_signal)
+
+    def log(self, losses: dict, window: dict) -> None:
         values = torch.stack([losses["loss"], losses["photometric"], losses["smoothness"]]).float()
         if self.distributed:
             dist.all_reduce(values)
@@ -265,14 +380,22 @@ class _Run:
                   "examples_per_s": window["examples"] / max(window["time"], 1e-9),
                   "data_wait_frac": window["wait"] / max(window["time"], 1e-9)}
         self.history.append({"step": self.step, "loss": loss})
+        self.pending = None
         if self.rank != 0:
             return
-        bar.set_postfix(loss=f"{loss:.4f}", ex_s=f"{record['examples_per_s']:.1f}",
-                        wait=f"{record['data_wait_frac']:.0%}")
+        if self.bar is not None:
+            self.bar.set_postfix(loss=f"{loss:.4f}", ex_s=f"{record['examples_per_s']:.1f}",
+                                 wait=f"{record['data_wait_frac']:.0%}")
         _append_jsonl(os.path.join(self.cfg.run_dir, "metrics.jsonl"), record)
         if self.writer is not None:
             for key in ("loss", "photometric", "smoothness", "lr", "examples_per_s", "data_wait_frac"):
                 self.writer.add_scalar(f"train/{key}", record[key], self.step)
+
+    def flush(self) -> None:
+        """Log the last step if it is not yet (an interrupt between steps); alone, since other DDP ranks
+        may not be here to reduce with."""
+        if self.pending is not None and not self.distributed:
+            self.log(*self.pending)
 
     # -- end of epoch ------------------------------------------------------------------------
     @torch.no_grad()
@@ -281,11 +404,13 @@ class _Run:
         self.core.eval()
         panels: list[np.ndarray] = []
         sums, count = {"loss": 0.0, "photometric": 0.0}, 0
+        # Its own tie-break noise: validating (or not, at max_steps) never changes the training's.
+        generator = torch.Generator(self.device).manual_seed(self.cfg.seed + 7919 * self.step)
         source = val_factory() if val_factory is not None else ([self.last_batch] if self.last_batch else [])
         for batch in itertools.islice(source, self.cfg.val_batches):
+            batch, weight = drop_padding(batch)
             batch = to_device(batch, self.device)
-            losses, out = loss_for_batch(self.core, batch, self.loss_cfg, self.cfg.amp,
-                                         self.generator)
+            losses, out = loss_for_batch(self.core, batch, self.loss_cfg, self.cfg.amp, generator, weight)
             for k in sums:
                 sums[k] += float(losses[k])
             count += 1
@@ -307,9 +432,51 @@ class _Run:
     def report(self, val_factory) -> None:
         if self.rank != 0:
             return
-        panels = self.validate(val_factory)
-        image = _report_image(self.history, self.val_history, panels)
-        cv2.imwrite(os.path.join(self.cfg.run_dir, f"epoch_{self.epoch:03d}.png"), image)
+        with self.busy():  # val_history grows before the PNG is written: no checkpoint in between
+            panels = self.validate(val_factory)
+            image = _report_image(self.history, self.val_history, panels)
+            durable.write_bytes(os.path.join(self.cfg.run_dir, f"epoch_{self.epoch:03d}.png"),
+                                cv2.imencode(".png", image)[1].tobytes())
+
+
+@contextmanager
+def _stop_on_signals(run: _Run) -> Iterator[None]:
+    """SIGINT and SIGTERM (what schedulers send) ask the run to stop after the current step, with a
+    checkpoint; a second one interrupts at once (KeyboardInterrupt; checkpointed only between steps)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # handlers can only be set from the main thread: signals keep their default meaning
+        return
+
+    def ask(signum, frame):
+        if run.stop_signal:
+            raise KeyboardInterrupt
+        run.stop_signal = signum
+
+    previous = {s: signal.signal(s, ask) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+def _epochs(run: _Run, factory: BatchesFactory, val_factory) -> None:
+    cfg = run.cfg
+    while run.epoch < cfg.epochs and not run.reached_max_steps():
+        if not run.run_epoch(factory):
+            if not run.stop_signal:  # a stop saves at once: a scheduler's grace period is short
+                run.report(val_factory)
+            run.save()
+            return
+        run.report(val_factory)
+        run.scheduler.step()
+        run.epoch += 1
+        run.batches_in_epoch = run.samples_in_epoch = 0
+        run.save()
+        if cfg.keep_epoch_checkpoints:
+            run.save(f"epoch_{run.epoch - 1:03d}.pt")
+        if run.stop_agreed():
+            return
 
 
 def train(config: TrainConfig, train_batches_factory: BatchesFactory,
@@ -317,28 +484,21 @@ def train(config: TrainConfig, train_batches_factory: BatchesFactory,
           stream_state: Optional[Callable[[int], dict]] = None) -> dict:
     """Train SimVODIS (see the module docstring for the arguments)."""
     run = _Run(config, stream_state)
-    last = os.path.join(run.ckpt_dir, "last.pt")
-    if config.resume and os.path.isfile(last):
-        run.load(last)
     try:
-        while run.epoch < config.epochs and not run.reached_max_steps():
-            if not run.run_epoch(train_batches_factory):
-                run.save()
-                run.report(val_batches_factory)
-                break
-            run.report(val_batches_factory)
-            run.scheduler.step()
-            run.epoch += 1
-            run.batches_in_epoch = run.samples_in_epoch = 0
-            run.save()
-            if config.keep_epoch_checkpoints:
-                run.save(f"epoch_{run.epoch - 1:03d}.pt")
+        with _stop_on_signals(run):
+            run.start()
+            _epochs(run, train_batches_factory, val_batches_factory)
     except KeyboardInterrupt:
-        run.save()
+        if run.whole:  # raised between two steps (e.g. by a data loader): the state is one to keep
+            run.flush()
+            run.save()
         raise
     finally:
         if run.writer is not None:
             run.writer.close()
+    last = os.path.join(run.ckpt_dir, LAST)
+    if run.stop_signal:
+        raise Stopped(run.stop_signal, run.step, last)
     loss = run.history[-1]["loss"] if run.history else float("nan")
     return {"step": run.step, "epoch": run.epoch, "loss": loss, "checkpoint": last,
             "run_dir": config.run_dir, "model": run.core}
@@ -357,12 +517,45 @@ def _append_jsonl(path: str, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-def _tensorboard(run_dir: str):
+def _jsonl_lines(path: str) -> list[tuple[str, dict]]:
+    """(line, record) of each line that parses; a kill mid-append leaves the last one cut."""
+    out = []
+    with open(path) as f:
+        for line in f:
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue
+            if line.endswith("\n") and isinstance(record, dict):
+                out.append((line, record))
+    return out
+
+
+def _remove_stale_temps(folder: str) -> None:
+    """Temp files a killed write left (pipeline/durable.py's names, and the `last.pt.tmp` of older versions);
+    a temp of a process still alive is its write in progress and stays."""
+    for name in os.listdir(folder):
+        if name.endswith(".pt.tmp") or (durable.temp_of(name) and not _alive(int(name.split(".")[-3]))):
+            os.remove(os.path.join(folder, name))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _tensorboard(run_dir: str, purge_step: int):
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:  # tensorboard is optional
         return None
-    return SummaryWriter(os.path.join(run_dir, "tb"))
+    # purge_step hides the events a killed run wrote past the checkpoint it resumes from
+    return SummaryWriter(os.path.join(run_dir, "tb"), purge_step=purge_step)
 
 
 def _depth_panel(frame: torch.Tensor, disp: torch.Tensor) -> np.ndarray:

@@ -150,10 +150,12 @@ def train(
     batch_size: int = typer.Option(4, help="Triplets per step and process."),
     lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: x0.1 every 15 epochs)."),
     max_steps: Optional[int] = typer.Option(None, help="Stop after this many steps (short runs)."),
+    checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
+    log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
     seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
     workers: int = typer.Option(2, help="DataLoader worker processes per training process."),
     device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
-    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (small machines)."),
+    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (fast tests: no COCO weights exist for it)."),
     maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path."),
     no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
     finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
@@ -169,15 +171,17 @@ def train(
     """Train SimVODIS from a mix (CPU or CUDA; DDP under torchrun)."""
     import json
 
-    from model.train import TrainConfig
+    from model.train import Stopped, TrainConfig
     from pipeline.training import load_run, train_from_mix
 
     try:
         if resume is not None:
             mix_path, val_path, workers, config = load_run(resume)
             config.resume, config.progress = True, not quiet
-            if max_steps is not None:
-                config.max_steps = max_steps
+            for name, value in (("max_steps", max_steps), ("checkpoint_every", checkpoint_every),
+                                ("log_every", log_every)):
+                if value is not None:
+                    setattr(config, name, value)
         else:
             if not mix or not out:
                 raise ValueError("give --mix MIX and --out RUN (or --resume RUN)")
@@ -190,11 +194,16 @@ def train(
                                  pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                                  finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level,
                                  scales=scales, no_automask=no_automask, no_min_reprojection=no_min_reprojection,
-                                 no_ssim=no_ssim, progress=not quiet)
+                                 no_ssim=no_ssim, progress=not quiet, checkpoint_every=checkpoint_every,
+                                 log_every=log_every or 10)
         options = json.loads(storage_options) if storage_options else None
         result = train_from_mix(mix_path, config, val_path, workers=workers, storage_options=options)
     except USER_ERRORS as exc:
         fail(exc)
+    except Stopped as stop:
+        typer.echo(f"{config.run_dir}: {stop}; continue with `simvodis-data train --resume {config.run_dir}`",
+                   err=True)
+        raise typer.Exit(128 + stop.signum)
     typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
                f"checkpoint {result['checkpoint']}")
 

@@ -9,14 +9,23 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
-from model.train import TrainConfig, train
-from pipeline.stream import TripletStream
+from pipeline import durable
+from pipeline.errors import InputError
+from pipeline.stream import ShardError, TripletStream
+
+if TYPE_CHECKING:
+    from model.train import TrainConfig
+# model.train is imported where it is used: DataLoader workers import this module for _quiet_worker and
+# need none of the network (1.6 s more at every worker start).
 
 RUN_FILE = "run.json"
+WORKER_GRACE_S = 60  # a DataLoader worker outlives a SIGTERM by at most this long
 
 
 def _init_distributed() -> bool:
@@ -33,23 +42,51 @@ def _init_distributed() -> bool:
 def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, config: TrainConfig) -> None:
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     body = {"mix": mix, "val_mix": val_mix, "workers": workers, "config": dataclasses.asdict(config)}
-    (Path(run_dir) / RUN_FILE).write_text(json.dumps(body, indent=1))
+    durable.write_text(Path(run_dir) / RUN_FILE, json.dumps(body, indent=1))
 
 
 def load_run(run_dir: str | Path) -> tuple[str, str | None, int, TrainConfig]:
+    from model.train import TrainConfig
+
     path = Path(run_dir).expanduser() / RUN_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such run to resume (start one with `simvodis-data train --mix ...`)")
-    body = json.loads(path.read_text())
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    cfg = TrainConfig(**{k: v for k, v in body["config"].items() if k in fields})
-    cfg.pose_kernels = tuple(cfg.pose_kernels)
-    return body["mix"], body["val_mix"], int(body["workers"]), cfg
+        raise InputError(path, "no such run to resume (start one with `simvodis-data train --mix MIX --out RUN`)")
+    try:
+        body = json.loads(path.read_text())
+        fields = {f.name for f in dataclasses.fields(TrainConfig)}
+        cfg = TrainConfig(**{k: v for k, v in body["config"].items() if k in fields})
+        cfg.pose_kernels = tuple(cfg.pose_kernels)
+        return str(body["mix"]), body["val_mix"], int(body["workers"]), cfg
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+        why = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
+        raise InputError(path, f"unreadable run file ({why}); its checkpoints are kept: `simvodis-data train "
+                               f"--mix MIX --out RUN` with the run's options writes it again and resumes") from None
+
+
+def _quiet_worker(worker_id: int) -> None:
+    """DataLoader worker setup: a signal sent to the whole process group (Ctrl-C, a scheduler's SIGTERM)
+    is the main process's to handle; it stops between steps and shuts its workers down. A worker killed
+    under it would fail the step in progress instead."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # SIGTERM is also how the DataLoader ends a worker that does not leave: go within the grace time.
+    signal.signal(signal.SIGTERM, lambda signum, frame: signal.alarm(WORKER_GRACE_S))
+
+
+def shard_error(exc: ShardError, mix: str) -> InputError:
+    """A damaged mix shard as one line naming the file, also when a DataLoader worker re-raised it (its
+    text is then the worker's whole traceback, whose last line is the error)."""
+    last = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+    prefix = f"{ShardError.__module__}.{ShardError.__qualname__}: "
+    text = last[len(prefix):] if last.startswith(prefix) else last
+    path, sep, why = text.partition(": ")
+    return InputError(path, why) if sep else InputError(mix, text)
 
 
 def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, workers: int = 2,
                    storage_options: dict | None = None) -> dict:
     """Train on the mix at `mix` (local path or fsspec URL); returns model.train.train's summary."""
+    from model.train import train
+
     started = _init_distributed()
     try:
         if not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0:
@@ -61,14 +98,17 @@ def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, wo
             stream.set_epoch(epoch)
             if resume_state is not None:
                 stream.load_state_dict(resume_state)
-            return stream.loader(num_workers=workers)
+            return stream.loader(num_workers=workers, worker_init_fn=_quiet_worker if workers else None)
 
         val = None
         if val_mix:
             val_stream = TripletStream(val_mix, shuffle=False, augment=False, batch_size=config.batch_size,
                                        rank=0, world_size=1, storage_options=storage_options)
             val = lambda: val_stream.loader(num_workers=0)
-        return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
+        try:
+            return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
+        except ShardError as exc:
+            raise shard_error(exc, mix) from None
     finally:
         if started:
             torch.distributed.destroy_process_group()
