@@ -132,7 +132,10 @@ def pick_device(name: str) -> torch.device:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    # Contiguous: a DataLoader collates in its workers into contiguous memory but in-process keeps the stream's
+    # channels-first views, and convolutions on the two layouts differ in the last bits. So a run trains the
+    # same with any number of workers, and resumes the same with another.
+    return {k: v.contiguous().to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
 def drop_padding(batch: dict) -> tuple[dict, float]:
