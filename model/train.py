@@ -357,6 +357,7 @@ class _Run:
                     return False
         finally:
             self.bar.close()
+            self.bar = None
             del it  # a DataLoader's workers shut down here, before a checkpoint is written
         return True
 
@@ -523,14 +524,14 @@ def _append_jsonl(path: str, record: dict) -> None:
 def _jsonl_lines(path: str) -> list[tuple[str, dict]]:
     """(line, record) of each line that parses; a kill mid-append leaves the last one cut."""
     out = []
-    with open(path) as f:
+    with open(path, errors="replace") as f:
         for line in f:
             try:
                 record = json.loads(line)
             except ValueError:
                 continue
-            if line.endswith("\n") and isinstance(record, dict):
-                out.append((line, record))
+            if isinstance(record, dict):
+                out.append((line.rstrip("\n") + "\n", record))
     return out
 
 

@@ -155,7 +155,7 @@ def train(
     seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
     workers: int = typer.Option(2, help="DataLoader worker processes per training process."),
     device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
-    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (fast tests: no COCO weights exist for it)."),
+    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (only for fast tests: random weights, no COCO weights exist for it)."),
     maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path."),
     no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
     finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
