@@ -176,33 +176,27 @@ def train(
 
     try:
         if resume is not None:
-            mix_path, val_path, workers, config = load_run(resume)
-            config.resume, config.progress = True, not quiet
-            for name, value in (("max_steps", max_steps), ("checkpoint_every", checkpoint_every),
-                                ("log_every", log_every)):
-                if value is not None:
-                    setattr(config, name, value)
+            mix_path, val_path, workers, config = load_run(  # run_dir: where run.json is, also if moved since
+                resume, run_dir=str(resume.expanduser()), resume=True, progress=not quiet, max_steps=max_steps,
+                checkpoint_every=checkpoint_every, log_every=log_every)
         else:
             if not mix or not out:
                 raise ValueError("give --mix MIX and --out RUN (or --resume RUN)")
             kernels = tuple(int(k) for k in pose_kernels.split(","))
             if len(kernels) != 4:
                 raise ValueError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
-            mix_path, val_path = mix, val_mix
-            config = TrainConfig(run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr,
-                                 max_steps=max_steps, seed=seed, device=device, backbone=backbone,
-                                 pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
-                                 finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level,
-                                 scales=scales, no_automask=no_automask, no_min_reprojection=no_min_reprojection,
-                                 no_ssim=no_ssim, progress=not quiet, checkpoint_every=checkpoint_every,
-                                 log_every=log_every or 10)
-        options = json.loads(storage_options) if storage_options else None
-        result = train_from_mix(mix_path, config, val_path, workers=workers, storage_options=options)
+            mix_path, val_path, config = mix, val_mix, TrainConfig(
+                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
+                checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
+                backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
+                finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level, scales=scales,
+                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
+        result = train_from_mix(mix_path, config, val_path, workers=workers,
+                                storage_options=json.loads(storage_options) if storage_options else None)
     except USER_ERRORS as exc:
         fail(exc)
     except Stopped as stop:
-        typer.echo(f"{config.run_dir}: {stop}; continue with `simvodis-data train --resume {config.run_dir}`",
-                   err=True)
+        typer.echo(f"{config.run_dir}: {stop}; continue with `simvodis-data train --resume {config.run_dir}`", err=True)
         raise typer.Exit(128 + stop.signum)
     typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
                f"checkpoint {result['checkpoint']}")

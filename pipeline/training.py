@@ -45,10 +45,11 @@ def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, c
     durable.write_text(Path(run_dir) / RUN_FILE, json.dumps(body, indent=1))
 
 
-def load_run(run_dir: str | Path) -> tuple[str, str | None, int, TrainConfig]:
+def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
+    """(mix, val_mix, workers, config) of a run folder; `overrides` that are not None replace config fields."""
     from model.train import TrainConfig
 
-    path = Path(run_dir).expanduser() / RUN_FILE
+    path = Path(run).expanduser() / RUN_FILE
     if not path.is_file():
         raise InputError(path, "no such run to resume (start one with `simvodis-data train --mix MIX --out RUN`)")
     try:
@@ -56,11 +57,15 @@ def load_run(run_dir: str | Path) -> tuple[str, str | None, int, TrainConfig]:
         fields = {f.name for f in dataclasses.fields(TrainConfig)}
         cfg = TrainConfig(**{k: v for k, v in body["config"].items() if k in fields})
         cfg.pose_kernels = tuple(cfg.pose_kernels)
-        return str(body["mix"]), body["val_mix"], int(body["workers"]), cfg
+        mix, val_mix, workers = str(body["mix"]), body["val_mix"], int(body["workers"])
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
         why = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
         raise InputError(path, f"unreadable run file ({why}); its checkpoints are kept: `simvodis-data train "
                                f"--mix MIX --out RUN` with the run's options writes it again and resumes") from None
+    for name, value in overrides.items():
+        if value is not None:
+            setattr(cfg, name, value)
+    return mix, val_mix, workers, cfg
 
 
 def _quiet_worker(worker_id: int) -> None:

@@ -271,6 +271,10 @@ def test_train_cli_reports_the_loss_of_a_run_shorter_than_log_every(mix32, tmp_p
     assert [r["step"] for r in _metrics(tmp_path / "run")] == [2]
     loss = _metrics(tmp_path / "run")[0]["loss"]
     assert math.isfinite(loss) and f"step 2, epoch 0, loss {loss:.4f}" in res.stdout
+    moved = shutil.move(tmp_path / "run", tmp_path / "moved")  # run.json names the old folder: resume in the new
+    res = cli("train", "--resume", moved, "--max-steps", "3", "--quiet")
+    assert res.exit_code == 0, res.output
+    assert [r["step"] for r in _metrics(moved)] == [2, 3] and not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("workers", [0, 1])
