@@ -341,12 +341,12 @@ class _Run:
                 window["examples"] += n * self.world
                 tick = done
                 self.bar.update(1)
+                self.pending = (losses, window)  # before the peek, which may raise KeyboardInterrupt
                 ends = self.reached_max_steps()
                 # Peek to know whether this was the epoch's last step (which is logged); not past
                 # max_steps, whose resumed run must find the next batch unread.
                 batch = None if ends else next(it, None)
                 stop = self.stop_agreed()
-                self.pending = (losses, window)
                 if self.step % self.cfg.log_every == 0 or ends or stop or batch is None:
                     self.log(losses, window)
                     window = {"wait": 0.0, "time": 0.0, "examples": 0}

@@ -213,6 +213,16 @@ def test_a_signal_stops_between_steps_with_a_checkpoint(tmp_path, reference, sig
         _assert_same_run(tmp_path, reference)
 
 
+def test_a_keyboard_interrupt_from_the_data_logs_and_saves_the_last_step(tmp_path, reference):
+    def interrupt(epoch, i):
+        if (epoch, i) == (0, 2):  # as a DataLoader re-raises a worker's Ctrl-C
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path, **dict(RUN, log_every=10)), _Epochs(interrupt), lambda: VAL)
+    assert _losses(tmp_path) == reference[0][1:2] and _trainable(tmp_path)[1]["step"] == 2
+
+
 def _with_row(batch, row, pad):
     """The batch with one more sample (`row`'s frames, K) flagged pad or not."""
     out = {k: torch.cat([v, row[k][:1]]) for k, v in batch.items()}
