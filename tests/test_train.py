@@ -34,7 +34,7 @@ def _metrics(run_dir):
 
 
 def _trainable(run_dir):
-    state = torch.load(os.path.join(run_dir, "checkpoints", "last.pt"), weights_only=False)
+    state = torch.load(os.path.join(run_dir, "checkpoints", "last.pt"), weights_only=True)  # plain data only
     return {k: v for k, v in state["model"].items() if k.startswith(("pose.", "depth."))}, state
 
 
