@@ -7,7 +7,9 @@
 rectified already: the camera of image_0X is `P_rect_0X` (K = its left 3x3) at size `S_rect_0X`.
 
 One sequence per drive and camera. No poses. For the frames of the Eigen test split, native-resolution depth
-projected from the velodyne scan goes to `depth_full`; where KITTI's annotated depth maps
+projected from the velodyne scan goes to `depth_full` (camera z, the geometry) and, for camera 2, to
+`depth_eigen` (the Eigen protocol's ground truth, made as monodepth2's export_gt_depth.py makes it, so that
+published numbers are comparable); where KITTI's annotated depth maps
 (`proj_depth/groundtruth/image_0X/%010d.png`, uint16, metres = value / 256) were unpacked into the drive
 folder, they go to `depth_annotated`.
 """
@@ -25,7 +27,7 @@ from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, Sequ
                            input_folders, parse_cameras, parse_float, read_number_rows, read_rgb, read_uint16)
 
 NAME = "kitti"
-VERSION = "1"
+VERSION = "2"  # 2: depth_eigen
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
 READS = ("<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_*_sync/image_0X/timestamps.txt + "
@@ -152,6 +154,38 @@ def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> n
     return depth.reshape(H, W)
 
 
+def eigen_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The Eigen protocol's ground truth (H, W) float32 of a scan: monodepth2's generate_depth_map with
+    vel_depth=True, reproduced rule for rule (docs/FORMAT.md says how it differs from `depth_full`).
+
+    The value is the point's velodyne x (forward), not its camera z; points with x < 0 are dropped (and
+    nothing else: a point with x >= 0 behind the image plane still projects); the pixel is numpy's
+    round-half-to-even of the projection minus 1 on both axes (KITTI's MATLAB devkit is 1-based); where several
+    points share a key the smallest value goes to the pixel of the first of them. The key is monodepth2's
+    sub2ind, v * (W - 1) + u - 1, which also pairs pixel (v, W - 1) with (v + 1, 0): two pixels outside the
+    Garg crop, so no metric sees it, but kept for equality with published ground truth.
+    """
+    W, H = size
+    pts = points[points[:, 0] >= 0].astype(np.float64)  # NaN x fails the test too
+    proj = np.c_[pts[:, :3], np.ones(len(pts))] @ P.T
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN and inf fail every bounds test below
+        u, v = np.round(proj[:, 0] / proj[:, 2]) - 1, np.round(proj[:, 1] / proj[:, 2]) - 1
+        keep = (u >= 0) & (v >= 0) & (u < W) & (v < H)
+    u, v, value = u[keep].astype(np.int64), v[keep].astype(np.int64), pts[keep, 0]
+    depth = np.zeros(H * W)
+    pixel = v * W + u
+    last = np.unique(pixel[::-1], return_index=True)[1]  # plain assignment: the last point on a pixel wins
+    depth[pixel[::-1][last]] = value[::-1][last]
+    key = v * (W - 1) + u - 1
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
+    shared = np.diff(np.r_[starts, len(order)]) > 1
+    if shared.any():
+        smallest = np.minimum.reduceat(value[order], starts)
+        depth[pixel[order[starts]][shared]] = smallest[shared]
+    return np.maximum(depth, 0).astype(np.float32).reshape(H, W)
+
+
 # --- standard splits ---------------------------------------------------------------------------------
 
 
@@ -201,9 +235,11 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         data = FrameData(rgb)
         if velo_P is not None:
             data.depth_full = np.zeros(size[::-1], np.float32)
+            data.extra_depth["depth_eigen"] = np.zeros(size[::-1], np.float32)
             if ref.key in test:
                 scan = read_velodyne(drive / "velodyne_points" / "data" / f"{ref.key:010d}.bin")
                 data.depth_full = project_depth(scan, velo_P, size)
+                data.extra_depth["depth_eigen"] = eigen_depth(scan, velo_P, size)
         if has_annotated:
             png = annotated / f"{ref.key:010d}.png"  # KITTI leaves out each drive's first and last 5 frames
             data.extra_depth["depth_annotated"] = (read_uint16(png, size).astype(np.float32) / ANNOTATED_SCALE
@@ -218,7 +254,8 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         splits={} if is_test else {i: s for i, s in eigen_zhou().get((drive.name, cam), {}).items() if i < len(frames)},
         default_split="test" if is_test else None,
         depth_full_size=size if velo_P is not None else None,
-        extra_depth_sizes={"depth_annotated": size} if has_annotated else {},
+        extra_depth_sizes={**({"depth_eigen": size} if velo_P is not None else {}),
+                           **({"depth_annotated": size} if has_annotated else {})},
         extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam})
 
 

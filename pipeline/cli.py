@@ -208,6 +208,12 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     run_demo(out, frames, echo=typer.echo)
 
 
+# `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)
+from pipeline.evaluate.cli import app as eval_app  # noqa: E402
+
+app.add_typer(eval_app, name="eval")
+
+
 def main() -> None:
     app()
 

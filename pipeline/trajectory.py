@@ -1,5 +1,5 @@
-"""Camera trajectories: the network's triplet poses turned into consecutive steps, chained, and written as
-TUM and KITTI trajectory files.
+"""Camera trajectories: the network's triplet poses turned into consecutive steps, chained, and written and read
+as TUM and KITTI trajectory files.
 
 Conventions (docs/FORMAT.md): poses are camera-to-world 4x4 matrices. A *step* T_{k+1<-k} maps points in
 camera k into camera k+1 (inv(G_{k+1}) @ G_k for camera-to-world G), which is what the network's
@@ -11,6 +11,12 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from pipeline.errors import InputError
+
+FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
+QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused
+MAX_TRAJECTORY_BYTES = 1 << 30
 
 
 def steps_from_triplets(T_prev_centre: np.ndarray, T_next_centre: np.ndarray) -> np.ndarray:
@@ -57,3 +63,88 @@ def _write(path: str | Path, lines: list[str]) -> Path:
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+# --- reading ------------------------------------------------------------------------------------------------
+
+
+def trajectory_format(path: str | Path) -> str:
+    """`tum` or `kitti`, from the number of fields on the file's first pose line."""
+    for n, fields in _rows(path):
+        for name, width in FORMATS.items():
+            if len(fields) == width:
+                return name
+        raise InputError(path, f"{len(fields)} fields: neither a TUM (8) nor a KITTI (12) trajectory line", line=n)
+    raise InputError(path, "no poses in the file")
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM trajectory (`timestamp tx ty tz qx qy qz qw`, '#' comments) as timestamps (N,) and camera-to-world
+    poses (N, 4, 4). Timestamps must increase strictly; quaternions are normalized within 1e-3 of unit length."""
+    lines, values = _numbers(path, FORMATS["tum"], "timestamp tx ty tz qx qy qz qw")
+    stamps = values[:, 0]
+    for k in np.flatnonzero(np.diff(stamps) <= 0):
+        what = "duplicate timestamp" if stamps[k + 1] == stamps[k] else "timestamps out of order"
+        raise InputError(path, f"{what} ({stamps[k + 1]:.6f} after {stamps[k]:.6f})", line=lines[k + 1])
+    norms = np.linalg.norm(values[:, 4:], axis=1)
+    for k in np.flatnonzero(np.abs(norms - 1) > QUATERNION_TOLERANCE):
+        raise InputError(path, f"quaternion of norm {norms[k]:.6f} is not a rotation (qx qy qz qw of unit length)",
+                         line=lines[k])
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(values[:, 4:] / norms[:, None]).as_matrix()
+    poses[:, :3, 3] = values[:, 1:4]
+    return stamps, poses
+
+
+def read_kitti(path: str | Path) -> np.ndarray:
+    """A KITTI trajectory (12 numbers a line: the top 3x4 of a camera-to-world pose, row-major) as (N, 4, 4)."""
+    _, values = _numbers(path, FORMATS["kitti"], "a 3x4 row-major pose")
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3, :4] = values.reshape(-1, 3, 4)
+    return poses
+
+
+def _rows(path: str | Path):
+    """(line number, fields) of each non-blank, non-comment line; commas count as spaces, as the TUM tools read them."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_TRAJECTORY_BYTES:
+            raise InputError(path, f"{path.stat().st_size} bytes: too large for a trajectory file")
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a trajectory file") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    for n, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            yield n, line.replace(",", " ").split()
+
+
+def _numbers(path: str | Path, width: int, layout: str) -> tuple[list[int], np.ndarray]:
+    lines, rows = [], []
+    for n, fields in _rows(path):
+        if len(fields) != width:
+            raise InputError(path, f"expected {width} numbers ({layout}), found {len(fields)}", line=n)
+        try:
+            row = [float(f) for f in fields]
+        except ValueError:
+            bad = next(f for f in fields if not _is_float(f))
+            raise InputError(path, f"not a number: {bad!r}", line=n) from None
+        if not np.all(np.isfinite(row)):
+            raise InputError(path, "not a finite number", line=n)
+        lines.append(n)
+        rows.append(row)
+    if not rows:
+        raise InputError(path, "no poses in the file")
+    return lines, np.array(rows, np.float64)
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -1,0 +1,149 @@
+"""`simvodis-data eval depth | pose | trajectory | table`: thin wrappers over pipeline/evaluate (docs/EVAL.md)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from pipeline.errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
+USER_ERRORS = (InputError, ValueError, KeyError, FileNotFoundError)
+HELP = {"help_option_names": ["-h", "--help"]}
+
+
+def _fail(exc: BaseException) -> None:
+    msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, device: str, batch_size: int):
+    from pipeline.evaluate.predict import Predictor
+
+    given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
+    if given != 1:
+        raise ValueError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
+    return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
+
+
+@app.command(context_settings=HELP)
+def depth(
+    split: str = typer.Option(..., "--split", help="eigen (697 KITTI frames), eigen_benchmark (652), make3d (134), "
+                                                   "nyu (654), tum, 7scenes (every frame of the test-split sequences)."),
+    data: Path = typer.Option(..., "--data", help="DATA folder holding the ingested DATA/<dataset> stores."),
+    run: Optional[Path] = typer.Option(None, "--run", help="A training run folder (its last checkpoint)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
+    predictions: Optional[Path] = typer.Option(None, "--predictions", help="Anyone's (N, h, w) .npy of disparities in "
+                                               "the order of the split's list, predicted on the whole source image."),
+    predictions_are: str = typer.Option("disparity", help="disparity (monodepth2's --ext_disp_to_eval) or depth."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and PNG panels."),
+    protocol: str = typer.Option("paper", help="make3d only: paper (the 1704x511 band vs laser rows 21:33) or godard "
+                                               "(2:1 centre crop, rows 17:38, 70 m, log10; a model needs a Make3D store "
+                                               "ingested at a 2:1 --size, e.g. 640x320)."),
+    cap: Optional[float] = typer.Option(None, help="tum and 7scenes only: depth cap in metres (default 80 as "
+                                                   "SimVODIS; 10 is the common indoor choice)."),
+    no_median_scaling: bool = typer.Option(False, "--no-median-scaling", help="For metric-depth models."),
+    scale_factor: float = typer.Option(1.0, help="Multiply predicted depths by this before any scaling."),
+    partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found when some of the split's are not in DATA."),
+    sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="tum / 7scenes: test sequences to evaluate."),
+    frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth frame."),
+    batch_size: int = typer.Option(8, help="Frames per network call."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
+    from pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
+
+    try:
+        predictor = _predictor(run, checkpoint, predictions, device, batch_size)
+        options = DepthOptions(split=split, data=data, out=out, cap=cap, protocol=protocol,
+                               median_scaling=not no_median_scaling, scale_factor=scale_factor, partial=partial,
+                               sequences=sequences or None, frames_step=frames_step, progress=not quiet)
+        body = evaluate_depth(options, predictor, predictions, predictions_are)
+    except USER_ERRORS as exc:
+        _fail(exc)
+    typer.echo(format_result(body))
+
+
+@app.command(context_settings=HELP)
+def pose(
+    data: Path = typer.Option(..., "--data", help="DATA folder holding DATA/kitti-odometry."),
+    sequences: List[str] = typer.Option(["09", "10"], "--sequences", help="KITTI odometry sequences (their test lists)."),
+    run: Optional[Path] = typer.Option(None, "--run", help="A training run folder (its last checkpoint)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
+    predictions: Optional[List[Path]] = typer.Option(None, "--predictions", help="Per sequence (in --sequences order) "
+                                                     "an (N, 4, 4) .npy of relative poses frame k -> k+1 (monodepth2's poses.npy)."),
+    snippet: int = typer.Option(5, help="Snippet length in frames (monodepth2: 5; SimVODIS's own script: 3)."),
+    rpe_delta: str = typer.Option("1", help="RPE over N frames, or N metres as Nm."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv, trajectories, top views."),
+    partial: bool = typer.Option(False, "--partial", help="Evaluate the steps found when the store lacks some."),
+    batch_size: int = typer.Option(8, help="Triplets per network call."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Snippet ATE on KITTI odometry (monodepth2's protocol), with APE/RPE of the whole predicted trajectories."""
+    from pipeline.evaluate.pose import PoseOptions, evaluate_pose, format_pose
+
+    try:
+        predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
+        options = PoseOptions(data=data, sequences=tuple(f"{int(s):02d}" if s.isdigit() else s for s in sequences),
+                              out=out, snippet=snippet, rpe_delta=rpe_delta, partial=partial, progress=not quiet)
+        body = evaluate_pose(options, predictor, predictions or None)
+    except USER_ERRORS as exc:
+        _fail(exc)
+    typer.echo(format_pose(body))
+
+
+@app.command(context_settings=HELP)
+def trajectory(
+    estimate: Path = typer.Argument(..., help="The estimated trajectory file."),
+    groundtruth: Path = typer.Argument(..., help="The ground-truth trajectory file."),
+    format: Optional[str] = typer.Option(None, "--format", help="tum (timestamp tx ty tz qx qy qz qw) or kitti "
+                                                                "(12 numbers, 3x4 camera-to-world); default: from the files."),
+    align: str = typer.Option("sim3", help="Umeyama alignment: se3, sim3 (monocular methods), scale or none."),
+    rpe_delta: str = typer.Option("1", help="RPE over N frames, or N metres as Nm."),
+    snippet: Optional[int] = typer.Option(None, help="Also monodepth2's snippet ATE over N-frame snippets."),
+    max_dt: float = typer.Option(0.02, help="TUM: largest time difference of an associated pair (s)."),
+    offset: float = typer.Option(0.0, help="TUM: seconds added to the estimate's timestamps."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and a top view."),
+) -> None:
+    """APE and RPE of a trajectory against ground truth, with evo's definitions."""
+    from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+
+    try:
+        if format is not None and format not in ("tum", "kitti"):
+            raise ValueError(f"--format must be tum or kitti, got {format!r}")
+        body = evaluate_trajectory(estimate, groundtruth, TrajectoryOptions(format, align, rpe_delta, snippet, max_dt,
+                                                                            offset, out))
+    except USER_ERRORS as exc:
+        _fail(exc)
+    typer.echo(format_trajectory(body))
+
+
+@app.command(context_settings=HELP)
+def table(
+    run: List[str] = typer.Option(..., "--run", help="LABEL=RUN_FOLDER, repeated: k, o, r, i, a (any subset)."),
+    data: Path = typer.Option(..., "--data", help="DATA folder with kitti, make3d, tum and 7scenes stores."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for table.md, table.csv, table.json and each run's metrics."),
+    cap: Optional[float] = typer.Option(None, help="Depth cap of the tum and 7scenes columns (default 80)."),
+    partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found where DATA lacks some."),
+    frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth frame."),
+    batch_size: int = typer.Option(8, help="Frames per network call."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
+    from pipeline.evaluate.depth import DepthOptions
+    from pipeline.evaluate.table import heterogeneity_table, markdown, parse_runs
+
+    try:
+        runs = parse_runs(run)
+        options = DepthOptions(split="eigen", data=data, out=out, cap=cap, partial=partial, frames_step=frames_step,
+                               progress=not quiet)
+        result = heterogeneity_table(runs, options, device, batch_size)
+    except USER_ERRORS as exc:
+        _fail(exc)
+    typer.echo(markdown(result))

@@ -1,0 +1,133 @@
+"""What evaluation writes and prints: metrics.json (last: its presence means the folder is complete),
+per_frame.csv, PNG panels, and tables rounded to 3 decimals in the paper's column order."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline import durable
+
+METRICS_FILE = "metrics.json"
+PANEL_WIDTH = 640
+
+
+def prepare(out: str | Path | None) -> Path | None:
+    """The output folder, made; a metrics.json of an earlier run is removed first, so that a run that stops
+    half way never leaves a folder that looks complete."""
+    if out is None:
+        return None
+    out = Path(out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / METRICS_FILE).unlink(missing_ok=True)
+    return out
+
+
+def _clean(value):
+    """JSON without NaN: a metric that could not be computed is null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.generic):
+        return _clean(value.item())
+    return value
+
+
+def write_json(path: Path, body: dict) -> Path:
+    return durable.write_text(path, json.dumps(_clean(body), indent=1, default=str) + "\n")
+
+
+def write_csv(path: Path, rows: list[dict], columns: list[str]) -> Path:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
+    return durable.write_text(path, buf.getvalue())
+
+
+def write_png(path: Path, image: np.ndarray) -> Path:
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed")
+    return durable.write_bytes(path, data.tobytes())
+
+
+def table(rows: dict[str, dict[str, float]], columns: list[str], labels: dict[str, str] | None = None,
+          first: str = "") -> str:
+    """A plain-text table: one row per key, the columns' values with 3 decimals ("-" where absent)."""
+    labels = labels or {}
+    heads = [first] + [labels.get(c, c) for c in columns]
+    body = [[name] + [_fmt(values.get(c)) for c in columns] for name, values in rows.items()]
+    widths = [max(len(r[i]) for r in [heads] + body) for i in range(len(heads))]
+    line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([line(heads)] + [line(r) for r in body])
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value:.3f}"
+
+
+# --- pictures -------------------------------------------------------------------------------------------
+
+
+def colour(values: np.ndarray, mask: np.ndarray, lo: float, hi: float, cmap: int = cv2.COLORMAP_MAGMA) -> np.ndarray:
+    """A map coloured over [lo, hi] (BGR); pixels outside `mask` black."""
+    norm = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, 1e-9), 0, 1)
+    out = cv2.applyColorMap((norm * 255).astype(np.uint8), cmap)
+    out[~mask] = 0
+    return out
+
+
+def _fit(img: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
+    h = max(1, round(img.shape[0] * width / img.shape[1]))
+    return cv2.resize(img, (width, h), interpolation=cv2.INTER_NEAREST if img.shape[1] < width else cv2.INTER_AREA)
+
+
+def depth_panel(rgb: np.ndarray, gt: np.ndarray, pred: np.ndarray, mask: np.ndarray, title: str) -> np.ndarray:
+    """Image, ground truth, prediction and |error| / gt, stacked (BGR). Sparse ground truth is dilated for
+    display only; the prediction is shown where it was evaluated or could be."""
+    lo, hi = (float(np.percentile(gt[mask], 2)), float(np.percentile(gt[mask], 98))) if mask.any() else (0.0, 1.0)
+    grow = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 if m.mean() < 0.2 else m
+    shown = cv2.dilate(np.where(mask, gt, 0).astype(np.float32), np.ones((3, 3), np.uint8)) if mask.mean() < 0.2 else gt
+    err = np.where(mask, np.abs(gt - pred) / np.where(mask, gt, 1), 0)
+    rows = [cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
+            colour(1 / np.maximum(shown, 1e-3), grow(mask), 1 / max(hi, 1e-3), 1 / max(lo, 1e-3)),
+            colour(1 / np.maximum(pred, 1e-3), np.isfinite(pred), 1 / max(hi, 1e-3), 1 / max(lo, 1e-3)),
+            colour(err, grow(mask), 0.0, 0.5, cv2.COLORMAP_JET)]
+    stacked = np.concatenate([_fit(r) for r in rows], 0)
+    cv2.putText(stacked, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return stacked
+
+
+def top_view(trajectories: dict[str, np.ndarray], size: int = 640) -> np.ndarray:
+    """Camera positions seen from above (x right, z up the page: the camera's y points down), one colour each."""
+    colours = [(60, 60, 60), (40, 40, 220), (200, 120, 0), (0, 160, 0)]
+    canvas = np.full((size, size, 3), 255, np.uint8)
+    xz = {k: np.asarray(v)[:, [0, 2]] for k, v in trajectories.items() if len(v)}
+    if not xz:
+        return canvas
+    allp = np.concatenate(list(xz.values()))
+    lo, span = allp.min(0), max(float(np.ptp(allp, 0).max()), 1e-6)
+    m = 40
+    for n, (name, p) in enumerate(xz.items()):
+        px = m + (p[:, 0] - lo[0]) / span * (size - 2 * m)
+        pz = size - m - (p[:, 1] - lo[1]) / span * (size - 2 * m)
+        pts = np.stack([px, pz], 1).round().astype(np.int32)
+        cv2.polylines(canvas, [pts], False, colours[n % len(colours)], 2, cv2.LINE_AA)
+        cv2.putText(canvas, name, (m, 20 + 18 * n), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[n % len(colours)], 1,
+                    cv2.LINE_AA)
+    cv2.putText(canvas, f"{span:.2f} across", (size - 160, size - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    return canvas

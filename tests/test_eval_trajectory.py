@@ -1,0 +1,205 @@
+"""`eval trajectory`: TUM/KITTI files read with every refusal, the TUM benchmark's association, Umeyama, and
+APE/RPE equal to evo's (when evo is installed) and to an independent computation on files made here."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import cli
+from pipeline.errors import InputError
+from pipeline.evaluate import trajectory_error as te
+from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+from pipeline.scenegen.render import indoor_path, outdoor_path
+from pipeline.trajectory import read_kitti, read_tum, write_kitti, write_tum
+
+
+def _sim3(scale: float, seed: int = 0) -> np.ndarray:
+    S = np.eye(4)
+    S[:3, :3] = scale * Rotation.from_rotvec(np.random.default_rng(seed).normal(0, 0.8, 3)).as_matrix()
+    S[:3, 3] = [3.0, -1.0, 2.0]
+    return S
+
+
+def _perturbed(gt: np.ndarray, scale: float, noise: float, seed: int = 1) -> np.ndarray:
+    """The ground truth seen through a known Sim(3) (a monocular estimate's frame and scale), plus noise."""
+    rng = np.random.default_rng(seed)
+    S = _sim3(scale, seed)
+    est = np.array(gt)
+    est[:, :3, 3] = (S[:3, :3] @ gt[:, :3, 3].T).T + S[:3, 3] + rng.normal(0, noise, (len(gt), 3))
+    est[:, :3, :3] = (S[:3, :3] / scale) @ gt[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.01, (len(gt), 3))).as_matrix()
+    return est
+
+
+@pytest.fixture(scope="module")
+def tum_files(tmp_path_factory):
+    """A 30 Hz ground truth and an estimate at the camera's own (jittered) times, offset by a known Sim(3)."""
+    d = tmp_path_factory.mktemp("traj")
+    t_gt = 1305031102.0 + np.arange(0, 20, 1 / 30)
+    gt = indoor_path(t_gt - t_gt[0])
+    t_est = t_gt[::3] + np.random.default_rng(3).uniform(-0.004, 0.004, len(t_gt[::3]))
+    est = _perturbed(gt[::3], 0.37, 0.01)
+    write_tum(d / "gt.txt", t_gt, gt, comment="ground truth")
+    write_tum(d / "est.txt", t_est, est)
+    return d / "est.txt", d / "gt.txt", gt[::3], est
+
+
+def _independent_ape_sim3(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Horn/Umeyama written out separately: Sim(3) from the positions' cross-covariance, then the residuals."""
+    x, y = est[:, :3, 3], gt[:, :3, 3]
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    U, D, Vt = np.linalg.svd(yc.T @ xc)
+    d = np.sign(np.linalg.det(U @ Vt))
+    R = U @ np.diag([1, 1, d]) @ Vt
+    s = (D * [1, 1, d]).sum() / (xc ** 2).sum()
+    return np.linalg.norm(s * xc @ R.T - yc, axis=1)
+
+
+def test_sim3_ape_on_files_matches_an_independent_computation(tum_files, tmp_path):
+    est_file, gt_file, gt, est = tum_files
+    body = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(out=tmp_path))
+    assert body["poses"]["matched"] == len(est)  # every estimate pose finds its ground-truth pose
+    errors = _independent_ape_sim3(est, gt)
+    assert body["ape"]["rmse"] == pytest.approx(np.sqrt(np.mean(errors ** 2)), rel=1e-6)
+    assert body["ape"]["max"] == pytest.approx(errors.max(), rel=1e-6)
+    assert body["alignment"]["scale"] == pytest.approx(1 / 0.37, rel=0.01)
+    # the noise (1 cm a axis in the estimate's units, so sqrt(3) cm / 0.37 in the ground truth's), nothing more
+    assert 0.8 < body["ape"]["rmse"] * 0.37 / (0.01 * np.sqrt(3)) < 1.1
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["ape"]["rmse"] == body["ape"]["rmse"] and (tmp_path / "top_view.png").is_file()
+    se3 = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(align="se3"))
+    assert se3["ape"]["rmse"] > 10 * body["ape"]["rmse"]  # the scale left uncorrected
+
+
+@pytest.mark.parametrize("align", ["sim3", "se3", "scale", "none"])
+@pytest.mark.parametrize("delta", ["1", "4", "0.5m"])
+def test_numbers_equal_evos(tum_files, align, delta):
+    evo = pytest.importorskip("evo")  # noqa: F841  (a test-only dependency)
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    est_file, gt_file, _, _ = tum_files
+    ref, est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(gt_file)),
+                                           file_interface.read_tum_trajectory_file(str(est_file)), max_diff=0.02)
+    if align != "none":
+        est.align(ref, correct_scale=align in ("sim3", "scale"), correct_only_scale=align == "scale")
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    unit = metrics.Unit.meters if delta.endswith("m") else metrics.Unit.frames
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, float(delta.rstrip("m")), unit, all_pairs=False)
+    rpe.process_data((ref, est))
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(align=align, rpe_delta=delta))
+    for name, stats in (("ape", ape.get_all_statistics()), ("rpe", rpe.get_all_statistics())):
+        for key, value in stats.items():
+            assert ours[name][key] == pytest.approx(value, rel=1e-7, abs=1e-12), (name, key)
+    assert ours["rpe"]["pairs"] == len(rpe.error)
+
+
+def test_association_is_the_tum_benchmarks():
+    """Greedy one-to-one by smallest difference (evaluate_ate.py), against a direct re-implementation."""
+    rng = np.random.default_rng(5)
+    a = np.sort(rng.uniform(0, 10, 300))
+    b = np.sort(rng.uniform(0, 10, 200))
+
+    def reference(first, second, offset, max_difference):
+        candidates = sorted((abs(x - (y + offset)), x, y) for x in first for y in second if abs(x - (y + offset)) < max_difference)
+        left_a, left_b, out = set(first), set(second), []
+        for _, x, y in candidates:
+            if x in left_a and y in left_b:
+                left_a.remove(x)
+                left_b.remove(y)
+                out.append((x, y))
+        return sorted(out)
+
+    for offset in (0.0, 0.013):
+        pairs = te.associate(a, b, 0.02, offset)
+        assert [(a[i], b[j]) for i, j in pairs] == reference(list(a), list(b), offset, 0.02)
+        assert len(set(pairs[:, 1])) == len(pairs)  # one-to-one
+
+
+def test_snippet_ate_between_two_files(tmp_path):
+    gt = outdoor_path(np.arange(40) * 0.1)
+    est = np.array(gt)
+    est[:, :3, 3] *= 0.2  # a whole trajectory at another scale: each snippet's own scale absorbs it
+    write_kitti(tmp_path / "gt.txt", gt)
+    write_kitti(tmp_path / "est.txt", est)
+    body = evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.txt", TrajectoryOptions(snippet=5))
+    assert body["format"] == "kitti" and body["snippet"]["count"] == 39 and body["snippet"]["mean"] < 1e-9
+    assert body["ape"]["rmse"] < 1e-9  # Sim(3) alignment undoes the scale
+
+
+def test_files_round_trip_and_quaternions_are_normalized(tmp_path):
+    G = indoor_path(np.arange(5) * 0.3)
+    path = write_tum(tmp_path / "t.txt", np.arange(5) + 0.5, G)
+    t, poses = read_tum(path)
+    np.testing.assert_allclose(poses, G, atol=1e-8)
+    lines = path.read_text().splitlines()
+    fields = lines[2].split()
+    fields[4:] = [f"{float(v) * 1.0005:.9f}" for v in fields[4:]]  # a rounded file: norm 1.0005, normalized
+    path.write_text("\n".join(lines[:2] + [" ".join(fields)] + lines[3:]) + "\n")
+    np.testing.assert_allclose(read_tum(path)[1][1], G[1], atol=1e-6)
+    np.testing.assert_allclose(read_kitti(write_kitti(tmp_path / "k.txt", G)), G, atol=1e-8)
+
+
+def _damage_tum(tmp_path, edit) -> tuple:
+    G = indoor_path(np.arange(6) * 0.3)
+    path = write_tum(tmp_path / "est.txt", np.arange(6) * 0.1 + 7, G)
+    write_tum(tmp_path / "gt.txt", np.arange(6) * 0.1 + 7, G)
+    lines = path.read_text().splitlines()
+    lines[3] = edit(lines[3], lines[2])
+    path.write_text("\n".join(lines) + "\n")
+    return path, tmp_path / "gt.txt"
+
+
+BAD_TUM = [
+    (lambda line, prev: " ".join(line.split()[:7]), "est.txt:4", "expected 8 numbers"),
+    (lambda line, prev: line + " 0.5", "est.txt:4", "found 9"),
+    (lambda line, prev: prev, "est.txt:4", "duplicate timestamp"),
+    (lambda line, prev: "1.0 " + " ".join(line.split()[1:]), "est.txt:4", "out of order"),
+    (lambda line, prev: " ".join(line.split()[:4] + ["0.5", "0.5", "0.5", "0.6"]), "est.txt:4", "not a rotation"),
+    (lambda line, prev: " ".join(line.split()[:3] + ["abc"] + line.split()[4:]), "est.txt:4", "not a number"),
+]
+
+
+@pytest.mark.parametrize("edit,where,what", BAD_TUM)
+def test_bad_tum_files_are_refused_by_line(tmp_path, edit, where, what):
+    est, gt = _damage_tum(tmp_path, edit)
+    res = cli("eval", "trajectory", est, gt, "--out", tmp_path / "out")
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and where in err[0] and what in err[0], res.stderr
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_no_timestamp_within_max_dt(tmp_path):
+    G = indoor_path(np.arange(6) * 0.3)
+    write_tum(tmp_path / "est.txt", np.arange(6) * 0.1 + 100, G)
+    write_tum(tmp_path / "gt.txt", np.arange(6) * 0.1 + 7, G)
+    res = cli("eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "est.txt: no timestamp within 0.02 s" in res.stderr
+    assert not (tmp_path / "out" / "metrics.json").exists()
+    res = cli("eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--offset", "-93")
+    assert res.exit_code == 0, res.output  # the offset moves the estimate onto the ground truth's clock
+
+
+def test_a_kitti_line_of_11_numbers(tmp_path):
+    G = outdoor_path(np.arange(6) * 0.1)
+    write_kitti(tmp_path / "gt.txt", G)
+    lines = write_kitti(tmp_path / "est.txt", G).read_text().splitlines()
+    lines[4] = " ".join(lines[4].split()[:11])
+    (tmp_path / "est.txt").write_text("\n".join(lines) + "\n")
+    res = cli("eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--format", "kitti")
+    assert res.exit_code == 2 and "est.txt:5: expected 12 numbers" in res.stderr and "found 11" in res.stderr
+
+
+def test_mixed_formats_and_lengths_are_refused(tmp_path):
+    G = outdoor_path(np.arange(6) * 0.1)
+    write_kitti(tmp_path / "gt.txt", G)
+    write_kitti(tmp_path / "short.txt", G[:5])
+    write_tum(tmp_path / "tum.txt", np.arange(6) * 0.1, G)
+    with pytest.raises(InputError, match="short.txt: 5 poses"):
+        evaluate_trajectory(tmp_path / "short.txt", tmp_path / "gt.txt", TrajectoryOptions())
+    with pytest.raises(InputError, match="tum.txt: a TUM trajectory, but"):
+        evaluate_trajectory(tmp_path / "tum.txt", tmp_path / "gt.txt", TrajectoryOptions())
