@@ -202,7 +202,7 @@ def train(
 @app.command()
 def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo in (default: a temporary one)."),
          frames: int = typer.Option(48, help="Frames of the generated sequence.")) -> None:
-    """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train."""
+    """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train, eval."""
     from pipeline.demo import run_demo
 
     run_demo(out, frames, echo=typer.echo)

@@ -1,7 +1,8 @@
 """`simvodis-data demo`: the whole pipeline on a generated sequence, no download needed.
 
-Render a room in TUM RGB-D's layout, ingest it, mix it as variant r, stream a few augmented batches and
-train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded).
+Render a room in TUM RGB-D's layout, ingest it, mix it as variant r, stream a few augmented batches,
+train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded),
+and evaluate the run (depth and trajectory) on a generated test sequence it never saw.
 """
 from __future__ import annotations
 
@@ -21,15 +22,16 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
     """Generate, ingest, inspect, mix, stream and train; returns the demo folder."""
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
     echo(f"demo folder: {root}")
-    echo(f"[1/5] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
+    echo(f"[1/6] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
     seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
-    echo("[2/5] ingest tum")
+    echo("[2/6] ingest tum")
     # 320x96 rather than the paper's 640x192, so that the CPU training steps below take seconds, not minutes
     ingest("tum", [seq], root / "data", IngestOptions(size=DEMO_SIZE, triplet_dt=0.2, overwrite=True))
     echo(inspect_dataset(root / "data" / "tum"))
     mix_dir = mix_demo(root, echo)
     stream_demo(mix_dir, echo)
     train_demo(root, mix_dir, steps, echo)
+    eval_demo(root, root / "runs" / "demo", echo)
     return root
 
 
@@ -37,7 +39,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
     from pipeline.mix import inspect_mix, mix
     from pipeline.recipes import variant
 
-    echo("[3/5] mix --variant r")
+    echo("[3/6] mix --variant r")
     mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
     echo(inspect_mix(root / "mixes" / "r"))
     return root / "mixes" / "r"
@@ -46,7 +48,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
 def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) -> None:
     from pipeline.stream import TripletStream
 
-    echo("[4/5] stream: TripletStream(augment=True) through a DataLoader")
+    echo("[4/6] stream: TripletStream(augment=True) through a DataLoader")
     stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=4)
     start, n = time.perf_counter(), 0
     for i, batch in enumerate(stream.loader(num_workers=0)):
@@ -61,8 +63,32 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
     from model.train import TrainConfig
     from pipeline.training import train_from_mix
 
-    echo(f"[5/5] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
+    echo(f"[5/6] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
     config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
                          backbone="resnet18", pretrained=False, pose_level="p3", log_every=1)
     result = train_from_mix(str(mix_dir), config, workers=0)
     echo(f"  run folder {result['run_dir']}: step {result['step']}, loss {result['loss']:.4f}")
+
+
+def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 16) -> None:
+    """`eval depth --split tum` and `eval trajectory` on a generated test sequence (another stretch of the room)."""
+    from pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
+    from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from pipeline.evaluate.predict import Predictor
+    from pipeline.store import open_store
+    from pipeline.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
+
+    echo(f"[6/6] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
+    seq = write_tum(root / "raw_test", frames=frames, freiburg=1, name="demo_test", seed=1)
+    ingest("tum", [seq], root / "test_data", IngestOptions(size=DEMO_SIZE, split="test", overwrite=True), progress=False)
+    predictor = Predictor.load(run=run, device="cpu")
+    body = evaluate_depth(DepthOptions(split="tum", data=root / "test_data", out=root / "eval" / "depth",
+                                       progress=False), predictor)
+    echo(format_result(body))
+    group = open_store(root / "test_data" / "tum")[seq.name]
+    prev, nxt = predictor.triplet_poses(lambda k: group["rgb"][k], group["rgb"].shape[0])
+    estimate = write_trajectory(root / "eval" / "trajectory.txt", group["timestamp"][:],
+                                chain_camera_to_world(steps_from_triplets(prev, nxt)), comment="demo run, network units")
+    body = evaluate_trajectory(estimate, seq / "groundtruth.txt", TrajectoryOptions(out=root / "eval" / "trajectory"))
+    echo(format_trajectory(body))
+    echo(f"  metrics in {root / 'eval'} (metrics.json, per_frame.csv, PNG panels)")

@@ -176,14 +176,32 @@ def on_grid(store: splits.Store, frame: splits.Frame, pred: np.ndarray, theirs: 
         if p.crop == "nyu":
             crop = splits.nyu_crop_mask(*resample.stored_sources(view), view.native_size)
     else:
-        gt = gt[p.grid_rows[0]:p.grid_rows[1]]
-        grid = resample.on_region(pred, view, theirs, region_of(p.region, view.native_size))
-        if p.region == "band":  # the paper: the band's prediction resized onto the laser rows
-            grid = resample.resize(grid, gt.shape[::-1])
-        else:  # Godard: the laser rows resized (nearest) onto the prediction
-            gt = cv2.resize(gt, grid.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        gt, grid = _make3d(gt, pred, view, theirs, p)
         crop = np.ones(gt.shape, bool)
     return gt, grid, store.valid(gt) & crop
+
+
+def _make3d(grid_truth: np.ndarray, pred: np.ndarray, view: resample.View, theirs: bool,
+            p: splits.Protocol) -> tuple[np.ndarray, np.ndarray]:
+    """Make3D's laser rows and the prediction on the same grid.
+
+    paper: our band prediction resized onto laser rows 21:33 (SimVODIS's script); a whole-image prediction is
+    resized to the whole laser grid first (monodepth2's resize to the ground truth), then cut to those rows.
+    godard: laser rows 17:38 resized (nearest) onto the prediction of the 2:1 centre crop."""
+    top, bottom = p.grid_rows
+    gt = grid_truth[top:bottom]
+    if p.region == "band":
+        if theirs:
+            return gt, resample.resize(pred, grid_truth.shape[::-1])[top:bottom]
+        band = resample.on_region(pred, view, False, region_of("band", view.native_size))
+        return gt, resample.resize(band, gt.shape[::-1])
+    x0, y0, w, h = region_of("half", view.native_size)
+    if theirs:  # the crop in the prediction's own pixels
+        (W, H), (pw, ph) = view.native_size, pred.shape[::-1]
+        half = np.asarray(pred, np.float32)[round(y0 * ph / H):round((y0 + h) * ph / H), round(x0 * pw / W):round((x0 + w) * pw / W)]
+    else:
+        half = resample.on_region(pred, view, False, (x0, y0, w, h))
+    return cv2.resize(gt, half.shape[::-1], interpolation=cv2.INTER_NEAREST), half
 
 
 def score_frame(store: splits.Store, frame: splits.Frame, pred: np.ndarray, theirs: bool, kind: str,
