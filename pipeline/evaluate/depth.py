@@ -41,7 +41,7 @@ class DepthOptions:
 @dataclass
 class Scored:
     row: dict
-    panel: tuple | None = None  # (abs_rel, ground truth, depth on its grid, evaluated mask, scale applied)
+    panel: tuple | None = None  # (abs_rel, ground truth, prediction on its grid, protocol mask, scale applied)
 
 
 @dataclass
@@ -95,7 +95,7 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
     bar.close()
     body = _summary(selection, rows, options, predictor, predictions, predictions_are, time.time() - started)
     if out is not None:
-        _write(out, selection, rows, panels, store, body)
+        _write(out, selection, rows, panels, store, body, predictions_are)
     return body
 
 
@@ -208,19 +208,20 @@ def score_frame(store: splits.Store, frame: splits.Frame, pred: np.ndarray, thei
                 options: DepthOptions) -> Scored:
     p = store.protocol
     gt, grid, mask = on_grid(store, frame, pred, theirs)
+    values = grid[mask]  # only the protocol's pixels are inverted and scored: sparse ground truth stays cheap
     with np.errstate(divide="ignore"):
-        depth = 1.0 / grid if kind == "disparity" else grid
-    inside = mask & np.isfinite(depth)
+        depth = 1.0 / values if kind == "disparity" else values
+    seen = np.isfinite(depth)
     row = {"row": frame.row, "entry": frame.entry, "sequence": frame.sequence, "frame": frame.index,
-           "valid_pixels": int(mask.sum()), "outside_view": int((mask & ~np.isfinite(depth)).sum())}
-    if not inside.any():
-        row["status"] = "no valid ground truth" if not mask.any() else "no valid ground truth inside the view"
+           "valid_pixels": int(len(values)), "outside_view": int(len(values) - seen.sum())}
+    if not seen.any():
+        row["status"] = "no valid ground truth" if not len(values) else "no valid ground truth inside the view"
         return Scored(row)
-    scores, ratio = metrics.score_image(gt[inside], depth[inside], options.median_scaling, options.scale_factor,
+    scores, ratio = metrics.score_image(gt[mask][seen], depth[seen], options.median_scaling, options.scale_factor,
                                         p.cap, p.log10, p.deltas)
     row.update(status="evaluated", ratio=ratio, **scores)
     factor = options.scale_factor * (ratio or 1.0)
-    return Scored(row, (scores["abs_rel"], gt, depth, inside, factor) if options.panels else None)
+    return Scored(row, (scores["abs_rel"], gt, grid, mask, factor) if options.panels else None)
 
 
 def _summary(selection: splits.Selection, rows: list[dict], options: DepthOptions, predictor, predictions,
@@ -254,14 +255,17 @@ def _summary(selection: splits.Selection, rows: list[dict], options: DepthOption
 
 
 def _write(out: Path, selection: splits.Selection, rows: list[dict], panels: _Panels, store: splits.Store,
-           body: dict) -> None:
+           body: dict, kind: str) -> None:
     missing = [{"row": f.row, "entry": f.entry, "status": "not in DATA"} for f in selection.missing]
     report.write_csv(out / "per_frame.csv", sorted(rows + missing, key=lambda r: r["row"]), COLUMNS)
     names = []
     for tag, bucket in (("best", panels.best), ("worst", panels.worst)):
-        for n, (_, _, (frame, abs_rel, gt, depth, mask, factor)) in enumerate(bucket):
+        for n, (_, _, (frame, abs_rel, gt, grid, mask, factor)) in enumerate(bucket):
             name = f"panel_{tag}_{n}.png"
+            with np.errstate(divide="ignore", invalid="ignore"):
+                depth = 1.0 / grid if kind == "disparity" else grid
             shown = np.clip(depth * factor, metrics.MIN_DEPTH, store.protocol.cap)
+            mask = mask & np.isfinite(depth)
             panel = report.depth_panel(store.rgb(frame), gt, shown, mask, f"{tag}: {frame.entry}  abs_rel {abs_rel:.3f}")
             report.write_png(out / name, panel)
             names.append(name)

@@ -5,6 +5,8 @@ Everything is float64: the reference code's float32 agrees to far more than the 
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -23,8 +25,14 @@ def garg_crop(shape: tuple[int, int]) -> tuple[slice, slice]:
 
 
 def crop_mask(shape: tuple[int, int], rows: slice, cols: slice) -> np.ndarray:
+    return _crop_mask(tuple(shape), (rows.start, rows.stop), (cols.start, cols.stop))
+
+
+@lru_cache(maxsize=16)
+def _crop_mask(shape: tuple[int, int], rows: tuple[int, int], cols: tuple[int, int]) -> np.ndarray:
     mask = np.zeros(shape, bool)
-    mask[rows, cols] = True
+    mask[rows[0]:rows[1], cols[0]:cols[1]] = True
+    mask.flags.writeable = False  # shared between frames
     return mask
 
 
