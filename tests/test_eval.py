@@ -15,7 +15,6 @@ from adapters import kitti
 from adapters.base import read_uint16
 from adapters.tum import associate, read_list
 from conftest import cli
-from pipeline.errors import InputError
 from pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from pipeline.evaluate.pose import PoseOptions, evaluate_pose
 from pipeline.scenegen import kitti as gen

@@ -48,7 +48,8 @@ def depth(
     no_median_scaling: bool = typer.Option(False, "--no-median-scaling", help="For metric-depth models."),
     scale_factor: float = typer.Option(1.0, help="Multiply predicted depths by this before any scaling."),
     partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found when some of the split's are not in DATA."),
-    sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="tum / 7scenes: test sequences to evaluate."),
+    sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="tum / 7scenes: test sequences to evaluate "
+                                                                        "(comma-separated or repeated)."),
     frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth frame."),
     batch_size: int = typer.Option(8, help="Frames per network call."),
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
@@ -61,7 +62,8 @@ def depth(
         predictor = _predictor(run, checkpoint, predictions, device, batch_size)
         options = DepthOptions(split=split, data=data, out=out, cap=cap, protocol=protocol,
                                median_scaling=not no_median_scaling, scale_factor=scale_factor, partial=partial,
-                               sequences=sequences or None, frames_step=frames_step, progress=not quiet)
+                               sequences=[n for s in sequences or [] for n in s.split(",") if n] or None,
+                               frames_step=frames_step, progress=not quiet)
         body = evaluate_depth(options, predictor, predictions, predictions_are)
     except USER_ERRORS as exc:
         _fail(exc)
@@ -71,7 +73,8 @@ def depth(
 @app.command(context_settings=HELP)
 def pose(
     data: Path = typer.Option(..., "--data", help="DATA folder holding DATA/kitti-odometry."),
-    sequences: List[str] = typer.Option(["09", "10"], "--sequences", help="KITTI odometry sequences (their test lists)."),
+    sequences: List[str] = typer.Option(["09,10"], "--sequences", help="KITTI odometry sequences (their test lists): 09,10 "
+                                                                   "or repeated."),
     run: Optional[Path] = typer.Option(None, "--run", help="A training run folder (its last checkpoint)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
     predictions: Optional[List[Path]] = typer.Option(None, "--predictions", help="Per sequence (in --sequences order) "
@@ -89,7 +92,8 @@ def pose(
 
     try:
         predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
-        options = PoseOptions(data=data, sequences=tuple(f"{int(s):02d}" if s.isdigit() else s for s in sequences),
+        names = [n.strip() for s in sequences for n in s.split(",") if n.strip()]
+        options = PoseOptions(data=data, sequences=tuple(f"{int(n):02d}" if n.isdigit() else n for n in names),
                               out=out, snippet=snippet, rpe_delta=rpe_delta, partial=partial, progress=not quiet)
         body = evaluate_pose(options, predictor, predictions or None)
     except USER_ERRORS as exc:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -16,7 +17,9 @@ from tqdm import tqdm
 
 from pipeline.errors import InputError
 from pipeline.evaluate import metrics, report, resample, splits
-from pipeline.evaluate.predict import Predictor
+
+if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
+    from pipeline.evaluate.predict import Predictor
 
 COLUMNS = ["row", "entry", "sequence", "frame", "status", "valid_pixels", "outside_view", *metrics.METRICS, "ratio"]
 MAX_NPY_BYTES = 64 << 30
@@ -74,6 +77,8 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
     if given is not None:
         check_values(predictions, given, predictions_are)
     store = splits.Store(selection)
+    for sequence in sorted({f.sequence for f in selection.found}):
+        store.group(sequence)  # every sequence's ground truth checked before any work
     if predictor is not None and chosen.region == "half":
         _check_serves_half(store, selection)
     out = report.prepare(options.out)

@@ -10,6 +10,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -21,7 +22,9 @@ from pipeline.errors import InputError
 from pipeline.evaluate import report
 from pipeline.evaluate import trajectory_error as te
 from pipeline.evaluate.depth import read_npy
-from pipeline.evaluate.predict import Predictor
+
+if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
+    from pipeline.evaluate.predict import Predictor
 
 DATASET = "kitti-odometry"
 SNIPPET_COLUMNS = ["sequence", "start", "frames", "ate", "scale"]

@@ -30,7 +30,12 @@ class Predictor:
     def load(cls, run: str | Path | None = None, checkpoint: str | Path | None = None, device: str = "auto",
              batch_size: int = 8) -> "Predictor":
         """The network of a run folder (its last checkpoint) or of a checkpoint file."""
-        where = pick_device(device)
+        try:
+            where = pick_device(device)
+        except RuntimeError:
+            raise ValueError(f"--device {device!r} is not a device (auto, cpu, cuda or cuda:N)") from None
+        if where.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: no CUDA device on this machine")
         trained = load_trained(find_checkpoint(run, checkpoint), where)
         return cls(trained, where, batch_size, training_size(trained.path))
 

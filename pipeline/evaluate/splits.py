@@ -6,7 +6,7 @@ tum and 7scenes (whose test sets have no list file).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +92,6 @@ class Selection:
     protocol: Protocol
     store: Path  # DATA/<dataset>
     frames: list[Frame]  # the list, found or not
-    notes: dict = field(default_factory=dict)
 
     @property
     def found(self) -> list[Frame]:

@@ -50,7 +50,7 @@ def heterogeneity_table(runs: dict[str, Path], options: DepthOptions, device: st
     table.md, table.csv and table.json to options.out; returns the table."""
     out = report.prepare(options.out)
     if out is not None:
-        (out / "table.json").unlink(missing_ok=True)  # written last: its presence means the table is complete
+        (out / "table.json").unlink(missing_ok=True)
     predictors = {label: Predictor.load(run=run, device=device, batch_size=batch_size) for label, run in runs.items()}
     rows: dict[str, dict] = {}
     for label, run in runs.items():
@@ -70,6 +70,7 @@ def heterogeneity_table(runs: dict[str, Path], options: DepthOptions, device: st
         durable.write_text(out / "table.md", markdown(result) + "\n")
         durable.write_text(out / "table.csv", csv_text(result))
         report.write_json(out / "table.json", result)
+        report.write_json(out / report.METRICS_FILE, result)  # as every eval command: last, marks the folder complete
     return result
 
 
