@@ -188,9 +188,12 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
     if not (store / "ingest.json").is_file():
         raise InputError(store, "no complete kitti-odometry store here (no ingest.json): ingest it first")
     plans = []
+    root = zarr.open_group(str(store / "store.zarr"), mode="r")
     for k, seq in enumerate(options.sequences):  # every input checked before any work
         name, where, listed = _sequence_frames(store, seq)
         n = _steps_found(store, seq, listed, where, options.partial)
+        if "pose" not in root[name]:
+            raise InputError(store / "store.zarr" / name, "no ground-truth poses (poses/XX.txt was not ingested)")
         given = None
         if predictions:
             given = read_npy(predictions[k], len(listed), f"steps of sequence {seq}'s test list", 3, (4, 4))
@@ -198,12 +201,9 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
                 raise InputError(predictions[k], "holds NaN or infinite poses")
         plans.append((seq, name, where, listed, n, given))
     out = report.prepare(options.out)
-    root = zarr.open_group(str(store / "store.zarr"), mode="r")
     results, snippets = {}, []
     for seq, name, where, listed, n, given in plans:
         group = root[name]
-        if "pose" not in group:
-            raise InputError(store / "store.zarr" / name, "no ground-truth poses (poses/XX.txt was not ingested)")
         frames = [where[f] for f in listed[:n]] + [where[listed[n - 1] + 1]]
         gt_steps = trajectory.steps_from_poses(group["pose"].get_orthogonal_selection((frames,)))
         if given is not None:
