@@ -11,20 +11,32 @@ metres; K in pixels with pixel centres at integer coordinates; depth is z-depth 
 from __future__ import annotations
 
 import functools
+import io
+import math
 import os
+import warnings
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Protocol
 
 import cv2
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from pipeline.errors import InputError  # noqa: F401  (re-exported: adapters raise it)
 
-# Decoded frames larger than this are refused before allocation (untrusted headers).
-MAX_PIXELS = 64_000_000
+# Untrusted headers size allocations: everything below is checked before anything is allocated from it.
+MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)
+MAX_IMAGE_BYTES = 256 << 20  # an image file; a compressed one is never larger than its raw pixels
+MAX_TEXT_BYTES = 32 << 20  # a listing, pose or calibration text file (the longest real one is ~2 MB)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+HEADER_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, IndexError, TypeError,
+                 Image.DecompressionBombError)
+# Our own pixel limit is below Pillow's, so every image Pillow would warn about is refused here in one line;
+# its warning would print a second.
+warnings.filterwarnings("ignore", category=Image.DecompressionBombWarning)
 
 
 @dataclass(frozen=True)
@@ -38,7 +50,7 @@ class Camera:
     known: bool = True  # False for datasets without intrinsics (Make3D); K is then a placeholder
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # slots: a long sequence holds one per frame
 class FrameRef:
     """One frame as listed by the dataset, before decoding."""
 
@@ -138,26 +150,70 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
     return found
 
 
-def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
-    """Decode an image file with OpenCV, turning every failure into an InputError naming the file."""
-    path = str(path)
+def read_bytes(path: str, limit: int) -> bytes:
+    """The whole file, refused before reading when it is larger than `limit` bytes."""
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > limit:
+                raise InputError(path, f"{size} bytes is larger than any such file may be ({limit})")
+            return f.read(limit + 1)
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a file") from None
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc.strerror}") from None
-    if data.size == 0:
-        raise InputError(path, "file is empty")
+    except ValueError:  # a NUL byte in the name
+        raise InputError(path, "not a usable file name") from None
+
+
+def image_header(path: str | os.PathLike, data: bytes | None = None) -> tuple[int, int, str]:
+    """(W, H, Pillow mode) from an image's header alone (of `data`, or of the file), checked against MAX_PIXELS.
+
+    Pillow reads only the header here; decoding is OpenCV's, after this check, so a small file that claims
+    a huge image is refused before its pixels are allocated."""
+    try:
+        with Image.open(io.BytesIO(data) if data is not None else path) as img:
+            (W, H), mode = img.size, img.mode
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except Image.DecompressionBombError:
+        raise InputError(path, f"image of more than {MAX_PIXELS} pixels is larger than allowed") from None
+    except HEADER_ERRORS:
+        raise InputError(path, "cannot read as an image (PNG, JPEG, PPM/PGM, BMP, TIFF or WebP)") from None
+    if not (W > 0 and H > 0):
+        raise InputError(path, f"image of {W}x{H} pixels")
+    if W * H > MAX_PIXELS:
+        raise InputError(path, f"image of {W}x{H} is larger than allowed ({MAX_PIXELS} pixels)")
+    return W, H, mode
+
+
+def decode_image(path: str | os.PathLike, data: bytes, flags: int = cv2.IMREAD_UNCHANGED,
+                 header: tuple[int, int, str] | None = None) -> np.ndarray:
+    """Decode image bytes with OpenCV once their header passed `image_header`; failures name `path`."""
+    if header is None:
+        image_header(path, data)
     # Caught here, not by the decoder: libpng would print its own complaint to stderr before failing.
-    if data[:8].tobytes() == PNG_MAGIC and data[-12:].tobytes() != PNG_END:
+    if data[:8] == PNG_MAGIC and data[-12:] != PNG_END:
         raise InputError(path, "truncated PNG (no IEND chunk at the end)")
-    img = cv2.imdecode(data, flags)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:  # OpenCV's own limits and allocation failures
+        raise InputError(path, f"cannot decode image: {exc.err or exc}") from None
     if img is None:
         raise InputError(path, "cannot decode image (truncated or not an image)")
-    if img.shape[0] * img.shape[1] > MAX_PIXELS:
-        raise InputError(path, f"image of {img.shape[1]}x{img.shape[0]} is larger than allowed")
     return img
+
+
+def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode an image file with OpenCV, its size checked from the header first; every failure is an
+    InputError naming the file."""
+    path = str(path)
+    data = read_bytes(path, MAX_IMAGE_BYTES)
+    if not data:
+        raise InputError(path, "file is empty")
+    return decode_image(path, data, flags)
 
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
@@ -167,8 +223,18 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 
 
 def read_uint16(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np.ndarray:
-    """A single-channel 16-bit image (depth PNGs); refuses 8-bit or colour files and wrong sizes."""
-    img = read_image(path, cv2.IMREAD_UNCHANGED)
+    """A single-channel 16-bit image (depth PNGs); refuses 8-bit or colour files and wrong sizes, from the
+    header where it can (before decoding)."""
+    path = str(path)
+    data = read_bytes(path, MAX_IMAGE_BYTES)
+    if not data:
+        raise InputError(path, "file is empty")
+    header = W, H, mode = image_header(path, data)
+    if mode in ("P", "1", "L", "LA", "PA", "RGB", "RGBA", "CMYK", "YCbCr"):
+        raise InputError(path, f"expected a 16-bit single-channel image, got a {mode} image")
+    if size is not None and (W, H) != tuple(size):
+        raise InputError(path, f"size {W}x{H} differs from the expected {size[0]}x{size[1]}")
+    img = decode_image(path, data, cv2.IMREAD_UNCHANGED, header)
     if img.dtype != np.uint16 or img.ndim != 2:
         raise InputError(path, f"expected a 16-bit single-channel image, got {img.dtype} with shape {img.shape}")
     if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
@@ -176,20 +242,27 @@ def read_uint16(path: str | os.PathLike, size: tuple[int, int] | None = None) ->
     return img
 
 
-def read_number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> list[tuple[int, list[str]]]:
-    """Rows of whitespace-separated fields, skipping blank and `#` lines; each row must have `width` fields.
-
-    Returns (line number, fields). Handles CRLF and tabs, as real dataset files have them.
-    """
-    widths = (width,) if isinstance(width, int) else width
+def read_text(path: str | os.PathLike) -> str:
+    """A UTF-8 text file of at most MAX_TEXT_BYTES (a BOM is dropped)."""
+    data = read_bytes(str(path), MAX_TEXT_BYTES)
     try:
-        text = Path(path).read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
+        return data.decode("utf-8-sig", errors="strict")
     except UnicodeDecodeError:
         raise InputError(path, "not a text file") from None
-    rows = []
-    for n, line in enumerate(text.splitlines(), start=1):
+
+
+def text_lines(path: str | os.PathLike) -> Iterator[tuple[int, str]]:
+    """(line number, line) of a text file, counting lines as editors do (at \\n; a trailing \\r dropped)."""
+    for n, line in enumerate(read_text(path).split("\n"), start=1):
+        yield n, line.removesuffix("\r")
+
+
+def number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> Iterator[tuple[int, list[str]]]:
+    """Rows of whitespace-separated fields, skipping blank and `#` lines; each row must have `width` fields.
+
+    Yields (line number, fields). Handles CRLF and tabs, as real dataset files have them."""
+    widths = (width,) if isinstance(width, int) else width
+    for n, line in text_lines(path):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -197,8 +270,57 @@ def read_number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> l
         if len(fields) not in widths:
             want = " or ".join(str(w) for w in widths)
             raise InputError(path, f"expected {want} fields, found {len(fields)}", line=n)
-        rows.append((n, fields))
+        yield n, fields
+
+
+def read_number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> list[tuple[int, list[str]]]:
+    """All of `number_rows` as a list (for short files: calibration, one pose)."""
+    return list(number_rows(path, width))
+
+
+def read_table(path: str | os.PathLike, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """A file of rows of `width` finite numbers: (line numbers (N,), values (N, width) float64).
+
+    Kept in flat arrays while parsing: a long file is its numbers (8 bytes each), not a list per row."""
+    lines, values = array("q"), array("d")
+    for n, fields in number_rows(path, width):
+        lines.append(n)
+        values.extend(parse_float(path, n, v) for v in fields)
+    return np.frombuffer(lines, np.int64), np.frombuffer(values, np.float64).reshape(-1, width)
+
+
+def read_split_list(path: str | os.PathLike) -> list[tuple[str, int, str]]:
+    """A standard split list (`folder frame side`, e.g. `2011_09_26/..._sync 0000000069 l`) as
+    (folder, frame index, side) rows."""
+    rows = []
+    for n, (folder, frame, side) in number_rows(path, 3):
+        if not (frame.isascii() and frame.isdigit()):
+            raise InputError(path, f"frame {frame!r} is not a frame number", line=n)
+        if side not in ("l", "r"):
+            raise InputError(path, f"side {side!r} is neither l nor r", line=n)
+        rows.append((folder, int(frame), side))
     return rows
+
+
+def check_frame_count(listing: Path, count: int, images: Path, suffix: str) -> None:
+    """A timestamp file lists every image of its folder, no more and no fewer (a folder not unpacked at all
+    is left to the frame reads, which name each missing file)."""
+    if not count:
+        raise InputError(listing, "lists no frames")
+    if not images.is_dir():
+        return
+    have = sum(1 for p in os.scandir(images) if p.name.endswith(suffix))
+    if have != count:
+        raise InputError(listing, f"lists {count} frames, but {images} holds {have} {suffix} images")
+
+
+def inside(folder: Path, name: str, listing: str | os.PathLike, line: int | None = None) -> str:
+    """`folder / name` for a file name a listing gives, which must stay inside `folder` (no absolute path,
+    no `..` out of it); the error names the listing and line."""
+    norm = os.path.normpath(name) if name else ""
+    if not norm or "\x00" in name or os.path.isabs(name) or norm == "." or norm == ".." or norm.startswith("../"):
+        raise InputError(listing, f"file name {name!r} does not lie inside {folder}", line=line)
+    return str(folder / norm)
 
 
 def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
@@ -207,16 +329,19 @@ def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
         value = float(text)
     except ValueError:
         raise InputError(path, f"not a number: {text!r}", line=line) from None
-    if not np.isfinite(value):
+    if not math.isfinite(value):
         raise InputError(path, f"not a finite number: {text!r}", line=line)
     return value
 
 
-def check_increasing(path: str | os.PathLike, lines: list[int], stamps: list[float]) -> None:
+def check_increasing(path: str | os.PathLike, lines, stamps) -> None:
     """Timestamps must be strictly increasing; the error names the first offending line."""
-    for i in range(1, len(stamps)):
-        if stamps[i] <= stamps[i - 1]:
-            raise InputError(path, f"timestamps out of order ({stamps[i]:.6f} after {stamps[i - 1]:.6f})", line=lines[i])
+    stamps = np.asarray(stamps, np.float64)
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(bad):
+        i = int(bad[0]) + 1
+        raise InputError(path, f"timestamps out of order ({stamps[i]:.6f} after {stamps[i - 1]:.6f})",
+                         line=int(lines[i]))
 
 
 def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
@@ -249,14 +374,18 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-@functools.lru_cache(maxsize=4)
-def _undistorted_rays(K: bytes, dist: bytes, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W, 2) normalized ray coordinates of every pixel of a distorted camera; the same for every frame."""
+@functools.lru_cache(maxsize=8)
+def _rays(K: bytes, dist: bytes | None, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 x/z and y/z of every pixel's ray, lens distortion undone; the same for every frame."""
     H, W = shape
+    K = np.frombuffer(K).reshape(3, 3)
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    if dist is None:
+        y = (v - K[1, 2]) / K[1, 1]
+        return ((u - K[0, 2] - K[0, 1] * y) / K[0, 0]).astype(np.float32), y.astype(np.float32)
     pix = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
-    rays = cv2.undistortPoints(pix, np.frombuffer(K).reshape(3, 3), np.frombuffer(dist))
-    return rays.reshape(H, W, 2)
+    rays = cv2.undistortPoints(pix, K, np.frombuffer(dist)).reshape(H, W, 2)
+    return np.ascontiguousarray(rays[..., 0], np.float32), np.ascontiguousarray(rays[..., 1], np.float32)
 
 
 def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int],
@@ -264,41 +393,61 @@ def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
                    color_dist: np.ndarray | None = None) -> np.ndarray:
     """Depth seen by a depth camera (metres, 0 = none) re-sampled onto a colour camera's pixels (W, H = color_size).
 
-    Back-project each valid depth pixel with K_depth (undoing `depth_dist`), move it by `depth_to_color` (4x4),
-    project it with K_color (applying `color_dist`, so the result sits on the colour camera's raw pixels),
-    and keep the nearest z per colour pixel. Where the colour grid is finer than the depth grid, pixels no point
-    landed on take the nearest z of their neighbours within half the point spacing. The result is colour-frame z.
-    """
+    The result is colour-frame z on the colour camera's raw pixels (with `color_dist`, distorted as they are).
+    Cameras that share their centre and axes (no `depth_to_color` motion, no distortion: ScanNet's) see each
+    ray alike, so each colour pixel takes the depth sample nearest its ray (`_resample_depth`, ~1 ms). Otherwise
+    every depth pixel is moved into the colour camera and z-buffered (`_project_depth`)."""
+    moved = depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
+    if not moved and depth_dist is None and color_dist is None:
+        return _resample_depth(depth, K_depth, K_color, color_size)
+    return _project_depth(depth, K_depth, K_color, color_size, depth_to_color if moved else None, depth_dist,
+                          color_dist)
+
+
+def _resample_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray,
+                    color_size: tuple[int, int]) -> np.ndarray:
+    """Colour pixel p sees the ray K_color^-1 p, which the depth camera images at K_depth K_color^-1 p: an affine
+    map; the depth sample nearest that point (rounded, as OpenCV's nearest does) is the colour pixel's z."""
+    M = (np.asarray(K_depth, np.float64) @ np.linalg.inv(np.asarray(K_color, np.float64)))[:2]
+    return cv2.warpAffine(np.asarray(depth, np.float32), M, tuple(color_size),
+                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _project_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int],
+                   depth_to_color: np.ndarray | None, depth_dist: np.ndarray | None,
+                   color_dist: np.ndarray | None) -> np.ndarray:
+    """Back-project each valid depth pixel with K_depth (undoing `depth_dist`), move it by `depth_to_color`,
+    project it with K_color (applying `color_dist`) and keep the nearest z per colour pixel. Where the colour
+    grid is finer than the depth grid, pixels no point landed on take the nearest z of their neighbours within
+    half the point spacing. In float32: depth is known to a millimetre, float32 carries 7 digits."""
     W, H = color_size
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    if depth_dist is not None:
-        rays = _undistorted_rays(np.asarray(K_depth, float).tobytes(), np.asarray(depth_dist, float).tobytes(),
-                                 depth.shape)
-        x, y = rays[v, u, 0] * z, rays[v, u, 1] * z
-    else:
-        x, y = (u - K_depth[0, 2]) / K_depth[0, 0] * z, (v - K_depth[1, 2]) / K_depth[1, 1] * z
-    if depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4)):
+    rx, ry = _rays(np.asarray(K_depth, np.float64).tobytes(),
+                   None if depth_dist is None else np.asarray(depth_dist, np.float64).tobytes(), depth.shape)
+    valid = depth > 0
+    z = np.asarray(depth, np.float32)[valid]
+    x, y = rx[valid] * z, ry[valid] * z
+    if depth_to_color is not None:
         # Written out per row: a (N, 3) @ (3, 3) matmul is many times slower for N ~ 300k on a busy machine.
-        R, t = depth_to_color[:3, :3], depth_to_color[:3, 3]
+        R, t = np.asarray(depth_to_color[:3, :3], np.float32), np.asarray(depth_to_color[:3, 3], np.float32)
         x, y, z = (R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i] for i in range(3))
     front = z > 1e-6
     x, y, z = x[front], y[front], z[front]
     xn, yn = x / z, y / z
     if color_dist is not None:
         # OpenCV's lens model (k1 k2 p1 p2 [k3]) written out: cv2.projectPoints is ~10x slower here.
-        k1, k2, p1, p2, k3 = (list(np.asarray(color_dist, float)) + [0.0])[:5]
+        k1, k2, p1, p2, k3 = (np.float32(v) for v in (list(np.asarray(color_dist, float)) + [0.0])[:5])
         r2 = xn * xn + yn * yn
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         xn, yn = (xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn),
                   yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn)
-    uv = np.stack([xn * K_color[0, 0] + K_color[0, 2], yn * K_color[1, 1] + K_color[1, 2]], axis=-1)
-    ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    Kc = np.asarray(K_color, np.float64)
+    ui = np.rint(xn * np.float32(Kc[0, 0]) + yn * np.float32(Kc[0, 1]) + np.float32(Kc[0, 2])).astype(np.int32)
+    vi = np.rint(yn * np.float32(Kc[1, 1]) + np.float32(Kc[1, 2])).astype(np.int32)
     inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    zbuf = np.full(H * W, np.inf)
+    zbuf = np.full(H * W, np.inf, np.float32)
     np.minimum.at(zbuf, vi[inside] * W + ui[inside], z[inside])
-    zbuf = zbuf.reshape(H, W).astype(np.float32)
-    spacing = max(K_color[0, 0] / K_depth[0, 0], K_color[1, 1] / K_depth[1, 1])
+    zbuf = zbuf.reshape(H, W)
+    spacing = max(Kc[0, 0] / K_depth[0, 0], Kc[1, 1] / K_depth[1, 1])
     radius = max(1, int(round(spacing / 2)))
     holes = np.isinf(zbuf)
     nearest = cv2.erode(zbuf, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)

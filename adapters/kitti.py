@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 import manifests
-from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           input_folders, parse_cameras, parse_float, read_number_rows, read_rgb, read_uint16)
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
+                           check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
+                           read_split_list, read_uint16, text_lines)
 
 NAME = "kitti"
 VERSION = "1"
@@ -46,14 +47,8 @@ ANNOTATED_SCALE = 256.0
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
     """`key: v1 v2 ...` lines as float arrays (calib_time and other text keys left out)."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a text file") from None
     calib = {}
-    for n, line in enumerate(text.splitlines(), start=1):
+    for n, line in text_lines(path):
         if not line.strip():
             continue
         key, sep, value = line.partition(":")  # only the first colon: calib_time's value has more
@@ -102,9 +97,8 @@ def velo_to_image(date_dir: Path, P_rect: np.ndarray) -> np.ndarray:
 
 def read_timestamps(path: Path) -> np.ndarray:
     """timestamps.txt as seconds since the Unix epoch (float64), strictly increasing."""
-    rows = read_number_rows(path, 2)
-    stamps = []
-    for n, (day, clock) in rows:
+    lines, stamps = [], []
+    for n, (day, clock) in number_rows(path, 2):
         match = TIME.match(f"{day} {clock}")
         try:  # the clock is taken as UTC: only differences matter
             whole = datetime(*map(int, match.groups()[:6]), tzinfo=timezone.utc).timestamp() if match else None
@@ -112,8 +106,9 @@ def read_timestamps(path: Path) -> np.ndarray:
             whole = None
         if whole is None:
             raise InputError(path, f"not a time of the form YYYY-MM-DD HH:MM:SS.fraction: {day} {clock}", line=n)
+        lines.append(n)
         stamps.append(whole + float(match.group(7) or 0))
-    check_increasing(path, [n for n, _ in rows], stamps)
+    check_increasing(path, lines, stamps)
     return np.array(stamps, np.float64)
 
 
@@ -155,8 +150,8 @@ def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> n
 # --- standard splits ---------------------------------------------------------------------------------
 
 
-def _split_rows(*parts: str) -> list[list[str]]:
-    return [f for _, f in read_number_rows(manifests.split_file(*parts), 3)]
+def _split_rows(*parts: str) -> list[tuple[str, int, str]]:
+    return read_split_list(manifests.split_file(*parts))
 
 
 @lru_cache(maxsize=1)
@@ -165,7 +160,7 @@ def eigen_test() -> dict[str, set[int]]:
     out: dict[str, set[int]] = {}
     for folder, frame, side in _split_rows("eigen", "test_files.txt"):
         if SIDE[side] == 2:
-            out.setdefault(folder.rsplit("/", 1)[-1], set()).add(int(frame))
+            out.setdefault(folder.rsplit("/", 1)[-1], set()).add(frame)
     return out
 
 
@@ -175,7 +170,7 @@ def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
     out: dict[tuple[str, int], dict[int, str]] = {}
     for split in ("train", "val"):
         for folder, frame, side in _split_rows("eigen_zhou", f"{split}_files.txt"):
-            out.setdefault((folder.rsplit("/", 1)[-1], SIDE[side]), {})[int(frame)] = split
+            out.setdefault((folder.rsplit("/", 1)[-1], SIDE[side]), {})[frame] = split
     return out
 
 
@@ -187,6 +182,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
     P, size = camera_of(date_dir, cam)
     image_dir = drive / f"image_0{cam}"
     stamps = read_timestamps(image_dir / "timestamps.txt")
+    check_frame_count(image_dir / "timestamps.txt", len(stamps), image_dir / "data", ".png")
     frames = [FrameRef(float(t), str(image_dir / "data" / f"{i:010d}.png"), key=i) for i, t in enumerate(stamps)]
     test = eigen_test().get(drive.name, set()) if cam == 2 else set()
     test = {i for i in test if i < len(frames)}

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 import manifests
-from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           input_folders, parse_cameras, parse_float, read_number_rows, read_rgb)
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
+                           check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
+                           read_split_list, read_table)
 
 NAME = "kitti-odometry"
 VERSION = "1"
@@ -47,7 +48,7 @@ RAW_DRIVES = {
 def read_calib(path: Path) -> dict[str, np.ndarray]:
     """calib.txt: `P0: 12 numbers` ... `Tr: 12 numbers`, as (3, 4) arrays by key."""
     calib = {}
-    for n, fields in read_number_rows(path, 13):
+    for n, fields in number_rows(path, 13):
         key = fields[0]
         if not key.endswith(":"):
             raise InputError(path, f"expected `KEY: 12 numbers`, found {key!r} first", line=n)
@@ -64,21 +65,22 @@ def camera_offset(P: np.ndarray) -> np.ndarray:
 
 
 def read_times(path: Path) -> np.ndarray:
-    rows = read_number_rows(path, 1)
-    stamps = [parse_float(path, n, f[0]) for n, f in rows]
-    check_increasing(path, [n for n, _ in rows], stamps)
-    return np.array(stamps, np.float64)
+    lines, values = read_table(path, 1)
+    check_increasing(path, lines, values[:, 0])
+    return values[:, 0].copy()
 
 
 def read_poses(path: Path) -> np.ndarray:
     """poses/XX.txt: (N, 4, 4) camera-to-world of camera 0; every rotation must be one."""
-    rows = read_number_rows(path, 12)
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    for k, (n, fields) in enumerate(rows):
-        poses[k, :3] = np.array([parse_float(path, n, v) for v in fields]).reshape(3, 4)
-        R = poses[k, :3, :3]
-        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
-            raise InputError(path, "the 3x3 part is not a rotation", line=n)
+    lines, values = read_table(path, 12)
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3] = values.reshape(-1, 3, 4)
+    R = poses[:, :3, :3]
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test below, as they must
+        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | (np.linalg.det(R) < 0))
+    if len(bad):
+        raise InputError(path, "the 3x3 part is not a rotation", line=int(lines[bad[0]]))
     return poses
 
 
@@ -86,7 +88,7 @@ def read_poses(path: Path) -> np.ndarray:
 def test_frames(seq: str) -> frozenset[int]:
     if seq not in TEST_LISTS:
         return frozenset()
-    return frozenset(int(f[1]) for _, f in read_number_rows(manifests.split_file("odom", TEST_LISTS[seq]), 3))
+    return frozenset(frame for _, frame, _ in read_split_list(manifests.split_file("odom", TEST_LISTS[seq])))
 
 
 def load_sequence(folder: Path, cam: int) -> SequenceSource:
@@ -96,11 +98,13 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
     if f"P{cam}" not in calib:
         raise InputError(calib_path, f"no P{cam}: in the calibration")
     P = calib[f"P{cam}"]
+    if not (P[0, 0] > 0 and P[1, 1] > 0 and P[2, 2] == 1 and not P[1, 0] and not P[2, 0] and not P[2, 1]):
+        raise InputError(calib_path, f"P{cam} is not a rectified projection K [I | t]: {P.ravel().tolist()}")
+    offset = camera_offset(P)
     stamps = read_times(folder / "times.txt")
     image_dir = folder / f"image_{cam}"
+    check_frame_count(folder / "times.txt", len(stamps), image_dir, ".png")
     files = [str(image_dir / f"{i:06d}.png") for i in range(len(stamps))]
-    if not files:
-        raise InputError(folder / "times.txt", "lists no frames")
     first = read_rgb(files[0])  # the calibration gives no image size; the first frame does
     size = (first.shape[1], first.shape[0])
     pose_path = folder.parent.parent / "poses" / f"{seq}.txt"
@@ -109,7 +113,7 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
         poses = read_poses(pose_path)
         if len(poses) != len(stamps):
             raise InputError(pose_path, f"{len(poses)} poses for the {len(stamps)} frames of {folder / 'times.txt'}")
-        poses = poses @ camera_offset(P)
+        poses = poses @ offset
     frames = [FrameRef(float(t), f, None if poses is None else poses[i]) for i, (t, f) in enumerate(zip(stamps, files))]
 
     def read(ref: FrameRef) -> FrameData:

@@ -8,13 +8,16 @@ the image is only approximate. Make3D publishes no camera intrinsics: K is a pla
 """
 from __future__ import annotations
 
+import io
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
 import scipy.io
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           read_rgb)
+                           read_bytes, read_rgb)
 
 NAME = "make3d"
 VERSION = "1"
@@ -26,6 +29,9 @@ OPTIONS = ()
 GRID_SHAPE = (55, 305, 4)
 DEPTH_CHANNEL = 3
 MAX_MAT_BYTES = 16 * 1024 * 1024  # one grid is ~0.5 MB; refuse anything far larger before parsing it
+MAX_VARIABLE_BYTES = 4 * 1024 * 1024  # what one variable of the file may inflate to (the grid: 0.54 MB)
+MI_COMPRESSED = 15
+NUMERIC_CLASSES = {"double", "single", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64"}
 # (folder of images, folder of depth, sequence name, split)
 PARTS = (("Test134", "Gridlaserdata", "test134", "test"), ("Train400Img", "Train400Depth", "train400", "train"))
 
@@ -33,12 +39,13 @@ PARTS = (("Test134", "Gridlaserdata", "test134", "test"), ("Train400Img", "Train
 def read_grid(path: str | Path) -> np.ndarray:
     """Position3DGrid's depth channel, (55, 305) float32 metres; non-finite or negative -> 0 (unknown)."""
     path = Path(path)
+    data = read_bytes(str(path), MAX_MAT_BYTES)
+    check_mat5(path, data)
     try:
-        if path.stat().st_size > MAX_MAT_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes: too large for a Make3D depth grid")
-        mat = scipy.io.loadmat(str(path), variable_names=["Position3DGrid"])
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
+        found = [v for v in scipy.io.whosmat(io.BytesIO(data)) if v[0] == "Position3DGrid"][:1]
+        if found and (found[0][1] != GRID_SHAPE or found[0][2] not in NUMERIC_CLASSES):
+            raise InputError(path, f"Position3DGrid is {found[0][2]} of {found[0][1]}, expected a numeric 55x305x4 grid")
+        mat = scipy.io.loadmat(io.BytesIO(data), variable_names=["Position3DGrid"]) if found else {}
     except InputError:
         raise
     except Exception as exc:  # scipy raises ValueError, TypeError, OSError... for a damaged file
@@ -49,6 +56,34 @@ def read_grid(path: str | Path) -> np.ndarray:
         raise InputError(path, f"{got}, expected a numeric 55x305x4 grid")
     depth = grid[:, :, DEPTH_CHANNEL].astype(np.float32)
     return np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+
+
+def check_mat5(path: Path, data: bytes) -> None:
+    """A MATLAB v5 file whose every variable holds at most MAX_VARIABLE_BYTES, checked before scipy reads it.
+
+    scipy inflates a compressed variable whole, however large the header says it is: a 4 MB file of zeros
+    inflates to 4 GB. Walking the top-level elements and inflating each one with a cap costs ~1 ms."""
+    if len(data) < 128 or data[126:128] not in (b"IM", b"MI"):
+        raise InputError(path, "not a readable MATLAB v5 .mat file (no v5 header)")
+    order = "<" if data[126:128] == b"IM" else ">"
+    pos = 128
+    while pos + 8 <= len(data):
+        kind, nbytes = struct.unpack_from(order + "II", data, pos)
+        body = data[pos + 8:pos + 8 + nbytes]
+        if len(body) != nbytes:
+            raise InputError(path, f"not a readable MATLAB v5 .mat file (variable at byte {pos} is truncated)")
+        if kind == MI_COMPRESSED:
+            inflate = zlib.decompressobj()
+            try:
+                inflated = len(inflate.decompress(body, MAX_VARIABLE_BYTES + 1))
+            except zlib.error:
+                raise InputError(path, f"not a readable MATLAB v5 .mat file (variable at byte {pos} is damaged)") from None
+            if inflated > MAX_VARIABLE_BYTES:
+                raise InputError(path, f"variable at byte {pos} inflates to more than {MAX_VARIABLE_BYTES} bytes: "
+                                       "too large for a Make3D depth grid")
+            pos += 8 + nbytes
+        else:
+            pos += 8 + nbytes + (-nbytes % 8)  # uncompressed elements are padded to 8 bytes
 
 
 def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> SequenceSource:

@@ -17,7 +17,7 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           parse_float, read_number_rows, read_rgb)
+                           parse_float, read_rgb, read_split_list, read_text)
 
 NAME = "malaga"
 VERSION = "1"
@@ -38,12 +38,9 @@ def read_params(path: Path, size: tuple[int, int]) -> np.ndarray:
     """K of the left camera from the rectified camera-params INI file, for images of `size`."""
     parser = configparser.ConfigParser(comment_prefixes=("%", "#", ";", "//"), inline_comment_prefixes=("//",),
                                        strict=True, interpolation=None)
+    text = read_text(path)
     try:
-        parser.read_string(path.read_text(encoding="utf-8", errors="strict"), source=str(path))
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a text file") from None
+        parser.read_string(text, source=str(path))
     except configparser.Error as exc:
         raise InputError(path, str(exc).splitlines()[0], line=getattr(exc, "lineno", None)) from None
     section = next((s for s in SECTIONS if parser.has_section(s)), None)
@@ -53,14 +50,26 @@ def read_params(path: Path, size: tuple[int, int]) -> np.ndarray:
     for key in ("fx", "fy", "cx", "cy"):
         if key not in parser[section]:
             raise InputError(path, f"no {key}= in [{section}]")
-        values[key] = parse_float(path, None, parser[section][key].strip())
+        values[key] = parse_float(path, _line_of(text, section, key), parser[section][key].strip())
     if "resolution" in parser[section]:
-        fields = parser[section]["resolution"].strip().strip("[]").split()
-        resolution = tuple(int(parse_float(path, None, v)) for v in fields)
+        given = parser[section]["resolution"].strip()
+        line = _line_of(text, section, "resolution")
+        resolution = tuple(int(parse_float(path, line, v)) for v in given.strip("[]").split())
         if resolution != size:
-            raise InputError(path, f"resolution {parser[section]['resolution'].strip()} differs from the "
-                                   f"{size[0]}x{size[1]} images beside it")
+            raise InputError(path, f"resolution {given} differs from the {size[0]}x{size[1]} images beside it", line=line)
     return intrinsics_matrix(values["fx"], values["fy"], values["cx"], values["cy"])
+
+
+def _line_of(text: str, section: str, key: str) -> int | None:
+    """The line of `key =` (or `key:`) in [section]: configparser keeps no line numbers for values."""
+    current = None
+    for n, line in enumerate(text.split("\n"), start=1):
+        stripped = line.strip()
+        if stripped.startswith("[") and "]" in stripped:
+            current = stripped[1:stripped.index("]")]
+        elif current == section and stripped.split("=", 1)[0].split(":", 1)[0].strip().lower() == key:
+            return n
+    return None
 
 
 def image_folder(extract: Path) -> tuple[Path, tuple[int, int]]:
@@ -103,8 +112,8 @@ def simvodis_splits() -> dict[str, dict[int, str]]:
     out: dict[str, dict[int, str]] = {}
     for split in ("train", "val"):
         path = manifests.split_file("simvodis", "malaga", f"{split}_files.txt")
-        for _, (folder, frame, _) in read_number_rows(path, 3):
-            out.setdefault(Path(folder).name.removesuffix("_left"), {})[int(frame)] = split
+        for folder, frame, _ in read_split_list(path):
+            out.setdefault(Path(folder).name.removesuffix("_left"), {})[frame] = split
     return out
 
 

@@ -22,7 +22,7 @@ import h5py
 import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders,
-                           intrinsics_matrix, read_rgb, register_depth)
+                           intrinsics_matrix, read_bytes, read_rgb, register_depth, text_lines)
 from manifests import split_file
 
 NAME = "nyu"
@@ -38,6 +38,8 @@ MAX_PAIR_DT = 0.05  # an rgb frame further than this from its depth frame belong
 NO_RETURN = 2047
 DEPTH_PARAM1, DEPTH_PARAM2, MAX_DEPTH = 351.3, 1092.5, 10.0
 LABELED_FRAMES = 1449
+PGM_HEADER_BYTES = 4096  # magic, sizes, maxval and any comments
+MAX_FRAME_READ = 64 << 20  # bytes HDF5 may decompress to read one labeled frame (the real file: ~1 MB)
 
 # The NYU toolbox's calibration (camera_params.m); distortion in OpenCV order k1 k2 p1 p2 k3.
 K_RGB = intrinsics_matrix(5.1885790117450188e+02, 5.1946961112127485e+02, 3.2558244941119034e+02, 2.5373616633400465e+02)
@@ -71,10 +73,7 @@ _NAME = re.compile(r"^([rd])-(\d+(?:\.\d+)?)-(\d+)\.(ppm|pgm)$")
 
 def read_pgm16_le(path: str | Path, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
     """A binary PGM (P5) whose 16-bit samples are little-endian, whatever its header implies."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    data = read_bytes(str(path), PGM_HEADER_BYTES + size[0] * size[1] * 2)  # a bigger file is no NYU frame
     fields, pos = [], 0
     while len(fields) < 4:  # magic, width, height, maxval; `#` comments may sit between them
         while pos < len(data) and data[pos:pos + 1].isspace():
@@ -141,6 +140,8 @@ def load_scene(folder: Path) -> SequenceSource:
     best = cand[np.argmin(np.abs(t_rgb[cand] - t_depth), axis=0), np.arange(len(t_depth))]
     keep = np.abs(t_rgb[best] - t_depth) <= MAX_PAIR_DT
     frames = [FrameRef(float(t_depth[k]), str(rgb_files[best[k]]), key=str(depth_files[k])) for k in np.nonzero(keep)[0]]
+    if not frames:
+        raise InputError(folder, f"no depth frame has an rgb frame within {MAX_PAIR_DT * 1000:.0f} ms of it")
 
     def read(ref: FrameRef) -> FrameData:
         rgb = read_rgb(ref.source_rgb)
@@ -154,18 +155,29 @@ def load_scene(folder: Path) -> SequenceSource:
 
 
 def read_index_list(path: Path) -> list[int]:
-    """A shipped list of 1-based frame indices, one a line."""
+    """A shipped list of 1-based frame indices of the labeled file, one a line."""
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        if line.strip():
-            if not line.strip().isdigit():
-                raise InputError(path, f"not a frame index: {line.strip()!r}", line=n)
-            out.append(int(line))
+    for n, line in text_lines(path):
+        text = line.strip()
+        if text:
+            if not (text.isascii() and text.isdigit() and 1 <= int(text) <= LABELED_FRAMES):
+                raise InputError(path, f"not a frame index from 1 to {LABELED_FRAMES}: {text[:20]!r}", line=n)
+            out.append(int(text))
     return out
 
 
+def _frame_read_bytes(dset: h5py.Dataset) -> int:
+    """Bytes HDF5 decompresses to read dset[i]: every chunk the frame's slab touches, whole."""
+    chunks = dset.chunks or (1,) + dset.shape[1:]
+    count = 1
+    for size, chunk in zip(dset.shape[1:], chunks[1:]):
+        count *= -(-size // chunk)
+    return count * int(np.prod(chunks, dtype=np.int64)) * dset.dtype.itemsize
+
+
 def _labeled_arrays(path: Path) -> tuple[tuple[int, int], np.dtype]:
-    """Check the labeled file's `images` and `depths` and return the image (W, H) and depth dtype."""
+    """Check the labeled file's `images` and `depths` (shapes, types, and what reading one frame costs) and
+    return the image (W, H) and depth dtype."""
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
@@ -178,9 +190,17 @@ def _labeled_arrays(path: Path) -> tuple[tuple[int, int], np.dtype]:
         img, dep = f["images"], f["depths"]
         if img.ndim != 4 or img.shape[1] != 3 or img.dtype != np.uint8 or img.shape[0] != LABELED_FRAMES:
             raise InputError(path, f"`images` is {img.dtype} {img.shape}, expected uint8 ({LABELED_FRAMES}, 3, W, H)")
-        if dep.shape != (img.shape[0],) + img.shape[2:] or dep.dtype.kind != "f":
+        if dep.shape != (img.shape[0],) + img.shape[2:] or dep.dtype.kind != "f" or dep.dtype.itemsize > 8:
             raise InputError(path, f"`depths` is {dep.dtype} {dep.shape}, expected float {(img.shape[0],) + img.shape[2:]}")
-        return (img.shape[2], img.shape[3]), dep.dtype
+        W, H = img.shape[2:]
+        if not (0 < W <= NATIVE_SIZE[0] and 0 < H <= NATIVE_SIZE[1]):
+            raise InputError(path, f"frames of {W}x{H}; the labeled frames are {NATIVE_SIZE[0]}x{NATIVE_SIZE[1]}")
+        for dset in (img, dep):
+            cost = _frame_read_bytes(dset)
+            if cost > MAX_FRAME_READ:
+                raise InputError(path, f"`{dset.name.lstrip('/')}` is chunked so that reading one frame "
+                                       f"decompresses {cost} bytes (at most {MAX_FRAME_READ})")
+        return (W, H), dep.dtype
 
 
 def load_labeled(path: Path) -> SequenceSource:

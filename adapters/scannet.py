@@ -22,7 +22,7 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
-from adapters.base import (MAX_PIXELS, Camera, FrameData, FrameRef, InputError, SequenceSource, read_image,
+from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
                            read_number_rows, read_rgb, read_uint16, register_depth)
 
 NAME = "scannet"
@@ -30,13 +30,22 @@ VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
 READS = "scans/scene*/scene*.sens (streamed), or exported color/ depth/ pose/ intrinsic/ folders"
-OPTIONS = ()
+OPTIONS = (Option("depth", "registered (default): depth registered to the colour pixels; none: no depth "
+                          "(training only, and faster)"),)
+DEPTH_MODES = ("registered", "none")
 
 FPS = 30.0
 SENS_VERSION = 4
 COLOR_JPEG, DEPTH_ZLIB = 2, 1
 FRAME_HEADER = struct.Struct("<16f4Q")  # pose, colour/depth timestamps, colour/depth byte counts
+FRAME_FIELDS = np.dtype([("pose", "<f4", (16,)), ("t_color", "<u8"), ("t_depth", "<u8"), ("c_bytes", "<u8"),
+                         ("d_bytes", "<u8")])
 MAX_NAME = 4096
+# Header sizes bound every allocation of a frame (ScanNet: colour 1296x968, depth 640x480).
+MAX_COLOR_PIXELS = 4096 * 3072
+MAX_DEPTH_PIXELS = 1280 * 1024
+MAX_DEFLATE_RATIO = 1032  # deflate's limit: no zlib stream of n bytes inflates to more than ~1032 n
+WINDOW = 1 << 16  # bytes read at a time while walking frame headers
 
 
 @dataclass(frozen=True)
@@ -70,13 +79,23 @@ def read_sens_header(f: BinaryIO, path: Path) -> SensHeader:
     c_comp, d_comp, cw, ch, dw, dh, shift, n = struct.unpack("<iiIIIIfQ", _take(f, path, 36, "header"))
     if c_comp != COLOR_JPEG or d_comp != DEPTH_ZLIB:
         raise InputError(path, f"colour/depth compression {c_comp}/{d_comp}; only JPEG colour (2) with zlib depth (1) is read")
-    if not (0 < cw * ch <= MAX_PIXELS and 0 < dw * dh <= MAX_PIXELS) or not shift > 0:
-        raise InputError(path, f"implausible header: colour {cw}x{ch}, depth {dw}x{dh}, depth shift {shift}")
+    if not (0 < cw * ch <= MAX_COLOR_PIXELS and 0 < dw * dh <= MAX_DEPTH_PIXELS) or not 0 < shift < np.inf:
+        raise InputError(path, f"implausible header: colour {cw}x{ch}, depth {dw}x{dh}, depth shift {shift} "
+                               f"(at most {MAX_COLOR_PIXELS} colour and {MAX_DEPTH_PIXELS} depth pixels)")
+    if not np.all(np.isfinite(mats)):
+        raise InputError(path, "intrinsics or extrinsics in the header are not finite")
     return SensHeader(mats[0], mats[1], mats[2], mats[3], (cw, ch), (dw, dh), float(shift), n)
 
 
-def index_sens(path: Path) -> tuple[SensHeader, list[tuple[np.ndarray, int, int, int, int, int]]]:
-    """The header and, per frame, (pose, colour timestamp, colour offset, colour bytes, depth offset, depth bytes)."""
+def min_frame_bytes(header: SensHeader) -> int:
+    """The fewest bytes a frame holding a colour image and a depth image of the header's sizes can take."""
+    return FRAME_HEADER.size + 1 + header.depth_size[0] * header.depth_size[1] * 2 // MAX_DEFLATE_RATIO
+
+
+def index_sens(path: Path) -> tuple[SensHeader, np.ndarray, np.ndarray]:
+    """The header, the frame headers (FRAME_FIELDS, one row a frame) and each frame's colour offset.
+
+    A scene is gigabytes: only the 96-byte frame headers are read (a window at a time), the blobs skipped."""
     try:
         size = path.stat().st_size
         f = open(path, "rb")
@@ -84,18 +103,33 @@ def index_sens(path: Path) -> tuple[SensHeader, list[tuple[np.ndarray, int, int,
         raise InputError(path, f"cannot read: {exc.strerror}") from None
     with f:
         header = read_sens_header(f, path)
-        if header.frames * FRAME_HEADER.size > size:
-            raise InputError(path, f"header promises {header.frames} frames, more than the file can hold (truncated?)")
-        frames = []
-        for i in range(header.frames):
-            values = FRAME_HEADER.unpack(_take(f, path, FRAME_HEADER.size, f"header of frame {i}"))
-            c_bytes, d_bytes = values[18], values[19]
-            c_off = f.tell()
-            if c_off + c_bytes + d_bytes > size:
-                raise InputError(path, f"file is truncated (frame {i} of {header.frames} ends past the end)")
-            frames.append((np.array(values[:16]).reshape(4, 4), values[16], c_off, c_bytes, c_off + c_bytes, d_bytes))
-            f.seek(c_bytes + d_bytes, os.SEEK_CUR)
-    return header, frames
+        first = f.tell()
+        if header.frames == 0:
+            raise InputError(path, "holds no frames")
+        if header.frames * min_frame_bytes(header) > size - first:
+            raise InputError(path, f"header promises {header.frames} frames, more than its {size} bytes can hold "
+                                   f"(a frame takes at least {min_frame_bytes(header)}); truncated?")
+        headers, offsets = _walk_frames(f.fileno(), path, first, size, header.frames)
+    return header, np.frombuffer(headers, FRAME_FIELDS), offsets
+
+
+def _walk_frames(fd: int, path: Path, pos: int, size: int, count: int) -> tuple[bytearray, np.ndarray]:
+    headers, offsets = bytearray(), np.empty(count, np.int64)
+    window, at = b"", pos
+    for i in range(count):
+        if pos + FRAME_HEADER.size > at + len(window):
+            window, at = os.pread(fd, WINDOW, pos), pos
+            if len(window) < FRAME_HEADER.size:
+                raise InputError(path, f"file is truncated (in the header of frame {i})")
+        start = pos - at
+        c_bytes, d_bytes = struct.unpack_from("<2Q", window, start + 80)
+        pos += FRAME_HEADER.size
+        offsets[i] = pos
+        pos += c_bytes + d_bytes
+        if pos > size:
+            raise InputError(path, f"file is truncated (frame {i} of {count} ends past the end)")
+        headers += window[start:start + FRAME_HEADER.size]
+    return headers, offsets
 
 
 def _pose(matrix: np.ndarray) -> np.ndarray:
@@ -103,9 +137,9 @@ def _pose(matrix: np.ndarray) -> np.ndarray:
     return matrix if np.all(np.isfinite(matrix)) else np.full((4, 4), np.nan)
 
 
-def _timestamps(path: Path, micros: list[int]) -> np.ndarray:
-    if micros and all(m > 0 for m in micros):
-        t = np.array(micros, np.float64) * 1e-6
+def _timestamps(path: Path, micros: np.ndarray) -> np.ndarray:
+    if len(micros) and np.all(micros > 0):
+        t = micros.astype(np.float64) * 1e-6
         bad = np.nonzero(np.diff(t) <= 0)[0]
         if len(bad):
             raise InputError(path, f"colour timestamps out of order at frame {bad[0] + 1}")
@@ -115,6 +149,8 @@ def _timestamps(path: Path, micros: list[int]) -> np.ndarray:
 
 def _decode_depth(blob: bytes, where: str, size: tuple[int, int], shift: float) -> np.ndarray:
     want = size[0] * size[1] * 2
+    if not blob:
+        raise InputError(where, "depth image is empty (0 bytes)")
     try:
         raw = zlib.decompressobj().decompress(blob, want + 1)  # never inflate more than one frame's worth
     except zlib.error:
@@ -124,30 +160,60 @@ def _decode_depth(blob: bytes, where: str, size: tuple[int, int], shift: float) 
     return np.frombuffer(raw, "<u2").reshape(size[1], size[0]).astype(np.float32) / np.float32(shift)
 
 
-def load_sens(path: Path, name: str) -> SequenceSource:
-    header, index = index_sens(path)
-    stamps = _timestamps(path, [e[1] for e in index])
-    frames = [FrameRef(float(t), f"{path}#{i}", _pose(e[0]), key=e[2:]) for i, (t, e) in enumerate(zip(stamps, index))]
+def _decode_color(blob: bytes, where: str, size: tuple[int, int]) -> np.ndarray:
+    """The JPEG colour image as BGR, its size checked from its header before it is decoded."""
+    if not blob:
+        raise InputError(where, "colour image is empty (0 bytes)")
+    W, H, _ = image_header(where, blob)
+    if (W, H) != size:
+        raise InputError(where, f"colour is a {W}x{H} image, the header says {size[0]}x{size[1]}")
+    return decode_image(where, blob, cv2.IMREAD_COLOR, (W, H, ""))
+
+
+def depth_mode(options: dict) -> str:
+    mode = options.get("depth") or DEPTH_MODES[0]
+    if mode not in DEPTH_MODES:
+        raise ValueError(f"--depth must be one of {', '.join(DEPTH_MODES)}, got {mode!r}")
+    return mode
+
+
+def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSource:
+    header, index, offsets = index_sens(path)
+    stamps = _timestamps(path, index["t_color"])
+    poses = index["pose"].reshape(-1, 4, 4).astype(np.float64)
+    keys = zip(offsets.tolist(), index["c_bytes"].tolist(), index["d_bytes"].tolist())
+    frames = [FrameRef(float(t), f"{path}#{i}", _pose(poses[i]), key=(c_off, c_bytes, c_off + c_bytes, d_bytes))
+              for i, (t, (c_off, c_bytes, d_bytes)) in enumerate(zip(stamps, keys))]
     depth_to_color = np.linalg.inv(header.E_color) @ header.E_depth
+    with_depth = depth == "registered"
+    # A JPEG is never much larger than its raw pixels, nor a zlib stream than its data: larger blobs are refused
+    # before they are read.
+    max_color = header.color_size[0] * header.color_size[1] * 3 * 2 + (1 << 16)
+    max_depth = header.depth_size[0] * header.depth_size[1] * 2 * 2 + (1 << 16)
 
     def read(ref: FrameRef) -> FrameData:
         c_off, c_bytes, d_off, d_bytes = ref.key
+        if c_bytes > max_color or d_bytes > max_depth:
+            raise InputError(ref.source_rgb, f"colour/depth blobs of {c_bytes}/{d_bytes} bytes are larger than "
+                                             f"images of the header's sizes can be")
         fd = os.open(path, os.O_RDONLY)  # one descriptor per read: threads and processes never share a file offset
         try:
-            c_blob, d_blob = os.pread(fd, c_bytes, c_off), os.pread(fd, d_bytes, d_off)
+            c_blob = os.pread(fd, c_bytes, c_off)
+            d_blob = os.pread(fd, d_bytes, d_off) if with_depth else b""
         finally:
             os.close(fd)
-        if len(c_blob) != c_bytes or len(d_blob) != d_bytes:
+        if len(c_blob) != c_bytes or len(d_blob) != (d_bytes if with_depth else 0):
             raise InputError(ref.source_rgb, "file is truncated")
-        bgr = cv2.imdecode(np.frombuffer(c_blob, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None or bgr.shape[1::-1] != header.color_size:
-            raise InputError(ref.source_rgb, f"colour is not a {header.color_size[0]}x{header.color_size[1]} JPEG")
-        depth = _decode_depth(d_blob, ref.source_rgb, header.depth_size, header.depth_shift)
-        registered = register_depth(depth, header.K_depth, header.K_color, header.color_size, depth_to_color)
-        return FrameData(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), registered)
+        bgr = _decode_color(c_blob, ref.source_rgb, header.color_size)
+        if not with_depth:
+            return FrameData(bgr, bgr=True)
+        raw = _decode_depth(d_blob, ref.source_rgb, header.depth_size, header.depth_shift)
+        registered = register_depth(raw, header.K_depth, header.K_color, header.color_size, depth_to_color)
+        return FrameData(bgr, registered, bgr=True)
 
     return SequenceSource(name=name, source=str(path), camera=Camera(header.K_color[:3, :3], header.color_size),
-                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=True, has_pose=True)
+                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=with_depth,
+                          has_pose=True, extra_attrs={"depth": depth})
 
 
 def read_matrix(path: Path, allow_inf: bool = False) -> np.ndarray:
@@ -175,7 +241,7 @@ def _numbered(folder: Path, suffix: str) -> dict[int, Path]:
     return found
 
 
-def load_export(folder: Path) -> SequenceSource:
+def load_export(folder: Path, depth: str = "registered") -> SequenceSource:
     intr = folder / "intrinsic"
     K_color, K_depth = read_matrix(intr / "intrinsic_color.txt"), read_matrix(intr / "intrinsic_depth.txt")
     E_color = read_matrix(intr / "extrinsic_color.txt") if (intr / "extrinsic_color.txt").is_file() else np.eye(4)
@@ -188,8 +254,8 @@ def load_export(folder: Path) -> SequenceSource:
         for kind, have in (("depth", depths), ("pose", poses)):
             if i not in have:
                 raise InputError(folder / kind, f"frame {i} has colour but no {kind} file")
-    first = read_image(colors[min(colors)], cv2.IMREAD_COLOR)
-    color_size = first.shape[1::-1]
+    color_size = image_header(colors[min(colors)])[:2]
+    with_depth = depth == "registered"
     depth_to_color = np.linalg.inv(E_color) @ E_depth
     frames = [FrameRef(k / FPS, str(colors[i]), _pose(read_matrix(poses[i], allow_inf=True)), key=str(depths[i]))
               for k, i in enumerate(sorted(colors))]
@@ -199,41 +265,45 @@ def load_export(folder: Path) -> SequenceSource:
         if rgb.shape[1::-1] != color_size:
             raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, the scene's colour is "
                                              f"{color_size[0]}x{color_size[1]}")
+        if not with_depth:
+            return FrameData(rgb)
         depth = read_uint16(ref.key).astype(np.float32) / np.float32(1000.0)  # the exporter writes millimetres
         return FrameData(rgb, register_depth(depth, K_depth, K_color, color_size, depth_to_color))
 
     return SequenceSource(name=folder.name, source=str(folder), camera=Camera(K_color[:3, :3], color_size),
-                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=True, has_pose=True)
+                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=with_depth,
+                          has_pose=True, extra_attrs={"depth": depth})
 
 
-def _scene(path: Path) -> SequenceSource | None:
+def _scene(path: Path, depth: str) -> SequenceSource | None:
     """The scene at `path` (a .sens file, or a scene folder holding one or the exporter's folders), else None."""
     if path.is_file() and path.suffix == ".sens":
-        return load_sens(path, path.stem)
+        return load_sens(path, path.stem, depth)
     if path.is_dir():
         sens = path / f"{path.name}.sens"
         if not sens.is_file():
             found = sorted(path.glob("*.sens"))
             sens = found[0] if len(found) == 1 else sens
         if sens.is_file():
-            return load_sens(sens, path.name)
+            return load_sens(sens, path.name, depth)
         if (path / "color").is_dir() and (path / "intrinsic").is_dir():
-            return load_export(path)
+            return load_export(path, depth)
     return None
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     """Each path is a .sens file, a scene folder, or a folder of scene folders (`scans/`)."""
-    out = []
+    depth, out = depth_mode(options), []
     for path in paths:
         path = Path(path).expanduser()
         if not path.exists():
             raise InputError(path, "no such file or folder")
-        scene = _scene(path)
+        scene = _scene(path, depth)
         if scene is not None:
             out.append(scene)
             continue
-        subs = [s for s in (_scene(p) for p in sorted(path.iterdir()) if p.is_dir()) if s is not None] if path.is_dir() else []
+        subs = [s for s in (_scene(p, depth) for p in sorted(path.iterdir()) if p.is_dir()) if s is not None] \
+            if path.is_dir() else []
         if not subs:
             raise InputError(path, "no ScanNet scene here (no .sens file, no exported color/ + intrinsic/ folders)")
         out.extend(subs)

@@ -13,8 +13,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           find_folders, intrinsics_matrix, parse_float, parse_intrinsics, read_number_rows, read_rgb,
-                           read_uint16)
+                           find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
+                           read_rgb, read_table, read_uint16)
 
 NAME = "tum"
 VERSION = "1"
@@ -27,6 +27,7 @@ NATIVE_SIZE = (640, 480)
 DEPTH_SCALE = 5000.0
 ASSOCIATE_MAX_DT = 0.02
 GT_MAX_GAP = 0.05
+QUATERNION_TOLERANCE = 0.01  # the files carry 4 decimals: real lengths are 1 within ~2e-4
 
 # The benchmark's published calibrations (ROS default K for fr3, whose images are rectified already).
 CALIBRATION = {
@@ -49,18 +50,27 @@ def camera_for(folder: Path, intrinsics: str | None) -> Camera:
 
 
 def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    """rgb.txt / depth.txt: timestamps (strictly increasing) and file names."""
-    rows = read_number_rows(path, 2)
-    stamps = [parse_float(path, n, f[0]) for n, f in rows]
-    check_increasing(path, [n for n, _ in rows], stamps)
-    return np.array(stamps), [f[1] for _, f in rows]
+    """rgb.txt / depth.txt: timestamps (strictly increasing) and the files they name, which must lie inside
+    the sequence folder (the listing's own folder)."""
+    lines, stamps, files = [], [], []
+    for n, (stamp, name) in number_rows(path, 2):
+        lines.append(n)
+        stamps.append(parse_float(path, n, stamp))
+        files.append(inside(path.parent, name, path, n))
+    check_increasing(path, lines, stamps)
+    return np.array(stamps, np.float64), files
 
 
 def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """groundtruth.txt: timestamps (N,) and rows tx ty tz qx qy qz qw (N, 7)."""
-    rows = read_number_rows(path, 8)
-    values = np.array([[parse_float(path, n, v) for v in f] for n, f in rows]).reshape(-1, 8)
-    check_increasing(path, [n for n, _ in rows], list(values[:, 0]))
+    """groundtruth.txt: timestamps (N,) and rows tx ty tz qx qy qz qw (N, 7), each quaternion of unit length."""
+    lines, values = read_table(path, 8)
+    check_increasing(path, lines, values[:, 0])
+    with np.errstate(over="ignore", invalid="ignore"):  # a norm that overflows is refused just below
+        norms = np.sqrt(np.sum(values[:, 4:] ** 2, axis=1))
+    bad = np.flatnonzero(~(np.abs(norms - 1) <= QUATERNION_TOLERANCE))
+    if len(bad):
+        q = " ".join(f"{v:g}" for v in values[bad[0], 4:])
+        raise InputError(path, f"quaternion {q} is not of unit length (length {norms[bad[0]]:g})", line=int(lines[bad[0]]))
     return values[:, 0], values[:, 1:]
 
 
@@ -96,11 +106,13 @@ def associate(t_rgb: np.ndarray, t_depth: np.ndarray, max_dt: float = ASSOCIATE_
 def load_sequence(folder: Path, intrinsics: str | None = None) -> SequenceSource:
     camera = camera_for(folder, intrinsics)
     t_rgb, rgb_files = read_list(folder / "rgb.txt")
+    if not len(t_rgb):
+        raise InputError(folder / "rgb.txt", "lists no frames")
     t_depth, depth_files = read_list(folder / "depth.txt")
     gt_t, gt = read_groundtruth(folder / "groundtruth.txt")
     poses = interpolate_poses(gt_t, gt, t_rgb)
     depth_of = associate(t_rgb, t_depth)
-    frames = [FrameRef(float(t), str(folder / f), poses[k], key=None if depth_of[k] < 0 else str(folder / depth_files[depth_of[k]]))
+    frames = [FrameRef(float(t), f, poses[k], key=None if depth_of[k] < 0 else depth_files[depth_of[k]])
               for k, (t, f) in enumerate(zip(t_rgb, rgb_files))]
 
     def read(ref: FrameRef) -> FrameData:

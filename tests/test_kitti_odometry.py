@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -167,6 +168,8 @@ def test_real_poses_with_generated_frames(real_samples, tmp_path):
     (seq / "calib.txt").write_text("".join(f"P{c}: " + " ".join(f"{v:.12e}" for v in rig.P(c).ravel()) + "\n" for c in range(4)))
     (seq / "image_2").mkdir()
     cv2.imwrite(str(seq / "image_2" / "000000.png"), np.zeros((20, 64, 3), np.uint8))
+    for i in range(1, 4541):  # times.txt lists 4541 frames: the image folder holds as many
+        os.link(seq / "image_2" / "000000.png", seq / "image_2" / f"{i:06d}.png")
     src, = odo.discover([tmp_path / "dataset"], {})
     assert len(src.frames) == 4541 and src.has_pose and src.frames[4540].timestamp == 470.5816
     assert src.default_split is None and src.camera.size == (64, 20)

@@ -110,13 +110,15 @@ def test_register_depth_moves_between_cameras():
 
 def test_index_reads_headers_only(scannet_root):
     sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
-    header, index = scannet.index_sens(sens)
+    header, index, offsets = scannet.index_sens(sens)
     assert header.frames == 12 and header.color_size == COLOR and header.depth_size == DEPTH
     assert header.depth_shift == 1000.0
     # Every frame's blobs lie back to back after its 96-byte header, up to the end of the file.
-    ends = [c_off + c_bytes + d_bytes for _, _, c_off, c_bytes, _, d_bytes in index]
+    ends = offsets + index["c_bytes"].astype(np.int64) + index["d_bytes"].astype(np.int64)
     assert ends[-1] == sens.stat().st_size
-    assert all(index[i + 1][2] == ends[i] + scannet.FRAME_HEADER.size for i in range(11))
+    assert (offsets[1:] == ends[:-1] + scannet.FRAME_HEADER.size).all()
+    np.testing.assert_allclose(index["pose"][3].reshape(4, 4), indoor_path([3 / 30])[0], atol=1e-6)
+    assert index["t_color"][0] == T0_US
 
 
 def test_exporter_folders(tmp_path):
