@@ -408,7 +408,8 @@ def _resample_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray,
                     color_size: tuple[int, int]) -> np.ndarray:
     """Colour pixel p sees the ray K_color^-1 p, which the depth camera images at K_depth K_color^-1 p: an affine
     map; the depth sample nearest that point (rounded, as OpenCV's nearest does) is the colour pixel's z."""
-    M = (np.asarray(K_depth, np.float64) @ np.linalg.inv(np.asarray(K_color, np.float64)))[:2]
+    Kd, Kc = np.asarray(K_depth, np.float64)[:3, :3], np.asarray(K_color, np.float64)[:3, :3]
+    M = (Kd @ np.linalg.inv(Kc))[:2]
     return cv2.warpAffine(np.asarray(depth, np.float32), M, tuple(color_size),
                           flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -421,7 +422,7 @@ def _project_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
     grid is finer than the depth grid, pixels no point landed on take the nearest z of their neighbours within
     half the point spacing. In float32: depth is known to a millimetre, float32 carries 7 digits."""
     W, H = color_size
-    rx, ry = _rays(np.asarray(K_depth, np.float64).tobytes(),
+    rx, ry = _rays(np.ascontiguousarray(np.asarray(K_depth, np.float64)[:3, :3]).tobytes(),
                    None if depth_dist is None else np.asarray(depth_dist, np.float64).tobytes(), depth.shape)
     valid = depth > 0
     z = np.asarray(depth, np.float32)[valid]
@@ -440,7 +441,7 @@ def _project_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         xn, yn = (xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn),
                   yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn)
-    Kc = np.asarray(K_color, np.float64)
+    Kc = np.asarray(K_color, np.float64)[:3, :3]
     ui = np.rint(xn * np.float32(Kc[0, 0]) + yn * np.float32(Kc[0, 1]) + np.float32(Kc[0, 2])).astype(np.int32)
     vi = np.rint(yn * np.float32(Kc[1, 1]) + np.float32(Kc[1, 2])).astype(np.int32)
     inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
