@@ -41,6 +41,7 @@ EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"}
 NUMBER = re.compile(r"^\d+(\.\d+)?$")
 # Unit (seconds per count) -> the counts that are unix times between 1973 and 2103 in that unit.
 TIME_UNITS = ((1.0, 1e8, 4.2e9), (1e-3, 1e11, 4.2e12), (1e-6, 1e14, 4.2e15), (1e-9, 1e17, 4.2e18))
+TRIPLET_FRAMES = 3  # a recording is for triplets (t - k, t, t + k): fewer frames make none
 EXIF_ORIENTATION = 274  # values 5 to 8 turn the picture by 90 degrees, and OpenCV's decoder applies them
 
 
@@ -105,6 +106,9 @@ def read_frame(size: tuple[int, int], ref: FrameRef) -> FrameData:
 
 
 def load_folder(folder: Path, name: str, images: list[Path], options: dict) -> SequenceSource:
+    if len(images) < TRIPLET_FRAMES:
+        raise InputError(folder, f"holds {len(images)} image{'s' * (len(images) != 1)}: too few frames for a "
+                                 f"triplet ({TRIPLET_FRAMES})")
     images, times, fps = timestamps(folder, images, options.get("fps"))
     size = image_size(images[0])
     for path in images[1:]:

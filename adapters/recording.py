@@ -5,6 +5,7 @@ which may not import each other.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import sys
@@ -130,17 +131,35 @@ def _calib_json(path: Path) -> dict[str, list[float]]:
         raise InputError(path, "not a text file") from None
     except json.JSONDecodeError as exc:
         raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+    except RecursionError:
+        raise InputError(path, "not a calibration: JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise InputError(path, "expected a JSON object with K (and dist)")
     out = {}
     for name, keys in CALIB_KEYS.items():
         key = next((k for k in keys if k in data), None)
         if key is not None:
-            flat = np.array(data[key], dtype=object).ravel().tolist() if isinstance(data[key], list) else [data[key]]
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in flat):
-                raise InputError(path, f"{key} must hold numbers only")
+            flat = _flatten(data[key])
+            if not all(_finite_number(v) for v in flat):
+                raise InputError(path, f"{key} must hold finite numbers only")
             out[name] = [float(v) for v in flat]
     return out
+
+
+def _flatten(value) -> list:
+    """A number, a list of numbers or a list of rows (K as 3x3) as one list; anything deeper stays nested."""
+    if not isinstance(value, list):
+        return [value]
+    return [v for item in value for v in (item if isinstance(item, list) else [item])]
+
+
+def _finite_number(value) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # an integer beyond float's range
+        return False
 
 
 def _calib_filestorage(path: Path) -> dict[str, list[float]]:

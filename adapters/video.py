@@ -20,7 +20,9 @@ static and frozen stretches are found from the images (pipeline/motion.py, --min
 """
 from __future__ import annotations
 
+import os
 import re
+import struct
 import threading
 import time
 from functools import partial
@@ -44,6 +46,12 @@ EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", 
               ".flv", ".3gp", ".ogv"}
 TIME_TOLERANCE = 1e-4  # seconds: listed and decoded times come from the same container timestamps
 AHEAD_BYTES = 256 << 20  # a shard of decoded frames up to this size is decoded ahead (1080p: 200 MB)
+TRIPLET_FRAMES = 3  # a recording is for triplets (t - k, t, t + k): fewer frames make none
+ISO_BMFF = {".mp4", ".m4v", ".mov", ".3gp"}  # boxes at the top level, the index in a `moov` box
+# FFmpeg writes its own complaints ("moov atom not found") straight to stderr; our errors say it in one line.
+# OpenCV reads this when its FFmpeg backend starts, so it is set before the first capture opens; a user may
+# set it to debug.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
 
 def _open(path: str, raw: bool = False) -> cv2.VideoCapture:
@@ -55,14 +63,54 @@ def _seconds(cap: cv2.VideoCapture) -> float:
     return cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
 
 
+def why_unreadable(path: Path) -> str:
+    """What keeps FFmpeg from opening `path`, as far as the file shows it."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        return f"cannot read: {exc.strerror}"
+    if size == 0:
+        return "file is empty (0 bytes)"
+    if path.suffix.lower() in ISO_BMFF:
+        boxes, cut = top_level_boxes(path)
+        if boxes[:1] == ["ftyp"] and cut:
+            return f"file is truncated (its {cut} box runs past the end)"
+        if boxes[:1] == ["ftyp"] and "moov" not in boxes:
+            return "no moov atom (the index FFmpeg needs): the recording was cut off before it was finished"
+    return "cannot open as a video (not a video, truncated, or a codec FFmpeg lacks)"
+
+
+def top_level_boxes(path: Path, limit: int = 64) -> tuple[list[str], str | None]:
+    """Types of the first top-level boxes of an MP4/MOV file (each box: 32-bit size, 4-letter type), and the
+    type of a box that runs past the end of the file, if one does."""
+    types = []
+    with open(path, "rb") as f:
+        size, pos = os.fstat(f.fileno()).st_size, 0
+        while pos + 8 <= size and len(types) < limit:
+            f.seek(pos)
+            head = f.read(16)
+            n, kind = struct.unpack(">I4s", head[:8])
+            if n == 1 and len(head) == 16:
+                n = struct.unpack(">Q", head[8:])[0]  # a 64-bit size follows
+            elif n == 0:
+                n = size - pos  # the last box runs to the end of the file
+            if n < 8:
+                break
+            types.append(kind.decode("latin-1"))
+            if pos + n > size:
+                return types, types[-1]
+            pos += n
+    return types, None
+
+
 def probe(path: Path) -> tuple[list[float], tuple[int, int], float]:
     """Presentation times (s) of every frame, the decoded frame size (W, H) and the container's frame rate."""
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # our own error says it in one line
     try:
-        cap = _open(str(path), raw=True)
-        if not cap.isOpened():
-            raise InputError(path, "cannot open as a video (not a video, truncated, or a codec FFmpeg lacks)")
+        cap = _open(str(path), raw=True) if path.stat().st_size else None
+        if cap is None or not cap.isOpened():
+            raise InputError(path, why_unreadable(path))
     finally:
         cv2.utils.logging.setLogLevel(level)
     try:
@@ -75,8 +123,9 @@ def probe(path: Path) -> tuple[list[float], tuple[int, int], float]:
             stamps.append(_seconds(cap))
     finally:
         cap.release()
-    if not stamps:
-        raise InputError(path, "no video frames in it")
+    if len(stamps) < TRIPLET_FRAMES:
+        raise InputError(path, f"{len(stamps)} video frame{'s' * (len(stamps) != 1)} in it: too few for a "
+                               f"triplet ({TRIPLET_FRAMES})" if stamps else "no video frames in it")
     stamps.sort()
     gaps = np.diff(stamps)
     if np.any(gaps <= 0):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import fnmatch
 import math
+import re
 import tomllib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -28,6 +29,12 @@ RECIPES = MANIFESTS / "recipes"
 WEIGHTS = ("repeat", "proportion", "choose")
 TOP_KEYS = {"name", "description", "drop_test_scenes", "source"}
 SOURCE_KEYS = {"dataset", "sequences", *WEIGHTS}
+MAX_RECIPE_BYTES = 1 << 20
+NAME = re.compile(r"[A-Za-z0-9._-]+")  # a DATA/<dataset>/ folder or a sequence group: never a path
+PATTERN = re.compile(r"[A-Za-z0-9._*?\[\]!-]+")  # a name, or a shell pattern of names
+MAX_REPEAT, MAX_CHOOSE = 10**6, 10**12
+TOML_WHERE = re.compile(r"\s*\(at line (\d+), column \d+\)")
+SOURCE_HEADER = re.compile(r"^\s*\[\[\s*source\s*\]\]")
 
 
 @dataclass(frozen=True)
@@ -78,54 +85,82 @@ def variant(name: str) -> Recipe:
     return replace(load_recipe(path), kind="variant")
 
 
+def is_name(text) -> bool:
+    """A dataset or sequence name as a recipe may give it: [A-Za-z0-9._-]+, never `.` or `..`."""
+    return isinstance(text, str) and NAME.fullmatch(text) is not None and text not in (".", "..")
+
+
 def load_recipe(path: str | Path) -> Recipe:
-    """Parse and check a recipe file; every mistake is an InputError naming the file."""
+    """Parse and check a recipe file; every mistake is an InputError naming the file (and line, where TOML
+    or a [[source]] table gives one)."""
     path = Path(path).expanduser()
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        if path.stat().st_size > MAX_RECIPE_BYTES:
+            raise InputError(path, f"{path.stat().st_size} bytes is too large for a recipe")
+        text = path.read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(path, f"not a valid TOML recipe: {exc}") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a recipe file") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a valid TOML recipe: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        where = TOML_WHERE.search(str(exc))
+        raise InputError(path, f"not a valid TOML recipe: {TOML_WHERE.sub('', str(exc))}",
+                         line=int(where.group(1)) if where else None) from None
+    except RecursionError:
+        raise InputError(path, "not a valid TOML recipe: nested too deeply") from None
     unknown = set(doc) - TOP_KEYS
     if unknown:
         raise InputError(path, f"unknown key(s) {', '.join(sorted(unknown))}; a recipe has {', '.join(sorted(TOP_KEYS))}")
     entries = doc.get("source")
     if not isinstance(entries, list) or not entries:
         raise InputError(path, "no [[source]] tables: a recipe names at least one dataset")
-    sources = tuple(_source(path, i, e) for i, e in enumerate(entries, start=1))
+    lines = [n for n, line in enumerate(text.split("\n"), start=1) if SOURCE_HEADER.match(line)]
+    sources = tuple(_source(path, i, e, lines[i - 1] if len(lines) == len(entries) else None)
+                    for i, e in enumerate(entries, start=1))
     drop = doc.get("drop_test_scenes", False)
     if not isinstance(drop, bool):
         raise InputError(path, "drop_test_scenes must be true or false")
-    recipe = Recipe(str(doc.get("name", path.stem)), sources, drop, str(doc.get("description", "")))
+    for key in ("name", "description"):
+        if not isinstance(doc.get(key, ""), str):
+            raise InputError(path, f"{key} must be a string")
+    recipe = Recipe(doc.get("name", path.stem), sources, drop, doc.get("description", ""))
     _check_proportions(path, recipe)
     return recipe
 
 
-def _source(path: Path, i: int, entry) -> Source:
+def _source(path: Path, i: int, entry, line: int | None) -> Source:
     where = f"[[source]] #{i}"
+    fail = lambda message: InputError(path, f"{where}: {message}", line=line)
     if not isinstance(entry, dict):
-        raise InputError(path, f"{where} is not a table")
+        raise fail("is not a table")
     unknown = set(entry) - SOURCE_KEYS
     if unknown:
-        raise InputError(path, f"{where}: unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(SOURCE_KEYS))}")
+        raise fail(f"unknown key(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(SOURCE_KEYS))}")
     dataset = entry.get("dataset")
-    if not isinstance(dataset, str) or not dataset or "/" in dataset:
-        raise InputError(path, f"{where}: dataset must be a DATA folder name, got {dataset!r}")
+    if not is_name(dataset):
+        raise fail(f"dataset must be a DATA folder name ([A-Za-z0-9._-]+, not . or ..), got {dataset!r}")
     seqs = entry.get("sequences")
-    if seqs is not None and (not isinstance(seqs, list) or not seqs or not all(isinstance(s, str) for s in seqs)):
-        raise InputError(path, f"{where}: sequences must be a non-empty list of names or patterns")
+    if seqs is not None and (not isinstance(seqs, list) or not seqs or not all(
+            isinstance(s, str) and PATTERN.fullmatch(s) and s not in (".", "..") for s in seqs)):
+        raise fail("sequences must be a non-empty list of sequence names or shell patterns of them "
+                   "([A-Za-z0-9._-] and * ? [ ] !)")
     given = [w for w in WEIGHTS if w in entry]
     if len(given) > 1:
-        raise InputError(path, f"{where}: give one of {', '.join(WEIGHTS)}, not {' and '.join(given)}")
+        raise fail(f"give one of {', '.join(WEIGHTS)}, not {' and '.join(given)}")
     weight = given[0] if given else "repeat"
     value = entry.get(weight, 1)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-        raise InputError(path, f"{where}: {weight} must be a number >= 0, got {value!r}")
-    if weight == "choose" and not isinstance(value, int):
-        raise InputError(path, f"{where}: choose is a count of triplets (an integer), got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0 or (
+            isinstance(value, float) and not math.isfinite(value)):
+        raise fail(f"{weight} must be a number >= 0, got {value!r}")
+    if weight == "choose" and not (isinstance(value, int) and value <= MAX_CHOOSE):
+        raise fail(f"choose is a count of triplets (an integer up to {MAX_CHOOSE}), got {value!r}")
+    if weight == "repeat" and value > MAX_REPEAT:
+        raise fail(f"repeat of {value!r} is more than {MAX_REPEAT}")
     if weight == "proportion" and not 0 < value <= 1:
-        raise InputError(path, f"{where}: proportion is a share of the mix in (0, 1], got {value!r}")
+        raise fail(f"proportion is a share of the mix in (0, 1], got {value!r}")
     return Source(dataset, None if seqs is None else tuple(seqs), weight, float(value))
 
 

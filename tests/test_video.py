@@ -318,7 +318,7 @@ def test_folder_with_mixed_sizes_names_the_odd_file(tmp_path):
 
 
 def test_same_time_twice_is_an_error(tmp_path):
-    for name in ("1700000000000.png", "1700000000000.jpg"):
+    for name in ("1700000000000.png", "1700000000000.jpg", "1700000000100.png"):
         cv2.imwrite(str(tmp_path / name), np.zeros((16, 16, 3), np.uint8))
     with pytest.raises(InputError, match="same time"):
         folder_adapter.discover([tmp_path], {"fov": 60})
