@@ -14,6 +14,7 @@ import functools
 import io
 import math
 import os
+import re
 import warnings
 from array import array
 from dataclasses import dataclass, field
@@ -116,6 +117,7 @@ class Adapter(Protocol):
     DEFAULT_TRIPLET_DT: float  # seconds
     READS: str  # one line: what files it reads
     OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
+    DEPTH_COST: str  # one line for `ingest --list`: what reading its depth costs a frame
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
 
@@ -178,8 +180,10 @@ def image_header(path: str | os.PathLike, data: bytes | None = None) -> tuple[in
             (W, H), mode = img.size, img.mode
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
-    except Image.DecompressionBombError:
-        raise InputError(path, f"image of more than {MAX_PIXELS} pixels is larger than allowed") from None
+    except Image.DecompressionBombError as exc:  # Pillow's own limit, far above ours: it says the pixel count
+        count = re.search(r"\((\d+) pixels\)", str(exc))
+        raise InputError(path, f"image of {count.group(1) if count else 'too many'} pixels is larger than allowed "
+                               f"({MAX_PIXELS})") from None
     except HEADER_ERRORS:
         raise InputError(path, "cannot read as an image (PNG, JPEG, PPM/PGM, BMP, TIFF or WebP)") from None
     if not (W > 0 and H > 0):

@@ -34,6 +34,7 @@ VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "folders of images (.png .jpg .tif ...), sorted by name; times from the names or --fps"
+DEPTH_COST = "none"
 OPTIONS = recording_options(
     Option("fps", "frame rate: frame k is at k / fps seconds (needed when names are not times)"),
 )

@@ -31,6 +31,7 @@ ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
 READS = ("<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_*_sync/image_0X/timestamps.txt + "
          "data/*.png, velodyne_points/data/*.bin, proj_depth/groundtruth/image_0X/*.png")
+DEPTH_COST = "none for training; velodyne projection (Eigen test frames) and annotated PNGs where unpacked"
 OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 
 FPS = 10.0

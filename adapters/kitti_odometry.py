@@ -27,6 +27,7 @@ VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz
 READS = "dataset/sequences/XX/{calib.txt,times.txt,image_2/*.png}, dataset/poses/XX.txt"
+DEPTH_COST = "none"
 OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 
 FPS = 10.0

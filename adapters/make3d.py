@@ -24,6 +24,7 @@ VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 1.0  # never used: stills form no triplets
 READS = "Test134/img-*.jpg + Gridlaserdata/depth_sph_corr-*.mat; Train400Img/ + Train400Depth/ likewise"
+DEPTH_COST = "the native 305x55 laser grid, read as stored (~1 ms)"
 OPTIONS = ()
 
 GRID_SHAPE = (55, 305, 4)

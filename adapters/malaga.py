@@ -25,6 +25,7 @@ ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # two frames at 20 Hz: the motion of KITTI's 0.1 s step at the same driving speeds
 READS = ("malaga-urban-dataset-extract-XX/: *_rectified_<W>x<H>_Images/img_CAMERA1_<t>_left.jpg, "
          "camera_params_rectified_a=0_<W>x<H>.txt")
+DEPTH_COST = "none"
 OPTIONS = ()
 
 FPS = 20.0

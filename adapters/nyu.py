@@ -30,6 +30,7 @@ VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
 READS = "raw scene folders of r-*.ppm / d-*.pgm; --labeled nyu_depth_v2_labeled.mat for the official test frames"
+DEPTH_COST = "raw: undistort + register with the 2.5 cm parallax (~11 ms a frame); labeled: read as stored"
 OPTIONS = (Option("labeled", "nyu_depth_v2_labeled.mat: store its 654 official test frames (split test)"),)
 
 NATIVE_SIZE = (640, 480)

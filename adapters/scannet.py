@@ -30,6 +30,7 @@ VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
 READS = "scans/scene*/scene*.sens (streamed), or exported color/ depth/ pose/ intrinsic/ folders"
+DEPTH_COST = "zlib inflate + resampling onto the colour pixels (~3 ms a frame); --depth none skips both"
 OPTIONS = (Option("depth", "registered (default): depth registered to the colour pixels; none: no depth "
                           "(training only, and faster)"),)
 DEPTH_MODES = ("registered", "none")
@@ -88,8 +89,10 @@ def read_sens_header(f: BinaryIO, path: Path) -> SensHeader:
 
 
 def min_frame_bytes(header: SensHeader) -> int:
-    """The fewest bytes a frame holding a colour image and a depth image of the header's sizes can take."""
-    return FRAME_HEADER.size + 1 + header.depth_size[0] * header.depth_size[1] * 2 // MAX_DEFLATE_RATIO
+    """The fewest bytes a frame holding a colour image and a depth image of the header's sizes can take: a JPEG
+    codes every 8x8 luma block's DC term (1 bit at least, in any mode), deflate shrinks 1032:1 at most."""
+    (cw, ch), (dw, dh) = header.color_size, header.depth_size
+    return FRAME_HEADER.size + cw * ch // 512 + dw * dh * 2 // MAX_DEFLATE_RATIO
 
 
 def index_sens(path: Path) -> tuple[SensHeader, np.ndarray, np.ndarray]:
@@ -179,11 +182,12 @@ def depth_mode(options: dict) -> str:
 
 def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSource:
     header, index, offsets = index_sens(path)
-    stamps = _timestamps(path, index["t_color"])
+    stamps = _timestamps(path, index["t_color"]).tolist()
     poses = index["pose"].reshape(-1, 4, 4).astype(np.float64)
+    poses[~np.isfinite(poses).all(axis=(1, 2))] = np.nan  # -inf entries: tracking lost, the pose is unknown
     keys = zip(offsets.tolist(), index["c_bytes"].tolist(), index["d_bytes"].tolist())
-    frames = [FrameRef(float(t), f"{path}#{i}", _pose(poses[i]), key=(c_off, c_bytes, c_off + c_bytes, d_bytes))
-              for i, (t, (c_off, c_bytes, d_bytes)) in enumerate(zip(stamps, keys))]
+    frames = [FrameRef(t, f"{path}#{i}", pose, key=(c_off, c_bytes, c_off + c_bytes, d_bytes))
+              for i, (t, pose, (c_off, c_bytes, d_bytes)) in enumerate(zip(stamps, poses, keys))]
     depth_to_color = np.linalg.inv(header.E_color) @ header.E_depth
     with_depth = depth == "registered"
     # A JPEG is never much larger than its raw pixels, nor a zlib stream than its data: larger blobs are refused

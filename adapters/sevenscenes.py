@@ -22,6 +22,7 @@ VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
 READS = "<scene>/seq-XX/frame-*.color.png|jpg, .depth.png, .pose.txt; <scene>/TrainSplit.txt, TestSplit.txt"
+DEPTH_COST = "16-bit PNG decode (~5 ms a frame), stored as registered (no calibration ships)"
 OPTIONS = ()
 
 NATIVE_SIZE = (640, 480)

@@ -21,6 +21,7 @@ VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # the original's 10 frames at 30 Hz
 READS = "rgbd_dataset_freiburg*/ folders: rgb.txt, depth.txt, groundtruth.txt, rgb/*.png, depth/*.png"
+DEPTH_COST = "16-bit PNG decode (~5 ms a frame), already registered by the sensor driver"
 OPTIONS = (Option("intrinsics", "fx,fy,cx,cy for a sequence whose folder name names no freiburg camera"),)
 
 NATIVE_SIZE = (640, 480)

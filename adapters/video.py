@@ -41,6 +41,7 @@ VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "video files (.mp4 .mov .mkv .avi .webm ...), or folders of them; one sequence per file"
+DEPTH_COST = "none"
 OPTIONS = recording_options()
 EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts", ".wmv",
               ".flv", ".3gp", ".ogv"}

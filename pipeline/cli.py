@@ -28,7 +28,8 @@ def adapter_list() -> str:
         a = adapters.get(name)
         extra = ", ".join("--" + o.name.replace("_", "-") for o in a.OPTIONS) or "none"
         lines.append(f"{name:15s} {a.ENVIRONMENT:8s} triplet step {a.DEFAULT_TRIPLET_DT:.3f} s  reads: {a.READS}\n"
-                     f"{'':15s} options: {extra}")
+                     f"{'':15s} options: {extra}\n"
+                     f"{'':15s} depth: {getattr(a, 'DEPTH_COST', 'not stated')}")
     return "\n".join(lines)
 
 
@@ -50,6 +51,7 @@ def ingest(
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy in source pixels, for an unknown camera."),
     cameras: Optional[str] = typer.Option(None, help="KITTI: cameras to ingest, e.g. 2,3."),
     labeled: Optional[Path] = typer.Option(None, help="NYU: nyu_depth_v2_labeled.mat for the 654 test frames."),
+    depth: Optional[str] = typer.Option(None, help="ScanNet: registered (default) | none (no depth: training only, faster)."),
     calib: Optional[Path] = typer.Option(None, help="Video/folder: OpenCV YAML/XML or JSON calibration file."),
     fov: Optional[float] = typer.Option(None, help="Video/folder: horizontal field of view in degrees (approximate K)."),
     fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
@@ -70,7 +72,7 @@ def ingest(
             raise ValueError("give a dataset name and at least one path (see `simvodis-data ingest --list`)")
         trans, rot = (float(v) for v in min_motion.split(","))
         extra = {"intrinsics": intrinsics, "cameras": cameras, "labeled": labeled, "calib": calib, "fov": fov,
-                 "fps": fps, "environment": environment, "min_flow": min_flow}
+                 "fps": fps, "environment": environment, "min_flow": min_flow, "depth": depth}
         options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
                                 min_motion=(trans, rot), on_error=on_error, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
