@@ -240,7 +240,15 @@ def _p_rect_short(root: Path) -> tuple[str, str]:
     return "calib_cam_to_cam.txt", "P_rect_02 has 11 numbers"
 
 
-@pytest.mark.parametrize("damage", [_missing_calib, _truncated_png, _velodyne_size, _bad_timestamp, _p_rect_short])
+def _timestamps_short(root: Path) -> tuple[str, str]:
+    path = root / "2011_09_26" / ZHOU / "image_02" / "timestamps.txt"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-3]) + "\n")
+    return "image_02/timestamps.txt", f"lists {len(lines) - 3} frames, but"
+
+
+@pytest.mark.parametrize("damage", [_missing_calib, _truncated_png, _velodyne_size, _bad_timestamp, _p_rect_short,
+                                    _timestamps_short])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)
     res = invoke("ingest", "kitti", broken, "--out", tmp_path / "out", "--size", "160x48", "--scheduler", "threads",

@@ -220,7 +220,22 @@ def _not_rotation(root: Path) -> tuple[str, str]:
     return "00.txt:3", "not a rotation"
 
 
-@pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation])
+def _times_short(root: Path) -> tuple[str, str]:
+    path = root / "sequences" / "00" / "times.txt"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-2]) + "\n")
+    return "00/times.txt", f"lists {len(lines) - 2} frames, but"
+
+
+def _singular_projection(root: Path) -> tuple[str, str]:
+    path = root / "sequences" / "00" / "calib.txt"
+    path.write_text("".join(("P2: " + " ".join(["0"] * 12) + "\n") if l.startswith("P2:") else l + "\n"
+                            for l in path.read_text().splitlines()))
+    return "00/calib.txt", "P2 is not a rectified projection"
+
+
+@pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation, _times_short,
+                                    _singular_projection])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)
     res = invoke("ingest", "kitti-odometry", broken, "--out", tmp_path / "out", "--size", "160x48",

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -172,3 +173,75 @@ def test_pose_with_15_numbers(tmp_path):
     pose.write_text("\n".join(rows) + "\n")
     _fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
            tmp_path / "out")
+
+
+def _with_empty_colour(scannet_root, tmp_path, frame: int):
+    """A copy of the scene whose frame `frame` holds a colour blob of 0 bytes (the rest of the file intact)."""
+    sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
+    data = sens.read_bytes()
+    _, index, offsets = scannet.index_sens(sens)
+    c_off, c_bytes = int(offsets[frame]), int(index["c_bytes"][frame])
+    header = bytearray(data[c_off - scannet.FRAME_HEADER.size:c_off])
+    header[80:88] = struct.pack("<Q", 0)
+    out = tmp_path / "scans" / SCENE / f"{SCENE}.sens"
+    out.parent.mkdir(parents=True)
+    out.write_bytes(data[:c_off - scannet.FRAME_HEADER.size] + bytes(header) + data[c_off + c_bytes:])
+    return out
+
+
+def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
+    sens = _with_empty_colour(scannet_root, tmp_path, 4)
+    _fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+           f"{sens}#4", "colour image is empty", tmp_path / "out")
+    res = cli("ingest", "scannet", sens, "--out", tmp_path / "out2", "--size", "128x48", "--on-error", "skip",
+              "--scheduler", "threads", "--quiet")
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "out2" / "scannet" / "ingest.json").read_text())
+    assert summary["counts"]["frames"] == 11 and summary["counts"]["skipped_frames"] == 1
+
+
+def test_depth_none_keeps_colour_and_drops_depth(scannet_root, scannet_store, tmp_path):
+    res = cli("ingest", "scannet", scannet_root / "scans", "--out", tmp_path, "--size", "256x96", "--triplet-dt", "0.1",
+              "--depth", "none", "--quiet")
+    assert res.exit_code == 0, res.stderr
+    plain = zarr.open_group(str(tmp_path / "scannet" / "store.zarr"), mode="r")[SCENE]
+    full = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
+    assert "depth" not in plain and plain.attrs["depth"] == "none"
+    np.testing.assert_array_equal(plain["rgb"][:], full["rgb"][:])
+    np.testing.assert_array_equal(plain["pose"][:], full["pose"][:])
+    bad = cli("ingest", "scannet", scannet_root / "scans", "--out", tmp_path / "x", "--depth", "raw", "--quiet")
+    assert bad.exit_code == 2 and "--depth must be one of registered, none" in bad.stderr
+    other = cli("ingest", "tum", scannet_root, "--out", tmp_path / "y", "--depth", "none", "--quiet")
+    assert other.exit_code == 2 and "takes no --depth" in other.stderr
+
+
+def test_resampled_depth_takes_the_sample_nearest_each_colour_ray():
+    """Cameras sharing a centre: colour pixel p takes depth pixel rint(K_depth K_color^-1 p), exactly."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 5.0, DEPTH[::-1]).astype(np.float32)
+    Kc, Kd = scaled_K(K_COLOR, COLOR_SIZE, COLOR), scaled_K(K_DEPTH, DEPTH_SIZE, DEPTH)
+    out = register_depth(depth, Kd, Kc, COLOR, np.eye(4))
+    v, u = np.mgrid[0:COLOR[1], 0:COLOR[0]]
+    M = Kd @ np.linalg.inv(Kc)
+    ud, vd = np.rint(M[0, 0] * u + M[0, 2]).astype(int), np.rint(M[1, 1] * v + M[1, 2]).astype(int)
+    inside = (ud >= 0) & (ud < DEPTH[0]) & (vd >= 0) & (vd < DEPTH[1])
+    want = np.zeros(COLOR[::-1], np.float32)
+    want[inside] = depth[vd[inside], ud[inside]]
+    np.testing.assert_array_equal(out, want)
+
+
+def test_sens_index_is_arrays_not_objects(tmp_path):
+    """The frame index costs its 96-byte headers and an offset a frame, whatever the frame count."""
+    from pipeline.scenegen.scannet import sens_frame, sens_header
+
+    jpeg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))[1].tobytes()
+    depth = zlib.compress(bytes(16 * 12 * 2))
+    frames = 20_000
+    path = tmp_path / "many.sens"
+    with open(path, "wb") as f:
+        f.write(sens_header(K_COLOR, K_DEPTH, (32, 24), (16, 12), frames))
+        f.write(b"".join(sens_frame(np.eye(4), 1 + i, 1 + i, jpeg, depth) for i in range(frames)))
+    header, index, offsets = scannet.index_sens(path)
+    assert isinstance(index, np.ndarray) and len(index) == len(offsets) == frames
+    assert index.nbytes + offsets.nbytes == frames * (96 + 8)
+    assert offsets[-1] + len(jpeg) + len(depth) == path.stat().st_size

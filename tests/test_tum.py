@@ -197,11 +197,41 @@ def _damage_order(seq: Path) -> tuple[str, str]:
     return "rgb.txt:8", "out of order"
 
 
-@pytest.mark.parametrize("damage", [_damage_missing, _damage_truncated, _damage_depth8, _damage_gt7, _damage_order])
+def _quaternion(value: str):
+    def damage(seq: Path) -> tuple[str, str]:
+        lines = _rows(seq / "groundtruth.txt")
+        fields = lines[15].split()
+        fields[4:8] = [value] * 4
+        lines[15] = " ".join(fields)
+        (seq / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+        return "groundtruth.txt:16", "not of unit length"
+    damage.__name__ = f"_damage_quaternion_{value}"
+    return damage
+
+
+def _listed(name: str):
+    def damage(seq: Path) -> tuple[str, str]:
+        lines = _rows(seq / "rgb.txt")
+        stamp = lines[9].split()[0]
+        lines[9] = f"{stamp} {name}"
+        (seq / "rgb.txt").write_text("\n".join(lines) + "\n")
+        return "rgb.txt:10", "does not lie inside"
+    damage.__name__ = f"_damage_listed_{name}"
+    return damage
+
+
+def _damage_header_only(seq: Path) -> tuple[str, str]:
+    (seq / "rgb.txt").write_text("\n".join(_rows(seq / "rgb.txt")[:3]) + "\n")
+    return "rgb.txt", "lists no frames"
+
+
+@pytest.mark.parametrize("damage", [_damage_missing, _damage_truncated, _damage_depth8, _damage_gt7, _damage_order,
+                                    _quaternion("0"), _quaternion("1e200"), _listed("/etc/hostname"),
+                                    _listed("../outside.png"), _listed("rgb/../../outside.png"), _damage_header_only])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)
     res = run_cli("ingest", "tum", broken, "--out", tmp_path / "out", "--quiet")
-    assert res.returncode != 0
+    assert res.returncode == 2
     err = res.stderr.strip().splitlines()
     assert len(err) == 1, res.stderr
     assert err[0].startswith("error: ") and where in err[0] and what in err[0], err[0]

@@ -459,3 +459,38 @@ def test_several_videos_are_several_sequences(clip_files, tmp_path):
     empty.mkdir()
     with pytest.raises(InputError, match="no video files"):
         video_adapter.discover([empty], {"fov": 70})
+
+
+@pytest.mark.parametrize("cut", ["empty", "no_moov", "moov_cut"])
+def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut):
+    """In a real process (FFmpeg writes to the C-level stderr): exactly our line, saying why."""
+    from pipeline.scenegen.hostile import measure_ingest
+
+    data = clip_files["video"].read_bytes()
+    boxes, _ = video_adapter.top_level_boxes(clip_files["video"])
+    moov = data.rindex(b"moov") - 4
+    assert boxes[-1] == "moov"  # OpenCV's writer puts the index last, as phones do
+    cut_at = {"empty": 0, "no_moov": moov, "moov_cut": moov + 100}[cut]
+    bad = tmp_path / "phone.mp4"
+    bad.write_bytes(data[:cut_at])
+    run = measure_ingest(("video", str(bad), "--fov", "60"), tmp_path / "out")
+    assert run.code == 2
+    lines = run.stderr.strip().splitlines()
+    says = {"empty": "file is empty", "no_moov": "no moov atom", "moov_cut": "moov box runs past the end"}[cut]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: ") and says in lines[0], run.stderr
+
+
+def test_too_few_frames_for_a_triplet(clip_files, tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    first = sorted(clip_files["ms"].iterdir())[0]
+    (one / first.name).write_bytes(first.read_bytes())
+    res = CliRunner().invoke(app, ["ingest", "folder", str(one), "--fov", "60", "--out", str(tmp_path / "D"), "--quiet"])
+    assert res.exit_code == 2 and "holds 1 image: too few frames for a triplet" in res.output, res.output
+    two = tmp_path / "two.mp4"
+    writer = cv2.VideoWriter(str(two), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (64, 48))
+    for k in range(2):
+        writer.write(np.full((48, 64, 3), 40 * k, np.uint8))
+    writer.release()
+    with pytest.raises(InputError, match="2 video frames in it: too few for a triplet"):
+        video_adapter.discover([two], {"fov": 60})
