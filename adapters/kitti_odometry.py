@@ -57,6 +57,17 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     return calib
 
 
+def projection(path: Path, cam: int) -> np.ndarray:
+    """P_cam (3x4) from calib.txt, which must be a rectified projection K [I | t]."""
+    calib = read_calib(path)
+    if f"P{cam}" not in calib:
+        raise InputError(path, f"no P{cam}: in the calibration")
+    P = calib[f"P{cam}"]
+    if not (P[0, 0] > 0 and P[1, 1] > 0 and P[2, 2] == 1 and not P[1, 0] and not P[2, 0] and not P[2, 1]):
+        raise InputError(path, f"P{cam} is not a rectified projection K [I | t]: {P.ravel().tolist()}")
+    return P
+
+
 def camera_offset(P: np.ndarray) -> np.ndarray:
     """Camera c's pose in camera 0's frame (4x4, camera-to-camera-0) from its rectified projection P_c."""
     t = np.linalg.solve(P[:, :3], P[:, 3])
@@ -94,13 +105,7 @@ def test_frames(seq: str) -> frozenset[int]:
 
 def load_sequence(folder: Path, cam: int) -> SequenceSource:
     seq = folder.name
-    calib_path = folder / "calib.txt"
-    calib = read_calib(calib_path)
-    if f"P{cam}" not in calib:
-        raise InputError(calib_path, f"no P{cam}: in the calibration")
-    P = calib[f"P{cam}"]
-    if not (P[0, 0] > 0 and P[1, 1] > 0 and P[2, 2] == 1 and not P[1, 0] and not P[2, 0] and not P[2, 1]):
-        raise InputError(calib_path, f"P{cam} is not a rectified projection K [I | t]: {P.ravel().tolist()}")
+    P = projection(folder / "calib.txt", cam)
     offset = camera_offset(P)
     stamps = read_times(folder / "times.txt")
     image_dir = folder / f"image_{cam}"

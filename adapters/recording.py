@@ -126,7 +126,7 @@ def read_calibration(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | 
 
 def _calib_json(path: Path) -> dict[str, list[float]]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_bytes().decode("utf-8"))  # bytes: line numbers count \n only, as editors do
     except UnicodeDecodeError:
         raise InputError(path, "not a text file") from None
     except json.JSONDecodeError as exc:
@@ -173,6 +173,8 @@ def _calib_filestorage(path: Path) -> dict[str, list[float]]:
     if not fs.isOpened():
         raise InputError(path, "cannot read as OpenCV YAML/XML")
     try:
+        if not fs.root().isMap():
+            raise InputError(path, "not a calibration: its top level is not a map of named entries")
         out = {}
         for name, keys in CALIB_KEYS.items():
             node = next((fs.getNode(k) for k in keys if not fs.getNode(k).empty()), None)

@@ -97,7 +97,7 @@ def load_recipe(path: str | Path) -> Recipe:
     try:
         if path.stat().st_size > MAX_RECIPE_BYTES:
             raise InputError(path, f"{path.stat().st_size} bytes is too large for a recipe")
-        text = path.read_text(encoding="utf-8")
+        text = path.read_bytes().decode("utf-8")  # bytes: line numbers count \n only, as editors do
         doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
