@@ -116,7 +116,8 @@ def mutated(draw, sample: str) -> str:
     return text
 
 
-def check(parse: Callable[[Path], object], path: Path, data: bytes) -> None:
+def check(parse: Callable[[Path], object], path: Path, data: bytes, tried: list) -> None:
+    tried.append(len(data))
     path.write_bytes(data)
     try:
         parse(path)
@@ -125,6 +126,12 @@ def check(parse: Callable[[Path], object], path: Path, data: bytes) -> None:
         lines = data.count(b"\n") + 1
         assert exc.line is None or 1 <= exc.line <= lines, f"{exc} (the file has {lines} lines)"
         assert "\n" not in str(exc).strip(), repr(str(exc))
+
+
+def report(name: str, kind: str, tried: list) -> None:
+    """Every example hypothesis was asked for ran (seen with `pytest -s`: the counts RESULTS.md gives)."""
+    assert len(tried) >= EXAMPLES, f"{name}: only {len(tried)} of {EXAMPLES} examples ran"
+    print(f"\nfuzz {name} ({kind}): {len(tried)} examples, up to {max(tried)} bytes")
 
 
 @pytest.fixture(scope="module")
@@ -147,12 +154,15 @@ def test_mutated_input_raises_only_input_errors(name, folder):
     path = folder / f"m_{name.replace(' ', '_')}" / file_name
     path.parent.mkdir(exist_ok=True)
 
+    tried = []
+
     @FUZZ
     @given(text=mutated(sample))
     def run(text):
-        check(parse, path, text.encode("utf-8", errors="surrogatepass"))
+        check(parse, path, text.encode("utf-8", errors="surrogatepass"), tried)
 
     run()
+    report(name, "mutated", tried)
 
 
 @pytest.mark.parametrize("name", sorted(PARSERS))
@@ -161,9 +171,12 @@ def test_random_input_raises_only_input_errors(name, folder):
     path = folder / f"r_{name.replace(' ', '_')}" / file_name
     path.parent.mkdir(exist_ok=True)
 
+    tried = []
+
     @FUZZ
     @given(data=st.one_of(RANDOM_TEXT.map(lambda t: t.encode("utf-8", errors="surrogatepass")), st.binary(max_size=300)))
     def run(data):
-        check(parse, path, data)
+        check(parse, path, data, tried)
 
     run()
+    report(name, "random", tried)
