@@ -10,9 +10,10 @@ import os
 import re
 import sys
 from pathlib import Path
+from xml.etree import ElementTree
 
-import cv2
 import numpy as np
+import yaml
 
 from adapters.base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
 
@@ -135,14 +136,68 @@ def _calib_json(path: Path) -> dict[str, list[float]]:
         raise InputError(path, "not a calibration: JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise InputError(path, "expected a JSON object with K (and dist)")
+    return _named_numbers(path, data)
+
+
+def _calib_filestorage(path: Path) -> dict[str, list[float]]:
+    """OpenCV FileStorage YAML or XML, read with PyYAML / ElementTree: OpenCV's own YAML parser never returns on
+    some malformed files (e.g. `   cols: 3\\n--1--`), and a calibration file is the user's untrusted input."""
+    data = path.read_bytes()
+    if path.suffix.lower() == ".xml" or data.lstrip().startswith(b"<"):
+        return _calib_xml(path, data)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    # OpenCV's directive (`%YAML:1.0`, or `%YAML 1.2` since OpenCV 5) is not one PyYAML reads; the line stays
+    # (empty), so line numbers hold.
+    text = re.sub(r"\A%YAML[: ]1\.\d[^\n]*", "", text)
+    try:
+        doc = yaml.load(text, Loader=_OpenCVLoader)  # a SafeLoader: plain data only
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        raise InputError(path, f"not OpenCV YAML: {exc.problem or exc.context}",
+                         line=None if mark is None else mark.line + 1) from None
+    except (yaml.YAMLError, RecursionError, ValueError, TypeError) as exc:
+        raise InputError(path, f"not OpenCV YAML: {type(exc).__name__}") from None
+    if not isinstance(doc, dict):
+        raise InputError(path, "not a calibration: its top level is not a map of named entries")
+    return _named_numbers(path, {k: v.get("data") if isinstance(v, dict) else v for k, v in doc.items()})
+
+
+class _OpenCVLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, taking OpenCV's `!!opencv-matrix` (rows, cols, dt, data) as a plain map."""
+
+
+_OpenCVLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
+                              lambda loader, node: loader.construct_mapping(node, deep=True))
+
+
+def _calib_xml(path: Path, data: bytes) -> dict[str, list[float]]:
+    """<opencv_storage> with one element per entry: its text, or its <data> child's, is the numbers."""
+    try:
+        root = ElementTree.fromstring(data)  # expat: no external entities, bounded entity expansion
+    except ElementTree.ParseError as exc:
+        raise InputError(path, f"not OpenCV XML: {str(exc).split(':')[0]}", line=exc.position[0]) from None
+    if root.tag != "opencv_storage":
+        raise InputError(path, f"not OpenCV XML: the root element is <{root.tag[:40]}>, not <opencv_storage>")
+    entries = {}
+    for elem in root:
+        node = elem.find("data") if elem.find("data") is not None else elem
+        entries.setdefault(elem.tag, (node.text or "").split())
+    return _named_numbers(path, {k: v[0] if len(v) == 1 else v for k, v in entries.items()})
+
+
+def _named_numbers(path: Path, entries: dict) -> dict[str, list[float]]:
+    """The calibration's entries (K, dist, width, height, by any of their names) as lists of finite numbers."""
     out = {}
     for name, keys in CALIB_KEYS.items():
-        key = next((k for k in keys if k in data), None)
+        key = next((k for k in keys if k in entries), None)
         if key is not None:
-            flat = _flatten(data[key])
-            if not all(_finite_number(v) for v in flat):
+            values = [_number(v) for v in _flatten(entries[key])]
+            if any(v is None for v in values):
                 raise InputError(path, f"{key} must hold finite numbers only")
-            out[name] = [float(v) for v in flat]
+            out[name] = values
     return out
 
 
@@ -153,46 +208,12 @@ def _flatten(value) -> list:
     return [v for item in value for v in (item if isinstance(item, list) else [item])]
 
 
-def _finite_number(value) -> bool:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
+def _number(value) -> float | None:
+    """A finite float from a number or a numeric string (YAML 1.1 reads `1e-05` as text), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        return None
     try:
-        return math.isfinite(float(value))
-    except OverflowError:  # an integer beyond float's range
-        return False
-
-
-def _calib_filestorage(path: Path) -> dict[str, list[float]]:
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:  # a parse error reaches Python as SystemError caused by cv2.error
-        text = str(exc.__cause__ or exc)
-        match = re.search(r"\((\d+)\): (.+?)'?\s*$", text)
-        raise InputError(path, f"not OpenCV YAML/XML: {match.group(2) if match else text.strip()}",
-                         line=int(match.group(1)) if match else None) from None
-    if not fs.isOpened():
-        raise InputError(path, "cannot read as OpenCV YAML/XML")
-    try:
-        if not fs.root().isMap():
-            raise InputError(path, "not a calibration: its top level is not a map of named entries")
-        out = {}
-        for name, keys in CALIB_KEYS.items():
-            node = next((fs.getNode(k) for k in keys if not fs.getNode(k).empty()), None)
-            if node is not None:
-                out[name] = _node_numbers(path, node)
-        return out
-    finally:
-        fs.release()
-
-
-def _node_numbers(path: Path, node) -> list[float]:
-    """Numbers of a FileStorage node: a number, a list, or a matrix map (rows, cols, [dt,] data)."""
-    if node.isMap():
-        node = node.getNode("data")
-    items = [node.at(i) for i in range(node.size())] if node.isSeq() else [node]
-    if not all(it.isReal() or it.isInt() for it in items):
-        raise InputError(path, f"{node.name() or 'a calibration entry'} must hold numbers only")
-    values = [it.real() for it in items]
-    if not all(np.isfinite(v) for v in values):
-        raise InputError(path, "calibration numbers must be finite")
-    return values
+        number = float(value)
+    except (ValueError, OverflowError):  # not a number; an integer beyond float's range
+        return None
+    return number if math.isfinite(number) else None

@@ -494,3 +494,26 @@ def test_too_few_frames_for_a_triplet(clip_files, tmp_path):
     writer.release()
     with pytest.raises(InputError, match="2 video frames in it: too few for a triplet"):
         video_adapter.discover([two], {"fov": 60})
+
+
+def test_a_calibration_that_hangs_opencvs_yaml_parser_is_refused(tmp_path):
+    """`   cols: 3` then `--1--` never returns from cv2.FileStorage (found by tests/test_fuzz.py): the file is
+    read with PyYAML instead. Run in a subprocess so a regression fails by timeout rather than hanging."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "camera.yaml"
+    path.write_text("   cols: 3\n--1--\n")
+    code = ("import sys; from adapters.recording import read_calibration; from pipeline.errors import InputError\n"
+            "try: read_calibration(sys.argv[1])\nexcept InputError as exc: print(exc)")
+    res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
+    assert res.stdout.startswith(f"{path}:") and "not OpenCV YAML" in res.stdout, res.stdout + res.stderr
+
+
+def test_xml_entity_expansion_is_refused(tmp_path):
+    levels = "".join(f'<!ENTITY e{i} "{f"&e{i - 1};" * 10}">' for i in range(1, 12))
+    path = tmp_path / "camera.xml"
+    path.write_text(f'<?xml version="1.0"?><!DOCTYPE d [<!ENTITY e0 "1 ">{levels}]>'
+                    "<opencv_storage><camera_matrix>&e11;</camera_matrix></opencv_storage>")
+    with pytest.raises(InputError, match="not OpenCV XML"):
+        read_calibration(path)
