@@ -149,15 +149,16 @@ def _calib_filestorage(path: Path) -> dict[str, list[float]]:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(path, "not a text file") from None
-    # OpenCV's directive (`%YAML:1.0`, or `%YAML 1.2` since OpenCV 5) is not one PyYAML reads; the line stays
-    # (empty), so line numbers hold.
-    text = re.sub(r"\A%YAML[: ]1\.\d[^\n]*", "", text)
+    # OpenCV's directive (`%YAML:1.0`, or `%YAML 1.2` since OpenCV 5) is not one PyYAML reads: it is skipped.
+    directive = re.match(r"%YAML[: ]1\.\d[^\n]*", text)
+    skipped = directive.end() if directive else 0
     try:
-        doc = yaml.load(text, Loader=_OpenCVLoader)  # a SafeLoader: plain data only
+        doc = yaml.load(text[skipped:], Loader=_OpenCVLoader)  # a SafeLoader: plain data only
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
-        raise InputError(path, f"not OpenCV YAML: {exc.problem or exc.context}",
-                         line=None if mark is None else mark.line + 1) from None
+        # Lines counted at \n only, as everywhere else (YAML also breaks lines at \r, NEL, LS and PS).
+        line = None if mark is None else text.count("\n", 0, skipped + mark.index) + 1
+        raise InputError(path, f"not OpenCV YAML: {exc.problem or exc.context}", line=line) from None
     except (yaml.YAMLError, RecursionError, ValueError, TypeError) as exc:
         raise InputError(path, f"not OpenCV YAML: {type(exc).__name__}") from None
     if not isinstance(doc, dict):
@@ -176,7 +177,9 @@ _OpenCVLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
 def _calib_xml(path: Path, data: bytes) -> dict[str, list[float]]:
     """<opencv_storage> with one element per entry: its text, or its <data> child's, is the numbers."""
     try:
-        root = ElementTree.fromstring(data)  # expat: no external entities, bounded entity expansion
+        # expat: no external entities, bounded entity expansion. CR as a space: lines counted at \n only, as
+        # everywhere else (XML folds CR into LF, so no value changes).
+        root = ElementTree.fromstring(data.replace(b"\r", b" "))
     except ElementTree.ParseError as exc:
         raise InputError(path, f"not OpenCV XML: {str(exc).split(':')[0]}", line=exc.position[0]) from None
     if root.tag != "opencv_storage":
