@@ -148,35 +148,22 @@ def test_the_valid_sample_parses(name, folder):
     parse(path)  # the seed of the mutations is a real file of the format: it must parse cleanly
 
 
+RANDOM = st.one_of(RANDOM_TEXT.map(lambda t: t.encode("utf-8", errors="surrogatepass")), st.binary(max_size=300))
+
+
+@pytest.mark.parametrize("kind", ["mutated", "random"])
 @pytest.mark.parametrize("name", sorted(PARSERS))
-def test_mutated_input_raises_only_input_errors(name, folder):
+def test_fuzzed_input_raises_only_input_errors(name, kind, folder):
     file_name, sample, parse = PARSERS[name]
-    path = folder / f"m_{name.replace(' ', '_')}" / file_name
+    path = folder / f"{kind}_{name.replace(' ', '_')}" / file_name
     path.parent.mkdir(exist_ok=True)
-
+    inputs = mutated(sample).map(lambda t: t.encode("utf-8", errors="surrogatepass")) if kind == "mutated" else RANDOM
     tried = []
 
     @FUZZ
-    @given(text=mutated(sample))
-    def run(text):
-        check(parse, path, text.encode("utf-8", errors="surrogatepass"), tried)
-
-    run()
-    report(name, "mutated", tried)
-
-
-@pytest.mark.parametrize("name", sorted(PARSERS))
-def test_random_input_raises_only_input_errors(name, folder):
-    file_name, _, parse = PARSERS[name]
-    path = folder / f"r_{name.replace(' ', '_')}" / file_name
-    path.parent.mkdir(exist_ok=True)
-
-    tried = []
-
-    @FUZZ
-    @given(data=st.one_of(RANDOM_TEXT.map(lambda t: t.encode("utf-8", errors="surrogatepass")), st.binary(max_size=300)))
+    @given(data=inputs)
     def run(data):
         check(parse, path, data, tried)
 
     run()
-    report(name, "random", tried)
+    report(name, kind, tried)
