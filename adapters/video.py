@@ -124,9 +124,8 @@ def probe(path: Path) -> tuple[list[float], tuple[int, int], float]:
             stamps.append(_seconds(cap))
     finally:
         cap.release()
-    if len(stamps) < TRIPLET_FRAMES:
-        raise InputError(path, f"{len(stamps)} video frame{'s' * (len(stamps) != 1)} in it: too few for a "
-                               f"triplet ({TRIPLET_FRAMES})" if stamps else "no video frames in it")
+    if not stamps:
+        raise InputError(path, "no video frames in it")
     stamps.sort()
     gaps = np.diff(stamps)
     if np.any(gaps <= 0):
@@ -290,6 +289,9 @@ def read_frame(path: str, size: tuple[int, int], ref: FrameRef) -> FrameData:
 
 def load_video(path: Path, name: str, options: dict) -> SequenceSource:
     stamps, size, fps = probe(path)
+    if len(stamps) < TRIPLET_FRAMES:
+        raise InputError(path, f"{len(stamps)} video frame{'s' * (len(stamps) != 1)} in it: too few for a triplet "
+                               f"({TRIPLET_FRAMES})")
     camera = user_camera(size, options, path)
     frames = [FrameRef(t, f"{path}#{k}", key=k) for k, t in enumerate(stamps)]
     return SequenceSource(name=name, source=str(path), camera=camera, environment=environment_of(options), fps=fps,
