@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -167,6 +168,8 @@ def test_real_poses_with_generated_frames(real_samples, tmp_path):
     (seq / "calib.txt").write_text("".join(f"P{c}: " + " ".join(f"{v:.12e}" for v in rig.P(c).ravel()) + "\n" for c in range(4)))
     (seq / "image_2").mkdir()
     cv2.imwrite(str(seq / "image_2" / "000000.png"), np.zeros((20, 64, 3), np.uint8))
+    for i in range(1, 4541):  # times.txt lists 4541 frames: the image folder holds as many
+        os.link(seq / "image_2" / "000000.png", seq / "image_2" / f"{i:06d}.png")
     src, = odo.discover([tmp_path / "dataset"], {})
     assert len(src.frames) == 4541 and src.has_pose and src.frames[4540].timestamp == 470.5816
     assert src.default_split is None and src.camera.size == (64, 20)
@@ -217,7 +220,22 @@ def _not_rotation(root: Path) -> tuple[str, str]:
     return "00.txt:3", "not a rotation"
 
 
-@pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation])
+def _times_short(root: Path) -> tuple[str, str]:
+    path = root / "sequences" / "00" / "times.txt"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-2]) + "\n")
+    return "00/times.txt", f"lists {len(lines) - 2} frames, but"
+
+
+def _singular_projection(root: Path) -> tuple[str, str]:
+    path = root / "sequences" / "00" / "calib.txt"
+    path.write_text("".join(("P2: " + " ".join(["0"] * 12) + "\n") if l.startswith("P2:") else l + "\n"
+                            for l in path.read_text().splitlines()))
+    return "00/calib.txt", "P2 is not a rectified projection"
+
+
+@pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation, _times_short,
+                                    _singular_projection])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)
     res = invoke("ingest", "kitti-odometry", broken, "--out", tmp_path / "out", "--size", "160x48",

@@ -318,7 +318,7 @@ def test_folder_with_mixed_sizes_names_the_odd_file(tmp_path):
 
 
 def test_same_time_twice_is_an_error(tmp_path):
-    for name in ("1700000000000.png", "1700000000000.jpg"):
+    for name in ("1700000000000.png", "1700000000000.jpg", "1700000000100.png"):
         cv2.imwrite(str(tmp_path / name), np.zeros((16, 16, 3), np.uint8))
     with pytest.raises(InputError, match="same time"):
         folder_adapter.discover([tmp_path], {"fov": 60})
@@ -459,3 +459,61 @@ def test_several_videos_are_several_sequences(clip_files, tmp_path):
     empty.mkdir()
     with pytest.raises(InputError, match="no video files"):
         video_adapter.discover([empty], {"fov": 70})
+
+
+@pytest.mark.parametrize("cut", ["empty", "no_moov", "moov_cut"])
+def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut):
+    """In a real process (FFmpeg writes to the C-level stderr): exactly our line, saying why."""
+    from pipeline.scenegen.hostile import measure_ingest
+
+    data = clip_files["video"].read_bytes()
+    boxes, _ = video_adapter.top_level_boxes(clip_files["video"])
+    moov = data.rindex(b"moov") - 4
+    assert boxes[-1] == "moov"  # OpenCV's writer puts the index last, as phones do
+    cut_at = {"empty": 0, "no_moov": moov, "moov_cut": moov + 100}[cut]
+    bad = tmp_path / "phone.mp4"
+    bad.write_bytes(data[:cut_at])
+    run = measure_ingest(("video", str(bad), "--fov", "60"), tmp_path / "out")
+    assert run.code == 2
+    lines = run.stderr.strip().splitlines()
+    says = {"empty": "file is empty", "no_moov": "no moov atom", "moov_cut": "moov box runs past the end"}[cut]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: ") and says in lines[0], run.stderr
+
+
+def test_too_few_frames_for_a_triplet(clip_files, tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    first = sorted(clip_files["ms"].iterdir())[0]
+    (one / first.name).write_bytes(first.read_bytes())
+    res = CliRunner().invoke(app, ["ingest", "folder", str(one), "--fov", "60", "--out", str(tmp_path / "D"), "--quiet"])
+    assert res.exit_code == 2 and "holds 1 image: too few frames for a triplet" in res.output, res.output
+    two = tmp_path / "two.mp4"
+    writer = cv2.VideoWriter(str(two), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (64, 48))
+    for k in range(2):
+        writer.write(np.full((48, 64, 3), 40 * k, np.uint8))
+    writer.release()
+    with pytest.raises(InputError, match="2 video frames in it: too few for a triplet"):
+        video_adapter.discover([two], {"fov": 60})
+
+
+def test_a_calibration_that_hangs_opencvs_yaml_parser_is_refused(tmp_path):
+    """`   cols: 3` then `--1--` never returns from cv2.FileStorage (found by tests/test_fuzz.py): the file is
+    read with PyYAML instead. Run in a subprocess so a regression fails by timeout rather than hanging."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "camera.yaml"
+    path.write_text("   cols: 3\n--1--\n")
+    code = ("import sys; from adapters.recording import read_calibration; from pipeline.errors import InputError\n"
+            "try: read_calibration(sys.argv[1])\nexcept InputError as exc: print(exc)")
+    res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
+    assert res.stdout.startswith(f"{path}:") and "not OpenCV YAML" in res.stdout, res.stdout + res.stderr
+
+
+def test_xml_entity_expansion_is_refused(tmp_path):
+    levels = "".join(f'<!ENTITY e{i} "{f"&e{i - 1};" * 10}">' for i in range(1, 12))
+    path = tmp_path / "camera.xml"
+    path.write_text(f'<?xml version="1.0"?><!DOCTYPE d [<!ENTITY e0 "1 ">{levels}]>'
+                    "<opencv_storage><camera_matrix>&e11;</camera_matrix></opencv_storage>")
+    with pytest.raises(InputError, match="not OpenCV XML"):
+        read_calibration(path)
