@@ -217,11 +217,16 @@ class SimVODIS(nn.Module):
         """Centre-frame detections from the shared FPN features, boxes/masks in frame pixels."""
         b = feats["0"].shape[0]
         centre = {k: v[:, 1] for k, v in feats.items()}
-        tensors = images.view(b, 3, *images.shape[1:])[:, 1]
-        image_list = ImageList(tensors, [tuple(tensors.shape[-2:])] * b)
-        proposals, _ = self.maskrcnn.rpn(image_list, centre)
-        dets, _ = self.maskrcnn.roi_heads(centre, proposals, image_list.image_sizes)
-        return self.maskrcnn.transform.postprocess(dets, image_list.image_sizes, [size] * b)
+        return self.detect_frames(centre, images.view(b, 3, *images.shape[1:])[:, 1], size)
+
+    @torch.no_grad()
+    def detect_frames(self, frame_feats: dict, images: torch.Tensor, size: tuple[int, int]) -> list[dict]:
+        """Detections need only the frame itself: FPN levels (N, C, h, w) and the network's input images
+        (N, 3, sH, sW) from `encode_frames` -> N dicts (boxes, labels, scores, masks) in H x W frame pixels."""
+        image_list = ImageList(images, [tuple(images.shape[-2:])] * images.shape[0])
+        proposals, _ = self.maskrcnn.rpn(image_list, frame_feats)
+        dets, _ = self.maskrcnn.roi_heads(frame_feats, proposals, image_list.image_sizes)
+        return self.maskrcnn.transform.postprocess(dets, image_list.image_sizes, [size] * images.shape[0])
 
     def forward(self, frames: torch.Tensor, detect: bool = True) -> dict[str, object]:
         """frames uint8 (B, 3, 3, H, W) -> dict with

@@ -11,7 +11,7 @@ import adapters
 from pipeline.errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS.")
+                  help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
 
 USER_ERRORS = (InputError, ValueError, KeyError, FileNotFoundError, FileExistsError)
 
@@ -197,6 +197,44 @@ def train(
         fail(exc)
     typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
                f"checkpoint {result['checkpoint']}")
+
+
+@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+def infer(
+    source: Path = typer.Argument(..., help="A video file, an image folder, or an ingested DATA/<dataset> (with --sequence)."),
+    out: Path = typer.Option(..., "--out", help="Output folder (written as OUT.partial, renamed when complete)."),
+    run: Optional[Path] = typer.Option(None, "--run", help="A training run folder: its last checkpoint."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
+    sequence: Optional[str] = typer.Option(None, help="The sequence of an ingested DATA/<dataset>."),
+    intrinsics: Optional[str] = typer.Option(None, help="Video/folder: fx,fy,cx,cy in source pixels."),
+    calib: Optional[Path] = typer.Option(None, help="Video/folder: OpenCV YAML/XML or JSON calibration file."),
+    fov: Optional[float] = typer.Option(None, help="Video/folder: horizontal field of view in degrees (approximate K)."),
+    fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
+    triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default by --environment, or the store's)."),
+    environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor (the default triplet step)."),
+    size: Optional[str] = typer.Option(None, help="Video/folder: WIDTHxHEIGHT the network sees (default 640x192)."),
+    fit: str = typer.Option("crop", help="Video/folder: crop (centre-crop to the aspect, then resize) or resize."),
+    score: float = typer.Option(0.7, help="Keep detections scoring at least this."),
+    device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
+    batch_size: int = typer.Option(4, help="Frames per backbone call."),
+    rerun: Optional[Path] = typer.Option(None, "--rerun", help="Also write a Rerun recording (needs the `rerun` extra)."),
+    overwrite: bool = typer.Option(False, help="Replace an OUT (and --rerun file) that infer wrote before."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Camera trajectory, depth, boxes, classes and masks of a video in one pass of a trained SimVODIS."""
+    from pipeline.infer import InferOptions, infer as run_infer
+    from pipeline.normalize import parse_size
+
+    try:
+        camera = {"intrinsics": intrinsics, "calib": calib, "fov": fov, "fps": fps, "environment": environment}
+        options = InferOptions(run=run, checkpoint=checkpoint, sequence=sequence, size=parse_size(size) if size else None,
+                               fit=fit, triplet_dt=triplet_dt, camera=camera, score=score, device=device,
+                               batch_size=batch_size, rerun=rerun, overwrite=overwrite, progress=not quiet)
+        summary = run_infer(source, out, options)
+    except (*USER_ERRORS, ImportError) as exc:
+        fail(exc)
+    typer.echo(f"{out}: {summary['frames']} frames ({summary['triplets']} triplets), {summary['detections']} "
+               f"detections, {summary['frames_per_s']:.2f} frames/s on {summary['device']}")
 
 
 @app.command()

@@ -23,6 +23,24 @@ def select_triplets(timestamps: np.ndarray, dt: float, tolerance: float = GAP_TO
     return np.stack([prev[ok], centre[ok], nxt[ok]], axis=1).astype(np.int64)
 
 
+def sample_frames(timestamps: np.ndarray, dt: float, tolerance: float = GAP_TOLERANCE) -> np.ndarray:
+    """Frame indices one triplet step apart, from the first frame on: each next one is the frame nearest to the
+    last one's time + dt, as `select_triplets` picks a centre's next frame. Where no frame lies within the
+    tolerance of that time (the recording has a gap) the first frame after the gap is taken; the sequence ends
+    when no frame is left that late."""
+    t = np.asarray(timestamps, dtype=np.float64)
+    picks = [0] if len(t) else []
+    while picks:
+        target = t[picks[-1]] + dt
+        k = int(_nearest(t, np.array([target]))[0]) if len(t) > 1 else 0
+        if abs(t[k] - target) > tolerance * dt:  # a gap, or the end
+            k = int(np.searchsorted(t, target - tolerance * dt))
+            if k >= len(t):
+                break
+        picks.append(k)
+    return np.array(picks, dtype=np.int64)
+
+
 def _nearest(t: np.ndarray, targets: np.ndarray) -> np.ndarray:
     j = np.clip(np.searchsorted(t, targets), 1, len(t) - 1)
     left_closer = np.abs(targets - t[j - 1]) <= np.abs(t[j] - targets)
