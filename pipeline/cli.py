@@ -215,6 +215,7 @@ def infer(
     size: Optional[str] = typer.Option(None, help="Video/folder: WIDTHxHEIGHT the network sees (default 640x192)."),
     fit: str = typer.Option("crop", help="Video/folder: crop (centre-crop to the aspect, then resize) or resize."),
     score: float = typer.Option(0.7, help="Keep detections scoring at least this."),
+    max_detections: int = typer.Option(100, help="At most this many detections per frame (the best scoring)."),
     device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
     batch_size: int = typer.Option(4, help="Frames per backbone call."),
     rerun: Optional[Path] = typer.Option(None, "--rerun", help="Also write a Rerun recording (needs the `rerun` extra)."),
@@ -228,7 +229,7 @@ def infer(
     try:
         camera = {"intrinsics": intrinsics, "calib": calib, "fov": fov, "fps": fps, "environment": environment}
         options = InferOptions(run=run, checkpoint=checkpoint, sequence=sequence, size=parse_size(size) if size else None,
-                               fit=fit, triplet_dt=triplet_dt, camera=camera, score=score, device=device,
+                               fit=fit, triplet_dt=triplet_dt, camera=camera, score=score, max_detections=max_detections, device=device,
                                batch_size=batch_size, rerun=rerun, overwrite=overwrite, progress=not quiet)
         summary = run_infer(source, out, options)
     except (*USER_ERRORS, ImportError) as exc:
