@@ -228,9 +228,10 @@ def infer(
 
     try:
         camera = {"intrinsics": intrinsics, "calib": calib, "fov": fov, "fps": fps, "environment": environment}
-        options = InferOptions(run=run, checkpoint=checkpoint, sequence=sequence, size=parse_size(size) if size else None,
-                               fit=fit, triplet_dt=triplet_dt, camera=camera, score=score, max_detections=max_detections, device=device,
-                               batch_size=batch_size, rerun=rerun, overwrite=overwrite, progress=not quiet)
+        options = InferOptions(run=run, checkpoint=checkpoint, sequence=sequence, fit=fit, triplet_dt=triplet_dt,
+                               size=parse_size(size) if size else None, camera=camera, score=score,
+                               max_detections=max_detections, device=device, batch_size=batch_size, rerun=rerun,
+                               overwrite=overwrite, progress=not quiet)
         summary = run_infer(source, out, options)
     except (*USER_ERRORS, ImportError) as exc:
         fail(exc)

@@ -1,7 +1,8 @@
 """`simvodis-data demo`: the whole pipeline on a generated sequence, no download needed.
 
 Render a room in TUM RGB-D's layout, ingest it, mix it as variant r, stream a few augmented batches and
-train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded).
+train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded);
+then render a short video clip of the room and run the trained network over it with `infer`.
 """
 from __future__ import annotations
 
@@ -18,18 +19,19 @@ DEMO_SIZE = (320, 96)
 
 
 def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print) -> Path:
-    """Generate, ingest, inspect, mix, stream and train; returns the demo folder."""
+    """Generate, ingest, inspect, mix, stream, train and infer; returns the demo folder."""
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
     echo(f"demo folder: {root}")
-    echo(f"[1/5] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
+    echo(f"[1/6] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
     seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
-    echo("[2/5] ingest tum")
+    echo("[2/6] ingest tum")
     # 320x96 rather than the paper's 640x192, so that the CPU training steps below take seconds, not minutes
     ingest("tum", [seq], root / "data", IngestOptions(size=DEMO_SIZE, triplet_dt=0.2, overwrite=True))
     echo(inspect_dataset(root / "data" / "tum"))
     mix_dir = mix_demo(root, echo)
     stream_demo(mix_dir, echo)
     train_demo(root, mix_dir, steps, echo)
+    infer_demo(root, root / "runs" / "demo", echo)
     return root
 
 
@@ -37,7 +39,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
     from pipeline.mix import inspect_mix, mix
     from pipeline.recipes import variant
 
-    echo("[3/5] mix --variant r")
+    echo("[3/6] mix --variant r")
     mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
     echo(inspect_mix(root / "mixes" / "r"))
     return root / "mixes" / "r"
@@ -46,7 +48,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
 def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) -> None:
     from pipeline.stream import TripletStream
 
-    echo("[4/5] stream: TripletStream(augment=True) through a DataLoader")
+    echo("[4/6] stream: TripletStream(augment=True) through a DataLoader")
     stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=4)
     start, n = time.perf_counter(), 0
     for i, batch in enumerate(stream.loader(num_workers=0)):
@@ -61,8 +63,28 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
     from model.train import TrainConfig
     from pipeline.training import train_from_mix
 
-    echo(f"[5/5] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
+    echo(f"[5/6] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
     config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
                          backbone="resnet18", pretrained=False, pose_level="p3", log_every=1)
     result = train_from_mix(str(mix_dir), config, workers=0)
     echo(f"  run folder {result['run_dir']}: step {result['step']}, loss {result['loss']:.4f}")
+
+
+def infer_demo(root: Path, run_dir: Path, echo: Callable[[str], None]) -> Path:
+    from pipeline.infer import InferOptions, infer
+    from pipeline.scenegen.video import make_clip, write_video
+
+    echo("[6/6] infer: the trained run over a generated 4 s video clip (trajectory, depth, detections)")
+    clip = make_clip([("move", 4.0)], fps=10.0, size=(320, 240), environment="indoor")
+    video = write_video(root / "clip" / "walk.mp4", clip)
+    K = [float(v) for v in (clip.K[0, 0], clip.K[1, 1], clip.K[0, 2], clip.K[1, 2])]
+    # Random Mask R-CNN weights score every class near 1/91, so nothing reaches --score 0.7: the demo keeps the
+    # 3 best boxes above 0.02 per frame to show the overlay. With trained weights the default 0.7 is the one to use.
+    options = InferOptions(run=run_dir, size=DEMO_SIZE, score=0.02, max_detections=3, overwrite=True,
+                           camera={"intrinsics": ",".join(map(repr, K)),
+                                   "environment": "indoor"})
+    summary = infer(video, root / "infer", options)
+    echo(f"  {root / 'infer'}: {summary['frames']} frames, {summary['triplets']} triplets, "
+         f"{summary['detections']} detections, {summary['frames_per_s']:.2f} frames/s; see preview.mp4, "
+         "trajectory.png, overlay/ and depth/")
+    return root / "infer"

@@ -149,11 +149,13 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
     heads = trained.model.maskrcnn.roi_heads
     heads.score_thresh, heads.detections_per_img = options.score, options.max_detections
     _fresh_partial(partial)
-    outputs = Outputs(partial, src, rows, _sampled_rate(src, rows), rerun)
+    outputs = None
     try:
+        outputs = Outputs(partial, src, rows, _sampled_rate(src, rows), rerun)
         summary = _run(trained, src, rows, dt, outputs, options, pose_head)
     except BaseException:
-        outputs.abort()
+        if outputs is not None:
+            outputs.abort()
         shutil.rmtree(partial, ignore_errors=True)
         raise
     _publish(partial, out)

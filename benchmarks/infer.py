@@ -1,0 +1,155 @@
+"""Time `simvodis-data infer`: frames/s, the share of each part, the feature window against per-triplet encoding,
+the share of output writing, and peak RSS for a video and one 10x as long.
+
+    python benchmarks/infer.py                       # 640x192, resnet50, CPU (or CUDA when present)
+    python benchmarks/infer.py --frames 24 --device cuda
+
+1. `infer` on a generated video (640x192 stored, the ResNet-50 Mask R-CNN with random weights: the COCO ones do
+   not change the cost) reports its own time split (summary.json): backbone, depth, pose and detection heads,
+   reading, and the writer thread's time. Pose on P2 with the released kernels (7,5,5,3), as the paper.
+2. The baseline on the same frames and the same network: every triplet encoded on its own (`SimVODIS.forward`
+   with detections, as the official code runs its network), one triplet per output frame.
+3. The bound: the window saves exactly two backbone passes per frame, so with the measured per-frame times
+   (backbone b, everything else r) no window can beat (3b + r) / (b + r) times the baseline.
+4. Peak RSS of the whole `infer` command (a fresh process each) on a generated video and one 10x as long
+   (ResNet-18, pose on P3, 320x96: the memory is the streaming's, not the network's).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from model.checkpoint import load_trained  # noqa: E402
+from model.synthetic import plane_batch  # noqa: E402
+from model.train import TrainConfig, train  # noqa: E402
+from pipeline.infer import FeatureWindow, InferOptions, infer  # noqa: E402
+from pipeline.infer_source import open_source  # noqa: E402
+from pipeline.scenegen.video import make_clip, write_video  # noqa: E402
+from pipeline.training import save_run  # noqa: E402
+
+PARTS = ("backbone", "depth", "pose", "detection", "read", "waiting_for_writer", "other")
+
+
+def checkpoint(folder: Path, backbone: str, pose_level: str, kernels=(7, 5, 5, 3)) -> Path:
+    """A run of one training step (random Mask R-CNN weights), so that infer loads it as it would a real one."""
+    config = TrainConfig(run_dir=str(folder), epochs=1, max_steps=1, backbone=backbone, pretrained=False,
+                         pose_level=pose_level, pose_kernels=kernels, progress=False, keep_epoch_checkpoints=False,
+                         val_images=1)
+    save_run(folder, "MIX", None, 0, config)
+    batch = {k: v for k, v in plane_batch(1, 64, 128, seed=0).items() if k in ("frames", "K", "inv_K", "index")}
+    train(config, lambda epoch, state: [batch])
+    return folder
+
+
+def video(path: Path, seconds: float, size=(640, 480), fps: float = 10.0) -> tuple[Path, str]:
+    clip = make_clip([("move", seconds)], fps=fps, size=size, environment="indoor")
+    K = clip.K
+    return write_video(path, clip), ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+
+def per_triplet(model, frames: np.ndarray, device: torch.device) -> float:
+    """Seconds per output frame when every triplet is encoded on its own (one forward per triplet)."""
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+    times = []
+    with torch.no_grad():
+        for k in range(1, len(frames) - 1):
+            start = time.perf_counter()
+            model(x[k - 1:k + 2][None], detect=True)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def window_and_baseline(work: Path, frames: int, device: str, score: float) -> dict:
+    run = checkpoint(work / "run50", "resnet50", "p2")
+    path, intrinsics = video(work / "walk.mp4", seconds=(frames - 1) / 3 + 0.2)
+    options = InferOptions(run=run, size=(640, 192), camera={"intrinsics": intrinsics, "environment": "indoor"},
+                           score=score, device=device, batch_size=4, progress=False)
+    trained = load_trained(run / "checkpoints" / "last.pt", torch.device("cuda" if device == "cuda" else "cpu"))
+    src = open_source(path, size=(640, 192), options=options.camera)
+    rows = src.sample(src.default_dt)[:frames]
+    images = np.stack(list(src.read(rows)))
+    heads = trained.model.maskrcnn.roi_heads
+    heads.score_thresh, heads.detections_per_img = score, options.max_detections
+    FeatureWindow(trained.model, src.size).push(images[:1], rows[:1])  # warm-up: kernels picked, caches filled
+    summary = infer(path, work / "out", options)
+    baseline = per_triplet(trained.model, images, next(trained.model.parameters()).device)
+    return {"summary": summary, "baseline_s": baseline}
+
+
+def peak_rss(work: Path, seconds: float, run: Path, tag: str) -> tuple[int, float, int]:
+    """Peak RSS (bytes) and wall seconds of one `infer` command in a fresh process, and its frame count."""
+    path, intrinsics = video(work / f"{tag}.mp4", seconds, size=(320, 240))
+    out = work / f"out_{tag}"
+    args = [sys.executable, "-m", "pipeline.cli", "infer", str(path), "--run", str(run), "--out", str(out),
+            "--intrinsics", intrinsics, "--environment", "indoor", "--size", "320x96", "--score", "0.02",
+            "--max-detections", "5", "--device", "cpu", "--quiet"]
+    start = time.perf_counter()
+    proc = subprocess.Popen(args, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    if status != 0:
+        raise RuntimeError(f"infer failed on {path} (status {status})")
+    frames = json.loads((out / "summary.json").read_text())["frames"]
+    return usage.ru_maxrss * 1024, time.perf_counter() - start, frames
+
+
+def report(result: dict, device: str) -> None:
+    s = result["summary"]
+    n, wall = s["frames"], s["seconds"]
+    per_frame = {p: s["time_s"][p] / n for p in PARTS}
+    b = per_frame["backbone"]
+    rest = sum(per_frame[p] for p in ("depth", "pose", "detection"))
+    window_fps, base_fps = n / wall, 1.0 / result["baseline_s"]
+    print(f"device {s['device']}, torch threads {s['torch_threads']}, {n} frames at 640x192, "
+          f"load average {os.getloadavg()[0]:.2f}\n")
+    print("| part | s/frame | share of infer's wall time |\n| --- | --- | --- |")
+    for p in PARTS:
+        print(f"| {p} | {per_frame[p]:.3f} | {s['time_share'][p]:.1%} |")
+    print(f"| writing (writer thread, beside the rest) | {s['time_s']['writing'] / n:.3f} | "
+          f"{s['time_share']['writing']:.1%} (goal < 15 %) |\n")
+    print("| what | frames/s |\n| --- | --- |")
+    print(f"| infer, feature window (whole command: read, network, writing) | {window_fps:.4f} |")
+    print(f"| per-triplet encoding (SimVODIS.forward per triplet, network only) | {base_fps:.4f} |")
+    print(f"| **ratio** | **{window_fps / base_fps:.2f}x** (goal 2.5x) |")
+    print(f"| bound: (3b + r) / (b + r), b = backbone {b:.3f} s, r = heads {rest:.3f} s | "
+          f"{(3 * b + rest) / (b + rest):.2f}x |\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=8, help="sampled frames of the 640x192 run")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--score", type=float, default=0.7)
+    parser.add_argument("--rss-seconds", type=float, default=3.0, help="length of the short video (the long: 10x)")
+    parser.add_argument("--skip-rss", action="store_true")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="infer-bench-") as tmp:
+        work = Path(tmp)
+        report(window_and_baseline(work, args.frames, args.device, args.score), args.device)
+        if args.skip_rss:
+            return
+        run = checkpoint(work / "run18", "resnet18", "p3")
+        short = peak_rss(work, args.rss_seconds, run, "short")
+        long = peak_rss(work, 10 * args.rss_seconds, run, "long")
+        print("| video | frames | wall (s) | peak RSS (MB) |\n| --- | --- | --- | --- |")
+        for name, (rss, wall, n) in (("1x", short), ("10x", long)):
+            print(f"| {name} | {n} | {wall:.1f} | {rss / 1e6:.0f} |")
+        print(f"| **ratio 10x / 1x** | | | **{long[0] / short[0]:.3f}** (goal < 1.2) |")
+        print(f"\nload average after the run: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
