@@ -3,6 +3,7 @@ the share of output writing, and peak RSS for a video and one 10x as long.
 
     python benchmarks/infer.py                       # 640x192, resnet50, CPU (or CUDA when present)
     python benchmarks/infer.py --frames 24 --device cuda
+    python benchmarks/infer.py --parts rss            # only the peak-RSS part (speed: only the rest)
 
 1. `infer` on a generated video (640x192 stored, the ResNet-50 Mask R-CNN with random weights: the COCO ones do
    not change the cost) reports its own time split (summary.json): backbone, depth, pose and detection heads,
@@ -75,7 +76,7 @@ def per_triplet(model, frames: np.ndarray, device: torch.device) -> float:
 
 def window_and_baseline(work: Path, frames: int, device: str, score: float) -> dict:
     run = checkpoint(work / "run50", "resnet50", "p2")
-    path, intrinsics = video(work / "walk.mp4", seconds=(frames - 1) / 3 + 0.2)
+    path, intrinsics = video(work / "walk.mp4", seconds=((frames - 1) * 3 + 1) / 10)  # 10 fps, every 3rd sampled
     options = InferOptions(run=run, size=(640, 192), camera={"intrinsics": intrinsics, "environment": "indoor"},
                            score=score, device=device, batch_size=4, progress=False)
     trained = load_trained(run / "checkpoints" / "last.pt", torch.device("cuda" if device == "cuda" else "cpu"))
@@ -134,14 +135,15 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--score", type=float, default=0.7)
     parser.add_argument("--rss-seconds", type=float, default=3.0, help="length of the short video (the long: 10x)")
-    parser.add_argument("--skip-rss", action="store_true")
+    parser.add_argument("--parts", choices=("all", "speed", "rss"), default="all")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="infer-bench-") as tmp:
         work = Path(tmp)
-        report(window_and_baseline(work, args.frames, args.device, args.score), args.device)
-        if args.skip_rss:
+        if args.parts != "rss":
+            report(window_and_baseline(work, args.frames, args.device, args.score), args.device)
+        if args.parts == "speed":
             return
-        run = checkpoint(work / "run18", "resnet18", "p3")
+        run = checkpoint(work / "run18", "resnet18", "p3", kernels=(3, 3, 3, 3))
         short = peak_rss(work, args.rss_seconds, run, "short")
         long = peak_rss(work, 10 * args.rss_seconds, run, "long")
         print("| video | frames | wall (s) | peak RSS (MB) |\n| --- | --- | --- | --- |")
