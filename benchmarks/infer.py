@@ -60,10 +60,12 @@ def video(path: Path, seconds: float, size=(640, 480), fps: float = 10.0) -> tup
     return write_video(path, clip), ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
 
-def per_triplet(model, frames: np.ndarray, device: torch.device) -> float:
-    """Seconds per output frame when every triplet is encoded on its own (one forward per triplet)."""
+def per_triplet(model, frames: np.ndarray, device: torch.device) -> tuple[float, float]:
+    """Wall seconds per output frame (median) when every triplet is encoded on its own (one forward per
+    triplet), and CPU seconds of this process per output frame (mean)."""
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
     times = []
+    cpu = time.process_time()
     with torch.no_grad():
         for k in range(1, len(frames) - 1):
             start = time.perf_counter()
@@ -71,7 +73,7 @@ def per_triplet(model, frames: np.ndarray, device: torch.device) -> float:
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             times.append(time.perf_counter() - start)
-    return float(np.median(times))
+    return float(np.median(times)), (time.process_time() - cpu) / len(times)
 
 
 def window_and_baseline(work: Path, frames: int, device: str, score: float) -> dict:
@@ -86,25 +88,33 @@ def window_and_baseline(work: Path, frames: int, device: str, score: float) -> d
     heads = trained.model.maskrcnn.roi_heads
     heads.score_thresh, heads.detections_per_img = score, options.max_detections
     FeatureWindow(trained.model, src.size).push(images[:1], rows[:1])  # warm-up: kernels picked, caches filled
+    cpu = time.process_time()
     summary = infer(path, work / "out", options)
-    baseline = per_triplet(trained.model, images, next(trained.model.parameters()).device)
-    return {"summary": summary, "baseline_s": baseline}
+    cpu = (time.process_time() - cpu) / summary["frames"]  # model loading included: against the window
+    baseline, baseline_cpu = per_triplet(trained.model, images, next(trained.model.parameters()).device)
+    return {"summary": summary, "baseline_s": baseline, "cpu_s": cpu, "baseline_cpu_s": baseline_cpu}
+
+
+# The child writes its own peak (VmHWM, reset by exec): ru_maxrss from wait4 would count this process's size at
+# the fork, since Linux carries the larger of the two across exec.
+CHILD = ("import atexit, sys; from pathlib import Path; status = Path(sys.argv.pop(1)); "
+         "atexit.register(lambda: status.write_text(Path('/proc/self/status').read_text())); "
+         "from pipeline.cli import main; main()")
 
 
 def peak_rss(work: Path, seconds: float, run: Path, tag: str) -> tuple[int, float, int]:
     """Peak RSS (bytes) and wall seconds of one `infer` command in a fresh process, and its frame count."""
     path, intrinsics = video(work / f"{tag}.mp4", seconds, size=(320, 240))
-    out = work / f"out_{tag}"
-    args = [sys.executable, "-m", "pipeline.cli", "infer", str(path), "--run", str(run), "--out", str(out),
+    out, status = work / f"out_{tag}", work / f"status_{tag}"
+    args = [sys.executable, "-c", CHILD, str(status), "infer", str(path), "--run", str(run), "--out", str(out),
             "--intrinsics", intrinsics, "--environment", "indoor", "--size", "320x96", "--score", "0.02",
             "--max-detections", "5", "--device", "cpu", "--quiet"]
     start = time.perf_counter()
-    proc = subprocess.Popen(args, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    if status != 0:
-        raise RuntimeError(f"infer failed on {path} (status {status})")
+    subprocess.run(args, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL, check=True)
+    wall = time.perf_counter() - start
+    hwm = next(line for line in status.read_text().splitlines() if line.startswith("VmHWM:"))
     frames = json.loads((out / "summary.json").read_text())["frames"]
-    return usage.ru_maxrss * 1024, time.perf_counter() - start, frames
+    return int(hwm.split()[1]) * 1024, wall, frames
 
 
 def report(result: dict, device: str) -> None:
@@ -126,7 +136,9 @@ def report(result: dict, device: str) -> None:
     print(f"| per-triplet encoding (SimVODIS.forward per triplet, network only) | {base_fps:.4f} |")
     print(f"| **ratio** | **{window_fps / base_fps:.2f}x** (goal 2.5x) |")
     print(f"| bound: (3b + r) / (b + r), b = backbone {b:.3f} s, r = heads {rest:.3f} s | "
-          f"{(3 * b + rest) / (b + rest):.2f}x |\n")
+          f"{(3 * b + rest) / (b + rest):.2f}x |")
+    print(f"| CPU seconds per frame (this process, all threads): window {result['cpu_s']:.2f}, per-triplet "
+          f"{result['baseline_cpu_s']:.2f} | ratio {result['baseline_cpu_s'] / result['cpu_s']:.2f}x |\n")
 
 
 def main() -> None:
