@@ -2,7 +2,8 @@
 
 Render a room in TUM RGB-D's layout, ingest it, mix it as variant r, stream a few augmented batches,
 train SimVODIS for a few steps at 320x96 (ResNet-18 Mask R-CNN with random weights: no weights can be downloaded),
-and evaluate the run (depth and trajectory) on a generated test sequence it never saw.
+evaluate the run (depth and trajectory) on a generated test sequence it never saw, then render a short video clip
+of the room and run the trained network over it with `infer`.
 """
 from __future__ import annotations
 
@@ -19,12 +20,12 @@ DEMO_SIZE = (320, 96)
 
 
 def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print) -> Path:
-    """Generate, ingest, inspect, mix, stream and train; returns the demo folder."""
+    """Generate, ingest, inspect, mix, stream, train, evaluate and infer; returns the demo folder."""
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
     echo(f"demo folder: {root}")
-    echo(f"[1/6] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
+    echo(f"[1/7] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
     seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
-    echo("[2/6] ingest tum")
+    echo("[2/7] ingest tum")
     # 320x96 rather than the paper's 640x192, so that the CPU training steps below take seconds, not minutes
     ingest("tum", [seq], root / "data", IngestOptions(size=DEMO_SIZE, triplet_dt=0.2, overwrite=True))
     echo(inspect_dataset(root / "data" / "tum"))
@@ -32,6 +33,7 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
     stream_demo(mix_dir, echo)
     train_demo(root, mix_dir, steps, echo)
     eval_demo(root, root / "runs" / "demo", echo)
+    infer_demo(root, root / "runs" / "demo", echo)
     return root
 
 
@@ -39,7 +41,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
     from pipeline.mix import inspect_mix, mix
     from pipeline.recipes import variant
 
-    echo("[3/6] mix --variant r")
+    echo("[3/7] mix --variant r")
     mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
     echo(inspect_mix(root / "mixes" / "r"))
     return root / "mixes" / "r"
@@ -48,7 +50,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
 def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) -> None:
     from pipeline.stream import TripletStream
 
-    echo("[4/6] stream: TripletStream(augment=True) through a DataLoader")
+    echo("[4/7] stream: TripletStream(augment=True) through a DataLoader")
     stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=4)
     start, n = time.perf_counter(), 0
     for i, batch in enumerate(stream.loader(num_workers=0)):
@@ -63,7 +65,7 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
     from model.train import TrainConfig
     from pipeline.training import train_from_mix
 
-    echo(f"[5/6] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
+    echo(f"[5/7] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
     config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
                          backbone="resnet18", pretrained=False, pose_level="p3", log_every=1)
     result = train_from_mix(str(mix_dir), config, workers=0)
@@ -78,7 +80,7 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
     from pipeline.store import open_store
     from pipeline.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
 
-    echo(f"[6/6] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
+    echo(f"[6/7] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
     seq = write_tum(root / "raw_test", frames=frames, freiburg=1, name="demo_test", seed=1)
     ingest("tum", [seq], root / "test_data", IngestOptions(size=DEMO_SIZE, split="test", overwrite=True), progress=False)
     predictor = Predictor.load(run=run, device="cpu")
@@ -92,3 +94,23 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
     body = evaluate_trajectory(estimate, seq / "groundtruth.txt", TrajectoryOptions(out=root / "eval" / "trajectory"))
     echo(format_trajectory(body))
     echo(f"  metrics in {root / 'eval'} (metrics.json, per_frame.csv, PNG panels)")
+
+
+def infer_demo(root: Path, run_dir: Path, echo: Callable[[str], None]) -> Path:
+    from pipeline.infer import InferOptions, infer
+    from pipeline.scenegen.video import make_clip, write_video
+
+    echo("[7/7] infer: the trained run over a generated 4 s video clip (trajectory, depth, detections)")
+    clip = make_clip([("move", 4.0)], fps=10.0, size=(320, 240), environment="indoor")
+    video = write_video(root / "clip" / "walk.mp4", clip)
+    K = [float(v) for v in (clip.K[0, 0], clip.K[1, 1], clip.K[0, 2], clip.K[1, 2])]
+    # Random Mask R-CNN weights score every class near 1/91, so nothing reaches --score 0.7: the demo keeps the
+    # 3 best boxes above 0.02 per frame to show the overlay. With trained weights the default 0.7 is the one to use.
+    options = InferOptions(run=run_dir, size=DEMO_SIZE, score=0.02, max_detections=3, overwrite=True,
+                           camera={"intrinsics": ",".join(map(repr, K)),
+                                   "environment": "indoor"})
+    summary = infer(video, root / "infer", options)
+    echo(f"  {root / 'infer'}: {summary['frames']} frames, {summary['triplets']} triplets, "
+         f"{summary['detections']} detections, {summary['frames_per_s']:.2f} frames/s; see preview.mp4, "
+         "trajectory.png, overlay/ and depth/")
+    return root / "infer"
