@@ -22,6 +22,19 @@ def fail(exc: BaseException) -> None:
     raise typer.Exit(2)
 
 
+def _storage_options(text: str | None) -> dict | None:
+    """--storage-options: a JSON object of fsspec options."""
+    import json
+
+    try:
+        options = json.loads(text) if text else None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--storage-options is not JSON: {exc}") from None
+    if options is not None and not isinstance(options, dict):
+        raise ValueError("--storage-options must be a JSON object")
+    return options
+
+
 def adapter_list() -> str:
     lines = []
     for name in adapters.names():
@@ -36,7 +49,7 @@ def adapter_list() -> str:
 def ingest(
     dataset: Optional[str] = typer.Argument(None, help="Adapter name (see --list): tum, ..."),
     paths: Optional[List[Path]] = typer.Argument(None, help="Dataset folders or files, as downloaded."),
-    out: Path = typer.Option(Path("data"), "--out", help="DATA folder; the store goes to DATA/<dataset>/."),
+    out: str = typer.Option("data", "--out", help="DATA folder (or fsspec URL); the store goes to DATA/<dataset>/."),
     size: str = typer.Option("640x192", help="Stored WIDTHxHEIGHT (416x128 works too)."),
     fit: str = typer.Option("crop", help="crop: centre-crop to the aspect, then resize; resize: squash."),
     triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the adapter's)."),
@@ -55,6 +68,7 @@ def ingest(
     fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
     environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor."),
     min_flow: Optional[float] = typer.Option(None, help="Video/folder: drop triplets with less image motion (pixels)."),
+    storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for a URL --out."),
     list_: bool = typer.Option(False, "--list", help="List the adapters, what each reads, and its defaults."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -62,7 +76,7 @@ def ingest(
     if list_:
         typer.echo(adapter_list())
         return
-    from pipeline.ingest import IngestOptions, StoreExistsError, ingest as run_ingest
+    from pipeline.ingest import IngestOptions, StoreExistsError, dataset_dir, ingest as run_ingest
     from pipeline.normalize import parse_size
 
     try:
@@ -75,11 +89,12 @@ def ingest(
                                 min_motion=(trans, rot), on_error=on_error, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
                                 extra={k: v for k, v in extra.items() if v is not None})
-        summary = run_ingest(dataset, paths, out, options, progress=not quiet)
+        summary = run_ingest(dataset, paths, out, options, progress=not quiet,
+                             storage_options=_storage_options(storage_options))
     except (*USER_ERRORS, StoreExistsError) as exc:
         fail(exc)
     c = summary["counts"]
-    typer.echo(f"{out / dataset}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
+    typer.echo(f"{dataset_dir(out, dataset)}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
                f"dropped {c['dropped_static']} static and {c.get('dropped_duplicate', 0)} repeated-frame triplets, "
                f"skipped {c['skipped_frames']} bad frames")
 
@@ -117,8 +132,6 @@ def mix(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Mix ingested stores into one shuffled, sharded training set (MIX/: triplets.zarr, manifest.parquet, mix.json)."""
-    import json
-
     from pipeline.mix import mix as run_mix
     from pipeline.normalize import parse_size
     from pipeline.recipes import variant as shipped
@@ -126,10 +139,7 @@ def mix(
     try:
         if (variant is None) == (recipe is None):
             raise ValueError("give one of --variant NAME or --recipe FILE")
-        try:
-            options = json.loads(storage_options) if storage_options else None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--storage-options is not JSON: {exc}") from None
+        options = _storage_options(storage_options)
         summary = run_mix(shipped(variant) if variant else recipe, data, out, seed=seed, split=split, workers=workers, scheduler=scheduler,
                           size=parse_size(size) if size else None, storage_options=options,
                           shard_triplets=shard_triplets, overwrite=overwrite, progress=not quiet)

@@ -3,13 +3,17 @@
 The work is one task per shard of frames (read, undistort, crop/resize, quantize, write one shard file),
 run on Dask across and within sequences. ingest.json is written last: until it exists the folder is not a
 store, and a rerun keeps the sequences that were finished with the same options and redoes the rest.
+
+OUT may be a local folder or an fsspec URL (s3://..., with `storage_options`): every file is written whole
+(pipeline/location.py), shard files by pipeline/shards.py, so a task needs no shared file system.
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
-import shutil
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,7 +26,8 @@ import zarr
 
 import adapters
 from adapters.base import FrameData, FrameRef, InputError, SequenceSource
-from pipeline import durable, motion, store
+from pipeline import durable, location, motion, shards, store
+from pipeline.location import Folder
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer, make_plan, transform_K
 from pipeline.triplets import select_triplets, static_mask
@@ -49,17 +54,19 @@ class StoreExistsError(Exception):
     pass
 
 
-def dataset_dir(out: str | Path, dataset: str) -> Path:
-    return Path(out).expanduser() / dataset
+def dataset_dir(out: str | os.PathLike, dataset: str) -> str:
+    """DATA/<dataset> of a local DATA folder (with ~ expanded) or a URL."""
+    return location.join(out if location.is_url(out) else os.path.expanduser(str(out)), dataset)
 
 
-def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: IngestOptions | None = None,
-           progress: bool = True) -> dict:
-    """Ingest `paths` with adapter `dataset` into out/<dataset>/; returns the ingest.json content."""
+def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, options: IngestOptions | None = None,
+           progress: bool = True, storage_options: dict | None = None) -> dict:
+    """Ingest `paths` with adapter `dataset` into out/<dataset>/ (a folder or an fsspec URL opened with
+    `storage_options`); returns the ingest.json content."""
     options = options or IngestOptions()
     adapter = adapters.get(dataset)
     _check_options(adapter, options)
-    target = dataset_dir(out, dataset)
+    target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
     _prepare_target(target, options.overwrite, inputs)
     sources = adapter.discover(inputs, options.extra)
@@ -67,20 +74,18 @@ def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: Inge
     # An adapter whose default step depends on its options (video: --environment) has default_triplet_dt.
     default_dt = getattr(adapter, "default_triplet_dt", lambda extra: adapter.DEFAULT_TRIPLET_DT)
     dt = options.triplet_dt if options.triplet_dt is not None else default_dt(options.extra)
-    root = zarr.open_group(str(target / "store.zarr"), mode="a")
-    partial = target / "partial"
-    partial.mkdir(parents=True, exist_ok=True)
+    root = zarr.open_group(target.url_of("store.zarr"), mode="a", **location.zarr_options(target.url, target.options))
+    target.makedirs("partial")
     todo = []
     for src in sources:
         fingerprint = _fingerprint(adapter, src, options, dt)
-        if not _finished(root, partial, src.name, fingerprint):
+        if not _finished(root, target, src.name, fingerprint):
             todo.append((src, fingerprint))
     t0 = time.time()
-    results = _write_sequences(root, partial, todo, options, dataset, progress)
+    results = _write_sequences(root, target, todo, options, dataset, progress)
     for (src, fingerprint), res in zip(todo, results):
-        _finish(root, partial, src, res, options, dataset, dt, fingerprint, adapter)
-    summary = _finalize(target, root, partial, sources, adapter, options, dt, time.time() - t0)
-    return summary
+        _finish(root, target, src, res, options, dataset, dt, fingerprint, adapter)
+    return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
 
 
 def _check_options(adapter, options: IngestOptions) -> None:
@@ -103,18 +108,19 @@ PARTIAL_SUFFIXES = (".frames.parquet", ".triplets.parquet", ".report.json", ".fr
                     ".report.json.tmp", ".thumbs")
 
 
-def _prepare_target(target: Path, overwrite: bool, inputs: list[Path]) -> None:
+def _prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None:
     """Make `target` ready for an ingest, removing only what an ingest wrote there; refuse anything else."""
     _refuse_inputs_inside(target, inputs)
     _refuse_foreign(target)
-    if (target / "ingest.json").exists() and not overwrite:
+    if target.exists("ingest.json") and not overwrite:
         raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
     if overwrite and target.exists():
-        if (target / "ingest.json").exists():
-            (target / "ingest.json").unlink()  # first, so an interrupted overwrite never looks complete
-        for path in sorted(p for p in target.iterdir() if _owned(p.name)):
-            shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
-    target.mkdir(parents=True, exist_ok=True)
+        if target.exists("ingest.json"):
+            target.remove("ingest.json")  # first, so an interrupted overwrite never looks complete
+        for name in target.names():
+            if _owned(name):
+                target.remove(name)
+    target.makedirs()
 
 
 def _owned(name: str) -> bool:
@@ -125,23 +131,24 @@ def _owned_partial(name: str) -> bool:
     return name.endswith(PARTIAL_SUFFIXES) or (durable.temp_of(name) or "").endswith(PARTIAL_SUFFIXES)
 
 
-def _refuse_inputs_inside(target: Path, inputs: list[Path]) -> None:
-    where = target.resolve()
+def _refuse_inputs_inside(target: Folder, inputs: list[Path]) -> None:
+    where = location.local_path(target.url)
+    if where is None:  # an object store holds no input folder
+        return
+    where = where.resolve()
     for path in inputs:
         if path.resolve().is_relative_to(where):
             raise ValueError(f"{path}: input lies inside the output folder {target}; give another --out")
 
 
-def _refuse_foreign(target: Path) -> None:
+def _refuse_foreign(target: Folder) -> None:
     """A file ingest did not write, at the target or in its partial/, is the user's: stop rather than touch it."""
     if not target.exists():
         return
-    if not target.is_dir():
+    if target.local and not os.path.isdir(target.path):
         raise ValueError(f"{target}: exists and is not a folder")
-    foreign = sorted(p.name for p in target.iterdir() if not _owned(p.name))
-    partial = target / "partial"
-    if partial.is_dir():
-        foreign += sorted(f"partial/{p.name}" for p in partial.iterdir() if not _owned_partial(p.name))
+    foreign = [name for name in target.names() if not _owned(name)]
+    foreign += [f"partial/{name}" for name in target.names("partial") if not _owned_partial(name)]
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise ValueError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
@@ -165,18 +172,18 @@ def _fingerprint(adapter, src: SequenceSource, options: IngestOptions, dt: float
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _finished(root: zarr.Group, partial: Path, name: str, fingerprint: str) -> bool:
+def _finished(root: zarr.Group, target: Folder, name: str, fingerprint: str) -> bool:
     if name not in root:
         return False
     attrs = root[name].attrs
-    return attrs.get("fingerprint") == fingerprint and (partial / f"{name}.frames.parquet").is_file() \
-        and (partial / f"{name}.triplets.parquet").is_file()
+    return attrs.get("fingerprint") == fingerprint and target.exists("partial", f"{name}.frames.parquet") \
+        and target.exists("partial", f"{name}.triplets.parquet")
 
 
 # --- the parallel part: one task per shard ----------------------------------------------------------
 
 
-def _write_sequences(root: zarr.Group, partial: Path, todo: list, options: IngestOptions, dataset: str,
+def _write_sequences(root: zarr.Group, target: Folder, todo: list, options: IngestOptions, dataset: str,
                      progress: bool) -> list:
     """Create each sequence's arrays, then run the shard tasks; returns per sequence its shard results."""
     tasks = []
@@ -185,17 +192,14 @@ def _write_sequences(root: zarr.Group, partial: Path, todo: list, options: Inges
         scale = store.depth_scale(src.environment)
         if src.name in root:
             del root[src.name]
-        store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale, src.depth_full_size,
-                              src.extra_depth_sizes)
-        group_path = str(Path(root.store.root) / src.name)
+        group = store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale,
+                                      src.depth_full_size, src.extra_depth_sizes)
+        files = _array_files(group, target, src.name)
         light = replace(src, frames=[])  # each task carries only its own refs
-        thumbs = _thumbs_dir(partial, src)
-        if thumbs is not None:
-            thumbs.mkdir(exist_ok=True)
-        for start in range(0, len(src.frames), store.SHARD_FRAMES):
-            refs = src.frames[start:start + store.SHARD_FRAMES]
-            tasks.append((si, start, len(refs), (group_path, light, norm, start, refs, scale, options.on_error,
-                                                 None if thumbs is None else str(thumbs))))
+        thumbs = _thumbs_dir(target, src)
+        for start in range(0, len(src.frames), shards.STORE_SHARD):
+            refs = src.frames[start:start + shards.STORE_SHARD]
+            tasks.append((si, start, len(refs), (files, light, norm, start, refs, scale, options.on_error, thumbs)))
     per_seq = [[] for _ in todo]
     total = sum(len(src.frames) for src, _ in todo)
     with dask_client(options.scheduler, options.workers, many=len(todo) > 1) as client:
@@ -206,16 +210,22 @@ def _write_sequences(root: zarr.Group, partial: Path, todo: list, options: Inges
     return per_seq
 
 
-def _thumbs_dir(partial: Path, src: SequenceSource) -> Path | None:
-    """Where shard tasks leave the motion filter's thumbnails (sources without poses only)."""
-    return partial / f"{src.name}.thumbs" if src.min_flow is not None else None
+def _array_files(group: zarr.Group, target: Folder, name: str) -> dict[str, store.ArrayFiles]:
+    """Where the shard tasks write a sequence's arrays: the target's URL and options (a task opens no Zarr)."""
+    base = target.url_of("store.zarr", name)
+    return {a: store.ArrayFiles(location.join(base, a), shards.layout(group[a]), group[a].shape[0], target.options)
+            for a in store.frame_arrays(group)}
 
 
-def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: int, refs: list[FrameRef],
-                scale: float, on_error: str, thumbs_dir: str | None = None) -> dict:
+def _thumbs_dir(target: Folder, src: SequenceSource) -> tuple[str, dict] | None:
+    """Where shard tasks leave the motion filter's thumbnails (sources without poses only): URL and options."""
+    return (target.url_of("partial", f"{src.name}.thumbs"), target.options) if src.min_flow is not None else None
+
+
+def _shard_task(files: dict[str, store.ArrayFiles], src: SequenceSource, norm: Normalizer, start: int,
+                refs: list[FrameRef], scale: float, on_error: str, thumbs_dir: tuple[str, dict] | None = None) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
     `thumbs_dir`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
-    group = zarr.open_group(group_path, mode="r+")
     shapes = _frame_shapes(src, norm)
     slabs = {name: [] for name in shapes}
     kept, errors = [], []
@@ -234,10 +244,13 @@ def _shard_task(group_path: str, src: SequenceSource, norm: Normalizer, start: i
         for name, arr in stored.items():
             slabs[name].append(arr)
     slabs = {name: np.stack(frames) for name, frames in slabs.items()}
-    result = {"digests": store.write_slab(group, start, slabs), "kept": kept, "errors": errors}
+    result = {"digests": store.write_slab(files, start, slabs), "kept": kept, "errors": errors}
     if thumbs_dir is not None:
         thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
-        np.save(motion.SavedShards.path(Path(thumbs_dir), start), thumbs)
+        buf = io.BytesIO()
+        np.save(buf, thumbs)
+        folder = Folder(*thumbs_dir)
+        folder.write(buf.getvalue(), motion.SavedShards.path(Path(), start).name)
     return result
 
 
@@ -277,7 +290,7 @@ def _read_or_error(src: SequenceSource, ref: FrameRef):
 # --- per-sequence bookkeeping ----------------------------------------------------------------------
 
 
-def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results: list, options: IngestOptions,
+def _finish(root: zarr.Group, target: Folder, src: SequenceSource, shard_results: list, options: IngestOptions,
             dataset: str, dt: float, fingerprint: str, adapter) -> None:
     shard_results.sort(key=lambda r: r[0])
     kept = np.array([p for _, r in shard_results for p in r["kept"]], dtype=np.int64)
@@ -285,8 +298,7 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
     group = root[src.name]
     digests = [r["digests"] for _, r in shard_results]
     if len(kept) < len(src.frames):
-        store.move_frames(group, kept)
-        digests = _reread_digests(group)
+        digests = store.move_frames(group, kept)
     refs = [src.frames[i] for i in kept]
     timestamps = np.array([r.timestamp for r in refs], np.float64)
     poses = np.stack([r.pose if r.pose is not None else np.full((4, 4), np.nan) for r in refs]) if src.has_pose and refs else (
@@ -297,11 +309,8 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
     triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
     motion_columns, motion_attrs = {}, {}
     if src.min_flow is not None:  # no poses: static and frozen stretches are told from the stored images
-        # Thumbnails the shard tasks saved line up with the stored frames unless frames were skipped.
-        saved = motion.SavedShards(group["rgb"], _thumbs_dir(partial, src),
-                                   {start: r["mad"] for start, r in shard_results}) if len(kept) == len(src.frames) else None
-        triplets, motion_columns, more, motion_attrs = motion.filter_triplets(group["rgb"], triplets, src.min_flow,
-                                                                             options.workers, saved)
+        triplets, motion_columns, more, motion_attrs = _motion(group, target, src, triplets, shard_results,
+                                                               len(kept) == len(src.frames), options.workers)
         dropped = {**dropped, "static": dropped["static"] + more["static"], "duplicate": more["duplicate"]}
     attrs = {
         "K": transform_K(src.camera.K, plan).tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
@@ -329,18 +338,27 @@ def _finish(root: zarr.Group, partial: Path, src: SequenceSource, shard_results:
         "environment": pa.array([src.environment] * len(triplets), pa.string()),
         **{name: pa.array(values, pa.float64()) for name, values in motion_columns.items()},
     })
-    _atomic_parquet(frames_table, partial / f"{src.name}.frames.parquet")
-    _atomic_parquet(triplet_table, partial / f"{src.name}.triplets.parquet")
-    (partial / f"{src.name}.report.json").write_text(json.dumps({"errors": errors, "dropped": dropped}))
+    target.write(_parquet_bytes(frames_table), "partial", f"{src.name}.frames.parquet")
+    target.write(_parquet_bytes(triplet_table), "partial", f"{src.name}.triplets.parquet")
+    target.write(json.dumps({"errors": errors, "dropped": dropped}).encode(), "partial", f"{src.name}.report.json")
 
 
-def _reread_digests(group: zarr.Group) -> list[dict[str, str]]:
-    n = group["rgb"].shape[0]
-    out = []
-    for start in range(0, n, store.SHARD_FRAMES):
-        out.append({name: hashlib.sha256(np.ascontiguousarray(group[name][start:start + store.SHARD_FRAMES]).tobytes()).hexdigest()
-                    for name in store.frame_arrays(group)})
-    return out
+def _motion(group: zarr.Group, target: Folder, src: SequenceSource, triplets: np.ndarray, shard_results: list,
+            aligned: bool, workers: int) -> tuple:
+    """motion.filter_triplets on the stored frames, with the thumbnails the shard tasks saved when they line up
+    with the stored frames (no frame skipped); those of a URL target are fetched to a local temp folder first."""
+    if not aligned:
+        return motion.filter_triplets(group["rgb"], triplets, src.min_flow, workers, None)
+    mad = {start: r["mad"] for start, r in shard_results}
+    url, _ = _thumbs_dir(target, src)
+    if target.local:
+        return motion.filter_triplets(group["rgb"], triplets, src.min_flow, workers,
+                                      motion.SavedShards(group["rgb"], Path(location.local_path(url)), mad))
+    with tempfile.TemporaryDirectory(prefix="simvodis-thumbs-") as tmp:
+        for name in target.names("partial", f"{src.name}.thumbs"):
+            Path(tmp, name).write_bytes(target.read("partial", f"{src.name}.thumbs", name))
+        return motion.filter_triplets(group["rgb"], triplets, src.min_flow, workers,
+                                      motion.SavedShards(group["rgb"], Path(tmp), mad))
 
 
 def _triplets(timestamps: np.ndarray, poses: np.ndarray | None, splits: list[str], dt: float,
@@ -360,36 +378,48 @@ def _triplets(timestamps: np.ndarray, poses: np.ndarray | None, splits: list[str
     return trip.reshape(-1, 3), dropped
 
 
-def _atomic_parquet(table: pa.Table, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+def _parquet_bytes(table: pa.Table) -> bytes:
+    buf = pa.BufferOutputStream()
+    pq.write_table(table, buf)
+    return buf.getvalue().to_pybytes()
 
 
-def _remove_partial(partial: Path) -> None:
+def _read_parquet(target: Folder, *parts: str) -> pa.Table:
+    return pq.read_table(pa.BufferReader(target.read(*parts)))
+
+
+def _remove_partial(target: Folder) -> None:
     """partial/ holds only what ingest wrote (checked at the start): remove those, and the folder once empty."""
-    for path in partial.iterdir():
-        if _owned_partial(path.name):
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-    if not any(partial.iterdir()):
-        partial.rmdir()
+    for name in target.names("partial"):
+        if _owned_partial(name):
+            target.remove("partial", name)
+    if not target.names("partial"):
+        target.remove("partial")
 
 
-def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[SequenceSource], adapter,
-              options: IngestOptions, dt: float, seconds: float) -> dict:
+def _remove_temps(target: Folder) -> None:
+    """Temp files of a killed earlier run (at the top, in store.zarr): ours or Zarr's, never a user's."""
+    for name in target.names():
+        if durable.temp_of(name) in OWNED or (name.endswith(".tmp") and name in OWNED):
+            target.remove(name)
+    location.remove_temps(target.fs, target.path_of("store.zarr"))
+
+
+def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,
+              dt: float, seconds: float) -> dict:
     names = [s.name for s in sources]
     for stale in set(root.group_keys()) - set(names):
         del root[stale]
-    frames = pa.concat_tables([pq.read_table(partial / f"{n}.frames.parquet") for n in names]) if names else None
-    trips = pa.concat_tables([pq.read_table(partial / f"{n}.triplets.parquet") for n in names]) if names else None
-    if frames is None:
+    if not names:
         raise InputError(target, "no sequences to ingest")
-    _atomic_parquet(frames, target / "frames.parquet")
-    _atomic_parquet(trips, target / "triplets.parquet")
-    reports = {n: json.loads((partial / f"{n}.report.json").read_text()) for n in names}
+    frames = pa.concat_tables([_read_parquet(target, "partial", f"{n}.frames.parquet") for n in names])
+    trips = pa.concat_tables([_read_parquet(target, "partial", f"{n}.triplets.parquet") for n in names])
+    target.write(_parquet_bytes(frames), "frames.parquet")
+    target.write(_parquet_bytes(trips), "triplets.parquet")
+    reports = {n: json.loads(target.read("partial", f"{n}.report.json")) for n in names}
     summary = {
-        "format_version": store.FORMAT_VERSION, "dataset": target.name, "adapter": adapter.NAME,
-        "adapter_version": adapter.VERSION,
+        "format_version": store.FORMAT_VERSION, "dataset": target.url.rstrip("/").rsplit("/", 1)[-1],
+        "adapter": adapter.NAME, "adapter_version": adapter.VERSION,
         "options": {**{k: v for k, v in asdict(options).items() if k not in ("extra", "scheduler", "workers", "overwrite")},
                     "triplet_dt": dt, "extra": {k: v for k, v in options.extra.items() if v not in (None, False)}},
         "counts": {"sequences": len(names), "frames": frames.num_rows, "triplets": trips.num_rows,
@@ -401,8 +431,8 @@ def _finalize(target: Path, root: zarr.Group, partial: Path, sources: list[Seque
                           "skipped": reports[n]["errors"][:20]} for n in names},
         "seconds": round(seconds, 2),
     }
-    tmp = target / "ingest.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1, default=str))  # option values may be Paths (--labeled, --calib)
-    _remove_partial(partial)
-    os.replace(tmp, target / "ingest.json")
+    text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
+    _remove_partial(target)
+    _remove_temps(target)
+    target.write(text.encode(), "ingest.json")
     return summary

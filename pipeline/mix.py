@@ -15,7 +15,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -30,20 +29,17 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
-from zarr.codecs import BloscCodec, Crc32cCodec
+from zarr.core.metadata import ArrayV3Metadata
 
-from pipeline.errors import InputError
 from manifests import split_file
+from pipeline import location, shards
+from pipeline.errors import InputError
+from pipeline.location import Folder
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import make_plan, transform_K
 from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
 FORMAT_VERSION = 1
-SHARD_TRIPLETS = 32
-# Lossless: Blosc zstd level 1 on bit planes stores real frames ~20 % smaller than plain zstd 1 at about the same
-# write and read speed, and crc32c lets a reader tell a damaged chunk. See benchmarks/RESULTS.md (Mix, codec).
-CODEC = [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1), Crc32cCodec()]
-CODEC_NAME = "blosc zstd level 1 bitshuffle + crc32c (lossless)"
 SPLITS = ("train", "val")
 MANIFEST_COLUMNS = ["index", "dataset", "sequence", "prev", "center", "next", "environment", "shard"]
 OUR_NAMES = {"triplets.zarr", "manifest.parquet", "mix.json", "partial"}
@@ -54,34 +50,6 @@ GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
 class LeakageError(ValueError):
     """The mix would hold frames of test scenes."""
-
-
-# --- paths: local folders and fsspec URLs alike -------------------------------------------------------
-
-
-def _join(url: str, *parts: str) -> str:
-    return "/".join([str(url).rstrip("/"), *parts])
-
-
-def _fs(url: str, so: dict):
-    return fsspec.core.url_to_fs(str(url), **so)
-
-
-def _zarr_kw(url: str, so: dict) -> dict:
-    # zarr refuses storage_options for a plain local path
-    return {"storage_options": so} if "://" in str(url) else {}
-
-
-def _put(url: str, data: bytes, so: dict) -> None:
-    """Write a small file whole: rename into place locally, one PUT on object stores (atomic either way)."""
-    fs, path = _fs(url, so)
-    if "://" not in str(url):
-        tmp = f"{path}.tmp"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    else:
-        fs.pipe_file(path, data)
 
 
 def _sha(data: bytes) -> str:
@@ -133,20 +101,20 @@ SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 def open_source(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo:
     """DATA/<dataset>/ of a complete ingest, with its per-frame splits; a clear error naming what to ingest."""
-    url = _join(data, dataset)
-    fs, path = _fs(url, so)
+    url = location.join(data, dataset)
+    fs, path = location.fs_of(url, so)
     hint = f"run `simvodis-data ingest {dataset} ... --out {data}`"
-    if not fs.exists(_join(path, "ingest.json")):
+    if not fs.exists(location.join(path, "ingest.json")):
         state = "holds an unfinished ingest (no ingest.json)" if fs.exists(path) else "does not exist"
         raise FileNotFoundError(f"{needed_by} needs {url}, which {state}: {hint}")
-    raw = fs.cat_file(_join(path, "ingest.json"))
+    raw = fs.cat_file(location.join(path, "ingest.json"))
     try:
         ingest = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(_join(url, "ingest.json"), f"not valid JSON: {exc}") from None
-    frames_url = _join(url, "frames.parquet")
+        raise InputError(location.join(url, "ingest.json"), f"not valid JSON: {exc}") from None
+    frames_url = location.join(url, "frames.parquet")
     try:
-        frames = pq.read_table(_join(path, "frames.parquet"), columns=["sequence", "frame", "split"], filesystem=fs).to_pandas()
+        frames = pq.read_table(location.join(path, "frames.parquet"), columns=["sequence", "frame", "split"], filesystem=fs).to_pandas()
     except (OSError, pa.ArrowInvalid, KeyError) as exc:
         raise InputError(frames_url, f"cannot read sequence/frame/split: {exc}") from None
     bad = ~frames["split"].isin(list(SPLIT_CODES))
@@ -170,7 +138,7 @@ def _raw_drives(fs, path: str, ingest: dict, sequences: list[str]) -> dict[str, 
         return {}
     out = {}
     for seq in sequences:
-        attrs = json.loads(fs.cat_file(_join(path, "store.zarr", seq, "zarr.json"))).get("attributes", {})
+        attrs = json.loads(fs.cat_file(location.join(path, "store.zarr", seq, "zarr.json"))).get("attributes", {})
         if attrs.get("kitti_raw_drive"):
             out[seq] = attrs["kitti_raw_drive"]
     return out
@@ -215,11 +183,23 @@ def _leak_message(label: str, leaks: dict[tuple[str, str], str], counts: dict[tu
 
 
 @dataclass
+class SourceArray:
+    """A source sequence's rgb array, as a mix task reads it."""
+    url: str  # the array's folder
+    store: str  # DATA/<dataset> it belongs to, and the array's name there: for messages
+    name: str
+    frames: int
+    size: tuple[int, int]  # (W, H)
+    layout: shards.Layout | None  # None: not a layout pipeline/shards.py reads (read through Zarr)
+
+
+@dataclass
 class MixPlan:
     manifest: pd.DataFrame  # MANIFEST_COLUMNS, in stored order
     K: np.ndarray  # (M, 3, 3) float32, for `size`
     size: tuple[int, int]  # (W, H) of the mix
     groups: list[str]  # url of each source sequence group; manifest row -> groups[seq_id[row]]
+    arrays: list[SourceArray]  # the rgb array of each group
     seq_id: np.ndarray  # (M,) int32
     sources: dict  # per dataset: ingest.json checksum and the used sequences' rgb checksums
     dropped: list[str]  # test scenes left out (drop_test_scenes)
@@ -248,7 +228,7 @@ def _checked(df: pd.DataFrame, entry: int, info_url: str, dataset: str, offsets:
     """Triplets of one partition, checked against frames.parquet, with their identity and selection hashes."""
     if df.empty:
         return CHECKED_META.copy()
-    where = _join(info_url, "triplets.parquet")
+    where = location.join(info_url, "triplets.parquet")
     seq = df["sequence"].astype(str)
     unknown = ~seq.isin(list(lengths))
     if unknown.any():
@@ -358,7 +338,7 @@ def _select(recipe: Recipe, infos: dict[str, SourceInfo]) -> list[list[str]]:
 
 def _read_entry(entry: int, info: SourceInfo, sequences: list[str], split: str, so: dict,
                 sel_salt: np.uint64) -> dd.DataFrame:
-    url = _join(info.url, "triplets.parquet")
+    url = location.join(info.url, "triplets.parquet")
     try:
         df = dd.read_parquet(url, columns=COLUMNS, filters=[("split", "==", split), ("sequence", "in", sequences)],
                              storage_options=so or None)
@@ -381,10 +361,13 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
                  dropped: list[str]) -> MixPlan:
     """Sizes, K per triplet and the source checksums of the sequences the mix uses."""
     pairs = ordered[["dataset", "sequence"]].drop_duplicates().sort_values(["dataset", "sequence"])
-    groups = [_join(infos[ds].url, "store.zarr", q) for ds, q in pairs.itertuples(index=False)]
-    metas = _sequence_metas(groups, so, [infos[ds].lengths[q] for ds, q in pairs.itertuples(index=False)])
+    groups = [location.join(infos[ds].url, "store.zarr", q) for ds, q in pairs.itertuples(index=False)]
+    lengths = [infos[ds].lengths[q] for ds, q in pairs.itertuples(index=False)]
+    metas, rgbs = _sequence_metas(groups, so, lengths)
     Ks = [np.array(attrs["K"], np.float64) for attrs in metas]
     sizes = [tuple(attrs["size"]) for attrs in metas]
+    arrays = [SourceArray(location.join(g, "rgb"), infos[ds].url, f"{q}/rgb", n, size, _layout(rgb, g))
+              for g, (ds, q), n, size, rgb in zip(groups, pairs.itertuples(index=False), lengths, sizes, rgbs)]
     sources: dict = {}
     for (ds, q), attrs in zip(pairs.itertuples(index=False), metas):
         entry = sources.setdefault(ds, {"ingest_json": infos[ds].ingest_sha, "sequences": {}})
@@ -401,22 +384,33 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
                              "sequence": ordered["sequence"].astype(str), "prev": ordered["prev"].astype(np.int64),
                              "center": ordered["center"].astype(np.int64), "next": ordered["next"].astype(np.int64),
                              "environment": ordered["environment"].astype(str), "shard": np.zeros(M, np.int64)})
-    return MixPlan(manifest, Kt[seq_id].astype(np.float32), target, groups, seq_id.astype(np.int32), sources,
+    return MixPlan(manifest, Kt[seq_id].astype(np.float32), target, groups, arrays, seq_id.astype(np.int32), sources,
                    dropped, any(s != target for s in sizes))
 
 
-def _sequence_metas(urls: list[str], so: dict, frames: list[int]) -> list[dict]:
-    """Attributes of source sequences, checked against their rgb arrays before anything is allocated.
+def _layout(rgb: dict, group_url: str) -> shards.Layout | None:
+    """The shard layout of a source rgb array from its zarr.json; None for one pipeline/shards.py does not read."""
+    try:
+        return shards.layout(ArrayV3Metadata.from_dict(rgb), location.join(group_url, "rgb"))
+    except shards.NotNative:
+        return None
+    except (TypeError, ValueError, KeyError) as exc:
+        raise InputError(location.join(group_url, "rgb", "zarr.json"), f"not valid Zarr v3 array metadata ({exc})") from None
+
+
+def _sequence_metas(urls: list[str], so: dict, frames: list[int]) -> tuple[list[dict], list[dict]]:
+    """Attributes of source sequences and the metadata of their rgb arrays, checked against each other before
+    anything is allocated.
 
     Reads the Zarr v3 metadata documents (zarr.json) themselves, all in one fsspec `cat`: thousands of
     sequences (ScanNet) cost one batch of small reads, concurrent on object stores.
     """
     if not urls:
-        return []
-    fs, _ = _fs(urls[0], so)
-    paths = [fsspec.core.strip_protocol(p) for u in urls for p in (_join(u, "zarr.json"), _join(u, "rgb", "zarr.json"))]
+        return [], []
+    fs, _ = location.fs_of(urls[0], so)
+    paths = [fsspec.core.strip_protocol(p) for u in urls for p in (location.join(u, "zarr.json"), location.join(u, "rgb", "zarr.json"))]
     blobs = fs.cat(paths, on_error="return")
-    out = []
+    out, rgbs = [], []
     for url, n, i in zip(urls, frames, range(0, len(paths), 2)):
         group, rgb = (_metadata(url, blobs.get(paths[i + k])) for k in (0, 1))
         attrs = group.get("attributes") or {}
@@ -431,10 +425,11 @@ def _sequence_metas(urls: list[str], so: dict, frames: list[int]) -> list[dict]:
             raise InputError(url, "attribute K is not a finite 3x3 matrix")
         want = [n, size[1], size[0], 3]
         if rgb.get("data_type") != "uint8" or rgb.get("shape") != want:
-            raise InputError(_join(url, "rgb"), f"is {rgb.get('data_type')} {rgb.get('shape')}, expected uint8 {want} "
-                                                "(frames.parquet and attribute size)")
+            raise InputError(location.join(url, "rgb"), f"is {rgb.get('data_type')} {rgb.get('shape')}, expected uint8 {want} "
+                                                        "(frames.parquet and attribute size)")
         out.append(attrs)
-    return out
+        rgbs.append(rgb)
+    return out, rgbs
 
 
 def _metadata(url: str, blob) -> dict:
@@ -461,89 +456,136 @@ def _fingerprint(plan: MixPlan, S: int) -> str:
     h.update("\n".join(plan.groups).encode())
     h.update(plan.seq_id.tobytes())
     h.update(plan.K.tobytes())
-    h.update(json.dumps([list(plan.size), S, CODEC_NAME, plan.sources, FORMAT_VERSION], sort_keys=True).encode())
+    h.update(json.dumps([list(plan.size), S, shards.MIX_CODEC_NAME, plan.sources, FORMAT_VERSION],
+                        sort_keys=True).encode())
     return h.hexdigest()
 
 
-def _prepare_out(out: str, so: dict, plan: MixPlan, S: int, fp: str, overwrite: bool) -> bool:
-    """Create (or, resuming the same plan, keep) the output arrays. True when resuming."""
-    fs, root = _fs(out, so)
-    if fs.exists(_join(root, "mix.json")):
+def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -> tuple[bool, shards.Layout]:
+    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb shard layout."""
+    others = [name for name in out.names() if name not in OUR_NAMES]
+    if others:
+        raise FileExistsError(f"{out}: holds other files ({', '.join(others[:5])}); a mix needs its own folder")
+    if out.exists("mix.json"):
         if not overwrite:
             raise FileExistsError(f"{out}: already holds a complete mix; pass --overwrite to replace it")
-        fs.rm(_join(root, "mix.json"))  # first, so an interrupted overwrite never looks complete
-        fs.rm(root, recursive=True)
-    if fs.exists(root):
-        others = {p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(root, detail=False)} - OUR_NAMES
-        if others:
-            raise FileExistsError(f"{out}: holds other files ({', '.join(sorted(others)[:5])}); a mix needs its own folder")
-    plan_url = _join(out, "partial", "plan.json")
+        out.remove("mix.json")  # first, so an interrupted overwrite never looks complete
     M, (W, H) = len(plan.manifest), plan.size
-    if fs.exists(_join(root, "partial", "plan.json")) and json.loads(fs.cat_file(_join(root, "partial", "plan.json"))).get("fingerprint") == fp:
+    zkw = location.zarr_options(out.url, out.options)
+    if out.exists("partial", "plan.json") and json.loads(out.read("partial", "plan.json")).get("fingerprint") == fp:
         try:
-            rgb = zarr.open_array(_join(out, "triplets.zarr", "rgb"), mode="r", **_zarr_kw(out, so))
+            rgb = zarr.open_array(out.url_of("triplets.zarr", "rgb"), mode="r", **zkw)
             if tuple(rgb.shape) == (M, 3, H, W, 3):
-                return True
+                return True, shards.layout(rgb)
         except (FileNotFoundError, KeyError, ValueError):
             pass
     for name in ("partial", "triplets.zarr", "manifest.parquet"):
-        if fs.exists(_join(root, name)):
-            fs.rm(_join(root, name), recursive=True)
-    fs.makedirs(_join(root, "partial", "done"), exist_ok=True)
-    group = zarr.open_group(_join(out, "triplets.zarr"), mode="w", **_zarr_kw(out, so))
-    group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3), shards=(S, 3, H, W, 3),
-                       compressors=CODEC, fill_value=0, attributes={"shard_triplets": S})
+        out.remove(name)
+    out.makedirs("partial", "done")
+    group = zarr.open_group(out.url_of("triplets.zarr"), mode="w", **zkw)
+    rgb = group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
+                             shards=(S, 3, H, W, 3), compressors=shards.MIX_CODEC, fill_value=0,
+                             attributes={"shard_triplets": S})
     group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0)
-    _put(plan_url, json.dumps({"fingerprint": fp}).encode(), so)
-    return False
+    out.write(json.dumps({"fingerprint": fp}).encode(), "partial", "plan.json")
+    return False, shards.layout(rgb)
 
 
-def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K: np.ndarray, groups: dict[int, str],
-                size: tuple[int, int], fp: str) -> dict:
+def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K: np.ndarray,
+                arrays: dict[int, SourceArray], size: tuple[int, int], lay: shards.Layout, fp: str) -> dict:
     """Build (or verify and keep) output shard `shard`: rows start .. start + len(refs).
 
     refs: (n, 4) int64 of (sequence id, prev, center, next). Returns the sha256 of the shard's rgb and K bytes.
     """
-    marker = _join(out, "partial", "done", f"{shard:07d}.json")
-    fs, mpath = _fs(marker, so)
-    kw = _zarr_kw(out, so)
-    rgb_out = zarr.open_array(_join(out, "triplets.zarr", "rgb"), mode="r+", **kw)
-    K_out = zarr.open_array(_join(out, "triplets.zarr", "K"), mode="r+", **kw)
+    folder = Folder(out, so)
+    marker = ("partial", "done", f"{shard:07d}.json")
+    rgb_root = folder.path_of("triplets.zarr", "rgb")
+    K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r+", **location.zarr_options(out, so))
     stop = start + len(refs)
-    if fs.exists(mpath) and _verified(json.loads(fs.cat_file(mpath)), fp, rgb_out, K_out, start, stop):
-        done = json.loads(fs.cat_file(mpath))
-        return {"rgb": done["rgb"], "K": done["K"], "kept": True}
+    if folder.exists(*marker):
+        done = json.loads(folder.read(*marker))
+        if _verified(done, fp, shards.ShardReader(folder.fs, rgb_root, lay, K_out.shape[0]), K_out, start, stop):
+            return {"rgb": done["rgb"], "K": done["K"], "kept": True}
     W, H = size
-    block = np.empty((len(refs), 3, H, W, 3), np.uint8)
-    for sid in np.unique(refs[:, 0]):
-        rows = np.flatnonzero(refs[:, 0] == sid)
-        want = np.unique(refs[rows, 1:])
-        src = zarr.open_array(_join(groups[int(sid)], "rgb"), mode="r", **_zarr_kw(groups[int(sid)], so))
-        frames = src.get_orthogonal_selection((want,))
-        if frames.shape[1:3] != (H, W):
-            frames = np.stack([_resize(f, size) for f in frames])
-        for j in range(3):
-            block[rows, j] = frames[np.searchsorted(want, refs[rows, 1 + j])]
+    frames = {int(sid): _source_frames(arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), size, so)
+              for sid in np.unique(refs[:, 0])}
+    digest = hashlib.sha256()
+
+    def triplets():  # assembled one at a time as the encoder takes them: the raw shard is never whole
+        triplet = np.empty((3, H, W, 3), np.uint8)
+        for sid, *positions in refs:
+            want, decoded = frames[int(sid)]
+            np.take(decoded, np.searchsorted(want, positions), axis=0, out=triplet)
+            digest.update(triplet)
+            yield triplet
+
+    shards.write_shard(folder.fs, rgb_root, lay, shard, triplets())
     K = np.ascontiguousarray(K, np.float32)
-    for key in (("rgb", "c", str(shard), "0", "0", "0", "0"), ("K", "c", str(shard), "0", "0")):
-        # A left-over file (damaged, or cut off mid-write) would be read and merged by zarr: start clean.
-        path = _fs(_join(out, "triplets.zarr", *key), so)[1]
-        if fs.exists(path):
-            fs.rm(path)
-    rgb_out[start:stop] = block
+    # A left-over chunk (damaged, or cut off mid-write) would be read and merged by Zarr for a partial chunk.
+    folder.remove("triplets.zarr", "K", K_out.metadata.encode_chunk_key((shard, 0, 0)))
     K_out[start:stop] = K
-    result = {"fingerprint": fp, "rgb": _sha(block.tobytes()), "K": _sha(K.tobytes())}
-    _put(marker, json.dumps(result).encode(), so)
+    result = {"fingerprint": fp, "rgb": digest.hexdigest(), "K": _sha(K.tobytes())}
+    folder.write(json.dumps(result).encode(), *marker)
     return {"rgb": result["rgb"], "K": result["K"], "kept": False}
 
 
-def _verified(done: dict, fp: str, rgb: zarr.Array, K: zarr.Array, start: int, stop: int) -> bool:
+def _source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(want, frames): the source frames at positions `want` (sorted, unique), resized to `size` if needed.
+
+    Read with ranged chunk reads (pipeline/shards.py: each shard's index once, the reads grouped by shard, every
+    chunk checked for presence, size and CRC), or through Zarr for a layout it does not read. A damaged chunk is
+    an InputError naming the store, array, shard and frame."""
+    W, H = src.size
+    frames = np.empty((len(want), H, W, 3), np.uint8)
+    if src.layout is None:
+        _zarr_frames(src, want, frames, so)
+    else:
+        fs, root = location.fs_of(src.url, so)
+        reader = shards.ShardReader(fs, root, src.layout, src.frames)
+        try:
+            reader.read_many(want, frames)
+        except shards.Damaged as e:
+            raise _damaged(src, e, reader.path(e.shard)) from None
+    if src.size != tuple(size):
+        frames = np.stack([_resize(f, size) for f in frames])
+    return want, frames
+
+
+def _damaged(src: SourceArray, e: shards.Damaged, path: str) -> InputError:
+    S = src.layout.chunks
+    lo, hi = e.shard * S, min((e.shard + 1) * S, src.frames) - 1
+    return InputError(path, f"store {src.store}, array {src.name}, shard {e.shard} (frames {lo}-{hi}): frame {e.item} "
+                            f"cannot be read: the shard {e.why}")
+
+
+def _zarr_frames(src: SourceArray, want: np.ndarray, out: np.ndarray, so: dict) -> None:
+    """Frames of a layout pipeline/shards.py does not read, through Zarr, refusing the shard or chunk files that
+    are missing (Zarr would read them as zeros)."""
+    arr = zarr.open_array(src.url, mode="r", **location.zarr_options(src.url, so))
+    fs, root = location.fs_of(src.url, so)
+    step = (arr.shards or arr.chunks)[0]
+    for first in np.unique(want // step) * step:
+        key = arr.metadata.encode_chunk_key((int(first) // step,) + (0,) * (arr.ndim - 1))
+        if not fs.exists(location.join(root, key)):
+            raise InputError(location.join(src.url, key), f"store {src.store}, array {src.name}: the file holding "
+                                                          f"frame {int(want[want >= first][0])} is missing")
+    try:
+        out[:] = arr.get_orthogonal_selection((want,))
+    except Exception as exc:  # whatever Zarr's codecs raise on damaged bytes
+        raise InputError(src.url, f"store {src.store}, array {src.name}: frames cannot be read "
+                                  f"({type(exc).__name__}: {' '.join(str(exc).split())})") from None
+
+
+def _verified(done: dict, fp: str, rgb: shards.ShardReader, K: zarr.Array, start: int, stop: int) -> bool:
     """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
     if done.get("fingerprint") != fp:
         return False
+    digest = hashlib.sha256()
+    triplet = np.empty(rgb.lay.chunk_shape, np.uint8)
     try:
-        return done.get("rgb") == _sha(np.ascontiguousarray(rgb[start:stop]).tobytes()) \
-            and done.get("K") == _sha(np.ascontiguousarray(K[start:stop]).tobytes())
+        for row in range(start, stop):
+            digest.update(rgb.read(row, triplet))
+        return done.get("rgb") == digest.hexdigest() and done.get("K") == _sha(np.ascontiguousarray(K[start:stop]).tobytes())
     except Exception:  # whatever a damaged shard raises on decode (checksum, truncation): rebuild it
         return False
 
@@ -555,14 +597,14 @@ def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: int = 0, split: str = "train",
         workers: int = 2, scheduler: str | None = None, size: tuple[int, int] | None = None,
-        storage_options: dict | None = None, shard_triplets: int = SHARD_TRIPLETS, overwrite: bool = False,
+        storage_options: dict | None = None, shard_triplets: int = shards.MIX_SHARD, overwrite: bool = False,
         progress: bool = True) -> dict:
     """Build the mix of `recipe` (a variant name, a recipe file or a Recipe) from DATA into OUT; returns mix.json.
 
     scheduler: None = a local Dask cluster of `workers` processes; "threads"; or a scheduler address.
     """
     so = storage_options or {}
-    out = str(out)
+    folder = Folder(out, so)
     if not 1 <= shard_triplets <= 4096:
         raise ValueError("--shard-triplets must be within 1..4096")
     t0 = time.time()
@@ -573,22 +615,22 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         S, M = shard_triplets, len(plan.manifest)
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
-        resumed = _prepare_out(out, so, plan, S, fp, overwrite)
+        resumed, lay = _prepare_out(folder, plan, S, fp, overwrite)
         refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy(np.int64)]).astype(np.int64)
         args = []
         for s in range(math.ceil(M / S)):
             r = refs[s * S:(s + 1) * S]
-            args.append((out, so, s, s * S, r, plan.K[s * S:(s + 1) * S], {int(i): plan.groups[i] for i in np.unique(r[:, 0])},
-                         plan.size, fp))
+            args.append((folder.url, so, s, s * S, r, plan.K[s * S:(s + 1) * S],
+                         {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, lay, fp))
         results = run_tasks(client, _shard_task, args, weights=[1] * len(args), total=len(args),
                             desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
     buf = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
-    _put(_join(out, "manifest.parquet"), buf.getvalue().to_pybytes(), so)
+    folder.write(buf.getvalue().to_pybytes(), "manifest.parquet")
     summary = _summary(resolved, plan, seed, split, S, results, time.time() - t0, resumed)
-    fs, root = _fs(out, so)
-    fs.rm(_join(root, "partial"), recursive=True)
-    _put(_join(out, "mix.json"), json.dumps(summary, indent=1).encode(), so)
+    folder.remove("partial")
+    location.remove_temps(folder.fs, folder.path_of("triplets.zarr"))  # a killed earlier run's
+    folder.write(json.dumps(summary, indent=1).encode(), "mix.json")
     return summary
 
 
@@ -603,7 +645,7 @@ def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, resul
                    "environments": {k: int(v) for k, v in m["environment"].value_counts().sort_index().items()},
                    "sequences": int(len(plan.groups))},
         "triplets": int(len(m)), "shard_triplets": S, "shards": len(results), "size": list(plan.size),
-        "resized": plan.resized, "codec": CODEC_NAME, "checksums": joined,
+        "resized": plan.resized, "codec": shards.MIX_CODEC_NAME, "checksums": joined,
         "dropped_test_scenes": plan.dropped, "kept_shards": sum(r["kept"] for r in results),
         "resumed": resumed, "seconds": round(seconds, 2),
     }
@@ -615,12 +657,12 @@ def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, resul
 def inspect_mix(path: str | Path, storage_options: dict | None = None) -> str:
     """What `simvodis-data inspect` prints for a mix folder."""
     so = storage_options or {}
-    fs, root = _fs(str(path), so)
-    if not fs.exists(_join(root, "mix.json")):
+    fs, root = location.fs_of(str(path), so)
+    if not fs.exists(location.join(root, "mix.json")):
         raise FileNotFoundError(f"{path}: no mix.json, so not a (complete) mix")
-    info = json.loads(fs.cat_file(_join(root, "mix.json")))
+    info = json.loads(fs.cat_file(location.join(root, "mix.json")))
     M = info["triplets"]
-    rgb_bytes = fs.du(_join(root, "triplets.zarr", "rgb"))
+    rgb_bytes = fs.du(location.join(root, "triplets.zarr", "rgb"))
     W, H = info["size"]
     lines = [f"{path}: {info['recipe']['name']} mix of {M} {info['split']} triplets, seed {info['seed']}, "
              f"{info['shards']} shards of {info['shard_triplets']}, {W}x{H}, {info['codec']}",

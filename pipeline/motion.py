@@ -18,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
+from pipeline.shards import STORE_SHARD as SHARD  # thumbnails come a store shard at a time
+
 THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenths of a stored pixel precise
 # Mean absolute grey difference (levels, stored frames) to the previous frame below which a frame repeats it.
 # Generated MPEG-4 clips (tests): a repeated picture decodes to 0.0-0.11 (the encoder refines its first copy), moving
@@ -27,7 +29,6 @@ THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenth
 DUPLICATE_MAD = 0.3
 MAX_CORNERS = 32  # enough for a stable median; LK's cost grows with them (benchmarks/RESULTS.md, Video ingest)
 MIN_TRACKS = 8  # fewer tracked corners than this: motion unknown (NaN), and the triplet is not called static
-SHARD = 32
 FLOW_EDGES = np.concatenate([[0.0], np.geomspace(0.05, 500.0, 41)])  # histogram bins, pixels (log-spaced)
 
 

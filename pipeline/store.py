@@ -1,27 +1,25 @@
 """The frame store (docs/FORMAT.md): one Zarr v3 group per sequence under DATA/<dataset>/store.zarr/.
 
-Every per-frame array is chunked one frame per chunk and grouped into shards of `SHARD_FRAMES` frames. Ingest
-writes one whole shard per task, so a shard file is written once (no read-modify-write), tasks never touch
-the same file, and memory stays bounded by a shard per worker whatever the sequence length.
+Every per-frame array is chunked one frame per chunk and grouped into shards of `shards.STORE_SHARD` frames.
+Ingest writes one whole shard per task, so a shard file is written once (no read-modify-write), tasks never
+touch the same file, and memory stays bounded by a shard per worker whatever the sequence length. Zarr writes
+the metadata; the shard files are written (and read back) by pipeline/shards.py, on any fsspec file system.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, Crc32cCodec
+from zarr.storage import FsspecStore, LocalStore
 
-from pipeline import shards
+from pipeline import location, shards
 
 FORMAT_VERSION = 1
-SHARD_FRAMES = 32
-# Lossless Blosc LZ4 on bit planes, then a CRC32C per chunk: on real frames 0.80 of the raw bytes (zstd 1: 0.93)
-# at half zstd 1's encode time; the CRC lets a reader tell a damaged chunk. benchmarks/RESULTS.md has the figures.
-CODEC = [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCodec()]
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
 
 
@@ -54,7 +52,7 @@ def frame_arrays(group: zarr.Group) -> list[str]:
 
 def _create(group: zarr.Group, name: str, shape: tuple, dtype: str, attrs: dict | None = None) -> zarr.Array:
     return group.create_array(name, shape=shape, dtype=dtype, chunks=(1,) + shape[1:],
-                              shards=(SHARD_FRAMES,) + shape[1:], compressors=CODEC, fill_value=0,
+                              shards=(shards.STORE_SHARD,) + shape[1:], compressors=shards.STORE_CODEC, fill_value=0,
                               attributes=attrs or {}, overwrite=True)
 
 
@@ -68,37 +66,75 @@ def quantize(depth: np.ndarray | None, shape: tuple[int, int], scale: float) -> 
     return steps.astype(np.uint16)
 
 
-def write_slab(group: zarr.Group, start: int, slabs: dict[str, np.ndarray]) -> dict[str, str]:
-    """Write whole shards of frames from position `start` (a multiple of SHARD_FRAMES); sha256 of each slab."""
-    digests = {}
-    for name, slab in slabs.items():
+@dataclass
+class ArrayFiles:
+    """Where one per-frame array keeps its shard files and how they are laid out: all a task needs to write or
+    read them, without opening Zarr (which would cost a metadata read per task on an object store)."""
+    url: str  # the array's folder: a local path or an fsspec URL
+    layout: shards.Layout
+    length: int  # frames the array holds
+    options: dict = field(default_factory=dict)  # fsspec storage options
+
+    def _fs(self):
+        return location.fs_of(self.url, self.options)
+
+    def write(self, start: int, slab: np.ndarray) -> str:
+        """Write frames [start, start + len(slab)) as one whole shard file; the sha256 of their bytes."""
+        S = self.layout.chunks
+        if start % S or len(slab) > S or start + len(slab) > self.length:
+            raise ValueError(f"{self.url}: write of {len(slab)} frames at {start} is not one shard")
         slab = np.ascontiguousarray(slab)
-        _write_shard(group[name], start, slab)
-        digests[name] = hashlib.sha256(slab).hexdigest()
-    return digests
+        fs, root = self._fs()
+        shards.write_shard(fs, root, self.layout, start // S, slab)
+        return hashlib.sha256(slab).hexdigest()
+
+    def reader(self) -> shards.ShardReader:
+        """Checked reads of the stored frames (every chunk must be present: ingest writes them all)."""
+        fs, root = self._fs()
+        return shards.ShardReader(fs, root, self.layout, self.length)
 
 
-def _write_shard(arr: zarr.Array, start: int, slab: np.ndarray) -> None:
-    """One whole shard file, encoded by pipeline/shards.py (Zarr's own write holds the GIL ~3.5 ms a frame)."""
-    if start % SHARD_FRAMES or len(slab) > SHARD_FRAMES or start + len(slab) > arr.shape[0]:
-        raise ValueError(f"{arr.path}: write of {len(slab)} frames at {start} is not one shard")
-    path = Path(arr.store.root) / shards.shard_key(arr, start // SHARD_FRAMES)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(shards.encode(shards.layout(arr), slab))
-    os.replace(tmp, path)  # a shard file is never seen half written
+def store_url(store) -> tuple[str, dict]:
+    """URL (or local path) of a Zarr store's root and the storage options its file system was opened with."""
+    if isinstance(store, LocalStore):
+        return str(store.root), {}
+    if isinstance(store, FsspecStore):
+        protocol = store.fs.protocol if isinstance(store.fs.protocol, str) else store.fs.protocol[0]
+        options = {k: v for k, v in store.fs.storage_options.items() if k != "asynchronous"}
+        return f"{protocol}://{store.path.strip('/')}", options
+    raise TypeError(f"no shard files for a {type(store).__name__}")
 
 
-def move_frames(group: zarr.Group, keep: np.ndarray) -> None:
-    """Compact the per-frame arrays to the frames at positions `keep` (increasing), one shard at a time."""
-    for name in frame_arrays(group):
-        if name not in group:
-            continue
+def array_files(group: zarr.Group, names: Iterable[str] | None = None) -> dict[str, ArrayFiles]:
+    """ArrayFiles of the named arrays of a sequence group (default: its per-frame image arrays)."""
+    root, options = store_url(group.store)
+    base = location.join(root, group.path) if group.path else root
+    out = {}
+    for name in (frame_arrays(group) if names is None else names):
         arr = group[name]
-        for out in range(0, len(keep), SHARD_FRAMES):
-            src = keep[out:out + SHARD_FRAMES]
-            _write_shard(arr, out, arr.get_orthogonal_selection((src,)))
-        arr.resize((len(keep),) + arr.shape[1:])
+        out[name] = ArrayFiles(location.join(base, name), shards.layout(arr), arr.shape[0], options)
+    return out
+
+
+def write_slab(where: zarr.Group | dict[str, ArrayFiles], start: int, slabs: dict[str, np.ndarray]) -> dict[str, str]:
+    """Write whole shards of frames from position `start` (a multiple of the shard size); sha256 of each slab."""
+    files = array_files(where, slabs) if isinstance(where, zarr.Group) else where
+    return {name: files[name].write(start, slab) for name, slab in slabs.items()}
+
+
+def move_frames(group: zarr.Group, keep: np.ndarray) -> list[dict[str, str]]:
+    """Compact the per-frame arrays to the frames at positions `keep` (increasing), one shard at a time; the
+    digests of the new shards. In place is safe: output shard j reads only frames at positions >= 32 j."""
+    digests = [{} for _ in range(0, len(keep), shards.STORE_SHARD)]
+    for name, files in array_files(group).items():
+        reader = files.reader()
+        for j, out in enumerate(range(0, len(keep), shards.STORE_SHARD)):
+            src = keep[out:out + shards.STORE_SHARD]
+            slab = reader.read_many(src, np.empty((len(src),) + files.layout.chunk_shape, files.layout.dtype))
+            digests[j][name] = files.write(out, slab)
+            reader.indexes.pop(out // shards.STORE_SHARD, None)  # rewritten
+        group[name].resize((len(keep),) + group[name].shape[1:])
+    return digests
 
 
 def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray | None,
@@ -112,7 +148,7 @@ def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray
     for name in frame_arrays(group):
         if name in group and group[name].shape[0] != n:
             group[name].resize((n,) + group[name].shape[1:])
-    _write_frames(_create(group, "timestamp", (max(n, 1),), "float64"), np.asarray(timestamps, np.float64))
+    _write_frames(group, "timestamp", np.asarray(timestamps, np.float64), ())
     checksums = {}
     for name in frame_arrays(group):
         if name in group:
@@ -120,17 +156,19 @@ def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray
             checksums[name] = "sha256:" + hashlib.sha256(joined.encode()).hexdigest()
     checksums["timestamp"] = "sha256:" + hashlib.sha256(np.asarray(timestamps, np.float64).tobytes()).hexdigest()
     if poses is not None:
-        _write_frames(_create(group, "pose", (max(n, 1), 4, 4), "float64"), np.asarray(poses, np.float64))
+        _write_frames(group, "pose", np.asarray(poses, np.float64), (4, 4))
         checksums["pose"] = "sha256:" + hashlib.sha256(np.asarray(poses, np.float64).tobytes()).hexdigest()
     group.update_attributes({**attrs, "frames": n, "checksums": checksums})  # one metadata write, not one per key
     return checksums
 
 
-def _write_frames(arr: zarr.Array, values: np.ndarray) -> None:
-    """Fill a freshly created per-frame array with `values`, shard by shard (Zarr's own write: ~1 ms a frame)."""
-    arr.resize((len(values),) + arr.shape[1:])
-    for start in range(0, len(values), SHARD_FRAMES):
-        _write_shard(arr, start, np.ascontiguousarray(values[start:start + SHARD_FRAMES]))
+def _write_frames(group: zarr.Group, name: str, values: np.ndarray, item: tuple) -> None:
+    """A per-frame array holding `values`, written shard by shard (Zarr's own write: ~1 ms a frame)."""
+    _create(group, name, (max(len(values), 1),) + item, "float64")
+    group[name].resize((len(values),) + item)
+    files = array_files(group, [name])[name]
+    for start in range(0, len(values), shards.STORE_SHARD):
+        files.write(start, values[start:start + shards.STORE_SHARD])
 
 
 def open_store(dataset_dir: str | Path) -> zarr.Group:

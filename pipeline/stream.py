@@ -24,9 +24,14 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline import augment as augmentation
-from pipeline import shards
+from pipeline import location, shards
+from pipeline.errors import InputError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
+# Bounds on what mix.json may claim, since it sizes allocations: the epoch order takes 8 bytes a triplet (0.5 GiB
+# at 2**26, ~290 times a variant-a mix), a triplet 9 bytes a pixel (75 MB at 2**23 pixels, 4096 x 2048).
+MAX_TRIPLETS = 2**26
+MAX_PIXELS = 2**23
 
 
 class ShardError(OSError):
@@ -98,19 +103,27 @@ class TripletStream(IterableDataset):
         self._reader = None
 
     def _read_info(self) -> dict:
-        import fsspec
-
+        """mix.json, with every field that sizes an allocation bounded (a crafted file is refused before any)."""
+        fs, path = location.fs_of(f"{self.path.rstrip('/')}/mix.json", self.storage_options)
         url = f"{self.path.rstrip('/')}/mix.json"
         try:
-            with fsspec.open(url, "rt", **self.storage_options) as f:
-                info = json.load(f)
+            raw = fs.cat_file(path)
         except FileNotFoundError:
             raise FileNotFoundError(f"{self.path}: no mix.json, so not a complete mix") from None
-        for key in ("triplets", "shard_triplets", "size"):
-            if key not in info:
-                raise ValueError(f"{url}: no {key!r}")
-        if not (1 <= int(info["shard_triplets"]) and 0 <= int(info["triplets"]) < 2**40):
-            raise ValueError(f"{url}: bad triplets / shard_triplets {info['triplets']} / {info['shard_triplets']}")
+        try:
+            info = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(url, f"not valid JSON ({exc})") from None
+        if not isinstance(info, dict):
+            raise InputError(url, "not a JSON object")
+        for key, lo, hi in (("triplets", 0, MAX_TRIPLETS), ("shard_triplets", 1, 4096)):
+            value = info.get(key)
+            if type(value) is not int or not lo <= value <= hi:
+                raise InputError(url, f"{key} is {value!r}, not an integer within {lo}..{hi}")
+        size = info.get("size")
+        if not (isinstance(size, list) and len(size) == 2 and all(type(v) is int and 1 <= v <= 8192 for v in size)
+                and size[0] * size[1] <= MAX_PIXELS):
+            raise InputError(url, f"size is {size!r}, not [W, H] within 1..8192 and {MAX_PIXELS} pixels")
         return info
 
     def __getstate__(self) -> dict:
@@ -174,9 +187,10 @@ class TripletStream(IterableDataset):
             yield from self._iter_worker(info.id, info.num_workers)
 
     def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
-        rows, pad = self._positions(worker, num_workers)
+        # The store first: its arrays must hold what mix.json claims before the epoch's order is allocated.
         if self._reader is None or self._reader.pid != os.getpid():  # a forked worker opens its own too
             self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets, self.size)
+        rows, pad = self._positions(worker, num_workers)
         for i in range(0, len(rows), self.read_block):
             block = rows[i:i + self.read_block]
             frames, Ks = self._reader.read(block)
@@ -202,8 +216,7 @@ class _Reader:
     def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int,
                  size: tuple[int, int]):
         root = f"{path.rstrip('/')}/triplets.zarr"
-        kwargs = {"storage_options": storage_options} if "://" in root else {}
-        group = zarr.open_group(root, mode="r", **kwargs)
+        group = zarr.open_group(root, mode="r", **location.zarr_options(root, storage_options))
         self.root, self.rgb, self.K = root, group["rgb"], group["K"]
         self.S = shard_triplets
         if self.rgb.shape[0] != triplets or self.rgb.shape[1] != 3 or self.K.shape != (triplets, 3, 3):
@@ -212,23 +225,27 @@ class _Reader:
             raise ValueError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
         if self.rgb.shards is None or self.rgb.shards[0] != shard_triplets:
             raise ValueError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
-        import fsspec.core
-
-        self.fs, self.fs_root = fsspec.core.url_to_fs(root, **storage_options)
+        self.fs, fs_root = location.fs_of(root, storage_options)
+        self.rgb_root = f"{fs_root.rstrip('/')}/rgb"
         self.pid = os.getpid()
         self.checked: set[int] = set()
-        self.indexes: dict[int, np.ndarray] = {}
         try:  # a mix written by this version: its shards are read here, not through Zarr (pipeline/shards.py)
-            self.layout = shards.layout(self.rgb)
+            # A mix Zarr wrote leaves out chunks equal to the fill value: those read as zeros, as Zarr reads them.
+            self.shards = shards.ShardReader(self.fs, self.rgb_root, shards.layout(self.rgb), triplets,
+                                             allow_empty=True)
         except shards.NotNative:
-            self.layout = None
+            self.shards = None
         self.K_cache: dict[int, np.ndarray] = {}
         # Threads hide an object store's latency; on local files they only contend for the GIL.
         self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if "://" in root else None
 
+    @property
+    def layout(self) -> shards.Layout | None:
+        return None if self.shards is None else self.shards.lay
+
     def shard_file(self, shard: int) -> str:
-        key = self.rgb.metadata.encode_chunk_key((shard,) + (0,) * (self.rgb.ndim - 1))
-        return f"{self.fs_root.rstrip('/')}/rgb/{key}"
+        key = shards.shard_key(self.rgb, shard) if self.shards is None else self.shards.lay.key(shard)
+        return f"{self.rgb_root}/{key}"
 
     def _fail(self, shard: int, row: int, why: str) -> ShardError:
         lo, hi = shard * self.S, min((shard + 1) * self.S, self.rgb.shape[0]) - 1
@@ -237,21 +254,15 @@ class _Reader:
     def _row(self, row: int) -> np.ndarray:
         shard = row // self.S
         try:
-            if self.layout is None:
+            if self.shards is None:
                 self._check_exists(shard, row)
                 return self.rgb[row]
-            index = self._index(shard, row)
-            offset, nbytes = (int(v) for v in index[row - shard * self.S])
-            if offset == shards.EMPTY:  # Zarr leaves out a chunk equal to the fill value
-                return np.zeros(self.rgb.shape[1:], np.uint8)
-            out = np.empty(self.rgb.shape[1:], np.uint8)
-            data = self.fs.cat_file(self.shard_file(shard), start=offset, end=offset + nbytes)
-            if len(data) != nbytes:
-                raise ValueError(f"short read ({len(data)} of {nbytes} bytes)")
-            return shards.decode_chunk(self.layout, data, out)
+            return self.shards.read(row)
+        except shards.Damaged as e:
+            raise self._fail(shard, row, e.why) from None
         except ShardError:
             raise
-        except Exception as e:  # whatever the codec or the file system raises (checksum, decompression, short read)
+        except Exception as e:  # whatever Zarr or the file system raises (checksum, decompression, short read)
             why = " ".join(str(e).split())  # one line
             raise self._fail(shard, row, f"is corrupt ({type(e).__name__}: {why})") from e
 
@@ -261,20 +272,6 @@ class _Reader:
             if not self.fs.exists(self.shard_file(shard)):
                 raise self._fail(shard, row, "is missing")
             self.checked.add(shard)
-
-    def _index(self, shard: int, row: int) -> np.ndarray:
-        index = self.indexes.get(shard)  # one lookup: read threads may clear the cache meanwhile
-        if index is None:
-            if len(self.indexes) >= 4096:  # 0.5 kB each at 32 triplets a shard
-                self.indexes.clear()
-            path = self.shard_file(shard)
-            try:
-                size = self.fs.size(path)
-            except FileNotFoundError:
-                raise self._fail(shard, row, "is missing") from None
-            tail = self.fs.cat_file(path, start=max(0, size - self.layout.index_bytes), end=size)
-            index = self.indexes[shard] = shards.decode_index(self.layout, tail, size)
-        return index
 
     def _K(self, row: int) -> np.ndarray:
         shard = row // self.S

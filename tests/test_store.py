@@ -7,7 +7,7 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import store
+from pipeline import shards, store
 
 
 def test_shards_written_here_read_back_through_zarr(tmp_path):
@@ -17,7 +17,7 @@ def test_shards_written_here_read_back_through_zarr(tmp_path):
     rgb = rng.integers(0, 256, (70, 8, 24, 3), dtype=np.uint8)
     depth = rng.integers(0, 65536, (70, 8, 24), dtype=np.uint16)
     rgb[3] = 0  # a frame equal to the fill value is stored like any other
-    for start in range(0, 70, store.SHARD_FRAMES):  # the last shard holds 6 frames
+    for start in range(0, 70, shards.STORE_SHARD):  # the last shard holds 6 frames
         store.write_slab(group, start, {"rgb": rgb[start:start + 32], "depth": depth[start:start + 32]})
     times = np.linspace(0, 7, 70)
     store.finish_sequence(group, times, np.tile(np.eye(4), (70, 1, 1)), [], {"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]})
@@ -67,7 +67,7 @@ def test_any_sequence_length_and_content_reads_back(n, seed, zero):
         root = zarr.open_group(tmp, mode="w")
         group = store.create_sequence(root, "s", n, (6, 4), True, 1 / 5000)
         digests = [store.write_slab(group, a, {"rgb": rgb[a:a + 32], "depth": depth[a:a + 32]})
-                   for a in range(0, n, store.SHARD_FRAMES)]
+                   for a in range(0, n, shards.STORE_SHARD)]
         checksums = store.finish_sequence(group, times, poses, digests, {})
         back = zarr.open_group(f"{tmp}/s", mode="r")
         np.testing.assert_array_equal(back["rgb"][:], rgb)

@@ -1,0 +1,146 @@
+"""Where files live: local folders and fsspec URLs (s3://..., gs://...) alike, opened with storage options.
+
+Every file a later step may take for complete is written whole or not at all on both: locally through
+pipeline/durable.py (unique temp, fsync, rename), on any other file system as one `pipe_file` (one PUT on an
+object store, or a multipart upload, which also appears only when complete).
+"""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import fsspec
+from fsspec.implementations.local import LocalFileSystem
+
+from pipeline import durable
+
+
+def join(url: str | os.PathLike, *parts: str) -> str:
+    return "/".join([str(url).rstrip("/"), *parts])
+
+
+def is_url(url: str | os.PathLike) -> bool:
+    return "://" in str(url)
+
+
+def local_path(url: str | os.PathLike) -> Path | None:
+    """The local path of a plain path or a file:// URL; None for any other URL."""
+    text = str(url)
+    if text.startswith("file://"):
+        return Path(text[len("file://"):])
+    return None if is_url(text) else Path(text).expanduser()
+
+
+def fs_of(url: str | os.PathLike, options: dict | None = None):
+    """(file system, path on it) of a local path or URL."""
+    text = str(url) if is_url(url) else os.path.expanduser(str(url))
+    return fsspec.core.url_to_fs(text, **(options or {}))
+
+
+def is_local(fs) -> bool:
+    return isinstance(fs, LocalFileSystem)
+
+
+def zarr_options(url: str | os.PathLike, options: dict | None) -> dict:
+    """Keyword arguments for zarr.open_*: Zarr refuses storage_options for a plain local path."""
+    return {"storage_options": options or {}} if is_url(url) else {}
+
+
+def write_whole(fs, path: str, data: bytes) -> None:
+    """Write `data` at `path` so that no reader ever sees part of it."""
+    if is_local(fs):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        durable.write_bytes(path, data)
+    else:
+        fs.pipe_file(path, data)
+
+
+def names(fs, path: str) -> list[str]:
+    """Names of the entries directly under `path` (fresh: an object store's listing cache is bypassed)."""
+    if is_local(fs):
+        return sorted(os.listdir(path)) if os.path.isdir(path) else []
+    fs.invalidate_cache(path)
+    try:
+        return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(path, detail=False))
+    except FileNotFoundError:
+        return []
+
+
+def remove(fs, path: str) -> None:
+    """Remove a file or a folder (with what it holds) if it exists."""
+    if is_local(fs):
+        p = Path(path)
+        if p.is_dir() and not p.is_symlink():
+            import shutil
+
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+        return
+    fs.invalidate_cache(path)
+    if fs.exists(path):
+        fs.rm(path, recursive=True)
+        fs.invalidate_cache(path)
+
+
+_ZARR_TEMP = re.compile(r"\.[0-9a-f]{32}\.partial$")  # zarr.storage.LocalStore's temp names (name.<uuid>.partial)
+
+
+def remove_temps(fs, path: str) -> int:
+    """Remove temp files a killed writer left under a local folder (ours from durable.temp_name, and Zarr's);
+    object stores have none. How many were removed."""
+    if not is_local(fs) or not os.path.isdir(path):
+        return 0
+    removed = 0
+    for folder, _, files in os.walk(path):
+        for name in files:
+            if durable.temp_of(name) is not None or _ZARR_TEMP.search(name):
+                os.unlink(os.path.join(folder, name))
+                removed += 1
+    return removed
+
+
+class Folder:
+    """A folder on some file system (a local path or a URL) and the whole-file operations on what it holds."""
+
+    def __init__(self, url: str | os.PathLike, options: dict | None = None):
+        self.url = str(url) if is_url(url) else os.path.expanduser(str(url))
+        self.options = options or {}
+        self.fs, self.path = fs_of(self.url, self.options)
+        self.local = is_local(self.fs)
+
+    def __str__(self) -> str:
+        return self.url
+
+    def url_of(self, *parts: str) -> str:
+        return join(self.url, *parts)
+
+    def path_of(self, *parts: str) -> str:
+        return join(self.path, *parts)
+
+    def exists(self, *parts: str) -> bool:
+        path = self.path_of(*parts)
+        if not self.local:
+            self.fs.invalidate_cache(path)
+        return self.fs.exists(path)
+
+    def is_file(self, *parts: str) -> bool:
+        return self.exists(*parts) and self.fs.isfile(self.path_of(*parts))
+
+    def names(self, *parts: str) -> list[str]:
+        return names(self.fs, self.path_of(*parts))
+
+    def read(self, *parts: str) -> bytes:
+        return self.fs.cat_file(self.path_of(*parts))
+
+    def write(self, data: bytes, *parts: str) -> None:
+        write_whole(self.fs, self.path_of(*parts), data)
+
+    def remove(self, *parts: str) -> None:
+        remove(self.fs, self.path_of(*parts))
+
+    def makedirs(self, *parts: str) -> None:
+        """Create a folder (object stores have none to create)."""
+        if self.local:
+            os.makedirs(self.path_of(*parts), exist_ok=True)
