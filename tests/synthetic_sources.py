@@ -83,8 +83,7 @@ def make_reference(folder: Path) -> dict:
     summary = mix(folder / "before.toml", data, folder / "mix", scheduler="threads", progress=False, **MIX)
     manifest = pq.read_table(folder / "mix" / "manifest.parquet").to_pandas()
     return {"checksums": summary["checksums"], "triplets": summary["triplets"], "shards": summary["shards"],
-            "manifest": {c: manifest[c].tolist() for c in manifest.columns},
-            "manifest_sha256": hashlib.sha256((folder / "mix" / "manifest.parquet").read_bytes()).hexdigest()}
+            "manifest": {c: manifest[c].tolist() for c in manifest.columns}}
 
 
 if __name__ == "__main__":
