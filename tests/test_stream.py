@@ -522,3 +522,62 @@ def test_stream_from_s3(mix, s3):
     fs.rm("stream/mix/triplets.zarr/rgb/c/3/0/0/0/0")
     with pytest.raises(ShardError, match=r"shard 3 \(rows 12-15\) is missing"):
         list(TripletStream("s3://stream/mix", shuffle=False, storage_options=options))
+
+
+@pytest.mark.parametrize("edit, what", [
+    ({"triplets": 2**36}, "triplets is 68719476736, not an integer within 0..67108864"),
+    ({"triplets": "23"}, "triplets is '23'"),
+    ({"triplets": 23.0}, "triplets is 23.0"),
+    ({"shard_triplets": 0}, "shard_triplets is 0"),
+    ({"shard_triplets": 2**40}, "shard_triplets is 1099511627776"),
+    ({"size": [10**6, 10**6]}, "size is [1000000, 1000000]"),
+    ({"size": [16, True]}, "size is [16, True]"),
+    ({"size": None}, "size is None"),
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "not a JSON object"),
+])
+def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, what):
+    """Issue 16: a crafted mix.json must not make the stream allocate: one line naming the file."""
+    from pipeline.errors import InputError
+
+    bad = copy_of(mix, tmp_path)
+    info = json.loads((bad / "mix.json").read_text())
+    (bad / "mix.json").write_text(edit if isinstance(edit, str) else json.dumps({**info, **edit}))
+    with pytest.raises(InputError) as err:
+        TripletStream(bad)
+    assert str(err.value).startswith(f"{bad / 'mix.json'}: ") and what in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+HUGE = textwrap.dedent("""
+    import json, resource, sys, time
+    from pipeline.errors import InputError
+    from pipeline.stream import TripletStream
+    t0 = time.perf_counter()
+    try:
+        TripletStream(sys.argv[1])
+        print("accepted")
+    except InputError as exc:
+        print("refused", time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, exc)
+    # Within the bound but not what the store holds: refused when a worker opens it, before the epoch's order
+    info = json.load(open(sys.argv[1] + "/mix.json"))
+    json.dump({**info, "triplets": 2**26}, open(sys.argv[1] + "/mix.json", "w"))
+    try:
+        next(iter(TripletStream(sys.argv[1])))
+    except ValueError as exc:
+        print("store", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, exc)
+""")
+
+
+def test_a_mix_json_claiming_2_36_triplets_is_refused_in_bounded_memory(mix, tmp_path):
+    bad = copy_of(mix, tmp_path)
+    info = json.loads((bad / "mix.json").read_text())
+    (bad / "mix.json").write_text(json.dumps({**info, "triplets": 2**36}))
+    res = subprocess.run([sys.executable, "-c", HUGE, str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    first, second = res.stdout.splitlines()
+    word, seconds, rss, _ = first.split(" ", 3)
+    assert word == "refused" and float(seconds) < 1.0 and int(rss) < 2**30, first  # torch's import is most of it
+    word, more, _ = second.split(" ", 2)
+    # the epoch's order alone would be 512 MiB: refused before it
+    assert word == "store" and "do not hold 67108864 triplets" in second and int(more) - int(rss) < 2**27, second
