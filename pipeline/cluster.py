@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Callable, Iterator, Sequence
 
@@ -24,14 +25,51 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
         return
     from distributed import Client, LocalCluster
 
+    # Not the default scheduler: only the tasks handed to run_tasks go to the cluster (planning stays local).
     if mode == "processes":
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                          silence_logs=logging.ERROR) as cluster, Client(cluster, set_as_default=False) as client:
             client.run(_one_core)
             yield client
     else:
-        with Client(mode) as client:
+        with Client(mode, set_as_default=False) as client:
             yield client
+
+
+@contextlib.contextmanager
+def dask_client_soon(scheduler: str | None, workers: int) -> Iterator[Callable[[], object]]:
+    """dask_client, started in a background thread while the caller goes on: yields a function that waits for
+    the client (None for threads) and returns it. A local cluster's start (1.5-3 s) then overlaps the caller's
+    own work (the mix's planning) instead of preceding it."""
+    if (scheduler or "threads") == "threads":
+        yield lambda: None
+        return
+    box, ready, done = {}, threading.Event(), threading.Event()
+
+    def hold() -> None:
+        try:
+            with dask_client(scheduler, workers) as client:
+                box["client"] = client
+                ready.set()
+                done.wait()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            box.setdefault("error", exc)
+            ready.set()
+
+    thread = threading.Thread(target=hold, name="dask-client", daemon=True)
+    thread.start()
+
+    def client():
+        ready.wait()
+        if "error" in box:
+            raise box["error"]
+        return box["client"]
+
+    try:
+        yield client
+    finally:
+        done.set()
+        thread.join()
 
 
 def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int], total: int, desc: str,
@@ -60,7 +98,7 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
             futures = [client.submit(fn, *a, pure=False) for a in args]
             index = {f.key: i for i, f in enumerate(futures)}
             try:
-                for fut in dask_completed(futures):
+                for fut in dask_completed(futures, loop=client.loop):  # the client is not the default one
                     results[index[fut.key]] = fut.result()
                     bar.update(weights[index[fut.key]])
             except BaseException:

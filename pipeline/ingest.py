@@ -338,6 +338,7 @@ def _finish(root: zarr.Group, target: Folder, src: SequenceSource, shard_results
         "environment": pa.array([src.environment] * len(triplets), pa.string()),
         **{name: pa.array(values, pa.float64()) for name, values in motion_columns.items()},
     })
+    location.sync_tree(target.fs, target.path_of("store.zarr", src.name))  # durable before declared finished
     target.write(_parquet_bytes(frames_table), "partial", f"{src.name}.frames.parquet")
     target.write(_parquet_bytes(triplet_table), "partial", f"{src.name}.triplets.parquet")
     target.write(json.dumps({"errors": errors, "dropped": dropped}).encode(), "partial", f"{src.name}.report.json")

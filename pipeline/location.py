@@ -3,11 +3,19 @@
 Every file a later step may take for complete is written whole or not at all on both: locally through
 pipeline/durable.py (unique temp, fsync, rename), on any other file system as one `pipe_file` (one PUT on an
 object store, or a multipart upload, which also appears only when complete).
+
+Bulk files (shards) are written whole too but synced behind the writer (`sync=False`): a background thread
+fsyncs each one while the workers compute, instead of each worker waiting for the disk once per shard (on the
+2-core VM that wait was 40-160 ms per 25 MB shard). Whoever then declares them complete (a sequence's partial
+files, mix.json) first calls `sync_tree`, which costs little once the background thread has caught up.
 """
 from __future__ import annotations
 
 import os
+import queue
 import re
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import fsspec
@@ -47,13 +55,60 @@ def zarr_options(url: str | os.PathLike, options: dict | None) -> dict:
     return {"storage_options": options or {}} if is_url(url) else {}
 
 
-def write_whole(fs, path: str, data: bytes) -> None:
-    """Write `data` at `path` so that no reader ever sees part of it."""
-    if is_local(fs):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        durable.write_bytes(path, data)
-    else:
+def write_whole(fs, path: str, data: bytes, sync: bool = True) -> None:
+    """Write `data` at `path` so that no reader ever sees part of it. With sync=False (local files) the data
+    reaches the disk behind the caller: call sync_tree before declaring the file complete."""
+    if not is_local(fs):
         fs.pipe_file(path, data)
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if sync:
+        durable.write_bytes(path, data)
+        return
+    tmp = durable.temp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _behind().put(path)
+
+
+_BEHIND: dict[int, queue.Queue] = {}  # per process (a forked child starts its own thread)
+_BEHIND_LOCK = threading.Lock()
+
+
+def _behind() -> queue.Queue:
+    pid = os.getpid()
+    with _BEHIND_LOCK:
+        if pid not in _BEHIND:
+            _BEHIND[pid] = queue.Queue()
+            threading.Thread(target=_sync_behind, args=(_BEHIND[pid],), name="fsync-behind", daemon=True).start()
+        return _BEHIND[pid]
+
+
+def _sync_behind(paths: queue.Queue) -> None:
+    while True:
+        path = paths.get()
+        try:
+            durable.fsync_file(path)
+        except OSError:  # removed or replaced meanwhile: sync_tree covers whatever is there in the end
+            pass
+
+
+def sync_tree(fs, path: str) -> None:
+    """Make every file under a local folder, and the folders, durable (object stores: nothing to do)."""
+    if not is_local(fs) or not os.path.isdir(path):
+        return
+    files, folders = [], []
+    for folder, _, names in os.walk(path):
+        folders.append(folder)
+        files += [os.path.join(folder, n) for n in names]
+    with ThreadPoolExecutor(4) as pool:  # the disk takes several flushes at once
+        list(pool.map(durable.fsync_file, files))
+        list(pool.map(durable.fsync_dir, folders))
 
 
 def names(fs, path: str) -> list[str]:

@@ -11,7 +11,6 @@ Paths may be fsspec URLs (s3://...), opened with `storage_options`.
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
@@ -35,7 +34,7 @@ from manifests import split_file
 from pipeline import location, shards
 from pipeline.errors import InputError
 from pipeline.location import Folder
-from pipeline.cluster import dask_client, run_tasks
+from pipeline.cluster import dask_client_soon, run_tasks
 from pipeline.normalize import make_plan, transform_K
 from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
@@ -503,7 +502,7 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
     K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r+", **location.zarr_options(out, so))
     stop = start + len(refs)
     if folder.exists(*marker):
-        done = json.loads(folder.read(*marker))
+        done = _marker(folder, marker)
         if _verified(done, fp, shards.ShardReader(folder.fs, rgb_root, lay, K_out.shape[0]), K_out, start, stop):
             return {"rgb": done["rgb"], "K": done["K"], "kept": True}
     W, H = size
@@ -525,7 +524,8 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
     folder.remove("triplets.zarr", "K", K_out.metadata.encode_chunk_key((shard, 0, 0)))
     K_out[start:stop] = K
     result = {"fingerprint": fp, "rgb": digest.hexdigest(), "K": _sha(K.tobytes())}
-    folder.write(json.dumps(result).encode(), *marker)
+    # Synced behind, as the shard: a marker lost or emptied by a power loss only means the shard is rebuilt.
+    location.write_whole(folder.fs, folder.path_of(*marker), json.dumps(result).encode(), sync=False)
     return {"rgb": result["rgb"], "K": result["K"], "kept": False}
 
 
@@ -576,6 +576,14 @@ def _zarr_frames(src: SourceArray, want: np.ndarray, out: np.ndarray, so: dict) 
                                   f"({type(exc).__name__}: {' '.join(str(exc).split())})") from None
 
 
+def _marker(folder: Folder, marker: tuple[str, ...]) -> dict:
+    try:
+        done = json.loads(folder.read(*marker))
+    except (OSError, ValueError):  # unreadable (a crash while it was written): the shard is redone
+        return {}
+    return done if isinstance(done, dict) else {}
+
+
 def _verified(done: dict, fp: str, rgb: shards.ShardReader, K: zarr.Array, start: int, stop: int) -> bool:
     """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
     if done.get("fingerprint") != fp:
@@ -609,8 +617,9 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         raise ValueError("--shard-triplets must be within 1..4096")
     t0 = time.time()
     resolved = _as_recipe(recipe)
-    with dask_client(scheduler or "processes", workers) as client, \
-            dask.config.set(scheduler="threads", num_workers=workers) if client is None else contextlib.nullcontext():
+    # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds).
+    with dask_client_soon(scheduler or "processes", workers) as client, \
+            dask.config.set(scheduler="threads", num_workers=workers):
         plan = plan_mix(resolved, data, seed, split, size, so)
         S, M = shard_triplets, len(plan.manifest)
         plan.manifest["shard"] = plan.manifest["index"] // S
@@ -622,7 +631,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
             r = refs[s * S:(s + 1) * S]
             args.append((folder.url, so, s, s * S, r, plan.K[s * S:(s + 1) * S],
                          {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, lay, fp))
-        results = run_tasks(client, _shard_task, args, weights=[1] * len(args), total=len(args),
+        results = run_tasks(client(), _shard_task, args, weights=[1] * len(args), total=len(args),
                             desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
     buf = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
@@ -630,6 +639,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     summary = _summary(resolved, plan, seed, split, S, results, time.time() - t0, resumed)
     folder.remove("partial")
     location.remove_temps(folder.fs, folder.path_of("triplets.zarr"))  # a killed earlier run's
+    location.sync_tree(folder.fs, folder.path_of("triplets.zarr"))  # every shard durable before mix.json says so
     folder.write(json.dumps(summary, indent=1).encode(), "mix.json")
     return summary
 

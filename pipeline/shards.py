@@ -204,9 +204,10 @@ def decode_chunk(lay: Layout, data: bytes, out: np.ndarray) -> np.ndarray:
 
 def write_shard(fs, root: str, lay: Layout, shard: int, items: Iterable[np.ndarray]) -> int:
     """Encode `items` as shard `shard` of the array in folder `root` of `fs` and write the file whole: a temp
-    file and a rename locally, one PUT on object stores, so no reader ever sees it half written. Bytes written."""
+    file and a rename locally, one PUT on object stores, so no reader ever sees it half written. Locally it is
+    synced behind the writer: location.sync_tree before declaring it complete. Bytes written."""
     data = encode(lay, items)
-    location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", data)
+    location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", data, sync=False)
     return len(data)
 
 

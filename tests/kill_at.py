@@ -20,7 +20,7 @@ def install(kill_at: int) -> None:
     real = location.write_whole
     count = [0]
 
-    def dying(fs, path, data):
+    def dying(fs, path, data, **kw):
         if "/c/" in path:
             count[0] += 1
             if count[0] == kill_at:
@@ -29,7 +29,7 @@ def install(kill_at: int) -> None:
                     with open(durable.temp_name(path), "wb") as f:
                         f.write(data[:len(data) // 2])
                 os.kill(os.getpid(), signal.SIGKILL)
-        return real(fs, path, data)
+        return real(fs, path, data, **kw)
 
     location.write_whole = dying
 
