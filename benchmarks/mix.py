@@ -1,13 +1,19 @@
-"""Mix benchmarks: throughput against the limit, planning a variant-a-sized mix, and the mix rgb codec.
+"""Mix benchmarks: throughput against the codec floor, peak memory, planning a variant-a-sized mix, the rgb codec.
 
-    python benchmarks/mix.py [--frames 160] [--workers 2] [--plan-triplets 230000] [--parts plan,throughput,codecs] [--out FILE.json]
+    python benchmarks/mix.py [--frames 120] [--repeat 2] [--workers 2] [--plan-triplets 230000]
+                             [--parts plan,throughput,codecs] [--out FILE.json]
 
-Throughput: generated TUM sequences ingested at 640x192, mixed with `mix` (threads and a local Dask cluster).
-The limit is what no mix can avoid, on the same planned triplets with the same number of threads: read each
-shard's frames from the source stores and write them into a Zarr array of the same layout and codec
-(no planning, no Dask, no checksums, no markers). Planning: generated triplets/frames parquet of five
-datasets (~230,000 triplets, no pixels), `plan_mix` of variant a in a fresh process (wall time, peak RSS).
-Codecs: bytes/triplet, write and read triplets/s for rendered and for real (TUM/NYU sample) frames.
+Throughput: two generated TUM sequences ingested at 640x192, mixed with recipe `repeat = R` and `repeat = 10 R`
+(the same rooms, ten times the triplets), each with `mix --scheduler threads` and with the local Dask cluster
+`mix` starts itself (its start counted), every call in a fresh process whose tree's peak RSS is sampled.
+The floor is the work no mix can avoid, on the same planned triplets with the same number of threads and no
+framework: per output shard, decode each distinct source frame chunk it needs (Blosc LZ4), then encode each
+triplet (Blosc zstd 1 bitshuffle) and CRC32C it; the source chunks' bytes are read into memory first. The
+Zarr path (read through Zarr's orthogonal selection, write through Zarr's sharding codec: what `mix` did
+before pipeline/shards.py) stays as a reference row, on the small mix only (it is ~25 times slower).
+Planning: generated triplets/frames parquet of five datasets (~230,000 triplets, no pixels), `plan_mix` of
+variant a in a fresh process (wall time, peak RSS). Codecs: bytes/triplet, write and read triplets/s through
+Zarr for rendered and for real (TUM/NYU sample) frames.
 """
 from __future__ import annotations
 
@@ -24,15 +30,20 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
+import google_crc32c
+import numcodecs
 import numpy as np
+import psutil
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
+from fsspec.implementations.local import LocalFileSystem
 from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 from pipeline import mix as mixmod  # noqa: E402
-from pipeline.cluster import dask_client  # noqa: E402
+from pipeline import shards  # noqa: E402
 from pipeline.ingest import IngestOptions, ingest  # noqa: E402
 from pipeline.scenegen.tum import write_tum  # noqa: E402
 
@@ -69,12 +80,59 @@ def make_sources(root: Path, frames: int, workers: int) -> Path:
 # --- throughput ----------------------------------------------------------------------------------------------
 
 
-def limit(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> float:
-    """Seconds to read every shard's frames from the sources and write them into the same layout, nothing else."""
+def _plan(data: Path, recipe: Path) -> mixmod.MixPlan:
+    import dask
+
+    with dask.config.set(scheduler="threads"):
+        return mixmod.plan_mix(recipe, data, seed=0)
+
+
+def _source_chunks(plan: mixmod.MixPlan) -> dict[tuple[int, int], bytes]:
+    """The stored bytes (without their CRC) of every source frame chunk the plan uses, read before any clock."""
+    refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy()])
+    out = {}
+    for sid in np.unique(refs[:, 0]):
+        src = plan.arrays[sid]
+        reader = shards.ShardReader(LocalFileSystem(), src.url, src.layout, src.frames)
+        files = {}
+        for f in np.unique(refs[refs[:, 0] == sid, 1:]):
+            shard, k = divmod(int(f), src.layout.chunks)
+            offset, nbytes = (int(v) for v in reader.index(shard)[k])
+            data = files.setdefault(shard, Path(reader.path(shard)).read_bytes())
+            out[(int(sid), int(f))] = data[offset:offset + nbytes - 4]
+    return out
+
+
+def floor_seconds(plan: mixmod.MixPlan, S: int, workers: int) -> float:
+    """Decode the distinct source chunks of each output shard, encode and CRC32C each triplet, nothing else."""
+    chunks = _source_chunks(plan)
+    W, H = plan.size
+    refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy()])
+    lz4 = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=1)
+    zstd = numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=1)
+
+    def shard(s: int) -> int:
+        r = refs[s * S:(s + 1) * S]
+        frames = {}
+        for sid, f in {(int(a), int(b)) for a, *fs in r for b in fs}:
+            frames[(sid, f)] = lz4.decode(chunks[(sid, f)], out=np.empty((H, W, 3), np.uint8))
+        n = 0
+        for sid, *fs in r:
+            encoded = zstd.encode(np.stack([frames[(int(sid), int(f))] for f in fs]))
+            n += len(encoded) + len(np.uint32(google_crc32c.value(encoded)).tobytes())
+        return n
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(shard, range(math.ceil(len(refs) / S))))
+    return time.perf_counter() - t0
+
+
+def zarr_path_seconds(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> float:
+    """The reference: each shard's frames read through Zarr and written through Zarr's sharding codec."""
     M, (W, H) = len(plan.manifest), plan.size
-    group = zarr.open_group(str(out), mode="w")
-    rgb = group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
-                             shards=(S, 3, H, W, 3), compressors=mixmod.CODEC, fill_value=0)
+    rgb = zarr.create_array(str(out), shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
+                            shards=(S, 3, H, W, 3), compressors=shards.MIX_CODEC, fill_value=0)
     refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy()])
     sources = [zarr.open_array(f"{g}/rgb", mode="r") for g in plan.groups]
 
@@ -95,33 +153,65 @@ def limit(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> float:
     return time.perf_counter() - t0
 
 
-def throughput(data: Path, root: Path, workers: int, S: int) -> dict:
-    recipe = root / "bench.toml"
-    recipe.write_text('name = "bench"\n[[source]]\ndataset = "tum"\nrepeat = 2\n')
-    import dask
+MIX_CHILD = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from pipeline.mix import mix
+t0 = time.perf_counter()
+summary = mix({recipe!r}, {data!r}, {out!r}, seed=0, workers={workers}, scheduler={scheduler!r}, shard_triplets={S},
+              progress=False)
+print(time.perf_counter() - t0, summary["triplets"])
+"""
 
-    with dask.config.set(scheduler="threads"):
-        plan = mixmod.plan_mix(recipe, data, seed=0)
-    M = len(plan.manifest)
-    rows = {"triplets": M, "shard_triplets": S, "workers": workers}
-    rows["limit_s"] = min(limit(plan, root / f"limit{i}.zarr", S, workers) for i in range(2))
-    t0 = time.perf_counter()
-    with dask_client("processes", workers) as client:  # the local cluster `mix` starts, timed apart
-        rows["cluster_startup_s"] = time.perf_counter() - t0
-        for name, scheduler in (("threads", "threads"), ("local_cluster", client.scheduler.address)):
-            best = math.inf
-            for i in range(2):
-                out = root / f"mix_{name}{i}"
-                t0 = time.perf_counter()
-                mixmod.mix(recipe, data, out, seed=0, workers=workers, scheduler=scheduler, shard_triplets=S,
-                           progress=False)
-                best = min(best, time.perf_counter() - t0)
-                shutil.rmtree(out)
-            rows[f"{name}_s"] = best
-    rows["limit_tps"] = M / rows["limit_s"]
-    for name in ("threads", "local_cluster"):
-        rows[f"{name}_tps"] = M / rows[f"{name}_s"]
-        rows[f"{name}_ratio"] = rows["limit_s"] / rows[f"{name}_s"]
+
+def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: str | None, S: int) -> dict:
+    """One `mix` call in a fresh process: its seconds (from the call, imports excluded) and the peak RSS of its
+    process tree (the main process and, with the local cluster, its nanny and worker processes), sampled."""
+    code = MIX_CHILD.format(repo=str(REPO), recipe=str(recipe), data=str(data), out=str(out), workers=workers,
+                            scheduler=scheduler, S=S)
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc, peak_tree, peak_main = psutil.Process(child.pid), 0, 0
+    while child.poll() is None:
+        try:
+            main_rss = proc.memory_info().rss
+            tree = main_rss + sum(p.memory_info().rss for p in proc.children(recursive=True))
+        except psutil.Error:
+            continue
+        peak_main, peak_tree = max(peak_main, main_rss), max(peak_tree, tree)
+        time.sleep(0.05)
+    stdout, stderr = child.communicate()
+    if child.returncode:
+        raise RuntimeError(f"mix failed: {stderr[-2000:]}")
+    seconds, triplets = stdout.split()[-2:]
+    shutil.rmtree(out)
+    return {"seconds": float(seconds), "triplets": int(triplets), "peak_rss_main_gib": peak_main / 2**30,
+            "peak_rss_tree_gib": peak_tree / 2**30}
+
+
+def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dict:
+    rows = {"workers": workers, "shard_triplets": S, "sizes": {}}
+    for label, r in (("small", repeat), ("large", 10 * repeat)):
+        recipe = root / f"bench_{label}.toml"
+        recipe.write_text(f"name = \"bench\"\n[[source]]\ndataset = \"tum\"\nrepeat = {r}\n")
+        plan = _plan(data, recipe)
+        M = len(plan.manifest)
+        row = {"repeat": r, "triplets": M, "floor_s": min(floor_seconds(plan, S, workers) for _ in range(2))}
+        for name, scheduler in (("threads", "threads"), ("local_cluster", None)):
+            row[name] = mix_in_child(recipe, data, root / f"mix_{label}_{name}", workers, scheduler, S)
+            row[name]["ratio"] = row["floor_s"] / row[name]["seconds"]
+        if label == "small":
+            row["zarr_path_s"] = zarr_path_seconds(plan, root / "zarr_path.zarr", S, workers)
+            row["zarr_path_ratio"] = row["floor_s"] / row["zarr_path_s"]
+        row["floor_tps"] = M / row["floor_s"]
+        rows["sizes"][label] = row
+        print(label, json.dumps(row), flush=True)
+    small, large = rows["sizes"]["small"], rows["sizes"]["large"]
+    dm = large["triplets"] - small["triplets"]
+    for name in ("threads", "local_cluster"):  # the marginal rate: start-up and planning cancel out
+        marginal = dm / (large[name]["seconds"] - small[name]["seconds"])
+        rows[f"{name}_marginal_ratio"] = marginal / (dm / (large["floor_s"] - small["floor_s"]))
+        rows[f"{name}_rss_ratio"] = large[name]["peak_rss_tree_gib"] / small[name]["peak_rss_tree_gib"]
+    rows["load_average"] = os.getloadavg()
     return rows
 
 
@@ -260,9 +350,10 @@ def codecs(rendered: np.ndarray, real: np.ndarray, root: Path, S: int) -> list[d
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=160, help="frames per generated source sequence (2 sequences)")
+    ap.add_argument("--frames", type=int, default=120, help="frames per generated source sequence (2 sequences)")
+    ap.add_argument("--repeat", type=int, default=2, help="repeat of the small mix (the large one: 10 times it)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--shard-triplets", type=int, default=mixmod.SHARD_TRIPLETS)
+    ap.add_argument("--shard-triplets", type=int, default=shards.MIX_SHARD)
     ap.add_argument("--plan-triplets", type=int, default=230_000)
     ap.add_argument("--parts", default="plan,throughput,codecs", help="comma-separated: plan, throughput, codecs")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
@@ -276,7 +367,7 @@ def main() -> None:
             print("planning", json.dumps(results["planning"]), flush=True)
         data = make_sources(root, args.frames if "throughput" in parts else 40, args.workers)
         if "throughput" in parts:
-            results["throughput"] = throughput(data, root, args.workers, args.shard_triplets)
+            results["throughput"] = throughput(data, root, args.workers, args.shard_triplets, args.repeat)
             print("throughput", json.dumps(results["throughput"]), flush=True)
         if "codecs" not in parts:
             return _save(args.out, results)

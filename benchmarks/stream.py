@@ -390,7 +390,7 @@ def main() -> None:
         triplets = triplet_list(frames, args.triplets)
         jpegs = dump_jpegs(tmp / "jpeg", frames)
         rows = []
-        from pipeline.mix import CODEC
+        from pipeline.shards import MIX_CODEC as CODEC
 
         for codec_name, codec in (("Blosc zstd 1 bitshuffle + crc32c (the mix's)", CODEC), ("none", None)):
             mix = write_mix(tmp / f"mix_{len(rows)}", frames, triplets, args.shard_triplets, codec)
