@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -169,6 +170,7 @@ def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: s
     process tree (the main process and, with the local cluster, its nanny and worker processes), sampled."""
     code = MIX_CHILD.format(repo=str(REPO), recipe=str(recipe), data=str(data), out=str(out), workers=workers,
                             scheduler=scheduler, S=S)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     proc, peak_tree, peak_main = psutil.Process(child.pid), 0, 0
     while child.poll() is None:
@@ -182,10 +184,12 @@ def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: s
     stdout, stderr = child.communicate()
     if child.returncode:
         raise RuntimeError(f"mix failed: {stderr[-2000:]}")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the child and the processes it waited for
     seconds, triplets = stdout.split()[-2:]
     shutil.rmtree(out)
     return {"seconds": float(seconds), "triplets": int(triplets), "peak_rss_main_gib": peak_main / 2**30,
-            "peak_rss_tree_gib": peak_tree / 2**30}
+            "peak_rss_tree_gib": peak_tree / 2**30,
+            "cpu_s": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime}
 
 
 def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dict:

@@ -249,8 +249,9 @@ def _shard_task(files: dict[str, store.ArrayFiles], src: SequenceSource, norm: N
         thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
         buf = io.BytesIO()
         np.save(buf, thumbs)
-        folder = Folder(*thumbs_dir)
-        folder.write(buf.getvalue(), motion.SavedShards.path(Path(), start).name)
+        folder = Folder(*thumbs_dir)  # read by this run's _finish only (a rerun redoes the sequence): no fsync
+        location.write_whole(folder.fs, folder.path_of(motion.SavedShards.path(Path(), start).name), buf.getvalue(),
+                             sync=False)
     return result
 
 

@@ -55,20 +55,21 @@ def zarr_options(url: str | os.PathLike, options: dict | None) -> dict:
     return {"storage_options": options or {}} if is_url(url) else {}
 
 
-def write_whole(fs, path: str, data: bytes, sync: bool = True) -> None:
-    """Write `data` at `path` so that no reader ever sees part of it. With sync=False (local files) the data
-    reaches the disk behind the caller: call sync_tree before declaring the file complete."""
+def write_whole(fs, path: str, data: bytes | list, sync: bool = True) -> None:
+    """Write `data` (bytes, or a list of buffers written one after another) at `path` so that no reader ever
+    sees part of it. With sync=False (local files) the data reaches the disk behind the caller: call sync_tree
+    before declaring the file complete."""
     if not is_local(fs):
-        fs.pipe_file(path, data)
+        fs.pipe_file(path, data if isinstance(data, bytes) else b"".join(data))
         return
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     if sync:
-        durable.write_bytes(path, data)
+        durable.write_bytes(path, data if isinstance(data, bytes) else b"".join(data))
         return
     tmp = durable.temp_name(path)
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            f.writelines([data] if isinstance(data, bytes) else data)  # no joined copy of a shard's chunks
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -138,8 +138,13 @@ def crc(data) -> bytes:
 
 
 def encode(lay: Layout, items: Iterable[np.ndarray]) -> bytes:
-    """The shard file holding `items` (at most lay.chunks of them, from the shard's first chunk). Items may come
-    from a generator: each is encoded as it arrives, so the raw shard never needs to exist whole."""
+    """The shard file holding `items` (at most lay.chunks of them, from the shard's first chunk)."""
+    return b"".join(encode_parts(lay, items))
+
+
+def encode_parts(lay: Layout, items: Iterable[np.ndarray]) -> list:
+    """The shard file of `items` as the buffers it is made of, in order (written as they are, without joining).
+    Items may come from a generator: each is encoded as it arrives, so the raw shard never exists whole."""
     index = np.full((lay.chunks, 2), EMPTY, dtype="<u8")
     parts, offset, k = [], 0, 0
     for k, item in enumerate(items):
@@ -156,7 +161,7 @@ def encode(lay: Layout, items: Iterable[np.ndarray]) -> bytes:
         index[k] = (offset, n)
         offset += n
     parts += [index.tobytes(), crc(index)]
-    return b"".join(parts)
+    return parts
 
 
 def decode_index(lay: Layout, tail: bytes, file_size: int) -> np.ndarray:
@@ -206,9 +211,9 @@ def write_shard(fs, root: str, lay: Layout, shard: int, items: Iterable[np.ndarr
     """Encode `items` as shard `shard` of the array in folder `root` of `fs` and write the file whole: a temp
     file and a rename locally, one PUT on object stores, so no reader ever sees it half written. Locally it is
     synced behind the writer: location.sync_tree before declaring it complete. Bytes written."""
-    data = encode(lay, items)
-    location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", data, sync=False)
-    return len(data)
+    parts = encode_parts(lay, items)
+    location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", parts, sync=False)
+    return sum(len(p) for p in parts)
 
 
 class ShardReader:

@@ -26,8 +26,9 @@ def install(kill_at: int) -> None:
             if count[0] == kill_at:
                 if location.is_local(fs):
                     os.makedirs(os.path.dirname(path), exist_ok=True)
+                    whole = data if isinstance(data, bytes) else b"".join(data)
                     with open(durable.temp_name(path), "wb") as f:
-                        f.write(data[:len(data) // 2])
+                        f.write(whole[:len(whole) // 2])
                 os.kill(os.getpid(), signal.SIGKILL)
         return real(fs, path, data, **kw)
 
