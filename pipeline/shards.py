@@ -12,6 +12,7 @@ Zarr).
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -262,6 +263,12 @@ class ShardReader:
         except ValueError as e:
             raise Damaged(shard, None, f"is corrupt ({e})") from None
 
+    def _prefetch(self, shard: int) -> None:
+        try:
+            self.index(shard)
+        except Damaged:  # raised again, naming the item, when it is read
+            pass
+
     def _where(self, item: int) -> tuple[int, int, int] | None:
         """(shard, offset, nbytes) of an item's chunk; None for an absent chunk that may read as the fill value."""
         if not 0 <= item < self.length:
@@ -298,6 +305,11 @@ class ShardReader:
 
     def read_many(self, items: Sequence[int], out: np.ndarray) -> np.ndarray:
         """items[i] decoded into out[i], the reads grouped by shard (one open file, or one batch of requests)."""
+        if not self.local:  # the indexes first, concurrently: each is a request or two to an object store
+            missing = sorted({int(i) // self.lay.chunks for i in items} - set(self.indexes))
+            if len(missing) > 1:
+                with ThreadPoolExecutor(min(8, len(missing))) as pool:
+                    list(pool.map(self._prefetch, missing))
         wheres = [self._where(int(i)) for i in items]
         by_shard: dict[int, list[int]] = {}
         for i, w in enumerate(wheres):
