@@ -192,6 +192,29 @@ def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: s
             "cpu_s": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime}
 
 
+def format_throughput(rows: dict) -> str:
+    """The throughput figures as the Markdown table RESULTS.md keeps."""
+    out = ["| mix | triplets | what | seconds | triplets/s | / floor | CPU s | peak RSS GiB (main / tree) |",
+           "| --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
+    for label, row in rows["sizes"].items():
+        M, name = row["triplets"], f"{label} (repeat {row['repeat']})"
+        out.append(f"| {name} | {M} | floor: decode + encode + CRC32C, {rows['workers']} threads | {row['floor_s']:.2f} | "
+                   f"{M / row['floor_s']:.0f} | 1.00 | | |")
+        for key, what in (("threads", "`mix --scheduler threads`"), ("local_cluster", "`mix`, local cluster, its start counted")):
+            r = row[key]
+            out.append(f"| {name} | {M} | {what} | {r['seconds']:.2f} | {M / r['seconds']:.0f} | {r['ratio']:.2f} | "
+                       f"{r['cpu_s']:.1f} | {r['peak_rss_main_gib']:.2f} / {r['peak_rss_tree_gib']:.2f} |")
+        if "zarr_path_s" in row:
+            out.append(f"| {name} | {M} | reference: the Zarr path (read and write through Zarr) | {row['zarr_path_s']:.2f} | "
+                       f"{M / row['zarr_path_s']:.0f} | {row['zarr_path_ratio']:.2f} | | |")
+    out.append("")
+    out.append(f"Marginal rate (large minus small) against the floor's: threads {rows['threads_marginal_ratio']:.2f}, "
+               f"local cluster {rows['local_cluster_marginal_ratio']:.2f}. Peak RSS large / small: threads "
+               f"{rows['threads_rss_ratio']:.2f}, local cluster {rows['local_cluster_rss_ratio']:.2f}. Load average "
+               f"at the end: {' '.join(f'{v:.1f}' for v in rows['load_average'])}.")
+    return "\n".join(out)
+
+
 def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dict:
     rows = {"workers": workers, "shard_triplets": S, "sizes": {}}
     for label, r in (("small", repeat), ("large", 10 * repeat)):
@@ -372,7 +395,7 @@ def main() -> None:
         data = make_sources(root, args.frames if "throughput" in parts else 40, args.workers)
         if "throughput" in parts:
             results["throughput"] = throughput(data, root, args.workers, args.shard_triplets, args.repeat)
-            print("throughput", json.dumps(results["throughput"]), flush=True)
+            print(format_throughput(results["throughput"]), flush=True)
         if "codecs" not in parts:
             return _save(args.out, results)
         g = zarr.open_group(str(root / "data" / "tum" / "store.zarr"), mode="r")

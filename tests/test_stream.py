@@ -550,22 +550,27 @@ def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, 
 
 
 HUGE = textwrap.dedent("""
-    import json, resource, sys, time
+    import json, sys, time
     from pipeline.errors import InputError
     from pipeline.stream import TripletStream
+
+    def peak():  # this process's own high-water mark (ru_maxrss would carry the parent's over exec)
+        line = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+        return int(line.split()[1]) * 1024
+
     t0 = time.perf_counter()
     try:
         TripletStream(sys.argv[1])
         print("accepted")
     except InputError as exc:
-        print("refused", time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, exc)
+        print("refused", time.perf_counter() - t0, peak(), exc)
     # Within the bound but not what the store holds: refused when a worker opens it, before the epoch's order
     info = json.load(open(sys.argv[1] + "/mix.json"))
     json.dump({**info, "triplets": 2**26}, open(sys.argv[1] + "/mix.json", "w"))
     try:
         next(iter(TripletStream(sys.argv[1])))
     except ValueError as exc:
-        print("store", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, exc)
+        print("store", peak(), exc)
 """)
 
 
