@@ -21,7 +21,6 @@ import argparse
 import json
 import math
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -104,8 +103,9 @@ def _source_chunks(plan: mixmod.MixPlan) -> dict[tuple[int, int], bytes]:
     return out
 
 
-def floor_seconds(plan: mixmod.MixPlan, S: int, workers: int) -> float:
-    """Decode the distinct source chunks of each output shard, encode and CRC32C each triplet, nothing else."""
+def floor_seconds(plan: mixmod.MixPlan, S: int, workers: int) -> tuple[float, float]:
+    """Decode the distinct source chunks of each output shard, encode and CRC32C each triplet, nothing else:
+    (wall seconds, CPU seconds)."""
     chunks = _source_chunks(plan)
     W, H = plan.size
     refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy()])
@@ -123,13 +123,13 @@ def floor_seconds(plan: mixmod.MixPlan, S: int, workers: int) -> float:
             n += len(encoded) + len(np.uint32(google_crc32c.value(encoded)).tobytes())
         return n
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with ThreadPoolExecutor(workers) as pool:
         list(pool.map(shard, range(math.ceil(len(refs) / S))))
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-def zarr_path_seconds(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> float:
+def zarr_path_seconds(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> tuple[float, float]:
     """The reference: each shard's frames read through Zarr and written through Zarr's sharding codec."""
     M, (W, H) = len(plan.manifest), plan.size
     rgb = zarr.create_array(str(out), shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
@@ -148,20 +148,22 @@ def zarr_path_seconds(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> 
                 block[rows, j] = frames[np.searchsorted(want, r[rows, 1 + j])]
         rgb[s * S:s * S + len(r)] = block
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with ThreadPoolExecutor(workers) as pool:
         list(pool.map(shard, range(math.ceil(M / S))))
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 MIX_CHILD = """
-import sys, time
+import resource, sys, time
 sys.path.insert(0, {repo!r})
 from pipeline.mix import mix
-t0 = time.perf_counter()
+cpu = lambda who: resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
+t0, c0 = time.perf_counter(), cpu(resource.RUSAGE_SELF)
 summary = mix({recipe!r}, {data!r}, {out!r}, seed=0, workers={workers}, scheduler={scheduler!r}, shard_triplets={S},
               progress=False)
-print(time.perf_counter() - t0, summary["triplets"])
+# the call's CPU: this process's, and the local cluster's processes (reaped when the call closed the cluster)
+print(time.perf_counter() - t0, cpu(resource.RUSAGE_SELF) - c0 + cpu(resource.RUSAGE_CHILDREN), summary["triplets"])
 """
 
 
@@ -170,7 +172,6 @@ def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: s
     process tree (the main process and, with the local cluster, its nanny and worker processes), sampled."""
     code = MIX_CHILD.format(repo=str(REPO), recipe=str(recipe), data=str(data), out=str(out), workers=workers,
                             scheduler=scheduler, S=S)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     proc, peak_tree, peak_main = psutil.Process(child.pid), 0, 0
     while child.poll() is None:
@@ -184,29 +185,28 @@ def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: s
     stdout, stderr = child.communicate()
     if child.returncode:
         raise RuntimeError(f"mix failed: {stderr[-2000:]}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the child and the processes it waited for
-    seconds, triplets = stdout.split()[-2:]
+    seconds, cpu_s, triplets = stdout.split()[-3:]
     shutil.rmtree(out)
-    return {"seconds": float(seconds), "triplets": int(triplets), "peak_rss_main_gib": peak_main / 2**30,
-            "peak_rss_tree_gib": peak_tree / 2**30,
-            "cpu_s": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime}
+    return {"seconds": float(seconds), "cpu_s": float(cpu_s), "triplets": int(triplets),
+            "peak_rss_main_gib": peak_main / 2**30, "peak_rss_tree_gib": peak_tree / 2**30}
 
 
 def format_throughput(rows: dict) -> str:
     """The throughput figures as the Markdown table RESULTS.md keeps."""
-    out = ["| mix | triplets | what | seconds | triplets/s | / floor | CPU s | peak RSS GiB (main / tree) |",
-           "| --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
+    out = ["| mix | triplets | what | seconds | triplets/s | / floor | CPU s | / floor by CPU | peak RSS GiB (main / tree) |",
+           "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
     for label, row in rows["sizes"].items():
         M, name = row["triplets"], f"{label} (repeat {row['repeat']})"
         out.append(f"| {name} | {M} | floor: decode + encode + CRC32C, {rows['workers']} threads | {row['floor_s']:.2f} | "
-                   f"{M / row['floor_s']:.0f} | 1.00 | | |")
+                   f"{M / row['floor_s']:.0f} | 1.00 | {row['floor_cpu_s']:.1f} | 1.00 | |")
         for key, what in (("threads", "`mix --scheduler threads`"), ("local_cluster", "`mix`, local cluster, its start counted")):
             r = row[key]
             out.append(f"| {name} | {M} | {what} | {r['seconds']:.2f} | {M / r['seconds']:.0f} | {r['ratio']:.2f} | "
-                       f"{r['cpu_s']:.1f} | {r['peak_rss_main_gib']:.2f} / {r['peak_rss_tree_gib']:.2f} |")
+                       f"{r['cpu_s']:.1f} | {r['cpu_ratio']:.2f} | {r['peak_rss_main_gib']:.2f} / {r['peak_rss_tree_gib']:.2f} |")
         if "zarr_path_s" in row:
             out.append(f"| {name} | {M} | reference: the Zarr path (read and write through Zarr) | {row['zarr_path_s']:.2f} | "
-                       f"{M / row['zarr_path_s']:.0f} | {row['zarr_path_ratio']:.2f} | | |")
+                       f"{M / row['zarr_path_s']:.0f} | {row['zarr_path_ratio']:.2f} | {row['zarr_path_cpu_s']:.1f} | "
+                       f"{row['floor_cpu_s'] / row['zarr_path_cpu_s']:.2f} | |")
     out.append("")
     out.append(f"Marginal rate (large minus small) against the floor's: threads {rows['threads_marginal_ratio']:.2f}, "
                f"local cluster {rows['local_cluster_marginal_ratio']:.2f}. Peak RSS large / small: threads "
@@ -222,12 +222,14 @@ def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dic
         recipe.write_text(f"name = \"bench\"\n[[source]]\ndataset = \"tum\"\nrepeat = {r}\n")
         plan = _plan(data, recipe)
         M = len(plan.manifest)
-        row = {"repeat": r, "triplets": M, "floor_s": min(floor_seconds(plan, S, workers) for _ in range(2))}
+        row = {"repeat": r, "triplets": M}
+        row["floor_s"], row["floor_cpu_s"] = min(floor_seconds(plan, S, workers) for _ in range(2))
         for name, scheduler in (("threads", "threads"), ("local_cluster", None)):
             row[name] = mix_in_child(recipe, data, root / f"mix_{label}_{name}", workers, scheduler, S)
             row[name]["ratio"] = row["floor_s"] / row[name]["seconds"]
+            row[name]["cpu_ratio"] = row["floor_cpu_s"] / row[name]["cpu_s"]
         if label == "small":
-            row["zarr_path_s"] = zarr_path_seconds(plan, root / "zarr_path.zarr", S, workers)
+            row["zarr_path_s"], row["zarr_path_cpu_s"] = zarr_path_seconds(plan, root / "zarr_path.zarr", S, workers)
             row["zarr_path_ratio"] = row["floor_s"] / row["zarr_path_s"]
         row["floor_tps"] = M / row["floor_s"]
         rows["sizes"][label] = row

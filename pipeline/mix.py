@@ -21,7 +21,6 @@ from pathlib import Path
 
 import cv2
 import dask
-import dask.dataframe as dd
 import fsspec
 import numpy as np
 import pandas as pd
@@ -298,6 +297,8 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
              for i, (s, seqs) in enumerate(zip(recipe.sources, names)) if seqs]
     if not parts:
         raise ValueError(f"{label} selects no sequences")
+    import dask.dataframe as dd  # here, not at the top: shard tasks in worker processes need none of it
+
     checked = dd.concat(parts).persist()
     per_seq = checked.groupby(["entry", "dataset", "sequence"]).size().compute()
     counts = {(ds, q): int(c) for (_, ds, q), c in per_seq.items()}
@@ -337,6 +338,8 @@ def _select(recipe: Recipe, infos: dict[str, SourceInfo]) -> list[list[str]]:
 
 def _read_entry(entry: int, info: SourceInfo, sequences: list[str], split: str, so: dict,
                 sel_salt: np.uint64) -> dd.DataFrame:
+    import dask.dataframe as dd
+
     url = location.join(info.url, "triplets.parquet")
     try:
         df = dd.read_parquet(url, columns=COLUMNS, filters=[("split", "==", split), ("sequence", "in", sequences)],
