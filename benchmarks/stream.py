@@ -145,7 +145,7 @@ def _floor_read(shard: int) -> int:
     from pipeline import shards
 
     lay = shards.layout(_LIMIT_RGB)
-    data = (Path(_LIMIT_RGB.store.root) / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
+    data = (Path(_LIMIT_RGB.store.root) / _LIMIT_RGB.path / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
     index = shards.decode_index(lay, data[-lay.index_bytes:], len(data))
     out = np.empty(_LIMIT_RGB.shape[1:], np.uint8)
     for offset, nbytes in index[index[:, 0] != shards.EMPTY]:
