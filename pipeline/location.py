@@ -17,6 +17,7 @@ import re
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Iterable
 
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
@@ -55,26 +56,31 @@ def zarr_options(url: str | os.PathLike, options: dict | None) -> dict:
     return {"storage_options": options or {}} if is_url(url) else {}
 
 
-def write_whole(fs, path: str, data: bytes | list, sync: bool = True) -> None:
-    """Write `data` (bytes, or a list of buffers written one after another) at `path` so that no reader ever
-    sees part of it. With sync=False (local files) the data reaches the disk behind the caller: call sync_tree
-    before declaring the file complete."""
+def write_whole(fs, path: str, data: bytes | Iterable[bytes], sync: bool = True) -> int:
+    """Write `data` (bytes, or buffers to write one after another) at `path` so that no reader ever sees part
+    of it; the bytes written. Locally the buffers are written as they come (a generator's are never all held at
+    once). With sync=False (local files) the data reaches the disk behind the caller: call sync_tree before
+    declaring the file complete."""
     if not is_local(fs):
-        fs.pipe_file(path, data if isinstance(data, bytes) else b"".join(data))
-        return
+        whole = data if isinstance(data, bytes) else b"".join(data)
+        fs.pipe_file(path, whole)
+        return len(whole)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     if sync:
-        durable.write_bytes(path, data if isinstance(data, bytes) else b"".join(data))
-        return
-    tmp = durable.temp_name(path)
+        whole = data if isinstance(data, bytes) else b"".join(data)
+        durable.write_bytes(path, whole)
+        return len(whole)
+    tmp, n = durable.temp_name(path), 0
     try:
         with open(tmp, "wb") as f:
-            f.writelines([data] if isinstance(data, bytes) else data)  # no joined copy of a shard's chunks
+            for part in [data] if isinstance(data, bytes) else data:
+                n += f.write(part)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     _behind().put(path)
+    return n
 
 
 _BEHIND: dict[int, queue.Queue] = {}  # per process (a forked child starts its own thread)
@@ -94,9 +100,19 @@ def _sync_behind(paths: queue.Queue) -> None:
     while True:
         path = paths.get()
         try:
-            durable.fsync_file(path)
+            fd = os.open(path, os.O_RDONLY)
         except OSError:  # removed or replaced meanwhile: sync_tree covers whatever is there in the end
+            continue
+        try:
+            os.fsync(fd)
+            # Drop-behind: once on disk the pages are handed back, so the next shard is copied into pages the
+            # kernel already holds. Growing the cache into untouched memory cost a third of a mix's CPU on the
+            # VM (the host backs each new page on first touch); a mix's output is not read back soon anyway.
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:
             pass
+        finally:
+            os.close(fd)
 
 
 def sync_tree(fs, path: str) -> None:

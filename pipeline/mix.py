@@ -517,7 +517,8 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
         triplet = np.empty((3, H, W, 3), np.uint8)
         for sid, *positions in refs:
             want, decoded = frames[int(sid)]
-            np.take(decoded, np.searchsorted(want, positions), axis=0, out=triplet)
+            for j, k in enumerate(np.searchsorted(want, positions)):
+                triplet[j] = decoded[k]  # a frame at a time: 4x cheaper than np.take's fancy copy
             digest.update(triplet)
             yield triplet
 
@@ -532,14 +533,15 @@ def _shard_task(out: str, so: dict, shard: int, start: int, refs: np.ndarray, K:
     return {"rgb": result["rgb"], "K": result["K"], "kept": False}
 
 
-def _source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so: dict) -> tuple[np.ndarray, np.ndarray]:
+def _source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so: dict) -> tuple[np.ndarray, list]:
     """(want, frames): the source frames at positions `want` (sorted, unique), resized to `size` if needed.
 
     Read with ranged chunk reads (pipeline/shards.py: each shard's index once, the reads grouped by shard, every
     chunk checked for presence, size and CRC), or through Zarr for a layout it does not read. A damaged chunk is
     an InputError naming the store, array, shard and frame."""
     W, H = src.size
-    frames = np.empty((len(want), H, W, 3), np.uint8)
+    # A buffer a frame: one for all (~35 MB) would be a fresh mmap, faulted in page by page, every task.
+    frames = [np.empty((H, W, 3), np.uint8) for _ in want]
     if src.layout is None:
         _zarr_frames(src, want, frames, so)
     else:
@@ -550,7 +552,7 @@ def _source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so
         except shards.Damaged as e:
             raise _damaged(src, e, reader.path(e.shard)) from None
     if src.size != tuple(size):
-        frames = np.stack([_resize(f, size) for f in frames])
+        frames = [_resize(f, size) for f in frames]
     return want, frames
 
 
@@ -561,7 +563,7 @@ def _damaged(src: SourceArray, e: shards.Damaged, path: str) -> InputError:
                             f"cannot be read: the shard {e.why}")
 
 
-def _zarr_frames(src: SourceArray, want: np.ndarray, out: np.ndarray, so: dict) -> None:
+def _zarr_frames(src: SourceArray, want: np.ndarray, out: list[np.ndarray], so: dict) -> None:
     """Frames of a layout pipeline/shards.py does not read, through Zarr, refusing the shard or chunk files that
     are missing (Zarr would read them as zeros)."""
     arr = zarr.open_array(src.url, mode="r", **location.zarr_options(src.url, so))
@@ -573,7 +575,8 @@ def _zarr_frames(src: SourceArray, want: np.ndarray, out: np.ndarray, so: dict) 
             raise InputError(location.join(src.url, key), f"store {src.store}, array {src.name}: the file holding "
                                                           f"frame {int(want[want >= first][0])} is missing")
     try:
-        out[:] = arr.get_orthogonal_selection((want,))
+        for frame, value in zip(out, arr.get_orthogonal_selection((want,))):
+            frame[...] = value
     except Exception as exc:  # whatever Zarr's codecs raise on damaged bytes
         raise InputError(src.url, f"store {src.store}, array {src.name}: frames cannot be read "
                                   f"({type(exc).__name__}: {' '.join(str(exc).split())})") from None

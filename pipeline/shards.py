@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import google_crc32c
 import numcodecs
@@ -143,26 +143,27 @@ def encode(lay: Layout, items: Iterable[np.ndarray]) -> bytes:
     return b"".join(encode_parts(lay, items))
 
 
-def encode_parts(lay: Layout, items: Iterable[np.ndarray]) -> list:
-    """The shard file of `items` as the buffers it is made of, in order (written as they are, without joining).
-    Items may come from a generator: each is encoded as it arrives, so the raw shard never exists whole."""
+def encode_parts(lay: Layout, items: Iterable[np.ndarray]) -> Iterator[bytes]:
+    """The shard file of `items` as the buffers it is made of, in order, each made when it is asked for: items
+    may come from a generator, and a writer that writes each buffer as it comes holds one chunk at a time (the
+    raw shard, or the encoded one, never exists whole)."""
     index = np.full((lay.chunks, 2), EMPTY, dtype="<u8")
-    parts, offset, k = [], 0, 0
+    offset = 0
     for k, item in enumerate(items):
         if k >= lay.chunks or tuple(item.shape) != lay.chunk_shape or item.dtype != lay.dtype:
             raise ValueError(f"{lay.name}: item {k} ({item.shape} {item.dtype}) does not fit a shard of "
                              f"{lay.chunks} x {lay.chunk_shape} {lay.dtype}")
         item = np.ascontiguousarray(item.astype(item.dtype.newbyteorder("<"), copy=False))
         chunk = lay.compressor.encode(item) if lay.compressor else item.tobytes()
-        parts.append(chunk)
-        n = len(chunk)
+        n = len(chunk) + 4 * lay.crc
+        yield chunk
         if lay.crc:
-            parts.append(crc(chunk))
-            n += 4
+            yield crc(chunk)
+        del chunk  # freed before the next one is made
         index[k] = (offset, n)
         offset += n
-    parts += [index.tobytes(), crc(index)]
-    return parts
+    yield index.tobytes()
+    yield crc(index)
 
 
 def decode_index(lay: Layout, tail: bytes, file_size: int) -> np.ndarray:
@@ -212,9 +213,7 @@ def write_shard(fs, root: str, lay: Layout, shard: int, items: Iterable[np.ndarr
     """Encode `items` as shard `shard` of the array in folder `root` of `fs` and write the file whole: a temp
     file and a rename locally, one PUT on object stores, so no reader ever sees it half written. Locally it is
     synced behind the writer: location.sync_tree before declaring it complete. Bytes written."""
-    parts = encode_parts(lay, items)
-    location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", parts, sync=False)
-    return sum(len(p) for p in parts)
+    return location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", encode_parts(lay, items), sync=False)
 
 
 class ShardReader:
@@ -303,8 +302,9 @@ class ShardReader:
         data = None if where is None else self._read_ranges(where[0], [where[1:]])[0]
         return self._decode(where, item, data, out)
 
-    def read_many(self, items: Sequence[int], out: np.ndarray) -> np.ndarray:
-        """items[i] decoded into out[i], the reads grouped by shard (one open file, or one batch of requests)."""
+    def read_many(self, items: Sequence[int], out: np.ndarray | list[np.ndarray]) -> np.ndarray | list[np.ndarray]:
+        """items[i] decoded into out[i] (an array of items, or a list of item arrays), the reads grouped by shard
+        (one open file, or one batch of requests)."""
         if not self.local:  # the indexes first, concurrently: each is a request or two to an object store
             missing = sorted({int(i) // self.lay.chunks for i in items} - set(self.indexes))
             if len(missing) > 1:
@@ -321,7 +321,7 @@ class ShardReader:
                 self._decode(wheres[i], int(items[i]), data, out[i])
         for i, w in enumerate(wheres):
             if w is None:
-                out[i] = self.lay.fill
+                out[i][...] = self.lay.fill
         return out
 
     def _read_ranges(self, shard: int, ranges: list[tuple[int, int]]) -> list[bytes]:
