@@ -31,7 +31,9 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
         # Dask sets MALLOC_TRIM_THRESHOLD_ in its workers, which fixes glibc's mmap threshold at 128 kB: each task's
         # tens of MB of frame buffers then go back to the kernel and are faulted in again by the next task (a mix
         # spent 40 % of its workers' CPU in the kernel so). glibc's own adaptive threshold reuses them.
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+        # Nor do the workers sample their own stacks every 10 ms for the dashboard's profile (which no one reads).
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                              "distributed.worker.profile.enabled": False}), \
                 LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                              silence_logs=logging.ERROR) as cluster, Client(cluster, set_as_default=False) as client:
             client.run(_one_core)
