@@ -145,7 +145,7 @@ def _floor_read(shard: int) -> int:
     from pipeline import shards
 
     lay = shards.layout(_LIMIT_RGB)
-    data = (Path(_LIMIT_RGB.store.root) / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
+    data = (Path(_LIMIT_RGB.store.root) / _LIMIT_RGB.path / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
     index = shards.decode_index(lay, data[-lay.index_bytes:], len(data))
     out = np.empty(_LIMIT_RGB.shape[1:], np.uint8)
     for offset, nbytes in index[index[:, 0] != shards.EMPTY]:
@@ -390,7 +390,7 @@ def main() -> None:
         triplets = triplet_list(frames, args.triplets)
         jpegs = dump_jpegs(tmp / "jpeg", frames)
         rows = []
-        from pipeline.mix import CODEC
+        from pipeline.shards import MIX_CODEC as CODEC
 
         for codec_name, codec in (("Blosc zstd 1 bitshuffle + crc32c (the mix's)", CODEC), ("none", None)):
             mix = write_mix(tmp / f"mix_{len(rows)}", frames, triplets, args.shard_triplets, codec)
