@@ -1,33 +1,42 @@
 """Dataset adapters, found by name. pipeline/ reaches them only through `get` and `names`.
 
-Each adapter is one module in this folder exposing the names of `adapters.base.Adapter`; adapters never
-import each other. To add one: write the module and add its name here.
+Each adapter is one module in this folder exposing the names of `adapters.base.Adapter` (NAME among them);
+adapters never import each other. Adding one means writing its module: the registry finds every module here
+that declares a NAME, and the CLI builds `ingest NAME` and its options from the module's own OPTIONS.
 """
 from __future__ import annotations
 
+import functools
 import importlib
+import pkgutil
 from types import ModuleType
 
-REGISTRY: dict[str, str] = {
-    "tum": "adapters.tum",
-    "kitti": "adapters.kitti",
-    "kitti-odometry": "adapters.kitti_odometry",
-    "malaga": "adapters.malaga",
-    "scannet": "adapters.scannet",
-    "nyu": "adapters.nyu",
-    "make3d": "adapters.make3d",
-    "7scenes": "adapters.sevenscenes",
-    "video": "adapters.video",
-    "folder": "adapters.folder",
-}
+_SHARED = {"base", "recording"}  # helpers the adapters share, not adapters
+
+
+@functools.cache
+def _registry() -> dict[str, ModuleType]:
+    found: dict[str, ModuleType] = {}
+    for info in pkgutil.iter_modules(__path__):
+        if info.name in _SHARED or info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        name = getattr(module, "NAME", None)
+        if name is None:
+            continue
+        if name in found:
+            raise RuntimeError(f"adapters {found[name].__name__} and {module.__name__} both call themselves {name!r}")
+        found[name] = module
+    return found
 
 
 def names() -> list[str]:
-    return sorted(REGISTRY)
+    return sorted(_registry())
 
 
 def get(name: str) -> ModuleType:
     """The adapter module registered as `name`; a clear error listing the known ones otherwise."""
-    if name not in REGISTRY:
-        raise KeyError(f"unknown dataset {name!r}; known: {', '.join(names())}")
-    return importlib.import_module(REGISTRY[name])
+    registry = _registry()
+    if name not in registry:
+        raise KeyError(f"unknown dataset {name!r}; known: {', '.join(sorted(registry))}")
+    return registry[name]

@@ -102,10 +102,17 @@ class SequenceSource:
 
 @dataclass(frozen=True)
 class Option:
-    """An adapter-specific CLI option: its name (as in `--name`) and its help line."""
+    """An adapter-specific CLI option: its name (as in `--name`), its help line and the type of its value
+    (str, int, float or Path): `ingest NAME` parses it as that type."""
 
     name: str
     help: str
+    kind: type = str
+
+
+def fixed_triplet_dt(dt: float) -> Callable[[dict], float]:
+    """`default_triplet_dt` of an adapter whose step does not depend on its options."""
+    return lambda options: dt
 
 
 class Adapter(Protocol):
@@ -118,6 +125,8 @@ class Adapter(Protocol):
     READS: str  # one line: what files it reads
     OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
     DEPTH_COST: str  # one line for `ingest --list`: what reading its depth costs a frame
+
+    def default_triplet_dt(self, options: dict) -> float: ...  # the step when --triplet-dt is not given
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
 

@@ -36,7 +36,7 @@ DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "folders of images (.png .jpg .tif ...), sorted by name; times from the names or --fps"
 DEPTH_COST = "none"
 OPTIONS = recording_options(
-    Option("fps", "frame rate: frame k is at k / fps seconds (needed when names are not times)"),
+    Option("fps", "frame rate: frame k is at k / fps seconds (needed when names are not times)", float),
 )
 EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"}
 NUMBER = re.compile(r"^\d+(\.\d+)?$")

@@ -25,12 +25,13 @@ import numpy as np
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
                            check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
-                           read_split_list, read_uint16, text_lines)
+                           read_split_list, read_uint16, text_lines, fixed_triplet_dt)
 
 NAME = "kitti"
 VERSION = "2"  # 2: depth_eigen
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = ("<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_*_sync/image_0X/timestamps.txt + "
          "data/*.png, velodyne_points/data/*.bin, proj_depth/groundtruth/image_0X/*.png")
 DEPTH_COST = "none for training; velodyne projection (Eigen test frames) and annotated PNGs where unpacked"

@@ -20,12 +20,13 @@ import numpy as np
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
                            check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
-                           read_split_list, read_table)
+                           read_split_list, read_table, fixed_triplet_dt)
 
 NAME = "kitti-odometry"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "dataset/sequences/XX/{calib.txt,times.txt,image_2/*.png}, dataset/poses/XX.txt"
 DEPTH_COST = "none"
 OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)

@@ -17,12 +17,13 @@ import numpy as np
 import scipy.io
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           read_bytes, read_rgb)
+                           read_bytes, read_rgb, fixed_triplet_dt)
 
 NAME = "make3d"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 1.0  # never used: stills form no triplets
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "Test134/img-*.jpg + Gridlaserdata/depth_sph_corr-*.mat; Train400Img/ + Train400Depth/ likewise"
 DEPTH_COST = "the native 305x55 laser grid, read as stored (~1 ms)"
 OPTIONS = ()

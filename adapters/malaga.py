@@ -17,12 +17,13 @@ import numpy as np
 
 import manifests
 from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           parse_float, read_rgb, read_split_list, read_text)
+                           parse_float, read_rgb, read_split_list, read_text, fixed_triplet_dt)
 
 NAME = "malaga"
 VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # two frames at 20 Hz: the motion of KITTI's 0.1 s step at the same driving speeds
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = ("malaga-urban-dataset-extract-XX/: *_rectified_<W>x<H>_Images/img_CAMERA1_<t>_left.jpg, "
          "camera_params_rectified_a=0_<W>x<H>.txt")
 DEPTH_COST = "none"

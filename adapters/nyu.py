@@ -22,16 +22,17 @@ import h5py
 import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders,
-                           intrinsics_matrix, read_bytes, read_rgb, register_depth, text_lines)
+                           intrinsics_matrix, read_bytes, read_rgb, register_depth, text_lines, fixed_triplet_dt)
 from manifests import split_file
 
 NAME = "nyu"
 VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "raw scene folders of r-*.ppm / d-*.pgm; --labeled nyu_depth_v2_labeled.mat for the official test frames"
 DEPTH_COST = "raw: undistort + register with the 2.5 cm parallax (~11 ms a frame); labeled: read as stored"
-OPTIONS = (Option("labeled", "nyu_depth_v2_labeled.mat: store its 654 official test frames (split test)"),)
+OPTIONS = (Option("labeled", "nyu_depth_v2_labeled.mat: store its 654 official test frames (split test)", Path),)
 
 NATIVE_SIZE = (640, 480)
 FPS = 30.0

@@ -27,11 +27,12 @@ def recording_options(*own: Option) -> tuple[Option, ...]:
     environment and the motion-filter threshold."""
     return (
         Option("intrinsics", "fx,fy,cx,cy in source pixels"),
-        Option("calib", "OpenCV YAML/XML (camera_matrix, distortion_coefficients) or JSON (K, dist)"),
-        Option("fov", "horizontal field of view in degrees (approximate K, principal point at the centre)"),
+        Option("calib", "OpenCV YAML/XML (camera_matrix, distortion_coefficients) or JSON (K, dist)", Path),
+        Option("fov", "horizontal field of view in degrees (approximate K, principal point at the centre)", float),
         *own,
         Option("environment", "indoor | outdoor (default outdoor): depth scale and triplet step"),
-        Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})"),
+        Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})",
+               float),
     )
 
 

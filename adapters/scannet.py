@@ -23,12 +23,13 @@ import cv2
 import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
-                           read_number_rows, read_rgb, read_uint16, register_depth)
+                           read_number_rows, read_rgb, read_uint16, register_depth, fixed_triplet_dt)
 
 NAME = "scannet"
 VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "scans/scene*/scene*.sens (streamed), or exported color/ depth/ pose/ intrinsic/ folders"
 DEPTH_COST = "zlib inflate + resampling onto the colour pixels (~3 ms a frame); --depth none skips both"
 OPTIONS = (Option("depth", "registered (default): depth registered to the colour pixels; none: no depth "

@@ -15,12 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           parse_float, read_number_rows, read_rgb, read_uint16)
+                           parse_float, read_number_rows, read_rgb, read_uint16, fixed_triplet_dt)
 
 NAME = "7scenes"
 VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "<scene>/seq-XX/frame-*.color.png|jpg, .depth.png, .pose.txt; <scene>/TrainSplit.txt, TestSplit.txt"
 DEPTH_COST = "16-bit PNG decode (~5 ms a frame), stored as registered (no calibration ships)"
 OPTIONS = ()

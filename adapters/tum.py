@@ -14,12 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
                            find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
-                           read_rgb, read_table, read_uint16)
+                           read_rgb, read_table, read_uint16, fixed_triplet_dt)
 
 NAME = "tum"
 VERSION = "1"
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # the original's 10 frames at 30 Hz
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "rgbd_dataset_freiburg*/ folders: rgb.txt, depth.txt, groundtruth.txt, rgb/*.png, depth/*.png"
 DEPTH_COST = "16-bit PNG decode (~5 ms a frame), already registered by the sensor driver"
 OPTIONS = (Option("intrinsics", "fx,fy,cx,cy for a sequence whose folder name names no freiburg camera"),)

@@ -7,8 +7,8 @@ from typing import List, Optional
 
 import typer
 
-import adapters
 from pipeline.errors import InputError
+from pipeline.ingest_cli import group as ingest_group
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
@@ -22,68 +22,29 @@ def fail(exc: BaseException) -> None:
     raise typer.Exit(2)
 
 
-def adapter_list() -> str:
-    lines = []
-    for name in adapters.names():
-        a = adapters.get(name)
-        extra = ", ".join("--" + o.name.replace("_", "-") for o in a.OPTIONS) or "none"
-        lines.append(f"{name:15s} {a.ENVIRONMENT:8s} triplet step {a.DEFAULT_TRIPLET_DT:.3f} s  reads: {a.READS}\n"
-                     f"{'':15s} options: {extra}\n"
-                     f"{'':15s} depth: {getattr(a, 'DEPTH_COST', 'not stated')}")
-    return "\n".join(lines)
-
-
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
-def ingest(
-    dataset: Optional[str] = typer.Argument(None, help="Adapter name (see --list): tum, ..."),
-    paths: Optional[List[Path]] = typer.Argument(None, help="Dataset folders or files, as downloaded."),
-    out: Path = typer.Option(Path("data"), "--out", help="DATA folder; the store goes to DATA/<dataset>/."),
-    size: str = typer.Option("640x192", help="Stored WIDTHxHEIGHT (416x128 works too)."),
-    fit: str = typer.Option("crop", help="crop: centre-crop to the aspect, then resize; resize: squash."),
-    triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the adapter's)."),
-    split: str = typer.Option("train", help="Split of frames that no standard split list names."),
-    min_motion: str = typer.Option("0.01,0.5", help="Static filter: metres,degrees between centre and a neighbour."),
-    on_error: str = typer.Option("fail", help="fail: stop at the first bad frame; skip: skip bad frames, report them."),
-    overwrite: bool = typer.Option(False, help="Replace a complete store at the target."),
-    workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers)."),
-    scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address."),
-    sequences: Optional[str] = typer.Option(None, help="Comma-separated sequence names to ingest (default: all)."),
-    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy in source pixels, for an unknown camera."),
-    cameras: Optional[str] = typer.Option(None, help="KITTI: cameras to ingest, e.g. 2,3."),
-    labeled: Optional[Path] = typer.Option(None, help="NYU: nyu_depth_v2_labeled.mat for the 654 test frames."),
-    depth: Optional[str] = typer.Option(None, help="ScanNet: registered (default) | none (no depth: training only, faster)."),
-    calib: Optional[Path] = typer.Option(None, help="Video/folder: OpenCV YAML/XML or JSON calibration file."),
-    fov: Optional[float] = typer.Option(None, help="Video/folder: horizontal field of view in degrees (approximate K)."),
-    fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
-    environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor."),
-    min_flow: Optional[float] = typer.Option(None, help="Video/folder: drop triplets with less image motion (pixels)."),
-    list_: bool = typer.Option(False, "--list", help="List the adapters, what each reads, and its defaults."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
-) -> None:
-    """Read a dataset as downloaded and write DATA/<dataset>/ (store.zarr, frames/triplets.parquet, ingest.json)."""
-    if list_:
-        typer.echo(adapter_list())
-        return
-    from pipeline.ingest import IngestOptions, StoreExistsError, ingest as run_ingest
+def run_ingest(dataset: str, paths: List[Path], *, out: Path, size: str, fit: str, triplet_dt: Optional[float],
+               split: str, min_motion: str, on_error: str, overwrite: bool, workers: int, scheduler: Optional[str],
+               sequences: Optional[str], quiet: bool, extra: dict) -> None:
+    """`ingest DATASET PATHS...` (pipeline/ingest_cli.py builds one per adapter, with the adapter's options)."""
+    from pipeline.ingest import IngestOptions, StoreExistsError, ingest
     from pipeline.normalize import parse_size
 
     try:
-        if not dataset or not paths:
-            raise ValueError("give a dataset name and at least one path (see `simvodis-data ingest --list`)")
         trans, rot = (float(v) for v in min_motion.split(","))
-        extra = {"intrinsics": intrinsics, "cameras": cameras, "labeled": labeled, "calib": calib, "fov": fov,
-                 "fps": fps, "environment": environment, "min_flow": min_flow, "depth": depth}
         options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
                                 min_motion=(trans, rot), on_error=on_error, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
                                 extra={k: v for k, v in extra.items() if v is not None})
-        summary = run_ingest(dataset, paths, out, options, progress=not quiet)
+        summary = ingest(dataset, paths, out, options, progress=not quiet)
     except (*USER_ERRORS, StoreExistsError) as exc:
         fail(exc)
     c = summary["counts"]
     typer.echo(f"{out / dataset}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
                f"dropped {c['dropped_static']} static and {c.get('dropped_duplicate', 0)} repeated-frame triplets, "
                f"skipped {c['skipped_frames']} bad frames")
+
+
+app.add_typer(ingest_group(run_ingest), name="ingest")
 
 
 @app.command()

@@ -64,9 +64,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | Path, options: Inge
     _prepare_target(target, options.overwrite, inputs)
     sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
-    # An adapter whose default step depends on its options (video: --environment) has default_triplet_dt.
-    default_dt = getattr(adapter, "default_triplet_dt", lambda extra: adapter.DEFAULT_TRIPLET_DT)
-    dt = options.triplet_dt if options.triplet_dt is not None else default_dt(options.extra)
+    dt = options.triplet_dt if options.triplet_dt is not None else adapter.default_triplet_dt(options.extra)
     root = zarr.open_group(str(target / "store.zarr"), mode="a")
     partial = target / "partial"
     partial.mkdir(parents=True, exist_ok=True)

@@ -15,11 +15,30 @@ import cv2
 import h5py
 import numpy as np
 
-from adapters.nyu import (DEPTH_PARAM1, DEPTH_PARAM2, DEPTH_TO_RGB, DIST_DEPTH, DIST_RGB, K_DEPTH, K_RGB, NATIVE_SIZE,
-                          NO_RETURN)
 from pipeline.scenegen.render import indoor_path, render, room_scene
 
 T0 = 1294439283.0
+
+# The published facts the files are made from, copied here from the NYU toolbox (camera_params.m,
+# depth_rel2depth.m) rather than imported from the adapter, so that a wrong constant there fails its tests.
+NATIVE_SIZE = (640, 480)
+NO_RETURN = 2047  # Kinect raw disparity of a pixel without a return
+DEPTH_PARAM1, DEPTH_PARAM2 = 351.3, 1092.5  # metres = DEPTH_PARAM1 / (DEPTH_PARAM2 - raw)
+K_RGB = np.array([[5.1885790117450188e+02, 0, 3.2558244941119034e+02],
+                  [0, 5.1946961112127485e+02, 2.5373616633400465e+02], [0, 0, 1]])
+DIST_RGB = np.array([2.0796615318809061e-01, -5.8613825163911781e-01, 7.2231363135888329e-04,
+                     1.0479627195765181e-03, 4.9856986684705107e-01])  # OpenCV order k1 k2 p1 p2 k3
+K_DEPTH = np.array([[5.8262448167737955e+02, 0, 3.1304475870804731e+02],
+                    [0, 5.8269103270988637e+02, 2.3844389626620386e+02], [0, 0, 1]])
+DIST_DEPTH = np.array([-9.9897236553084481e-02, 3.9065324602765344e-01, 1.9290592870229277e-03,
+                       -1.9422022475975055e-03, -5.1031725053400578e-01])
+TOOLBOX_R = np.array([[9.9997798940829263e-01, 5.0518419386157446e-03, 4.3011152014118693e-03],
+                      [-5.0359919480810989e-03, 9.9998051861143999e-01, -3.6879781309514218e-03],
+                      [-4.3196624923060242e-03, 3.6662365748484798e-03, 9.9998394948385538e-01]])
+TOOLBOX_T = np.array([2.5031875059141302e-02, -2.9342312935846411e-04, 6.6238747008330102e-04])
+# The toolbox maps X_rgb = -inv(R) X_depth + T; its projection cannot see the overall sign, so the rigid
+# motion that places the rgb camera 2.5 cm to the depth camera's right is inv(R) X_depth - T.
+DEPTH_TO_RGB = np.block([[np.linalg.inv(TOOLBOX_R), -TOOLBOX_T[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
 
 
 def metres_to_raw(depth: np.ndarray) -> np.ndarray:
