@@ -336,6 +336,17 @@ def inside(folder: Path, name: str, listing: str | os.PathLike, line: int | None
     return str(folder / norm)
 
 
+def nearest(stamps: np.ndarray, queries: np.ndarray, max_dt: float) -> np.ndarray:
+    """Index into sorted `stamps` of the one nearest each query time, -1 where none lies within max_dt."""
+    stamps, queries = np.asarray(stamps, np.float64), np.asarray(queries, np.float64)
+    if len(stamps) == 0:
+        return np.full(len(queries), -1)
+    j = np.clip(np.searchsorted(stamps, queries), 1, max(len(stamps) - 1, 1))
+    cand = np.stack([j - 1, np.minimum(j, len(stamps) - 1)])
+    best = cand[np.argmin(np.abs(stamps[cand] - queries), axis=0), np.arange(len(queries))]
+    return np.where(np.abs(stamps[best] - queries) <= max_dt, best, -1)
+
+
 def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
     """float(text), or an InputError naming the file and line."""
     try:

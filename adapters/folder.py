@@ -27,7 +27,7 @@ from PIL import Image, UnidentifiedImageError
 from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
                            read_image)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                recording_options, user_camera)
+                                natural_key, recording_options, safe_name, sequence_names, user_camera)
 
 NAME = "folder"
 VERSION = "1"
@@ -44,10 +44,6 @@ NUMBER = re.compile(r"^\d+(\.\d+)?$")
 TIME_UNITS = ((1.0, 1e8, 4.2e9), (1e-3, 1e11, 4.2e12), (1e-6, 1e14, 4.2e15), (1e-9, 1e17, 4.2e18))
 TRIPLET_FRAMES = 3  # a recording is for triplets (t - k, t, t + k): fewer frames make none
 EXIF_ORIENTATION = 274  # values 5 to 8 turn the picture by 90 degrees, and OpenCV's decoder applies them
-
-
-def natural_key(text: str) -> list:
-    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", text)]
 
 
 def name_times(stems: list[str]) -> np.ndarray | None:
@@ -139,18 +135,9 @@ def find_folders(paths: list[Path]) -> list[tuple[Path, list[Path]]]:
     return found
 
 
-def sequence_names(folders: list[Path]) -> list[str]:
-    """Folder names, made safe as group names; folders sharing a name take their parent's too."""
-    safe = [re.sub(r"[^A-Za-z0-9._-]", "_", p.name).lstrip("_.") or "frames" for p in folders]
-    names = [s if safe.count(s) == 1 else re.sub(r"[^A-Za-z0-9._-]", "_", f"{p.parent.name}_{s}") for s, p in
-             zip(safe, folders)]
-    for i, n in enumerate(names):
-        if names.count(n) > 1:
-            raise InputError(folders[i], f"another input would also be sequence {n!r}; rename one of them")
-    return names
-
-
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     found = find_folders(paths)
-    names = sequence_names([f for f, _ in found])
+    # Folder names; folders sharing a name take their parent's too.
+    names = sequence_names([f for f, _ in found], lambda p: safe_name(p.name, "frames"),
+                           lambda p, name: safe_name(f"{p.parent.name}_{name}", "frames"))
     return [load_folder(folder, name, images, options) for (folder, images), name in zip(found, names)]

@@ -22,7 +22,8 @@ import h5py
 import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders,
-                           intrinsics_matrix, read_bytes, read_rgb, register_depth, text_lines, fixed_triplet_dt)
+                           intrinsics_matrix, nearest, read_bytes, read_rgb, register_depth, text_lines,
+                           fixed_triplet_dt)
 from manifests import split_file
 
 NAME = "nyu"
@@ -137,11 +138,8 @@ def load_scene(folder: Path) -> SequenceSource:
     t_rgb, rgb_files = _stream(folder, "r")
     if not len(t_rgb):
         raise InputError(folder, "depth frames but no r-*.ppm rgb frames")
-    j = np.clip(np.searchsorted(t_rgb, t_depth), 1, max(len(t_rgb) - 1, 1))
-    cand = np.stack([j - 1, np.minimum(j, len(t_rgb) - 1)])
-    best = cand[np.argmin(np.abs(t_rgb[cand] - t_depth), axis=0), np.arange(len(t_depth))]
-    keep = np.abs(t_rgb[best] - t_depth) <= MAX_PAIR_DT
-    frames = [FrameRef(float(t_depth[k]), str(rgb_files[best[k]]), key=str(depth_files[k])) for k in np.nonzero(keep)[0]]
+    best = nearest(t_rgb, t_depth, MAX_PAIR_DT)
+    frames = [FrameRef(float(t_depth[k]), str(rgb_files[best[k]]), key=str(depth_files[k])) for k in np.flatnonzero(best >= 0)]
     if not frames:
         raise InputError(folder, f"no depth frame has an rgb frame within {MAX_PAIR_DT * 1000:.0f} ms of it")
 

@@ -10,6 +10,7 @@ import os
 import re
 import sys
 from pathlib import Path
+from typing import Callable
 from xml.etree import ElementTree
 
 import numpy as np
@@ -34,6 +35,27 @@ def recording_options(*own: Option) -> tuple[Option, ...]:
         Option("min_flow", f"drop triplets moving fewer pixels than this to a neighbour (default {DEFAULT_MIN_FLOW})",
                float),
     )
+
+
+def natural_key(text: str) -> list:
+    """Sort key putting frame_2 before frame_10."""
+    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", text)]
+
+
+def safe_name(text: str, fallback: str) -> str:
+    """`text` usable as a store group name ([A-Za-z0-9._-], not starting with . or _)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", text).lstrip("_.") or fallback
+
+
+def sequence_names(paths: list[Path], name: Callable[[Path], str], longer: Callable[[Path, str], str]) -> list[str]:
+    """One sequence name per input: `name(path)`, or `longer(path, name)` where two inputs share a name; an
+    InputError where they would still share one."""
+    first = [name(p) for p in paths]
+    names = [n if first.count(n) == 1 else longer(p, n) for n, p in zip(first, paths)]
+    for i, n in enumerate(names):
+        if names.count(n) > 1:
+            raise InputError(paths[i], f"another input would also be sequence {n!r}; rename one of them")
+    return names
 
 
 def environment_of(options: dict) -> str:

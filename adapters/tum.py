@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
                            find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
-                           read_rgb, read_table, read_uint16, fixed_triplet_dt)
+                           nearest, read_rgb, read_table, read_uint16, fixed_triplet_dt)
 
 NAME = "tum"
 VERSION = "1"
@@ -97,12 +97,7 @@ def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray, max_gap: 
 
 def associate(t_rgb: np.ndarray, t_depth: np.ndarray, max_dt: float = ASSOCIATE_MAX_DT) -> np.ndarray:
     """Index of the nearest depth frame for each rgb frame, -1 where none lies within max_dt."""
-    if len(t_depth) == 0:
-        return np.full(len(t_rgb), -1)
-    j = np.clip(np.searchsorted(t_depth, t_rgb), 1, max(len(t_depth) - 1, 1))
-    cand = np.stack([j - 1, np.minimum(j, len(t_depth) - 1)])
-    best = cand[np.argmin(np.abs(t_depth[cand] - t_rgb), axis=0), np.arange(len(t_rgb))]
-    return np.where(np.abs(t_depth[best] - t_rgb) <= max_dt, best, -1)
+    return nearest(t_depth, t_rgb, max_dt)
 
 
 def load_sequence(folder: Path, intrinsics: str | None = None) -> SequenceSource:

@@ -21,7 +21,6 @@ static and frozen stretches are found from the images (pipeline/motion.py, --min
 from __future__ import annotations
 
 import os
-import re
 import struct
 import threading
 import time
@@ -34,7 +33,7 @@ import numpy as np
 
 from adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                recording_options, user_camera)
+                                natural_key, recording_options, safe_name, sequence_names, user_camera)
 
 NAME = "video"
 VERSION = "1"
@@ -299,10 +298,6 @@ def load_video(path: Path, name: str, options: dict) -> SequenceSource:
                           read_iter=partial(read_frames, str(path), size), min_flow=min_flow_of(options))
 
 
-def natural_key(text: str) -> list:
-    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", text)]
-
-
 def find_videos(paths: list[Path]) -> list[Path]:
     """Each path is a video file, or a folder whose video files (by extension) are taken in natural order."""
     found = []
@@ -321,16 +316,9 @@ def find_videos(paths: list[Path]) -> list[Path]:
     return found
 
 
-def sequence_names(paths: list[Path]) -> list[str]:
-    """File stems, made safe as group names; files sharing a stem keep their extension too."""
-    safe = [re.sub(r"[^A-Za-z0-9._-]", "_", p.stem).lstrip("_.") or "video" for p in paths]
-    names = [s if safe.count(s) == 1 else f"{s}_{p.suffix.lstrip('.').lower()}" for s, p in zip(safe, paths)]
-    for i, n in enumerate(names):
-        if names.count(n) > 1:
-            raise InputError(paths[i], f"another input would also be sequence {n!r}; rename one of them")
-    return names
-
-
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     videos = find_videos(paths)
-    return [load_video(p, n, options) for p, n in zip(videos, sequence_names(videos))]
+    # File stems; files sharing a stem keep their extension too.
+    names = sequence_names(videos, lambda p: safe_name(p.stem, "video"),
+                           lambda p, stem: f"{stem}_{p.suffix.lstrip('.').lower()}")
+    return [load_video(p, n, options) for p, n in zip(videos, names)]
