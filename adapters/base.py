@@ -102,10 +102,17 @@ class SequenceSource:
 
 @dataclass(frozen=True)
 class Option:
-    """An adapter-specific CLI option: its name (as in `--name`) and its help line."""
+    """An adapter-specific CLI option: its name (as in `--name`), its help line and the type of its value
+    (str, int, float or Path): `ingest NAME` parses it as that type."""
 
     name: str
     help: str
+    kind: type = str
+
+
+def fixed_triplet_dt(dt: float) -> Callable[[dict], float]:
+    """`default_triplet_dt` of an adapter whose step does not depend on its options."""
+    return lambda options: dt
 
 
 class Adapter(Protocol):
@@ -118,6 +125,8 @@ class Adapter(Protocol):
     READS: str  # one line: what files it reads
     OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
     DEPTH_COST: str  # one line for `ingest --list`: what reading its depth costs a frame
+
+    def default_triplet_dt(self, options: dict) -> float: ...  # the step when --triplet-dt is not given
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
 
@@ -325,6 +334,17 @@ def inside(folder: Path, name: str, listing: str | os.PathLike, line: int | None
     if not norm or "\x00" in name or os.path.isabs(name) or norm == "." or norm == ".." or norm.startswith("../"):
         raise InputError(listing, f"file name {name!r} does not lie inside {folder}", line=line)
     return str(folder / norm)
+
+
+def nearest(stamps: np.ndarray, queries: np.ndarray, max_dt: float) -> np.ndarray:
+    """Index into sorted `stamps` of the one nearest each query time, -1 where none lies within max_dt."""
+    stamps, queries = np.asarray(stamps, np.float64), np.asarray(queries, np.float64)
+    if len(stamps) == 0:
+        return np.full(len(queries), -1)
+    j = np.clip(np.searchsorted(stamps, queries), 1, max(len(stamps) - 1, 1))
+    cand = np.stack([j - 1, np.minimum(j, len(stamps) - 1)])
+    best = cand[np.argmin(np.abs(stamps[cand] - queries), axis=0), np.arange(len(queries))]
+    return np.where(np.abs(stamps[best] - queries) <= max_dt, best, -1)
 
 
 def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
