@@ -56,7 +56,7 @@ def write_big_sens(path: Path, count: int, distinct: int = 4) -> list[tuple[byte
 def store_layouts(work: Path) -> dict[str, shards.Layout]:
     """The store's own layouts (codec chain, shard size) for a stored rgb and depth array."""
     root = zarr.open_group(str(work / "layout.zarr"), mode="w")
-    group = store.create_sequence(root, "s", store.SHARD_FRAMES, STORED, True, store.depth_scale("indoor"))
+    group = store.create_sequence(root, "s", shards.STORE_SHARD, STORED, True, store.depth_scale("indoor"))
     return {name: shards.layout(group[name]) for name in ("rgb", "depth")}
 
 
@@ -68,13 +68,13 @@ def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with
     # The stored frames to encode: what the store holds of each distinct frame (made before the clock starts).
     rgb_stored = [cv2.resize(cv2.imdecode(np.frombuffer(c, np.uint8), cv2.IMREAD_COLOR), STORED) for c, _ in encoded]
     depth_stored = [np.full((H, W), 5000, np.uint16) for _ in encoded]
-    starts = list(range(0, len(offsets), store.SHARD_FRAMES))
+    starts = list(range(0, len(offsets), shards.STORE_SHARD))
 
     def shard(start: int) -> int:
         fd = os.open(sens, os.O_RDONLY)
         rgb, dep = [], []
         try:
-            for i in range(start, min(start + store.SHARD_FRAMES, len(offsets))):
+            for i in range(start, min(start + shards.STORE_SHARD, len(offsets))):
                 c_off, c_bytes, d_bytes = int(offsets[i]), int(index["c_bytes"][i]), int(index["d_bytes"][i])
                 cv2.imdecode(np.frombuffer(os.pread(fd, c_bytes, c_off), np.uint8), cv2.IMREAD_COLOR)
                 rgb.append(rgb_stored[i % len(encoded)])

@@ -20,7 +20,7 @@ import zarr
 from pycocotools import mask as coco_mask
 from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
 
-from pipeline import durable, store, trajectory
+from pipeline import durable, shards, trajectory
 from pipeline.infer_source import Source
 
 # torchvision's COCO label i is COCO category id i; "N/A" marks the ids COCO leaves unused.
@@ -92,7 +92,7 @@ class Outputs:
         group = zarr.open_group(str(folder / "depth.zarr"), mode="w")
         n = len(rows)
         self.depth = group.create_array("depth", shape=(n, H, W), dtype="float32", chunks=(1, H, W),
-                                        shards=(store.SHARD_FRAMES, H, W), compressors=store.CODEC, fill_value=0)
+                                        shards=(shards.STORE_SHARD, H, W), compressors=shards.STORE_CODEC, fill_value=0)
         group.create_array("timestamp", shape=(n,), dtype="float64", chunks=(n,))[:] = source.timestamps[rows]
         group.update_attributes({"K": np.asarray(source.K).tolist(), "size": list(source.size), "unit": SCALE_NOTE,
                                  "source": str(source.path)})
@@ -123,7 +123,7 @@ class Outputs:
             self.coco.write((", " if self.detections else "") + json.dumps(entry))
             self.detections += 1
         self.depth_block.append(depth)
-        if len(self.depth_block) == store.SHARD_FRAMES or k == len(self.rows) - 1:
+        if len(self.depth_block) == shards.STORE_SHARD or k == len(self.rows) - 1:
             start = k + 1 - len(self.depth_block)
             self.depth[start:k + 1] = np.stack(self.depth_block)  # whole shards: no read-modify-write
             self.depth_block = []

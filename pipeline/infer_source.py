@@ -16,7 +16,7 @@ import numpy as np
 import zarr
 
 import adapters
-from pipeline import store
+from pipeline import shards, store
 from pipeline.errors import InputError
 from pipeline.normalize import Normalizer
 from pipeline.triplets import sample_frames
@@ -155,7 +155,7 @@ def _store_source(path: Path, sequence: str | None) -> Source:
 def _read_store(group: zarr.Group, rows: np.ndarray) -> Iterator[np.ndarray]:
     """Stored frames at `rows`, one shard's worth of reads at a time."""
     rgb = group["rgb"]
-    for start in range(0, len(rows), store.SHARD_FRAMES):
-        block = rgb.get_orthogonal_selection((np.asarray(rows[start:start + store.SHARD_FRAMES]),))
+    for start in range(0, len(rows), shards.STORE_SHARD):
+        block = rgb.get_orthogonal_selection((np.asarray(rows[start:start + shards.STORE_SHARD]),))
         yield from block
 

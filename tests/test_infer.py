@@ -375,7 +375,7 @@ def bad(tmp_path, clip, run_dir):
         "missing video": ([str(tmp_path / "gone.mp4"), *intr, *model], "gone.mp4", "no such"),
         "unreadable video": ([str(junk), *intr, *model], "junk.mp4", "cannot open as a video"),
         "empty folder": ([str(tmp_path / "empty"), "--intrinsics", "50,50,31.5,23.5", *model], "empty", "no images"),
-        "one image": ([str(tmp_path / "one"), "--intrinsics", "50,50,31.5,23.5", *model], "one", "1 frame(s)"),
+        "one image": ([str(tmp_path / "one"), "--intrinsics", "50,50,31.5,23.5", *model], "one", "holds 1 image: too few frames"),
         "other model config": ([video, *intr, "--checkpoint", str(tmp_path / "other.pt")], "other.pt",
                                "another model config"),
         "run without checkpoint": ([video, *intr, "--run", str(tmp_path / "untrained")], "untrained",
