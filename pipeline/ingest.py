@@ -26,7 +26,7 @@ import zarr
 
 import adapters
 from adapters.base import FrameData, FrameRef, InputError, SequenceSource
-from pipeline import durable, location, motion, shards, store
+from pipeline import durable, location, lock, motion, shards, store
 from pipeline.location import Folder
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer, make_plan, transform_K
@@ -59,6 +59,7 @@ def dataset_dir(out: str | os.PathLike, dataset: str) -> str:
     return location.join(out if location.is_url(out) else os.path.expanduser(str(out)), dataset)
 
 
+@lock.exclusive("ingest", lambda a: Folder(dataset_dir(a["out"], a["dataset"]), a["storage_options"]))
 def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, options: IngestOptions | None = None,
            progress: bool = True, storage_options: dict | None = None) -> dict:
     """Ingest `paths` with adapter `dataset` into out/<dataset>/ (a folder or an fsspec URL opened with
@@ -434,5 +435,6 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
     _remove_partial(target)
     _remove_temps(target)
+    lock.confirm(target)  # still this run's lock: else no ingest.json
     target.write(text.encode(), "ingest.json")
     return summary

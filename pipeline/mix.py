@@ -30,7 +30,7 @@ import zarr
 from zarr.core.metadata import ArrayV3Metadata
 
 from manifests import split_file
-from pipeline import location, shards
+from pipeline import location, lock, shards
 from pipeline.errors import InputError
 from pipeline.location import Folder
 from pipeline.cluster import dask_client_soon, run_tasks
@@ -609,6 +609,7 @@ def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+@lock.exclusive("mix", lambda a: Folder(a["out"], a["storage_options"]))
 def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: int = 0, split: str = "train",
         workers: int = 2, scheduler: str | None = None, size: tuple[int, int] | None = None,
         storage_options: dict | None = None, shard_triplets: int = shards.MIX_SHARD, overwrite: bool = False,
@@ -631,6 +632,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
         resumed, lay = _prepare_out(folder, plan, S, fp, overwrite)
+        lock.stamp(folder, "partial", "plan.json")  # this run's id: checked before mix.json
         refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy(np.int64)]).astype(np.int64)
         args = []
         for s in range(math.ceil(M / S)):
@@ -643,6 +645,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
     folder.write(buf.getvalue().to_pybytes(), "manifest.parquet")
     summary = _summary(resolved, plan, seed, split, S, results, time.time() - t0, resumed)
+    lock.confirm(folder, "partial", "plan.json")  # still this run's folder: else no mix.json
     folder.remove("partial")
     location.remove_temps(folder.fs, folder.path_of("triplets.zarr"))  # a killed earlier run's
     location.sync_tree(folder.fs, folder.path_of("triplets.zarr"))  # every shard durable before mix.json says so

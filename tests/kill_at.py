@@ -1,29 +1,43 @@
-"""Run the CLI and SIGKILL the process in the middle of its N-th shard-file write (the tests' kill -9 harness).
+"""Run the CLI and SIGKILL the process in the middle of its N-th write of a chosen file (the tests' kill -9 harness).
 
-    python tests/kill_at.py N ingest tum RAW --out DATA ...
+    python tests/kill_at.py N ingest tum RAW --out DATA ...            # the N-th shard-file write
+    python tests/kill_at.py mix.json:1 mix ...                         # the first write of a name ending so
+    python tests/kill_at.py pause:/c/:2:FLAG mix ...                   # no kill: wait at the 2nd shard write
 
-Every shard file goes through pipeline/location.write_whole. On the N-th call for a shard (a path with a
-`/c/` key) the process first leaves half the bytes in a temp file named as a real writer names it locally (what
-a kill during the write leaves behind), then kills itself: nothing of Python's shutdown runs, as with kill -9.
+Every whole-file write goes through pipeline/location.write_whole. On the N-th call for a matching path (by
+default a shard: a path with a `/c/` key; `SUFFIX:N` matches paths ending with SUFFIX) the process first leaves
+half the bytes in a temp file named as a real writer names it locally (what a kill during the write leaves
+behind), then kills itself: nothing of Python's shutdown runs, as with kill -9. `pause:MATCH:N:FLAG` instead
+creates FLAG there and waits until FLAG is removed, then writes on: a run held open in the middle (lock tests).
 """
 from __future__ import annotations
 
 import os
 import signal
 import sys
+import time
 
 from pipeline import durable, location
 
 
-def install(kill_at: int) -> None:
-    """Make this process die in the middle of its `kill_at`-th shard-file write."""
+def _matches(match: str, path: str) -> bool:
+    return match in path if match == "/c/" else path.endswith(match)
+
+
+def install(kill_at: int, match: str = "/c/", pause: str | None = None) -> None:
+    """Make this process die in the middle of its `kill_at`-th write of a path `match` names (or, with `pause`,
+    create that file and wait there until it is removed)."""
     real = location.write_whole
     count = [0]
 
     def dying(fs, path, data, **kw):
-        if "/c/" in path:
+        if _matches(match, path):
             count[0] += 1
-            if count[0] == kill_at:
+            if count[0] == kill_at and pause:
+                open(pause, "w").close()
+                while os.path.exists(pause):
+                    time.sleep(0.05)
+            elif count[0] == kill_at:
                 if location.is_local(fs):
                     os.makedirs(os.path.dirname(path), exist_ok=True)
                     whole = data if isinstance(data, bytes) else b"".join(data)
@@ -35,8 +49,19 @@ def install(kill_at: int) -> None:
     location.write_whole = dying
 
 
+def parse(spec: str) -> tuple[int, str, str | None]:
+    """(N, match, pause flag) of `N`, `SUFFIX:N` or `pause:MATCH:N:FLAG`."""
+    if spec.startswith("pause:"):
+        _, match, n, flag = spec.split(":", 3)
+        return int(n), match, flag
+    if ":" in spec:
+        match, n = spec.rsplit(":", 1)
+        return int(n), match, None
+    return int(spec), "/c/", None
+
+
 def main() -> None:
-    install(int(sys.argv[1]))
+    install(*parse(sys.argv[1]))
     from pipeline.cli import app
 
     app(sys.argv[2:], prog_name="simvodis-data")
