@@ -91,6 +91,7 @@ def mix(
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
     shard_triplets: int = typer.Option(32, help="Triplets per shard file."),
     overwrite: bool = typer.Option(False, help="Replace a complete mix at --out."),
+    verify: bool = typer.Option(False, "--verify", help="First check every source file against its ingest.json (`verify`)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Mix ingested stores into one shuffled, sharded training set (MIX/: triplets.zarr, manifest.parquet, mix.json)."""
@@ -104,12 +105,33 @@ def mix(
         options = _storage_options(storage_options)
         summary = run_mix(shipped(variant) if variant else recipe, data, out, seed=seed, split=split, workers=workers, scheduler=scheduler,
                           size=parse_size(size) if size else None, storage_options=options,
-                          shard_triplets=shard_triplets, overwrite=overwrite, progress=not quiet)
+                          shard_triplets=shard_triplets, overwrite=overwrite, progress=not quiet,
+                          verify_sources=verify)
     except USER_ERRORS as exc:
         fail(exc)
     counts = ", ".join(f"{k} {v}" for k, v in summary["counts"]["datasets"].items())
     typer.echo(f"{out}: {summary['triplets']} triplets ({counts}) in {summary['shards']} shards, "
                f"{summary['size'][0]}x{summary['size'][1]}")
+
+
+@app.command(name="verify")
+def verify_command(
+    path: str = typer.Argument(..., help="An ingested DATA/<dataset> folder or a mix folder (or fsspec URL)."),
+    storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Check every shard file against the checksums ingest.json / mix.json record; name each damaged, missing or extra file."""
+    from pipeline.verify import verify
+
+    try:
+        report = verify(path, _storage_options(storage_options), progress=not quiet)
+    except USER_ERRORS as exc:
+        fail(exc)
+    for line in report.problems:
+        typer.echo(line, err=True)
+    typer.echo(report.summary())
+    if not report.ok:
+        raise typer.Exit(2)
 
 
 @app.command(context_settings={"help_option_names": ["-h", "--help"]})

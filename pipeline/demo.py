@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from pipeline import verify
 from pipeline.ingest import IngestOptions, ingest
 from pipeline.inspect import inspect_dataset
 from pipeline.scenegen.tum import write_tum
@@ -88,8 +89,8 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
                                        progress=False), predictor)
     echo(format_result(body))
     group = open_store(root / "test_data" / "tum")[seq.name]
-    prev, nxt = predictor.triplet_poses(lambda k: group["rgb"][k], group["rgb"].shape[0])
-    estimate = write_trajectory(root / "eval" / "trajectory.txt", group["timestamp"][:],
+    prev, nxt = predictor.triplet_poses(lambda k: verify.read(group, "rgb", k), group["rgb"].shape[0])
+    estimate = write_trajectory(root / "eval" / "trajectory.txt", verify.read(group, "timestamp", slice(None)),
                                 chain_camera_to_world(steps_from_triplets(prev, nxt)), comment="demo run, network units")
     body = evaluate_trajectory(estimate, seq / "groundtruth.txt", TrajectoryOptions(out=root / "eval" / "trajectory"))
     echo(format_trajectory(body))

@@ -16,7 +16,7 @@ import numpy as np
 import zarr
 
 import adapters
-from pipeline import shards, store
+from pipeline import shards, store, verify
 from pipeline.errors import InputError
 from pipeline.normalize import Normalizer
 from pipeline.triplets import sample_frames
@@ -139,7 +139,7 @@ def _store_source(path: Path, sequence: str | None) -> Source:
         raise InputError(path, f"no sequence {sequence!r} (it holds {', '.join(names[:6])}{', ...' if len(names) > 6 else ''})")
     group = root[sequence]
     attrs = dict(group.attrs)
-    timestamps = np.asarray(group["timestamp"][:], np.float64)
+    timestamps = np.asarray(verify.read(group, "timestamp", slice(None)), np.float64)
     if len(timestamps) < MIN_FRAMES:
         raise InputError(path, f"sequence {sequence!r} has {len(timestamps)} frame(s); infer needs at least {MIN_FRAMES}")
     info = {"dataset": path.name, "sequence": sequence, "adapter": attrs.get("adapter"), "fps": attrs.get("fps"),
@@ -153,9 +153,8 @@ def _store_source(path: Path, sequence: str | None) -> Source:
 
 
 def _read_store(group: zarr.Group, rows: np.ndarray) -> Iterator[np.ndarray]:
-    """Stored frames at `rows`, one shard's worth of reads at a time."""
-    rgb = group["rgb"]
+    """Stored frames at `rows`, one shard's worth of reads at a time, every chunk checked (never fill values)."""
     for start in range(0, len(rows), shards.STORE_SHARD):
-        block = rgb.get_orthogonal_selection((np.asarray(rows[start:start + shards.STORE_SHARD]),))
+        block = verify.read(group, "rgb", np.asarray(rows[start:start + shards.STORE_SHARD]))
         yield from block
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import motion
+from pipeline import motion, verify
 from pipeline.store import open_store, read_depth, read_ingest_json
 
 
@@ -66,7 +66,7 @@ def preview(path: str | Path, count: int = 3, out: str | Path | None = None) -> 
     rows = []
     for r in picks.itertuples():
         g = root[r.sequence]
-        strip = np.concatenate([g["rgb"][i] for i in (r.prev, r.center, r.next)], axis=1)
+        strip = np.concatenate([verify.read(g, "rgb", i) for i in (r.prev, r.center, r.next)], axis=1)
         if "depth" in g:
             d = depth_colour(read_depth(g, int(r.center)))
             pad = np.zeros_like(d)

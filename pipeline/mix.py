@@ -30,7 +30,7 @@ import zarr
 from zarr.core.metadata import ArrayV3Metadata
 
 from manifests import split_file
-from pipeline import location, lock, shards
+from pipeline import location, lock, shards, verify
 from pipeline.errors import InputError
 from pipeline.location import Folder
 from pipeline.cluster import dask_client_soon, run_tasks
@@ -488,7 +488,8 @@ def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -
     rgb = group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
                              shards=(S, 3, H, W, 3), compressors=shards.MIX_CODEC, fill_value=0,
                              attributes={"shard_triplets": S})
-    group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0)
+    group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0,
+                       compressors=shards.MIX_K_CODEC)
     out.write(json.dumps({"fingerprint": fp}).encode(), "partial", "plan.json")
     return False, shards.layout(rgb)
 
@@ -613,7 +614,7 @@ def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: int = 0, split: str = "train",
         workers: int = 2, scheduler: str | None = None, size: tuple[int, int] | None = None,
         storage_options: dict | None = None, shard_triplets: int = shards.MIX_SHARD, overwrite: bool = False,
-        progress: bool = True) -> dict:
+        progress: bool = True, verify_sources: bool = False) -> dict:
     """Build the mix of `recipe` (a variant name, a recipe file or a Recipe) from DATA into OUT; returns mix.json.
 
     scheduler: None = a local Dask cluster of `workers` processes; "threads"; or a scheduler address.
@@ -624,6 +625,8 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         raise ValueError("--shard-triplets must be within 1..4096")
     t0 = time.time()
     resolved = _as_recipe(recipe)
+    if verify_sources:  # `mix --verify`: every source file checked against its ingest.json before any is read
+        verify.check_sources(str(data), [s.dataset for s in resolved.sources], so, progress)
     # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds).
     with dask_client_soon(scheduler or "processes", workers) as client, \
             dask.config.set(scheduler="threads", num_workers=workers):
@@ -659,7 +662,7 @@ def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, resul
     joined = {k: "sha256:" + _sha("".join(r[k] for r in results).encode()) for k in ("rgb", "K")}
     return {
         "format_version": FORMAT_VERSION, "recipe": recipe.to_dict(), "seed": seed, "split": split,
-        "sources": plan.sources,
+        "sources": _sources_with_K(plan),
         "counts": {"datasets": {k: int(v) for k, v in m["dataset"].value_counts().sort_index().items()},
                    "environments": {k: int(v) for k, v in m["environment"].value_counts().sort_index().items()},
                    "sequences": int(len(plan.groups))},
@@ -668,6 +671,18 @@ def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, resul
         "dropped_test_scenes": plan.dropped, "kept_shards": sum(r["kept"] for r in results),
         "resumed": resumed, "seconds": round(seconds, 2),
     }
+
+
+def _sources_with_K(plan: MixPlan) -> dict:
+    """mix.json's sources with each used sequence's K as its rows hold it (float32 values): the stream checks
+    every row's K against it, so a damaged K is refused even where the source store cannot be reached."""
+    sources = json.loads(json.dumps(plan.sources))
+    m = plan.manifest
+    first = pd.Series(np.arange(len(m))).groupby(plan.seq_id).first()
+    for row in first.to_numpy():
+        entry = sources[m["dataset"].iat[row]].setdefault("K", {})
+        entry[m["sequence"].iat[row]] = plan.K[row].astype(np.float64).tolist()
+    return sources
 
 
 # --- inspect ---------------------------------------------------------------------------------------------------

@@ -35,6 +35,9 @@ STORE_CODEC = [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCo
 # read speed; crc32c lets a reader tell a damaged chunk (benchmarks/RESULTS.md, Mix, codec).
 MIX_CODEC = [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1), Crc32cCodec()]
 MIX_CODEC_NAME = "blosc zstd level 1 bitshuffle + crc32c (lossless)"
+# The mix's K: Zarr's default compressor for numbers (zstd level 0), then a CRC32C per chunk, as every other
+# array of a store or mix has (docs/FORMAT.md): a flipped byte in K is an error, not a wrong principal point.
+MIX_K_CODEC = [ZstdCodec(level=0), Crc32cCodec()]
 
 EMPTY = np.iinfo(np.uint64).max
 _SHUFFLE = {"noshuffle": numcodecs.Blosc.NOSHUFFLE, "shuffle": numcodecs.Blosc.SHUFFLE,
@@ -305,6 +308,8 @@ class ShardReader:
     def read_many(self, items: Sequence[int], out: np.ndarray | list[np.ndarray]) -> np.ndarray | list[np.ndarray]:
         """items[i] decoded into out[i] (an array of items, or a list of item arrays), the reads grouped by shard
         (one open file, or one batch of requests)."""
+        # Items of a 1-D array are scalars: out[i] would be a copy, so decode into (1,)-shaped views instead.
+        into = out.reshape(-1, 1) if isinstance(out, np.ndarray) and out.ndim == 1 else out
         if not self.local:  # the indexes first, concurrently: each is a request or two to an object store
             missing = sorted({int(i) // self.lay.chunks for i in items} - set(self.indexes))
             if len(missing) > 1:
@@ -318,10 +323,10 @@ class ShardReader:
         for shard, positions in by_shard.items():
             datas = self._read_ranges(shard, [wheres[i][1:] for i in positions])
             for i, data in zip(positions, datas):
-                self._decode(wheres[i], int(items[i]), data, out[i])
+                self._decode(wheres[i], int(items[i]), data, into[i])
         for i, w in enumerate(wheres):
             if w is None:
-                out[i][...] = self.lay.fill
+                into[i][...] = self.lay.fill
         return out
 
     def _read_ranges(self, shard: int, ranges: list[tuple[int, int]]) -> list[bytes]:

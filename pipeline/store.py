@@ -185,5 +185,7 @@ def read_ingest_json(dataset_dir: str | Path) -> dict:
 
 def read_depth(group: zarr.Group, index, name: str = "depth") -> np.ndarray:
     """Depth in metres (float32) from a sequence group; 0 = unknown."""
+    from pipeline import verify  # checked reads (never fill values); verify imports this module
+
     arr = group[name]
-    return (arr[index].astype(np.float32) * np.float32(arr.attrs["scale"])).astype(np.float32)
+    return (verify.read(group, name, index).astype(np.float32) * np.float32(arr.attrs["scale"])).astype(np.float32)

@@ -24,7 +24,7 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline import augment as augmentation
-from pipeline import location, shards
+from pipeline import location, shards, verify
 from pipeline.errors import InputError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
@@ -189,7 +189,8 @@ class TripletStream(IterableDataset):
     def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
         # The store first: its arrays must hold what mix.json claims before the epoch's order is allocated.
         if self._reader is None or self._reader.pid != os.getpid():  # a forked worker opens its own too
-            self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets, self.size)
+            self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets, self.size,
+                                   verify.mix_K_check(self.path, self.info, self.storage_options))
         rows, pad = self._positions(worker, num_workers)
         for i in range(0, len(rows), self.read_block):
             block = rows[i:i + self.read_block]
@@ -214,8 +215,9 @@ class _Reader:
     """One process's handle on triplets.zarr: chunk reads (threaded for URLs), shard checks, K cached per shard."""
 
     def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int,
-                 size: tuple[int, int]):
+                 size: tuple[int, int], K_check: verify.KCheck | None = None):
         root = f"{path.rstrip('/')}/triplets.zarr"
+        self.K_check = K_check  # each row's K against mix.json's record of its sequence's K
         group = zarr.open_group(root, mode="r", **location.zarr_options(root, storage_options))
         self.root, self.rgb, self.K = root, group["rgb"], group["K"]
         self.S = shard_triplets
@@ -278,13 +280,20 @@ class _Reader:
         if shard not in self.K_cache:
             if len(self.K_cache) >= 64:
                 self.K_cache.clear()
-            Ks = self.K[shard * self.S:(shard + 1) * self.S]
+            K_file = f"{self.root}/K/{shards.shard_key(self.K, shard)}"
+            try:
+                Ks = self.K[shard * self.S:(shard + 1) * self.S]
+            except Exception as e:  # a chunk failing its CRC32C, or not decoding
+                raise InputError(K_file, f"K of rows {shard * self.S}-{min((shard + 1) * self.S, self.K.shape[0]) - 1} "
+                                         f"cannot be read ({type(e).__name__}: {' '.join(str(e).split())})") from None
             # a missing K chunk reads as zeros too: a real K has fx, fy > 0 and a last row (0, 0, 1)
             bad = ~(np.isfinite(Ks).all(axis=(1, 2)) & (Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)
                     & (Ks[:, 2] == np.array([0, 0, 1], Ks.dtype)).all(axis=1))
             if bad.any():
                 raise ShardError(f"{self.root}/K: row {shard * self.S + int(np.argmax(bad))} holds no valid K "
                                  f"(chunk {shard} missing or damaged), reading row {row}")
+            if self.K_check is not None:
+                self.K_check.check(shard * self.S, Ks, K_file)
             self.K_cache[shard] = Ks
         return self.K_cache[shard][row - shard * self.S]
 

@@ -42,15 +42,16 @@ def triplet_error(group, prev: int, center: int, nxt: int, pose_offset: np.ndarr
 
     `pose_offset` (4x4) perturbs the centre pose, for checking that a wrong pose is caught.
     """
+    from pipeline import verify
     from pipeline.store import read_depth
 
     K = np.array(group.attrs["K"])
-    poses = np.stack([group["pose"][i] for i in (prev, center, nxt)])
+    poses = np.stack([verify.read(group, "pose", i) for i in (prev, center, nxt)])
     c2w_c = poses[1] if pose_offset is None else poses[1] @ pose_offset
     depth = read_depth(group, center)
-    rgb_c = group["rgb"][center]
+    rgb_c = verify.read(group, "rgb", center)
     errors = []
     for i, src in ((prev, poses[0]), (nxt, poses[2])):
-        warped, valid = warp_into(group["rgb"][i], depth, K, c2w_c, src)
+        warped, valid = warp_into(verify.read(group, "rgb", i), depth, K, c2w_c, src)
         errors.append(photometric_error(rgb_c, warped, valid))
     return float(np.mean(errors))

@@ -46,7 +46,9 @@ def write_sources(data: Path, seed: int = 0) -> Path:
                                  compressors=STORE_CODECS, fill_value=0)
             arr[:] = rgb
             K = [[20.0 + i, 0, (W - 1) / 2], [0, 21.0, (H - 1) / 2 + 0.25], [0, 0, 1]]
-            digest = "sha256:" + hashlib.sha256(hashlib.sha256(rgb.tobytes()).hexdigest().encode()).hexdigest()
+            # docs/FORMAT.md: sha256 of the concatenated hex sha256 digests of each 32-frame shard's raw bytes
+            shard_digests = "".join(hashlib.sha256(rgb[s:s + 32].tobytes()).hexdigest() for s in range(0, n, 32))
+            digest = "sha256:" + hashlib.sha256(shard_digests.encode()).hexdigest()
             g.attrs.update({"K": K, "size": [W, H], "frames": n, "environment": "indoor",
                             "checksums": {"rgb": digest}})
             frames.append(pa.table({"dataset": [dataset] * n, "sequence": [name] * n, "frame": np.arange(n),

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import zarr
 
 import manifests
-from pipeline import trajectory
+from pipeline import trajectory, verify
 from pipeline.errors import InputError
 from pipeline.evaluate import report
 from pipeline.evaluate import trajectory_error as te
@@ -205,11 +205,11 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
     for seq, name, where, listed, n, given in plans:
         group = root[name]
         frames = [where[f] for f in listed[:n]] + [where[listed[n - 1] + 1]]
-        gt_steps = trajectory.steps_from_poses(group["pose"].get_orthogonal_selection((frames,)))
+        gt_steps = trajectory.steps_from_poses(verify.read(group, "pose", np.asarray(frames)))
         if given is not None:
             pred_steps = np.asarray(given[:n], np.float64)
         else:
-            prev, nxt = predictor.triplet_poses(lambda i: group["rgb"][frames[i]], len(frames), options.progress)
+            prev, nxt = predictor.triplet_poses(lambda i: verify.read(group, "rgb", frames[i]), len(frames), options.progress)
             pred_steps = trajectory.steps_from_triplets(prev, nxt)
         results[seq], rows, trajectories = score_sequence(seq, pred_steps, gt_steps, options.snippet, delta)
         results[seq]["steps"] = {"listed": len(listed), "evaluated": n}

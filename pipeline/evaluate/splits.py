@@ -15,6 +15,7 @@ import zarr
 
 import manifests
 from pipeline.errors import InputError
+from pipeline import verify
 from pipeline.store import read_depth
 
 SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")
@@ -196,7 +197,7 @@ class Store:
         return self._groups[sequence]
 
     def rgb(self, frame: Frame) -> np.ndarray:
-        return self.group(frame.sequence)["rgb"][frame.index]
+        return verify.read(self.group(frame.sequence), "rgb", frame.index)
 
     def truth(self, frame: Frame) -> np.ndarray:
         """Ground truth of the frame in metres (0 = unknown), on its own grid."""
