@@ -30,7 +30,7 @@ import zarr
 from zarr.core.metadata import ArrayV3Metadata
 
 from manifests import split_file
-from pipeline import location, lock, shards, verify
+from pipeline import durable, location, lock, shards, verify
 from pipeline.errors import InputError
 from pipeline.location import Folder
 from pipeline.cluster import dask_client_soon, run_tasks
@@ -465,6 +465,9 @@ def _fingerprint(plan: MixPlan, S: int) -> str:
 
 def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -> tuple[bool, shards.Layout]:
     """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb shard layout."""
+    for name in out.names():  # half a manifest.parquet or mix.json of a killed run (the lock: no live writer's)
+        if durable.temp_of(name) in OUR_NAMES:
+            out.remove(name)
     others = [name for name in out.names() if name not in OUR_NAMES]
     if others:
         raise FileExistsError(f"{out}: holds other files ({', '.join(others[:5])}); a mix needs its own folder")
