@@ -179,6 +179,7 @@ def _parents(rel: str) -> set[str]:
 def _check_array(report: Report, arr: Array, rel: str, want: str, sizes: dict):
     """Read every shard of `arr`, naming each that fails; then its checksum against `want`. Yields (shard, bytes)."""
     digests, whole, failed = [], hashlib.sha256(), False
+    as_whole = rel.rsplit("/", 1)[-1] in WHOLE and report.kind == "store"
     for s in range(arr.shards):
         try:
             items = np.ascontiguousarray(arr.shard(s))
@@ -186,13 +187,13 @@ def _check_array(report: Report, arr: Array, rel: str, want: str, sizes: dict):
             report.problems.append(str(exc))
             failed, items = True, None
         yield s, sizes.get(f"{rel}/{arr.key(s)}", 0)
-        if items is not None:
-            digests.append(hashlib.sha256(items).hexdigest())
+        if items is not None and as_whole:
             whole.update(items)
+        elif items is not None:
+            digests.append(hashlib.sha256(items).hexdigest())
     if failed:
         return
-    got = "sha256:" + (whole.hexdigest() if rel.rsplit("/", 1)[-1] in WHOLE and report.kind == "store"
-                       else hashlib.sha256("".join(digests).encode()).hexdigest())
+    got = "sha256:" + (whole.hexdigest() if as_whole else hashlib.sha256("".join(digests).encode()).hexdigest())
     if got != want:
         record = "mix.json" if report.kind == "mix" else "ingest.json"
         report.problems.append(f"{arr.url}: its items do not match the checksum {record} records ({want}, read "
