@@ -212,6 +212,12 @@ def confirm(folder: Folder, *plan: str) -> None:
                                                "run wrote into this folder; its output was not declared complete")
 
 
+def run_id(folder: Folder) -> str | None:
+    """The id of this process's run on `folder` (for markers a run writes), or None when it holds no lock there."""
+    held = _HELD.get(folder.url)
+    return None if held is None else held.run_id
+
+
 def stamp(folder: Folder, *plan: str) -> None:
     """Write this run's id into the JSON file at `plan` (the run's plan): `confirm` checks it."""
     held = _HELD.get(folder.url)
