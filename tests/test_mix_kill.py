@@ -17,14 +17,14 @@ from conftest import cli
 from pipeline.verify import verify
 
 ROOT = Path(__file__).resolve().parents[1]
-# (kill_at.py spec, what is being written when the process dies)
-POINTS = [("plan.json:1", "partial/plan.json, the first file of a run"),
-          ("/c/:1", "the first shard file"),
-          ("/c/:4", "a shard file half way through the run"),
-          ("0000002.json:1", "shard 2's done marker"),
-          ("plan.json:2", "the plan, re-stamped with the run id"),
-          ("manifest.parquet:1", "manifest.parquet, every shard written"),
-          ("mix.json:1", "mix.json, partial/ already removed")]
+# (kill_at.py spec, what is being written when the process dies, (rerun resumed, shards it kept))
+POINTS = [("plan.json:1", "partial/plan.json, the first file of a run", (False, 0)),
+          ("/c/:1", "the first shard file", (True, 0)),
+          ("/c/:4", "a shard file half way through the run", (True, 3)),
+          ("0000002.json:1", "shard 2's done marker", (True, 2)),
+          ("plan.json:2", "the plan, re-stamped with the run id", (True, 0)),
+          ("manifest.parquet:1", "manifest.parquet, every shard written", (True, 16)),
+          ("mix.json:1", "mix.json, partial/ already removed", (False, 0))]
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +45,8 @@ def what_it_holds(out: Path) -> tuple:
     return info["checksums"], info["triplets"], {c: manifest[c].tolist() for c in manifest.columns}
 
 
-@pytest.mark.parametrize("spec, point", POINTS, ids=[p for p, _ in POINTS])
-def test_a_mix_killed_at_any_point_reruns_to_the_clean_mix(setup, tmp_path, spec, point):
+@pytest.mark.parametrize("spec, point, kept", POINTS, ids=[p[0] for p in POINTS])
+def test_a_mix_killed_at_any_point_reruns_to_the_clean_mix(setup, tmp_path, spec, point, kept):
     args, clean = setup
     out = tmp_path / "mix"
     killed = subprocess.run([sys.executable, str(ROOT / "tests" / "kill_at.py"), spec, *args, "--out", str(out)],
@@ -57,6 +57,8 @@ def test_a_mix_killed_at_any_point_reruns_to_the_clean_mix(setup, tmp_path, spec
     assert res.exit_code == 0, (point, res.output)
     assert [line for line in res.stderr.splitlines() if "took over the stale lock" in line], res.stderr
     assert what_it_holds(out) == what_it_holds(clean), point
+    info = json.loads((out / "mix.json").read_text())
+    assert (info["resumed"], info["kept_shards"]) == kept, point  # what a kill there costs
     report = verify(str(out), progress=False)
     assert report.ok, report.problems
     assert not Path(f"{out}.lock").exists()
