@@ -14,7 +14,7 @@ import hashlib
 import os
 import sys
 import tempfile
-import time
+import timeit
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -52,12 +52,8 @@ def floor_decode(files: list[Path]) -> None:
 
 
 def best(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    """Fastest of `repeat` runs: the machine is shared, the minimum is the least disturbed."""
+    return min(timeit.repeat(fn, number=1, repeat=repeat))
 
 
 def main() -> None:

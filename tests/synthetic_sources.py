@@ -66,6 +66,12 @@ def write_sources(data: Path, seed: int = 0) -> Path:
     return data
 
 
+def sources_with_recipe(root: Path) -> tuple[Path, Path]:
+    """(DATA, recipe file) under `root`: the sources and RECIPE, as the mix tests run them."""
+    (root / "r.toml").write_text(RECIPE)
+    return write_sources(root / "data"), root / "r.toml"
+
+
 def source_frames(data: Path) -> dict[tuple[str, str], np.ndarray]:
     """Every source sequence's frames, read through Zarr."""
     out = {}

@@ -24,9 +24,7 @@ MIX_ARGS = ["--scheduler", "threads", "--workers", "1", "--shard-triplets", "8",
 
 @pytest.fixture(scope="module")
 def sources(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("verify")
-    (root / "r.toml").write_text(synth.RECIPE)
-    return synth.write_sources(root / "data"), root / "r.toml"
+    return synth.sources_with_recipe(tmp_path_factory.mktemp("verify"))
 
 
 @pytest.fixture(scope="module")
