@@ -97,6 +97,11 @@ class SequenceSource:
     stills: bool = False  # True: unrelated still images (Make3D, NYU labeled); no triplets are formed
     read_iter: Callable[[list[FrameRef]], Iterator[FrameData]] | None = None
     extra_attrs: dict = field(default_factory=dict)
+    # The scene facts a mix's leakage guard reads (ingest writes them; docs/FORMAT.md, "Scene facts"): why the
+    # sequence is a test scene of a published benchmark, as a whole (None: its dataset says not; test frames in
+    # `splits` still make it one), and the "adapter/scene" ids of other datasets' recordings it was cut from.
+    test_scene: str | None = None
+    derived_from: tuple[str, ...] = ()
     min_flow: float | None = None  # set: drop triplets whose image motion (stored pixels) is less (pipeline/motion.py)
 
 

@@ -28,7 +28,7 @@ from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, Sequ
                            read_split_list, read_uint16, text_lines, fixed_triplet_dt)
 
 NAME = "kitti"
-VERSION = "2"  # 2: depth_eigen
+VERSION = "3"  # 2: depth_eigen; 3: scene facts (test_scene)
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
@@ -210,6 +210,19 @@ def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
     return out
 
 
+# KITTI odometry's test sequences 09 and 10 are these raw drives (odometry devkit readme): the same scenes.
+ODOMETRY_TEST_DRIVES = {"2011_09_30_drive_0033_sync": "09", "2011_09_30_drive_0034_sync": "10"}
+
+
+def test_scene(drive: str) -> str | None:
+    """Why a drive is a test scene (of the Eigen depth split or, as a raw drive, of the odometry benchmark)."""
+    if drive in eigen_test():
+        return f"Eigen test drive {drive.removesuffix('_sync')}"
+    if drive in ODOMETRY_TEST_DRIVES:
+        return f"raw drive of KITTI odometry test sequence {ODOMETRY_TEST_DRIVES[drive]}"
+    return None
+
+
 # --- sequences -----------------------------------------------------------------------------------------
 
 
@@ -254,7 +267,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         depth_full_size=size if velo_P is not None else None,
         extra_depth_sizes={**({"depth_eigen": size} if velo_P is not None else {}),
                            **({"depth_annotated": size} if has_annotated else {})},
-        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam})
+        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=test_scene(drive.name))
 
 
 def find_drives(paths: list[Path]) -> list[Path]:

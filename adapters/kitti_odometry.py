@@ -23,7 +23,7 @@ from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, Sequ
                            read_split_list, read_table, fixed_triplet_dt)
 
 NAME = "kitti-odometry"
-VERSION = "1"
+VERSION = "2"  # 2: scene facts (test_scene, derived_from)
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
@@ -36,7 +36,7 @@ SEQUENCE = re.compile(r"^\d\d$")
 TEST_LISTS = {"09": "test_files_09.txt", "10": "test_files_10.txt"}  # the pose table's sequences
 ROTATION_TOLERANCE = 1e-3  # the files carry 7 significant digits
 # The KITTI raw drive (and its frame range) each posed sequence was cut from, per the odometry devkit. Several
-# are Eigen test drives (00, 04, 05, 07): kept as an attribute so a mix can keep them out of depth training.
+# are Eigen test drives (00, 04, 05, 07): test scenes too, so that a mix keeps them out of depth training.
 RAW_DRIVES = {
     "00": ("2011_10_03_drive_0027_sync", 0, 4540), "01": ("2011_10_03_drive_0042_sync", 0, 1100),
     "02": ("2011_10_03_drive_0034_sync", 0, 4660), "03": ("2011_09_26_drive_0067_sync", 0, 800),
@@ -104,6 +104,22 @@ def test_frames(seq: str) -> frozenset[int]:
     return frozenset(frame for _, frame, _ in read_split_list(manifests.split_file("odom", TEST_LISTS[seq])))
 
 
+@lru_cache(maxsize=1)
+def eigen_test_drives() -> frozenset[str]:
+    """The raw drives of the Eigen depth test split (its list's folder names)."""
+    return frozenset(folder.rsplit("/", 1)[-1] for folder, _, _ in read_split_list(manifests.split_file("eigen", "test_files.txt")))
+
+
+def test_scene(seq: str) -> str | None:
+    """Why a sequence is a test scene: an odometry test sequence, or cut from an Eigen test drive."""
+    if seq in TEST_LISTS:
+        return f"KITTI odometry test sequence {seq}"
+    raw = RAW_DRIVES.get(seq)
+    if raw and raw[0] in eigen_test_drives():
+        return f"cut from Eigen test drive {raw[0].removesuffix('_sync')}"
+    return None
+
+
 def load_sequence(folder: Path, cam: int) -> SequenceSource:
     seq = folder.name
     P = projection(folder / "calib.txt", cam)
@@ -137,7 +153,8 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
         # 09 and 10 are test as a whole: the lists name their frames, the scene rule takes the rest too.
         splits={i: "test" for i in test if i < len(frames)}, default_split="test" if test else None,
         extra_attrs={"kitti_sequence": seq, "kitti_camera": cam,
-                     **({"kitti_raw_drive": raw[0], "kitti_raw_frames": list(raw[1:])} if raw else {})})
+                     **({"kitti_raw_drive": raw[0], "kitti_raw_frames": list(raw[1:])} if raw else {})},
+        test_scene=test_scene(seq), derived_from=(f"kitti/{raw[0]}",) if raw else ())
 
 
 def find_sequences(paths: list[Path]) -> list[Path]:

@@ -42,6 +42,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from adapters import kitti  # noqa: E402
 from pipeline import mix as mixmod  # noqa: E402
 from pipeline import shards  # noqa: E402
 from pipeline.ingest import IngestOptions, ingest  # noqa: E402
@@ -252,7 +253,7 @@ PLAN_SHAPE = {  # dataset: (triplets share, sequences) -- roughly the paper's va
 
 def write_manifest_only(data: Path, total: int) -> None:
     """DATA/<dataset>/ folders with ingest.json, frames/triplets.parquet and sequence groups (metadata, no pixels)."""
-    eigen = sorted(mixmod._eigen_test_drives())
+    eigen = sorted(d.removesuffix("_sync") for d in kitti.eigen_test())
     for ds, (share, nseq) in PLAN_SHAPE.items():
         folder = data / ds
         root = zarr.open_group(str(folder / "store.zarr"), mode="w")
@@ -276,7 +277,9 @@ def write_manifest_only(data: Path, total: int) -> None:
             trips.append(pa.table({"dataset": [ds] * len(c), "sequence": [name] * len(c), "prev": c - 1, "center": c,
                                    "next": c + 1, "dt_prev": np.full(len(c), 0.1), "dt_next": np.full(len(c), 0.1),
                                    "split": split[c], "environment": [env] * len(c)}))
-            seqs[name] = {"frames": n, "checksums": {}}
+            test = ds == "kitti" and i < len(eigen) // 4  # what the KITTI adapter records for an Eigen test drive
+            seqs[name] = {"frames": n, "checksums": {}, "test_scene": test,
+                          "test_scene_reason": f"Eigen test drive {eigen[i]}" if test else None, "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
         (folder / "ingest.json").write_text(json.dumps({"dataset": ds, "sequences": seqs}))

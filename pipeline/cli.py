@@ -64,12 +64,10 @@ app.add_typer(ingest_group(run_ingest), name="ingest")
 @app.command()
 def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> folder, or a mix folder.")) -> None:
     """Print a table of what a store holds and write a preview PNG beside it."""
-    from pipeline.inspect import inspect_dataset
+    from pipeline.inspect import inspect_dataset, inspect_mix
 
     try:
         if (path.expanduser() / "mix.json").is_file():
-            from pipeline.mix import inspect_mix
-
             typer.echo(inspect_mix(path.expanduser()))
         else:
             typer.echo(inspect_dataset(path.expanduser()))
@@ -87,7 +85,7 @@ def mix(
     split: str = typer.Option("train", help="train, or val for the validation mix."),
     size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to resize every source to (K follows)."),
     workers: int = typer.Option(2, help="Workers of the local Dask cluster (or threads)."),
-    scheduler: Optional[str] = typer.Option(None, help="threads | a Dask scheduler address (default: a local cluster)."),
+    scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: README, where work runs)."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
     shard_triplets: int = typer.Option(32, help="Triplets per shard file."),
     overwrite: bool = typer.Option(False, help="Replace a complete mix at --out."),

@@ -13,13 +13,17 @@ from typing import Callable, Iterator, Sequence
 from tqdm import tqdm
 
 
+def scheduler_mode(scheduler: str | None, workers: int, many: bool) -> str:
+    """The one default rule (README, "Where work runs"): without --scheduler, a job of many independent tasks
+    (an ingest of several sequences, every mix) runs on a local cluster of `workers` processes when workers > 1;
+    anything else on threads in this process. A given scheduler is used as given."""
+    return scheduler or ("processes" if many and workers > 1 else "threads")
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iterator[object]:
-    """None: threads for one sequence, a local process cluster for many; "threads"; "processes"; or an address.
-
-    Yields a distributed.Client, or None for the in-process thread pool.
-    """
-    mode = scheduler or ("processes" if many and workers > 1 else "threads")
+    """The scheduler_mode's client: a distributed.Client, or None for the in-process thread pool."""
+    mode = scheduler_mode(scheduler, workers, many)
     if mode == "threads":
         yield None
         return
@@ -44,18 +48,18 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
 
 
 @contextlib.contextmanager
-def dask_client_soon(scheduler: str | None, workers: int) -> Iterator[Callable[[], object]]:
+def dask_client_soon(scheduler: str | None, workers: int, many: bool = False) -> Iterator[Callable[[], object]]:
     """dask_client, started in a background thread while the caller goes on: yields a function that waits for
     the client (None for threads) and returns it. A local cluster's start (1.5-3 s) then overlaps the caller's
     own work (the mix's planning) instead of preceding it."""
-    if (scheduler or "threads") == "threads":
+    if scheduler_mode(scheduler, workers, many) == "threads":
         yield lambda: None
         return
     box, ready, done = {}, threading.Event(), threading.Event()
 
     def hold() -> None:
         try:
-            with dask_client(scheduler, workers) as client:
+            with dask_client(scheduler, workers, many) as client:
                 box["client"] = client
                 ready.set()
                 done.wait()

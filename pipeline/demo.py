@@ -38,7 +38,8 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
 
 
 def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
-    from pipeline.mix import inspect_mix, mix
+    from pipeline.inspect import inspect_mix
+    from pipeline.mix import mix
     from pipeline.recipes import variant
 
     echo("[3/7] mix --variant r")

@@ -1,4 +1,5 @@
-"""The project's one input error: what the CLI prints as a single line and exit code 2.
+"""The project's input errors: what the CLI prints as a single line and exit code 2 (any other exception is a bug
+and keeps its traceback).
 
 It lives here, outside adapters/, so that every room (adapters, ingest, mix, evaluation, inference) raises the
 same error without importing another room's code.
@@ -19,4 +20,17 @@ class InputError(Exception):
         super().__init__(f"{where}: {message}")
 
     def __reduce__(self):  # survive pickling across Dask worker processes
-        return InputError, (self.path, self.message, self.line)
+        return type(self), (self.path, self.message, self.line)
+
+
+# Kinds of input error that are also the builtin exception a Python caller would catch for them.
+class MissingInput(InputError, FileNotFoundError):
+    """An input (a dataset folder, a store, a run, a mix) that does not exist or is unfinished."""
+
+
+class ExistingOutput(InputError, FileExistsError):
+    """An output folder that already holds something a run must not overwrite without being told."""
+
+
+class BadValue(InputError, ValueError):
+    """An option or argument out of its range; `path` names the option (e.g. "--split")."""

@@ -45,7 +45,7 @@ class IngestOptions:
     on_error: str = "fail"  # or "skip"
     overwrite: bool = False
     workers: int = 2
-    scheduler: str | None = None  # None: threads in this process; "processes": a local cluster; or an address
+    scheduler: str | None = None  # None: pipeline/cluster.py scheduler_mode (README); "threads"; "processes"; an address
     sequences: list[str] | None = None
     extra: dict = field(default_factory=dict)  # adapter-specific options by name
 
@@ -319,6 +319,7 @@ def _finish(root: zarr.Group, target: Folder, src: SequenceSource, shard_results
         "environment": src.environment, "fps": src.fps, "source": src.source,
         "adapter": adapter.NAME, "adapter_version": adapter.VERSION, "triplet_dt": dt,
         "fingerprint": fingerprint, "skipped_frames": len(errors), **src.extra_attrs, **motion_attrs,
+        "test_scene": src.test_scene is not None, "test_scene_reason": src.test_scene, "derived_from": list(src.derived_from),
     }
     store.finish_sequence(group, timestamps, poses, digests, attrs)
     frames_table = pa.table({
@@ -428,7 +429,9 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
                    "dropped_split_boundary": sum(r["dropped"]["split_boundary"] for r in reports.values()),
                    "dropped_duplicate": sum(r["dropped"].get("duplicate", 0) for r in reports.values())},
         "sequences": {n: {"frames": root[n].attrs["frames"], "checksums": root[n].attrs["checksums"],
-                          "skipped": reports[n]["errors"][:20]} for n in names},
+                          "skipped": reports[n]["errors"][:20],
+                          **{k: root[n].attrs.get(k) for k in ("test_scene", "test_scene_reason", "derived_from")}}
+                      for n in names},
         "seconds": round(seconds, 2),
     }
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import motion
+from pipeline import location, motion
 from pipeline.store import open_store, read_depth, read_ingest_json
 
 
@@ -136,4 +136,25 @@ def inspect_dataset(path: str | Path) -> str:
     if hist is not None:
         lines.append(f"motion histogram: {hist} ({c.get('dropped_duplicate', 0)} triplets with a repeated frame "
                      f"dropped, not in it)")
+    return "\n".join(lines)
+
+
+def inspect_mix(path: str | Path, storage_options: dict | None = None) -> str:
+    """What `simvodis-data inspect` prints for a mix folder."""
+    from pipeline.mix.folder import mix_url, read_mix_json
+
+    info = read_mix_json(path, storage_options)
+    fs, root = location.fs_of(mix_url(path), storage_options)
+    M = info["triplets"]
+    rgb_bytes = fs.du(location.join(root, "triplets.zarr", "rgb"))
+    W, H = info["size"]
+    lines = [f"{path}: {info['recipe']['name']} mix of {M} {info['split']} triplets, seed {info['seed']}, "
+             f"{info['shards']} shards of {info['shard_triplets']}, {W}x{H}, {info['codec']}",
+             f"bytes/triplet: {rgb_bytes / max(M, 1):,.0f} stored ({3 * W * H * 3:,} raw)"]
+    for kind in ("datasets", "environments"):
+        counts = info["counts"][kind]
+        lines.append(f"{kind}: " + ", ".join(f"{k} {v} ({v / max(M, 1):.1%})" for k, v in counts.items()))
+    dropped = info.get("dropped_test_scenes")
+    if dropped:
+        lines.append(f"test scenes left out: {len(dropped)} ({', '.join(dropped[:5])}{', ...' if len(dropped) > 5 else ''})")
     return "\n".join(lines)

@@ -11,11 +11,9 @@ goes on from there.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -25,13 +23,9 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline import augment as augmentation
 from pipeline import location, shards
-from pipeline.errors import InputError
+from pipeline.mix.folder import mix_url, read_mix_json
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
-# Bounds on what mix.json may claim, since it sizes allocations: the epoch order takes 8 bytes a triplet (0.5 GiB
-# at 2**26, ~290 times a variant-a mix), a triplet 9 bytes a pixel (75 MB at 2**23 pixels, 4096 x 2048).
-MAX_TRIPLETS = 2**26
-MAX_PIXELS = 2**23
 
 
 class ShardError(OSError):
@@ -88,9 +82,9 @@ class TripletStream(IterableDataset):
             raise ValueError(f"rank {rank} is not in a world of {world_size}")
         if seed < 0 or batch_size < 1 or shuffle_shards < 1 or read_block < 1:
             raise ValueError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
-        self.path = str(path) if "://" in str(path) else str(Path(path).expanduser())
+        self.path = mix_url(path)
         self.storage_options = storage_options or {}
-        self.info = self._read_info()
+        self.info = read_mix_json(self.path, self.storage_options)
         self.triplets = int(self.info["triplets"])
         self.shard_triplets = int(self.info["shard_triplets"])
         self.size = tuple(self.info["size"])  # W, H
@@ -101,30 +95,6 @@ class TripletStream(IterableDataset):
         self.start = 0  # global position this epoch resumes from
         self._yielded = 0  # samples yielded by the in-process iterator (num_workers=0)
         self._reader = None
-
-    def _read_info(self) -> dict:
-        """mix.json, with every field that sizes an allocation bounded (a crafted file is refused before any)."""
-        fs, path = location.fs_of(f"{self.path.rstrip('/')}/mix.json", self.storage_options)
-        url = f"{self.path.rstrip('/')}/mix.json"
-        try:
-            raw = fs.cat_file(path)
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{self.path}: no mix.json, so not a complete mix") from None
-        try:
-            info = json.loads(raw)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(url, f"not valid JSON ({exc})") from None
-        if not isinstance(info, dict):
-            raise InputError(url, "not a JSON object")
-        for key, lo, hi in (("triplets", 0, MAX_TRIPLETS), ("shard_triplets", 1, 4096)):
-            value = info.get(key)
-            if type(value) is not int or not lo <= value <= hi:
-                raise InputError(url, f"{key} is {value!r}, not an integer within {lo}..{hi}")
-        size = info.get("size")
-        if not (isinstance(size, list) and len(size) == 2 and all(type(v) is int and 1 <= v <= 8192 for v in size)
-                and size[0] * size[1] <= MAX_PIXELS):
-            raise InputError(url, f"size is {size!r}, not [W, H] within 1..8192 and {MAX_PIXELS} pixels")
-        return info
 
     def __getstate__(self) -> dict:
         # Worker processes open the store themselves: zarr's event loop and thread pools do not cross processes.
@@ -215,7 +185,7 @@ class _Reader:
 
     def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int,
                  size: tuple[int, int]):
-        root = f"{path.rstrip('/')}/triplets.zarr"
+        root = location.join(path, "triplets.zarr")
         group = zarr.open_group(root, mode="r", **location.zarr_options(root, storage_options))
         self.root, self.rgb, self.K = root, group["rgb"], group["K"]
         self.S = shard_triplets
@@ -237,7 +207,7 @@ class _Reader:
             self.shards = None
         self.K_cache: dict[int, np.ndarray] = {}
         # Threads hide an object store's latency; on local files they only contend for the GIL.
-        self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if "://" in root else None
+        self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if location.is_url(root) else None
 
     @property
     def layout(self) -> shards.Layout | None:

@@ -57,7 +57,8 @@ def write_sources(data: Path, seed: int = 0) -> Path:
                                    "center": c, "next": c + 1, "dt_prev": np.full(len(c), 0.1),
                                    "dt_next": np.full(len(c), 0.1), "split": ["train"] * len(c),
                                    "environment": ["indoor"] * len(c)}))
-            seqs[name] = {"frames": n, "checksums": {"rgb": digest}}
+            seqs[name] = {"frames": n, "checksums": {"rgb": digest}, "test_scene": False, "test_scene_reason": None,
+                          "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
         (folder / "ingest.json").write_text(json.dumps({"format_version": 1, "dataset": dataset, "sequences": seqs}))

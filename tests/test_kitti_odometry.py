@@ -128,6 +128,14 @@ def test_splits(store):
     assert set(frames[frames.sequence == "00_image_2"].split) == {"train"}
     info = json.loads((store / "ingest.json").read_text())
     assert info["counts"]["sequences"] == 2
+    # The scene facts a mix's leakage guard reads: 09 is an odometry test sequence, 00 was cut from an Eigen test
+    # drive (2011_10_03_drive_0027), so both stay out of training mixes; 08 comes from a training drive.
+    seqs = info["sequences"]
+    assert seqs["09_image_2"]["test_scene"] and "odometry test sequence 09" in seqs["09_image_2"]["test_scene_reason"]
+    assert seqs["00_image_2"]["test_scene"] and seqs["00_image_2"]["derived_from"] == ["kitti/2011_10_03_drive_0027_sync"]
+    assert "cut from Eigen test drive 2011_10_03_drive_0027" in seqs["00_image_2"]["test_scene_reason"]
+    assert group(store, "00_image_2").attrs["test_scene"] is True
+    assert odo.test_scene("08") is None and odo.test_scene("10")
 
 
 # --- real files --------------------------------------------------------------------------------------------

@@ -1,8 +1,8 @@
-"""Mixes (pipeline/mix.py): weights, frames, K, seeded order, leakage guard, schedulers, resume, sizes, S3, CLI.
+"""Mixes (pipeline/mix/): weights, frames, K, seeded order, leakage guard, schedulers, resume, sizes, S3, CLI.
 
 Sources are generated TUM sequences ingested at 64x32. Other "datasets" are copies of that store under
-other folder names, edited where the test needs what no ingest writes (test frames beside train frames, a
-KITTI drive name); the rest of each copy is the ingested store, unchanged.
+other folder names, edited where the test needs what no ingest of TUM writes (test frames beside train frames,
+a KITTI drive name and the test scene its adapter records); the rest of each copy is the ingested store, unchanged.
 """
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ from adapters.base import InputError
 from pipeline import mix as mixmod
 from pipeline.cli import app
 from pipeline.ingest import IngestOptions, ingest
-from pipeline.mix import LeakageError, inspect_mix, mix, plan_mix
+from pipeline.inspect import inspect_mix
+from pipeline.mix import LeakageError, materialize, mix, plan_mix
 from pipeline.normalize import make_plan, transform_K
 from pipeline.recipes import load_recipe, target_counts, variant, variants
 
@@ -50,13 +51,24 @@ def _later_frames(seq: Path, dst: Path, skip: int) -> Path:
 def _copy_dataset(src: Path, dst: Path, rename: dict[str, str] | None = None) -> Path:
     """A copy of an ingested folder under another dataset name (and, optionally, other sequence names)."""
     shutil.copytree(src, dst)
+    info = json.loads((dst / "ingest.json").read_text())
     for old, new in (rename or {}).items():
         (dst / "store.zarr" / old).rename(dst / "store.zarr" / new)
+        info["sequences"][new] = info["sequences"].pop(old)
         for name in ("frames.parquet", "triplets.parquet"):
             t = pq.read_table(dst / name).to_pandas()
             t["sequence"] = t["sequence"].replace(old, new)
             pq.write_table(pa.Table.from_pandas(t, preserve_index=False), dst / name)
+    (dst / "ingest.json").write_text(json.dumps(info))
     return dst
+
+
+def _mark_test_scene(folder: Path, sequence: str, why: str) -> Path:
+    """A sequence its adapter calls a test scene, as ingest records it (the KITTI adapter does so for Eigen drives)."""
+    info = json.loads((folder / "ingest.json").read_text())
+    info["sequences"][sequence].update(test_scene=True, test_scene_reason=why)
+    (folder / "ingest.json").write_text(json.dumps(info))
+    return folder
 
 
 def _mark_test(folder: Path, sequence: str, first: int) -> None:
@@ -79,7 +91,8 @@ def data(tum_sequence, tmp_path_factory) -> Path:
     tum = _ingest([tum_sequence, extra], data)
     _copy_dataset(tum, data / "scannet")
     _mark_test(_copy_dataset(tum, data / "nyu"), tum_sequence.name, 30)
-    _copy_dataset(tum, data / "kitti", {tum_sequence.name: EIGEN_DRIVE})
+    _mark_test_scene(_copy_dataset(tum, data / "kitti", {tum_sequence.name: EIGEN_DRIVE}), EIGEN_DRIVE,
+                     "Eigen test drive 2011_09_26_drive_0002")
     shutil.move(_ingest([extra], root / "val", split="val"), data / "valset")
     shutil.move(_ingest([extra], root / "big", size=(96, 48)), data / "big")
     return data
@@ -226,32 +239,65 @@ def test_leakage_guard_refuses_test_scenes(data, tmp_path):
     assert summary["dropped_test_scenes"] == ["kitti/" + EIGEN_DRIVE, "nyu/rgbd_dataset_freiburg1_gen"]
 
 
-def test_guard_names_odometry_and_its_raw_drives():
-    info = mixmod.SourceInfo("kitti_odom", "x", {}, "", {}, {}, np.zeros(0, np.int8), set())
-    eigen = mixmod._eigen_test_drives()
-    assert len(eigen) == 28
-    assert mixmod.test_scene_reason(info, "09", eigen) and mixmod.test_scene_reason(info, "10_image_2", eigen)
-    assert mixmod.test_scene_reason(info, "08", eigen) is None
-    raw = mixmod.SourceInfo("kitti", "x", {}, "", {}, {}, np.zeros(0, np.int8), set())
-    assert "odometry test sequence 09" in mixmod.test_scene_reason(raw, "2011_09_30_drive_0033_sync_image_02", eigen)
-    assert mixmod.test_scene_reason(raw, "2011_09_30_drive_0028_sync_image_02", eigen) is None
-    # odometry 00 is cut from Eigen test drive 2011_10_03_drive_0027; 08 from a training drive
-    odo = mixmod.SourceInfo("kitti-odometry", "x", {}, "", {}, {}, np.zeros(0, np.int8), set(),
-                            {"00_image_2": "2011_10_03_drive_0027_sync", "08_image_2": "2011_09_30_drive_0028_sync"})
-    assert "cut from Eigen test drive 2011_10_03_drive_0027" in mixmod.test_scene_reason(odo, "00_image_2", eigen)
-    assert mixmod.test_scene_reason(odo, "08_image_2", eigen) is None
+def test_store_without_scene_facts_is_refused_in_one_line(data, tmp_path):
+    """A store ingested before ingest recorded test scenes cannot be guarded: re-ingest it, the error says."""
+    old = _copy_dataset(data / "tum", tmp_path / "data" / "tum")
+    info = json.loads((old / "ingest.json").read_text())
+    for entry in info["sequences"].values():
+        for key in ("test_scene", "test_scene_reason", "derived_from"):
+            del entry[key]
+    (old / "ingest.json").write_text(json.dumps(info))
+    r = recipe_file(tmp_path, '[[source]]\ndataset = "tum"\n')
+    with pytest.raises(InputError, match=r"tum/ingest.json: sequence .* has no test_scene: the store predates scene "
+                                         r"facts; re-ingest it \(`simvodis-data ingest tum ") as err:
+        plan_mix(load_recipe(r), tmp_path / "data")
+    assert "\n" not in str(err.value)
 
 
-def test_raw_drives_read_from_odometry_stores(tmp_path):
-    import fsspec
+TOY = '''
+"""A dataset with a test split of its own, unknown to the mix: scenes 1 and 3 are its benchmark's."""
+import numpy as np
 
-    seq = tmp_path / "store.zarr" / "00_image_2"
-    seq.mkdir(parents=True)
-    (seq / "zarr.json").write_text(json.dumps({"attributes": {"kitti_raw_drive": "2011_10_03_drive_0027_sync"}}))
-    fs = fsspec.filesystem("file")
-    assert mixmod._raw_drives(fs, str(tmp_path), {"adapter": "kitti-odometry"}, ["00_image_2"]) == \
-        {"00_image_2": "2011_10_03_drive_0027_sync"}
-    assert mixmod._raw_drives(fs, str(tmp_path), {"adapter": "kitti"}, ["00_image_2"]) == {}
+from adapters.base import Camera, FrameData, FrameRef, SequenceSource, fixed_triplet_dt
+
+NAME, VERSION, ENVIRONMENT, DEFAULT_TRIPLET_DT = "toyscenes", "1", "indoor", 0.1
+READS, DEPTH_COST, OPTIONS = "nothing: frames are made up", "none", ()
+default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
+
+
+def discover(paths, options):
+    K = np.array([[40.0, 0, 31.5], [0, 40.0, 15.5], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (4, 12, 32, 64, 3), dtype=np.uint8)
+    return [SequenceSource(f"scene{s}", str(paths[0]), Camera(K, (64, 32)), "indoor", 10.0,
+                           [FrameRef(i / 10, f"scene{s}#{i}", key=i) for i in range(12)],
+                           lambda ref, s=s: FrameData(images[s, ref.key]),
+                           test_scene="toy benchmark test scene" if s % 2 else None) for s in range(4)]
+'''
+
+
+def test_a_new_dataset_with_its_own_test_scenes_needs_no_change_in_the_mix(tmp_path, monkeypatch):
+    import textwrap
+
+    import adapters
+
+    (tmp_path / "plugins").mkdir()
+    (tmp_path / "plugins" / "toyscenes.py").write_text(textwrap.dedent(TOY))
+    monkeypatch.setattr(adapters, "__path__", [*adapters.__path__, str(tmp_path / "plugins")])
+    adapters._registry.cache_clear()
+    try:
+        ingest("toyscenes", [tmp_path], tmp_path / "data",
+               IngestOptions(size=(64, 32), triplet_dt=0.1, min_motion=(0.0, 0.0), scheduler="threads"), progress=False)
+    finally:
+        adapters._registry.cache_clear()
+    r = recipe_file(tmp_path, '[[source]]\ndataset = "toyscenes"\n')
+    with pytest.raises(LeakageError) as err:
+        plan_mix(load_recipe(r), tmp_path / "data")
+    assert "toyscenes/scene1: toy benchmark test scene" in str(err.value) and "toyscenes/scene3" in str(err.value)
+    assert "scene0" not in str(err.value)
+    r = recipe_file(tmp_path, 'drop_test_scenes = true\n[[source]]\ndataset = "toyscenes"\n', "drop.toml")
+    plan = plan_mix(load_recipe(r), tmp_path / "data")
+    assert set(plan.manifest.sequence) == {"scene0", "scene2"} and plan.dropped == ["toyscenes/scene1", "toyscenes/scene3"]
 
 
 def test_val_mix_takes_val_triplets_only(data, tmp_path):
@@ -291,17 +337,17 @@ def test_interrupted_mix_resumes_keeping_verified_shards(weighted, data, tmp_pat
     out, _, _ = weighted
     recipe = load_recipe(next(out.parent.glob("*.toml")))
     target = tmp_path / "resume"
-    real = mixmod._shard_task
+    real = materialize.shard_task
 
-    def dies_at_3(*args):
-        if args[2] == 3:
+    def dies_at_3(task):
+        if task.shard == 3:
             raise KeyboardInterrupt("interrupted")
-        return real(*args)
+        return real(task)
 
-    monkeypatch.setattr(mixmod, "_shard_task", dies_at_3)
+    monkeypatch.setattr(materialize, "shard_task", dies_at_3)
     with pytest.raises(KeyboardInterrupt):
         run(recipe, data, target, seed=7, workers=1)
-    monkeypatch.setattr(mixmod, "_shard_task", real)
+    monkeypatch.setattr(materialize, "shard_task", real)
     assert not (target / "mix.json").exists()
     done = {p.name for p in (target / "partial" / "done").iterdir()}
     assert {f"{s:07d}.json" for s in range(3)} <= done and "0000003.json" not in done

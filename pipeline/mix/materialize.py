@@ -1,0 +1,211 @@
+"""Materializing a planned mix: one task per output shard reads its triplets' frames from the source stores and
+writes one shard file; a done marker with the shard's checksum lets an interrupted mix keep what it finished.
+manifest.parquet, then mix.json, are written last."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import dask
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+from pipeline import location, shards
+from pipeline.cluster import dask_client_soon, run_tasks
+from pipeline.errors import BadValue, ExistingOutput
+from pipeline.location import Folder
+from pipeline.mix.folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
+from pipeline.mix.frames import source_frames
+from pipeline.mix.plan import MixPlan, as_recipe, plan_mix
+from pipeline.mix.sources import SourceArray, sha
+from pipeline.recipes import Recipe
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One output shard to build: rows start .. start + len(refs) of the mix at `out`."""
+
+    out: str
+    so: dict
+    shard: int
+    start: int
+    refs: np.ndarray  # (n, 4) int64 of (sequence id, prev, center, next)
+    K: np.ndarray  # (n, 3, 3) of those rows
+    arrays: dict[int, SourceArray]  # sequence id -> its rgb array, for the ids in refs
+    size: tuple[int, int]  # (W, H) of the mix
+    lay: shards.Layout  # of the output rgb array
+    fingerprint: str
+
+
+def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: int = 0, split: str = "train",
+        workers: int = 2, scheduler: str | None = None, size: tuple[int, int] | None = None,
+        storage_options: dict | None = None, shard_triplets: int = shards.MIX_SHARD, overwrite: bool = False,
+        progress: bool = True) -> dict:
+    """Build the mix of `recipe` (a variant name, a recipe file or a Recipe) from DATA into OUT; returns mix.json.
+
+    scheduler: pipeline/cluster.py's rule (None: a local Dask cluster of `workers` processes when workers > 1);
+    "threads"; "processes"; or a scheduler address.
+    """
+    so = storage_options or {}
+    folder = Folder(out, so)
+    if not 1 <= shard_triplets <= 4096:
+        raise BadValue("--shard-triplets", "must be within 1..4096")
+    t0 = time.time()
+    resolved = as_recipe(recipe)
+    # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds).
+    with dask_client_soon(scheduler, workers, many=True) as client, \
+            dask.config.set(scheduler="threads", num_workers=workers):
+        plan = plan_mix(resolved, data, seed, split, size, so)
+        S = shard_triplets
+        plan.manifest["shard"] = plan.manifest["index"] // S
+        fp = _fingerprint(plan, S)
+        resumed, lay = _prepare_out(folder, plan, S, fp, overwrite)
+        tasks = _tasks(folder, plan, S, lay, fp)
+        results = run_tasks(client(), shard_task, [(t,) for t in tasks], weights=[1] * len(tasks), total=len(tasks),
+                            desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
+    buf = pa.BufferOutputStream()
+    pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
+    folder.write(buf.getvalue().to_pybytes(), "manifest.parquet")
+    summary = _summary(resolved, plan, seed, split, S, results, time.time() - t0, resumed)
+    folder.remove("partial")
+    location.remove_temps(folder.fs, folder.path_of("triplets.zarr"))  # a killed earlier run's
+    location.sync_tree(folder.fs, folder.path_of("triplets.zarr"))  # every shard durable before mix.json says so
+    folder.write(json.dumps(summary, indent=1).encode(), "mix.json")
+    return summary
+
+
+def _tasks(folder: Folder, plan: MixPlan, S: int, lay: shards.Layout, fp: str) -> list[ShardTask]:
+    refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy(np.int64)]).astype(np.int64)
+    tasks = []
+    for s in range(math.ceil(len(plan.manifest) / S)):
+        r = refs[s * S:(s + 1) * S]
+        tasks.append(ShardTask(folder.url, folder.options, s, s * S, r, plan.K[s * S:(s + 1) * S],
+                               {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, lay, fp))
+    return tasks
+
+
+def _fingerprint(plan: MixPlan, S: int) -> str:
+    """Everything the stored shards depend on: a rerun with the same fingerprint may keep finished shards."""
+    m = plan.manifest
+    h = hashlib.sha256()
+    for col in ("prev", "center", "next"):
+        h.update(m[col].to_numpy(np.int64).tobytes())
+    h.update("\n".join(plan.groups).encode())
+    h.update(plan.seq_id.tobytes())
+    h.update(plan.K.tobytes())
+    h.update(json.dumps([list(plan.size), S, shards.MIX_CODEC_NAME, plan.sources, FORMAT_VERSION],
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -> tuple[bool, shards.Layout]:
+    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb shard layout."""
+    others = [name for name in out.names() if name not in OUR_NAMES]
+    if others:
+        raise ExistingOutput(out, f"holds other files ({', '.join(others[:5])}); a mix needs its own folder")
+    if out.exists("mix.json"):
+        if not overwrite:
+            raise ExistingOutput(out, "already holds a complete mix; pass --overwrite to replace it")
+        out.remove("mix.json")  # first, so an interrupted overwrite never looks complete
+    M, (W, H) = len(plan.manifest), plan.size
+    zkw = location.zarr_options(out.url, out.options)
+    if out.exists("partial", "plan.json") and json.loads(out.read("partial", "plan.json")).get("fingerprint") == fp:
+        try:
+            rgb = zarr.open_array(out.url_of("triplets.zarr", "rgb"), mode="r", **zkw)
+            if tuple(rgb.shape) == (M, 3, H, W, 3):
+                return True, shards.layout(rgb)
+        except (FileNotFoundError, KeyError, ValueError):
+            pass
+    for name in ("partial", "triplets.zarr", "manifest.parquet"):
+        out.remove(name)
+    out.makedirs("partial", "done")
+    group = zarr.open_group(out.url_of("triplets.zarr"), mode="w", **zkw)
+    rgb = group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
+                             shards=(S, 3, H, W, 3), compressors=shards.MIX_CODEC, fill_value=0,
+                             attributes={"shard_triplets": S})
+    group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0)
+    out.write(json.dumps({"fingerprint": fp}).encode(), "partial", "plan.json")
+    return False, shards.layout(rgb)
+
+
+def shard_task(task: ShardTask) -> dict:
+    """Build (or verify and keep) one output shard. Returns the sha256 of the shard's rgb and K bytes."""
+    folder = Folder(task.out, task.so)
+    marker = ("partial", "done", f"{task.shard:07d}.json")
+    rgb_root = folder.path_of("triplets.zarr", "rgb")
+    K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r+", **location.zarr_options(task.out, task.so))
+    stop = task.start + len(task.refs)
+    if folder.exists(*marker):
+        done = _marker(folder, marker)
+        reader = shards.ShardReader(folder.fs, rgb_root, task.lay, K_out.shape[0])
+        if _verified(done, task.fingerprint, reader, K_out, task.start, stop):
+            return {"rgb": done["rgb"], "K": done["K"], "kept": True}
+    digest = hashlib.sha256()
+    shards.write_shard(folder.fs, rgb_root, task.lay, task.shard, _triplets(task, digest))
+    K = np.ascontiguousarray(task.K, np.float32)
+    # A left-over chunk (damaged, or cut off mid-write) would be read and merged by Zarr for a partial chunk.
+    folder.remove("triplets.zarr", "K", K_out.metadata.encode_chunk_key((task.shard, 0, 0)))
+    K_out[task.start:stop] = K
+    result = {"fingerprint": task.fingerprint, "rgb": digest.hexdigest(), "K": sha(K.tobytes())}
+    # Synced behind, as the shard: a marker lost or emptied by a power loss only means the shard is rebuilt.
+    location.write_whole(folder.fs, folder.path_of(*marker), json.dumps(result).encode(), sync=False)
+    return {"rgb": result["rgb"], "K": result["K"], "kept": False}
+
+
+def _triplets(task: ShardTask, digest):
+    """The shard's triplets, assembled one at a time as the encoder takes them: the raw shard is never whole."""
+    refs, (W, H) = task.refs, task.size
+    frames = {int(sid): source_frames(task.arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), task.size, task.so)
+              for sid in np.unique(refs[:, 0])}
+    triplet = np.empty((3, H, W, 3), np.uint8)
+    for sid, *positions in refs:
+        want, decoded = frames[int(sid)]
+        for j, k in enumerate(np.searchsorted(want, positions)):
+            triplet[j] = decoded[k]  # a frame at a time: 4x cheaper than np.take's fancy copy
+        digest.update(triplet)
+        yield triplet
+
+
+def _marker(folder: Folder, marker: tuple[str, ...]) -> dict:
+    try:
+        done = json.loads(folder.read(*marker))
+    except (OSError, ValueError):  # unreadable (a crash while it was written): the shard is redone
+        return {}
+    return done if isinstance(done, dict) else {}
+
+
+def _verified(done: dict, fp: str, rgb: shards.ShardReader, K: zarr.Array, start: int, stop: int) -> bool:
+    """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
+    if done.get("fingerprint") != fp:
+        return False
+    digest = hashlib.sha256()
+    triplet = np.empty(rgb.lay.chunk_shape, np.uint8)
+    try:
+        for row in range(start, stop):
+            digest.update(rgb.read(row, triplet))
+        return done.get("rgb") == digest.hexdigest() and done.get("K") == sha(np.ascontiguousarray(K[start:stop]).tobytes())
+    except Exception:  # whatever a damaged shard raises on decode (checksum, truncation): rebuild it
+        return False
+
+
+def _summary(recipe: Recipe, plan: MixPlan, seed: int, split: str, S: int, results: list[dict], seconds: float,
+             resumed: bool) -> dict:
+    m = plan.manifest
+    joined = {k: "sha256:" + sha("".join(r[k] for r in results).encode()) for k in ("rgb", "K")}
+    return {
+        "format_version": FORMAT_VERSION, "recipe": recipe.to_dict(), "seed": seed, "split": split,
+        "sources": plan.sources,
+        "counts": {"datasets": {k: int(v) for k, v in m["dataset"].value_counts().sort_index().items()},
+                   "environments": {k: int(v) for k, v in m["environment"].value_counts().sort_index().items()},
+                   "sequences": int(len(plan.groups))},
+        "triplets": int(len(m)), "shard_triplets": S, "shards": len(results), "size": list(plan.size),
+        "resized": plan.resized, "codec": shards.MIX_CODEC_NAME, "checksums": joined,
+        "dropped_test_scenes": plan.dropped, "kept_shards": sum(r["kept"] for r in results),
+        "resumed": resumed, "seconds": round(seconds, 2),
+    }

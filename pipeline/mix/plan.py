@@ -1,0 +1,196 @@
+"""Planning a mix, a Dask dataframe job: every source's triplets.parquet is read, filtered to the split, checked
+against frames.parquet, weighted by the recipe and put in the seeded order (pipeline/mix/order.py); the leakage
+guard (pipeline/mix/guard.py) refuses any plan that would hold a frame of a test scene."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline import location
+from pipeline.errors import BadValue, InputError, MissingInput
+from pipeline.mix import guard, order
+from pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
+from pipeline.normalize import make_plan, transform_K
+from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
+
+SPLITS = ("train", "val")
+COLUMNS = ["sequence", "prev", "center", "next", "split", "environment"]
+CHECKED_META = pd.DataFrame({"entry": pd.Series(dtype="int64"), "dataset": pd.Series(dtype="object"),
+                             "sequence": pd.Series(dtype="object"), "prev": pd.Series(dtype="int64"),
+                             "center": pd.Series(dtype="int64"), "next": pd.Series(dtype="int64"),
+                             "environment": pd.Series(dtype="object"), "ident": pd.Series(dtype="uint64"),
+                             "sel": pd.Series(dtype="uint64")})
+
+
+@dataclass
+class MixPlan:
+    manifest: pd.DataFrame  # MANIFEST_COLUMNS, in stored order
+    K: np.ndarray  # (M, 3, 3) float32, for `size`
+    size: tuple[int, int]  # (W, H) of the mix
+    groups: list[str]  # url of each source sequence group; manifest row -> groups[seq_id[row]]
+    arrays: list[SourceArray]  # the rgb array of each group
+    seq_id: np.ndarray  # (M,) int32
+    sources: dict  # per dataset: ingest.json checksum and the used sequences' rgb checksums
+    dropped: list[str]  # test scenes left out (drop_test_scenes)
+    resized: bool
+
+
+def as_recipe(recipe: str | Path | Recipe) -> Recipe:
+    """A Recipe, a shipped variant's name, or a recipe file."""
+    if isinstance(recipe, Recipe):
+        return recipe
+    if (RECIPES / f"{recipe}.toml").is_file() and not Path(recipe).exists():
+        return variant(str(recipe))
+    return load_recipe(recipe)
+
+
+def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split: str = "train",
+             size: tuple[int, int] | None = None, storage_options: dict | None = None) -> MixPlan:
+    """Select, check, weight and order the triplets of a mix (runs on the current Dask scheduler)."""
+    recipe = as_recipe(recipe)
+    so = storage_options or {}
+    data = str(data)
+    if split not in SPLITS:
+        raise BadValue("--split", f"must be one of {', '.join(SPLITS)}")
+    label = f"{recipe.kind} {recipe.name}"
+    infos = _open_sources(recipe, data, so, label)
+    names = _select(recipe, infos)
+    leaks = guard.test_scenes(recipe, infos, names)
+    dropped = []
+    if recipe.drop_test_scenes and leaks:
+        dropped = sorted(f"{ds}/{q}" for ds, q in leaks)
+        names = [[q for q in seqs if (s.dataset, q) not in leaks] for s, seqs in zip(recipe.sources, names)]
+    sel_salt, order_salt = order.salt(seed, "select"), order.salt(seed, "order")
+    parts = [_read_entry(i, infos[s.dataset], seqs, split, so, sel_salt)
+             for i, (s, seqs) in enumerate(zip(recipe.sources, names)) if seqs]
+    if not parts:
+        raise BadValue(label, "selects no sequences")
+    import dask.dataframe as dd  # here, not at the top: shard tasks in worker processes need none of it
+
+    checked = dd.concat(parts).persist()
+    per_seq = checked.groupby(["entry", "dataset", "sequence"]).size().compute()
+    counts = {(ds, q): int(c) for (_, ds, q), c in per_seq.items()}
+    live = {k: why for k, why in leaks.items() if counts.get(k, 0) > 0}
+    if live and not recipe.drop_test_scenes:
+        raise guard.refuse(label, live, counts)
+    ordered = _weighted_order(recipe, checked, per_seq, order_salt)
+    if len(ordered) == 0:
+        raise BadValue(label, f"selects no {split} triplets")
+    return _finish_plan(ordered, infos, size, so, dropped)
+
+
+def _open_sources(recipe: Recipe, data: str, so: dict, label: str) -> dict[str, SourceInfo]:
+    infos, missing = {}, []
+    for ds in dict.fromkeys(s.dataset for s in recipe.sources):
+        try:
+            infos[ds] = open_source(data, ds, so, label)
+        except MissingInput as exc:  # name every dataset still to ingest, not only the first
+            missing.append(exc.message)
+    if missing:
+        raise MissingInput(data, "\n".join(missing))
+    return infos
+
+
+def _weighted_order(recipe: Recipe, checked, per_seq: pd.Series, order_salt: np.uint64) -> pd.DataFrame:
+    """Every triplet as many times as its source's weight asks, in the seeded order."""
+    available = [int(per_seq[per_seq.index.get_level_values(0) == i].sum()) for i in range(len(recipe.sources))]
+    targets = target_counts(list(recipe.sources), available)
+    base = {i: (t // n if n else 0) for i, (t, n) in enumerate(zip(targets, available))}
+    extra = {i: t - base[i] * n for i, (t, n) in enumerate(zip(targets, available)) if n and t - base[i] * n}
+    threshold = order.thresholds(checked, extra)
+    meta = CHECKED_META.drop(columns=["sel"]).assign(copy=pd.Series(dtype="int64"), key=pd.Series(dtype="int64"))
+    ordered = checked.map_partitions(order.expand, base, threshold, order_salt, meta=meta).sort_values("key").compute()
+    if len(ordered) != sum(targets):
+        raise RuntimeError(f"planned {len(ordered)} triplets, the recipe asks for {sum(targets)}")
+    if ordered["key"].duplicated().any():  # a 64-bit collision: break the tie by identity, still seed-pure
+        ordered = ordered.sort_values(["key", "dataset", "sequence", "center", "copy"], kind="stable")
+    return ordered.reset_index(drop=True)
+
+
+def _select(recipe: Recipe, infos: dict[str, SourceInfo]) -> list[list[str]]:
+    """Sequence names of each recipe source; two sources may not both take a sequence."""
+    names = [s.matches(infos[s.dataset].sequences) for s in recipe.sources]
+    seen: dict[tuple[str, str], int] = {}
+    for i, (s, seqs) in enumerate(zip(recipe.sources, names)):
+        for q in seqs:
+            if (s.dataset, q) in seen:
+                raise BadValue(f"{recipe.kind} {recipe.name}", f"sources #{seen[(s.dataset, q)] + 1} and #{i + 1} "
+                               f"both take {s.dataset}/{q}; a triplet's weight must come from one source")
+            seen[(s.dataset, q)] = i
+    return names
+
+
+def _read_entry(entry: int, info: SourceInfo, sequences: list[str], split: str, so: dict, sel_salt: np.uint64):
+    import dask.dataframe as dd
+
+    url = location.join(info.url, "triplets.parquet")
+    try:
+        df = dd.read_parquet(url, columns=COLUMNS, filters=[("split", "==", split), ("sequence", "in", sequences)],
+                             storage_options=so or None)
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(url, f"cannot read triplets: {exc}") from None
+    return df.map_partitions(_checked, entry, info.url, info.dataset, info.offsets, info.lengths, info.splits, split,
+                             sel_salt, meta=CHECKED_META)
+
+
+def _checked(df: pd.DataFrame, entry: int, info_url: str, dataset: str, offsets: dict, lengths: dict,
+             splits: np.ndarray, split: str, sel_salt: np.uint64) -> pd.DataFrame:
+    """Triplets of one partition, checked against frames.parquet, with their identity and selection hashes."""
+    if df.empty:
+        return CHECKED_META.copy()
+    where = location.join(info_url, "triplets.parquet")
+    seq = df["sequence"].astype(str)
+    unknown = ~seq.isin(list(lengths))
+    if unknown.any():
+        raise InputError(where, f"triplet of sequence {seq[unknown].iloc[0]!r}, which frames.parquet does not list")
+    off = seq.map(offsets).to_numpy(np.int64)
+    n = seq.map(lengths).to_numpy(np.int64)
+    idx = df[["prev", "center", "next"]].to_numpy(np.int64)
+    if ((idx < 0) | (idx >= n[:, None])).any():
+        r = int(np.argmax(((idx < 0) | (idx >= n[:, None])).any(axis=1)))
+        raise InputError(where, f"triplet {seq.iloc[r]} {idx[r].tolist()} points past the sequence's {n[r]} frames")
+    if not ((idx[:, 0] < idx[:, 1]) & (idx[:, 1] < idx[:, 2])).all():
+        r = int(np.argmin((idx[:, 0] < idx[:, 1]) & (idx[:, 1] < idx[:, 2])))
+        raise InputError(where, f"triplet {seq.iloc[r]} {idx[r].tolist()} is not in time order")
+    # Only triplets whose three frames are all in the split: the split column says so, frames.parquet decides.
+    keep = (splits[off[:, None] + idx] == SPLIT_CODES[split]).all(axis=1)
+    df, seq, idx = df[keep], seq[keep], idx[keep]
+    h = order.identity(dataset, seq, idx)
+    return pd.DataFrame({"entry": np.full(len(df), entry, np.int64), "dataset": dataset, "sequence": seq.to_numpy(object),
+                         "prev": idx[:, 0], "center": idx[:, 1], "next": idx[:, 2],
+                         "environment": df["environment"].astype(str).to_numpy(object), "ident": h,
+                         "sel": order.mix64(h ^ sel_salt)}, index=df.index)
+
+
+def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tuple[int, int] | None, so: dict,
+                 dropped: list[str]) -> MixPlan:
+    """Sizes, K per triplet and the source checksums of the sequences the mix uses."""
+    pairs = ordered[["dataset", "sequence"]].drop_duplicates().sort_values(["dataset", "sequence"])
+    groups = [location.join(infos[ds].url, "store.zarr", q) for ds, q in pairs.itertuples(index=False)]
+    lengths = [infos[ds].lengths[q] for ds, q in pairs.itertuples(index=False)]
+    metas, rgbs = sequence_metas(groups, so, lengths)
+    Ks = [np.array(attrs["K"], np.float64) for attrs in metas]
+    sizes = [tuple(attrs["size"]) for attrs in metas]
+    arrays = [SourceArray(location.join(g, "rgb"), infos[ds].url, f"{q}/rgb", n, size, layout_of(rgb, g))
+              for g, (ds, q), n, size, rgb in zip(groups, pairs.itertuples(index=False), lengths, sizes, rgbs)]
+    sources: dict = {}
+    for (ds, q), attrs in zip(pairs.itertuples(index=False), metas):
+        entry = sources.setdefault(ds, {"ingest_json": infos[ds].ingest_sha, "sequences": {}})
+        entry["sequences"][q] = attrs.get("checksums", {}).get("rgb")
+    if size is None and len(set(sizes)) > 1:
+        found = sorted({f"{w}x{h}" for w, h in sizes})
+        raise BadValue("--size", f"the sources have different sizes ({', '.join(found)}); ingest them at one size "
+                       "or pass --size WxH to resize them (K follows)")
+    target = tuple(size) if size is not None else sizes[0]
+    Kt = np.stack([transform_K(K, make_plan(s, target, "resize")) if s != target else K for K, s in zip(Ks, sizes)])
+    seq_id = pd.MultiIndex.from_frame(pairs).get_indexer(pd.MultiIndex.from_frame(ordered[["dataset", "sequence"]]))
+    M = len(ordered)
+    manifest = pd.DataFrame({"index": np.arange(M, dtype=np.int64), "dataset": ordered["dataset"].astype(str),
+                             "sequence": ordered["sequence"].astype(str), "prev": ordered["prev"].astype(np.int64),
+                             "center": ordered["center"].astype(np.int64), "next": ordered["next"].astype(np.int64),
+                             "environment": ordered["environment"].astype(str), "shard": np.zeros(M, np.int64)})
+    return MixPlan(manifest, Kt[seq_id].astype(np.float32), target, groups, arrays, seq_id.astype(np.int32), sources,
+                   dropped, any(s != target for s in sizes))
