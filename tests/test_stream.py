@@ -400,7 +400,7 @@ def test_ddp_two_processes(mix, tmp_path):
 
 
 @pytest.mark.parametrize("codecs, native", [
-    ([BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"), Crc32cCodec()], True),  # pipeline/mix.py's
+    ([BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"), Crc32cCodec()], True),  # pipeline/mix/'s
     ([], True),  # uncompressed, no checksum
     ([GzipCodec(level=1), Crc32cCodec()], False),  # not a chain pipeline/shards.py decodes: read through Zarr
 ])
@@ -458,7 +458,7 @@ def test_corrupt_shard_in_worker_raises(mix, tmp_path):
 
 @pytest.fixture(scope="session")
 def tum_mix(tum_store, tmp_path_factory):
-    """A mix made by pipeline/mix.py from the generated TUM store (640x192), shards of 8."""
+    """A mix made by pipeline/mix/ from the generated TUM store (640x192), shards of 8."""
     from pipeline.mix import mix
 
     root = tmp_path_factory.mktemp("tum_mix")

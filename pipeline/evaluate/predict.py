@@ -101,5 +101,5 @@ def training_size(checkpoint: Path) -> tuple[int, int] | None:
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if img.shape[1::-1] == tuple(size):
         return img
-    shrink = img.shape[1] > size[0]  # as pipeline/mix.py resizes a store to a mix's size
+    shrink = img.shape[1] > size[0]  # as pipeline/mix/frames.py resizes a store to a mix's size
     return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
