@@ -11,6 +11,8 @@ import importlib
 import pkgutil
 from types import ModuleType
 
+from pipeline.errors import UnknownName
+
 _SHARED = {"base", "recording"}  # helpers the adapters share, not adapters
 
 
@@ -38,5 +40,5 @@ def get(name: str) -> ModuleType:
     """The adapter module registered as `name`; a clear error listing the known ones otherwise."""
     registry = _registry()
     if name not in registry:
-        raise KeyError(f"unknown dataset {name!r}; known: {', '.join(sorted(registry))}")
+        raise UnknownName(f"unknown dataset {name!r}; known: {', '.join(sorted(registry))}")
     return registry[name]

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from pipeline.errors import InputError  # noqa: F401  (re-exported: adapters raise it)
+from pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
 
 # Untrusted headers size allocations: everything below is checked before anything is allocated from it.
 MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)
@@ -377,11 +377,11 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     """`fx,fy,cx,cy` as given on the command line."""
     parts = text.split(",")
     if len(parts) != 4:
-        raise ValueError(f"--intrinsics wants fx,fy,cx,cy (4 numbers), got {text!r}")
+        raise UsageError(f"--intrinsics wants fx,fy,cx,cy (4 numbers), got {text!r}")
     try:
         fx, fy, cx, cy = (float(p) for p in parts)
     except ValueError:
-        raise ValueError(f"--intrinsics wants numbers, got {text!r}") from None
+        raise UsageError(f"--intrinsics wants numbers, got {text!r}") from None
     return fx, fy, cx, cy
 
 
@@ -393,9 +393,9 @@ def parse_cameras(value) -> list[int]:
     try:
         cams = sorted({int(c) for c in items})
     except ValueError:
-        raise ValueError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
+        raise UsageError(f"--cameras wants a list of 2 and 3, e.g. 2,3; got {value!r}") from None
     if not cams or any(c not in (2, 3) for c in cams):
-        raise ValueError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
+        raise UsageError(f"--cameras takes the colour cameras 2 and 3, got {value!r}")
     return cams
 
 

@@ -28,6 +28,7 @@ from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, 
                            read_image)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 natural_key, recording_options, safe_name, sequence_names, user_camera)
+from pipeline.errors import UsageError
 
 NAME = "folder"
 VERSION = "1"
@@ -80,7 +81,7 @@ def timestamps(folder: Path, images: list[Path], fps: float | None) -> tuple[lis
     if fps is not None:
         fps = float(fps)
         if not (np.isfinite(fps) and fps > 0):
-            raise ValueError(f"--fps must be a positive frame rate, got {fps}")
+            raise UsageError(f"--fps must be a positive frame rate, got {fps}")
         return images, np.arange(len(images)) / fps, fps
     times = name_times([p.stem for p in images])
     if times is None:

@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from adapters.base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
+from pipeline.errors import UsageError
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
 DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)
@@ -61,7 +62,7 @@ def sequence_names(paths: list[Path], name: Callable[[Path], str], longer: Calla
 def environment_of(options: dict) -> str:
     env = options.get("environment") or DEFAULT_ENVIRONMENT
     if env not in TRIPLET_DT:
-        raise ValueError(f"--environment must be indoor or outdoor, got {env!r}")
+        raise UsageError(f"--environment must be indoor or outdoor, got {env!r}")
     return env
 
 
@@ -74,7 +75,7 @@ def min_flow_of(options: dict) -> float:
     value = options.get("min_flow")
     value = DEFAULT_MIN_FLOW if value is None else float(value)
     if not np.isfinite(value) or value < 0:
-        raise ValueError(f"--min-flow must be 0 or more pixels, got {value}")
+        raise UsageError(f"--min-flow must be 0 or more pixels, got {value}")
     return value
 
 
@@ -92,11 +93,11 @@ def user_camera(size: tuple[int, int], options: dict, source: str | os.PathLike)
         raise InputError(source, "the camera is unknown: pass --intrinsics fx,fy,cx,cy (source pixels), "
                                  "--calib FILE (OpenCV YAML/XML or JSON) or --fov DEGREES (horizontal, approximate)")
     if len(given) > 1:
-        raise ValueError(f"give one of --intrinsics, --calib, --fov, not {' and '.join('--' + g for g in given)}")
+        raise UsageError(f"give one of --intrinsics, --calib, --fov, not {' and '.join('--' + g for g in given)}")
     if given[0] == "intrinsics":
         K = intrinsics_matrix(*parse_intrinsics(options["intrinsics"]))
         if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
-            raise ValueError(f"--intrinsics wants positive focal lengths, got {options['intrinsics']!r}")
+            raise UsageError(f"--intrinsics wants positive focal lengths, got {options['intrinsics']!r}")
         return Camera(K, size)
     if given[0] == "calib":
         K, dist, calib_size = read_calibration(options["calib"])
@@ -106,7 +107,7 @@ def user_camera(size: tuple[int, int], options: dict, source: str | os.PathLike)
         return Camera(K, size, dist)
     fov = float(options["fov"])
     if not 1.0 <= fov <= 179.0:
-        raise ValueError(f"--fov is the horizontal field of view in degrees (1 to 179), got {fov}")
+        raise UsageError(f"--fov is the horizontal field of view in degrees (1 to 179), got {fov}")
     W, H = size
     f = (W / 2) / np.tan(np.radians(fov) / 2)  # the image spans W pixels edge to edge
     print(f"warning: {source}: K from --fov {fov:g} is approximate (square pixels, principal point at the "

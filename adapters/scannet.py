@@ -24,6 +24,7 @@ import numpy as np
 
 from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
                            read_number_rows, read_rgb, read_uint16, register_depth, fixed_triplet_dt)
+from pipeline.errors import UsageError
 
 NAME = "scannet"
 VERSION = "1"
@@ -177,7 +178,7 @@ def _decode_color(blob: bytes, where: str, size: tuple[int, int]) -> np.ndarray:
 def depth_mode(options: dict) -> str:
     mode = options.get("depth") or DEPTH_MODES[0]
     if mode not in DEPTH_MODES:
-        raise ValueError(f"--depth must be one of {', '.join(DEPTH_MODES)}, got {mode!r}")
+        raise UsageError(f"--depth must be one of {', '.join(DEPTH_MODES)}, got {mode!r}")
     return mode
 
 

@@ -18,7 +18,7 @@ import torch
 
 from model.network import SimVODIS
 from model.train import TrainConfig
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 
 RUN_FILE = "run.json"
 LAST = Path("checkpoints") / "last.pt"
@@ -39,7 +39,7 @@ def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None
     """The checkpoint file named by exactly one of a run folder (its newest checkpoint that loads, see
     `newest_loadable`) or a file."""
     if (run is None) == (checkpoint is None):
-        raise ValueError("give one of --run RUN or --checkpoint FILE")
+        raise UsageError("give one of --run RUN or --checkpoint FILE")
     if checkpoint is not None:
         path = Path(checkpoint).expanduser()
         if not path.is_file():

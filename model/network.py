@@ -22,6 +22,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from model.geometry import disp_to_depth, transformation_from_parameters
+from pipeline.errors import MissingInput, UsageError
 
 FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
 COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
@@ -47,7 +48,8 @@ def coco_weights_path() -> str:
 
 def _load_state_dict(path: str) -> dict:
     if not os.path.isfile(path):
-        raise FileNotFoundError(
+        raise MissingInput(
+            "",
             f"Mask R-CNN weights not found at {path}. Download them on a machine with internet:\n"
             f"  python -c \"import torchvision; torchvision.models.detection.maskrcnn_resnet50_fpn("
             f"weights='COCO_V1')\"\n"
@@ -67,7 +69,7 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
         return model
     if weights == "coco":
         if backbone != "resnet50":
-            raise ValueError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
+            raise UsageError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
                              "pass a state-dict path or pretrained=False")
         weights = coco_weights_path()
     model.load_state_dict(_load_state_dict(weights))
@@ -107,7 +109,7 @@ class PoseBranch(nn.Module):
     def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """feats (B, 768, h, w) -> axis-angle (B, 2, 3), translation (B, 2, 3)."""
         if min(feats.shape[-2:]) <= self.shrink:
-            raise ValueError(f"pose feature map {tuple(feats.shape[-2:])} too small for "
+            raise UsageError(f"pose feature map {tuple(feats.shape[-2:])} too small for "
                              f"unpadded kernels (needs > {self.shrink} px); use larger frames")
         # The 0.01 keeps initial poses near identity so early warps are sensible.
         out = 0.01 * self.net(feats).mean((2, 3)).view(-1, 2, 6)
@@ -149,9 +151,9 @@ class SimVODIS(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         if cfg.pose_level not in ("p2", "p3"):
-            raise ValueError("pose_level must be 'p2' or 'p3'")
+            raise UsageError("pose_level must be 'p2' or 'p3'")
         if cfg.scales not in (1, 4):
-            raise ValueError("scales must be 1 or 4")
+            raise UsageError("scales must be 1 or 4")
         self.cfg = cfg
         self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights)
         self.maskrcnn.requires_grad_(False)

@@ -7,18 +7,19 @@ from typing import List, Optional
 
 import typer
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from pipeline.ingest_cli import group as ingest_group
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
 
-USER_ERRORS = (InputError, ValueError, KeyError, FileNotFoundError, FileExistsError)
+# Only the project's input errors (pipeline/errors.py) become one line and exit code 2: any other exception is a
+# bug and keeps its traceback (exit code 1).
+USER_ERRORS = (InputError,)
 
 
-def fail(exc: BaseException) -> None:
-    msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-    typer.echo(f"error: {msg}", err=True)
+def fail(exc: InputError) -> None:
+    typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(2)
 
 
@@ -29,9 +30,9 @@ def _storage_options(text: str | None) -> dict | None:
     try:
         options = json.loads(text) if text else None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"--storage-options is not JSON: {exc}") from None
+        raise UsageError(f"--storage-options is not JSON: {exc}") from None
     if options is not None and not isinstance(options, dict):
-        raise ValueError("--storage-options must be a JSON object")
+        raise UsageError("--storage-options must be a JSON object")
     return options
 
 
@@ -39,7 +40,7 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
                split: str, min_motion: str, on_error: str, overwrite: bool, workers: int, scheduler: Optional[str],
                sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
     """`ingest DATASET PATHS...` (pipeline/ingest_cli.py builds one per adapter, with the adapter's options)."""
-    from pipeline.ingest import IngestOptions, StoreExistsError, dataset_dir, ingest
+    from pipeline.ingest import IngestOptions, dataset_dir, ingest
     from pipeline.normalize import parse_size
 
     try:
@@ -50,7 +51,7 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
                                 extra={k: v for k, v in extra.items() if v is not None})
         summary = ingest(dataset, paths, out, options, progress=not quiet,
                          storage_options=_storage_options(storage_options))
-    except (*USER_ERRORS, StoreExistsError) as exc:
+    except USER_ERRORS as exc:
         fail(exc)
     c = summary["counts"]
     typer.echo(f"{dataset_dir(out, dataset)}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
@@ -98,7 +99,7 @@ def mix(
 
     try:
         if (variant is None) == (recipe is None):
-            raise ValueError("give one of --variant NAME or --recipe FILE")
+            raise UsageError("give one of --variant NAME or --recipe FILE")
         options = _storage_options(storage_options)
         summary = run_mix(shipped(variant) if variant else recipe, data, out, seed=seed, split=split, workers=workers, scheduler=scheduler,
                           size=parse_size(size) if size else None, storage_options=options,
@@ -151,10 +152,10 @@ def train(
                 checkpoint_every=checkpoint_every, log_every=log_every)
         else:
             if not mix or not out:
-                raise ValueError("give --mix MIX and --out RUN (or --resume RUN)")
+                raise UsageError("give --mix MIX and --out RUN (or --resume RUN)")
             kernels = tuple(int(k) for k in pose_kernels.split(","))
             if len(kernels) != 4:
-                raise ValueError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
+                raise UsageError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
             mix_path, val_path, config = mix, val_mix, TrainConfig(
                 run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
@@ -206,7 +207,7 @@ def infer(
                                max_detections=max_detections, device=device, batch_size=batch_size, rerun=rerun,
                                overwrite=overwrite, progress=not quiet)
         summary = run_infer(source, out, options)
-    except (*USER_ERRORS, ImportError) as exc:
+    except USER_ERRORS as exc:
         fail(exc)
     typer.echo(f"{out}: {summary['frames']} frames ({summary['triplets']} triplets), {summary['detections']} "
                f"detections, {summary['frames_per_s']:.2f} frames/s on {summary['device']}")

@@ -34,6 +34,7 @@ from pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
 from pipeline.infer_source import Source, open_source
 from pipeline.trajectory import chain_camera_to_world, steps_from_triplets
 from pipeline.triplets import GAP_TOLERANCE
+from pipeline.errors import ExistingOutput, UsageError
 
 TOOL = "simvodis-data infer"
 MARKER = ".simvodis-infer"  # in OUT.partial: the folder is infer's own, so a rerun may remove it
@@ -142,7 +143,7 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
         _import_rerun()
     src = open_source(source, options.sequence, options.size, options.fit, options.camera)
     if src.path.resolve().is_relative_to(out.resolve()):
-        raise ValueError(f"{src.path}: lies inside the output folder {out}; give another --out")
+        raise UsageError(f"{src.path}: lies inside the output folder {out}; give another --out")
     dt = float(options.triplet_dt) if options.triplet_dt is not None else src.default_dt
     rows = src.sample(dt)
     trained = load_trained(find_checkpoint(options.run, options.checkpoint), pick_device(options.device))
@@ -229,22 +230,22 @@ def _sampled_rate(src: Source, rows: np.ndarray) -> float:
 
 def _check_options(options: InferOptions) -> None:
     if options.batch_size < 1:
-        raise ValueError(f"--batch-size must be 1 or more, got {options.batch_size}")
+        raise UsageError(f"--batch-size must be 1 or more, got {options.batch_size}")
     if not 0.0 <= options.score <= 1.0:
-        raise ValueError(f"--score must be between 0 and 1, got {options.score}")
+        raise UsageError(f"--score must be between 0 and 1, got {options.score}")
     if options.max_detections < 1:
-        raise ValueError(f"max_detections must be 1 or more, got {options.max_detections}")
+        raise UsageError(f"max_detections must be 1 or more, got {options.max_detections}")
     if options.device not in ("auto", "cpu") and not str(options.device).startswith("cuda"):
-        raise ValueError(f"--device must be auto, cpu or cuda[:N], got {options.device!r}")
+        raise UsageError(f"--device must be auto, cpu or cuda[:N], got {options.device!r}")
     if str(options.device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {options.device}: no CUDA device here")
+        raise UsageError(f"--device {options.device}: no CUDA device here")
 
 
 def _import_rerun() -> None:
     try:
         import rerun  # noqa: F401
     except ImportError:
-        raise ImportError("--rerun needs rerun-sdk, the optional extra `rerun`: "
+        raise UsageError("--rerun needs rerun-sdk, the optional extra `rerun`: "
                           "pip install 'simvodis-data[rerun]'") from None
 
 
@@ -260,25 +261,25 @@ def _refuse_existing(out: Path, overwrite: bool) -> None:
     if not out.exists():
         return
     if not out.is_dir():
-        raise ValueError(f"{out}: exists and is not a folder")
+        raise UsageError(f"{out}: exists and is not a folder")
     if not overwrite:
-        raise FileExistsError(f"{out}: already exists; pass --overwrite to replace it")
+        raise ExistingOutput(out, "already exists; pass --overwrite to replace it")
     if any(out.iterdir()) and not _is_ours(out):
-        raise ValueError(f"{out}: holds files infer did not write; move them away or give another --out")
+        raise UsageError(f"{out}: holds files infer did not write; move them away or give another --out")
 
 
 def _refuse_existing_file(path: Path, overwrite: bool) -> None:
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: already exists; pass --overwrite to replace it")
+        raise ExistingOutput(path, "already exists; pass --overwrite to replace it")
     if path.is_dir():
-        raise ValueError(f"{path}: is a folder; --rerun wants a file name (FILE.rrd)")
+        raise UsageError(f"{path}: is a folder; --rerun wants a file name (FILE.rrd)")
 
 
 def _fresh_partial(partial: Path) -> None:
     """An empty OUT.partial marked as infer's; one left by an interrupted run is removed, anything else refused."""
     if partial.exists():
         if not (partial / MARKER).is_file():
-            raise ValueError(f"{partial}: exists and infer did not make it; move it away")
+            raise UsageError(f"{partial}: exists and infer did not make it; move it away")
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
     (partial / MARKER).write_text("written by simvodis-data infer; complete when renamed without .partial\n")

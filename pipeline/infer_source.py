@@ -17,7 +17,7 @@ import zarr
 
 import adapters
 from pipeline import shards, store
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from pipeline.normalize import Normalizer
 from pipeline.triplets import sample_frames
 
@@ -45,7 +45,7 @@ class Source:
     def sample(self, dt: float) -> np.ndarray:
         """Indices of the frames one triplet step apart; an InputError when fewer than three are left."""
         if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"--triplet-dt must be a positive number of seconds, got {dt}")
+            raise UsageError(f"--triplet-dt must be a positive number of seconds, got {dt}")
         rows = sample_frames(self.timestamps, dt)
         if len(rows) < MIN_FRAMES:
             span = float(self.timestamps[-1] - self.timestamps[0])
@@ -64,11 +64,11 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
     if (path / "ingest.json").is_file() or (path / "store.zarr").exists():
         refused = [f"--{k.replace('_', '-')}" for k in options] + (["--size"] if size is not None else [])
         if refused:
-            raise ValueError(f"{path}: {', '.join(refused)}: not for an ingested sequence, which has its own camera, "
+            raise UsageError(f"{path}: {', '.join(refused)}: not for an ingested sequence, which has its own camera, "
                              "size and triplet step")
         return _store_source(path, sequence)
     if sequence is not None:
-        raise ValueError(f"{path}: --sequence names a sequence of an ingested DATA/<dataset> folder; this is not one")
+        raise UsageError(f"{path}: --sequence names a sequence of an ingested DATA/<dataset> folder; this is not one")
     if path.is_dir():
         return _recording("folder", path, size or (640, 192), fit, options)
     if path.is_file():
@@ -132,7 +132,7 @@ def _store_source(path: Path, sequence: str | None) -> Source:
     names = sorted(root.group_keys())
     if sequence is None:
         if len(names) != 1:
-            raise ValueError(f"{path}: holds {len(names)} sequences; pick one with --sequence ({', '.join(names[:6])}"
+            raise UsageError(f"{path}: holds {len(names)} sequences; pick one with --sequence ({', '.join(names[:6])}"
                              f"{', ...' if len(names) > 6 else ''})")
         sequence = names[0]
     if sequence not in names:

@@ -31,6 +31,7 @@ from pipeline.location import Folder
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer, make_plan, transform_K
 from pipeline.triplets import select_triplets, static_mask
+from pipeline.errors import UsageError
 
 SPLITS = ("train", "val", "test")
 
@@ -50,8 +51,8 @@ class IngestOptions:
     extra: dict = field(default_factory=dict)  # adapter-specific options by name
 
 
-class StoreExistsError(Exception):
-    pass
+class StoreExistsError(UsageError, FileExistsError):
+    """DATA/<dataset>/ already holds a complete store (and --overwrite was not given)."""
 
 
 def dataset_dir(out: str | os.PathLike, dataset: str) -> str:
@@ -91,12 +92,12 @@ def _check_options(adapter, options: IngestOptions) -> None:
     unknown = [k for k, v in options.extra.items() if v not in (None, False, ()) and k not in allowed]
     if unknown:
         flag = lambda name: "--" + name.replace("_", "-")
-        raise ValueError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
+        raise UsageError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
                          f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
     if options.split not in SPLITS:
-        raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
+        raise UsageError(f"--split must be one of {', '.join(SPLITS)}")
     if options.on_error not in ("fail", "skip"):
-        raise ValueError("--on-error must be 'fail' or 'skip'")
+        raise UsageError("--on-error must be 'fail' or 'skip'")
 
 
 # What ingest writes at DATA/<dataset>/ (ingest.json.tmp and *.tmp are its temporaries): nothing else is removed.
@@ -136,7 +137,7 @@ def _refuse_inputs_inside(target: Folder, inputs: list[Path]) -> None:
     where = where.resolve()
     for path in inputs:
         if path.resolve().is_relative_to(where):
-            raise ValueError(f"{path}: input lies inside the output folder {target}; give another --out")
+            raise UsageError(f"{path}: input lies inside the output folder {target}; give another --out")
 
 
 def _refuse_foreign(target: Folder) -> None:
@@ -144,12 +145,12 @@ def _refuse_foreign(target: Folder) -> None:
     if not target.exists():
         return
     if target.local and not os.path.isdir(target.path):
-        raise ValueError(f"{target}: exists and is not a folder")
+        raise UsageError(f"{target}: exists and is not a folder")
     foreign = [name for name in target.names() if not _owned(name)]
     foreign += [f"partial/{name}" for name in target.names("partial") if not _owned_partial(name)]
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise ValueError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
+        raise UsageError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
 
 
 def _select(sources: list[SequenceSource], names: list[str] | None) -> list[SequenceSource]:
@@ -158,7 +159,7 @@ def _select(sources: list[SequenceSource], names: list[str] | None) -> list[Sequ
     have = {s.name for s in sources}
     missing = [n for n in names if n not in have]
     if missing:
-        raise ValueError(f"--sequences names {', '.join(missing)}, not found; found: {', '.join(sorted(have))}")
+        raise UsageError(f"--sequences names {', '.join(missing)}, not found; found: {', '.join(sorted(have))}")
     return [s for s in sources if s.name in names]
 
 

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from pipeline.shards import STORE_SHARD as SHARD  # thumbnails come a store shard at a time
+from pipeline.errors import UsageError
 
 THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenths of a stored pixel precise
 # Mean absolute grey difference (levels, stored frames) to the previous frame below which a frame repeats it.
@@ -80,7 +81,7 @@ class SavedShards:
         thumbs = np.load(self.path(self.folder, start), allow_pickle=False)
         mad = self.mad[start].copy()
         if len(thumbs) != stop - start or len(mad) != stop - start:
-            raise ValueError(f"{self.path(self.folder, start)}: {len(thumbs)} thumbnails for frames {start}-{stop - 1}")
+            raise UsageError(f"{self.path(self.folder, start)}: {len(thumbs)} thumbnails for frames {start}-{stop - 1}")
         if start > 0:
             mad[0] = thumbnails(np.asarray(self.rgb[start:start + 1]), np.asarray(self.rgb[start - 1]))[1][0]
         return thumbs, mad
@@ -173,7 +174,7 @@ def filter_triplets(rgb, triplets: np.ndarray, min_flow: float, workers: int = 2
     every candidate's smaller flow, for `inspect`).
     """
     if min_flow < 0:
-        raise ValueError(f"--min-flow must be at least 0 pixels, got {min_flow}")
+        raise UsageError(f"--min-flow must be at least 0 pixels, got {min_flow}")
     triplets = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
     flow_prev, flow_next, duplicate = measure(rgb, triplets, workers, shards)
     dup = duplicate[triplets].any(axis=1)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from pipeline.errors import UsageError
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -17,9 +18,9 @@ def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--size wants WIDTHxHEIGHT, e.g. 640x192; got {text!r}") from None
+        raise UsageError(f"--size wants WIDTHxHEIGHT, e.g. 640x192; got {text!r}") from None
     if w < 16 or h < 16 or w > 8192 or h > 8192:
-        raise ValueError(f"--size {text} is out of range (16 to 8192 pixels a side)")
+        raise UsageError(f"--size {text} is out of range (16 to 8192 pixels a side)")
     return w, h
 
 
@@ -44,7 +45,7 @@ def make_plan(native_size: tuple[int, int], size: tuple[int, int], fit: str) -> 
     if fit == "resize":
         return Plan(native_size, (0, 0, W, H), size, fit)
     if fit != "crop":
-        raise ValueError(f"--fit must be 'crop' or 'resize', got {fit!r}")
+        raise UsageError(f"--fit must be 'crop' or 'resize', got {fit!r}")
     if W * h >= H * w:  # too wide: keep the full height
         cw, ch = min(W, round(H * w / h)), H
     else:

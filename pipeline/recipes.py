@@ -22,7 +22,7 @@ import tomllib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from manifests import ROOT as MANIFESTS
 
 RECIPES = MANIFESTS / "recipes"
@@ -52,7 +52,7 @@ class Source:
         for pattern in self.sequences:
             hits = fnmatch.filter(names, pattern)
             if not hits:
-                raise ValueError(f"recipe source {self.dataset!r}: no sequence matches {pattern!r} "
+                raise UsageError(f"recipe source {self.dataset!r}: no sequence matches {pattern!r} "
                                  f"(it has {len(names)}: {', '.join(names[:5])}{', ...' if len(names) > 5 else ''})")
             chosen += [h for h in hits if h not in chosen]
         return chosen
@@ -81,7 +81,7 @@ def variant(name: str) -> Recipe:
     """A shipped variant (k, o, r, i, a) by name."""
     path = RECIPES / f"{name}.toml"
     if not path.is_file():
-        raise ValueError(f"unknown variant {name!r}; shipped: {', '.join(variants())}")
+        raise UsageError(f"unknown variant {name!r}; shipped: {', '.join(variants())}")
     return replace(load_recipe(path), kind="variant")
 
 
@@ -191,5 +191,5 @@ def target_counts(sources: list[Source], available: list[int]) -> list[int]:
         fixed = [f if f is not None else round(s.value * total) for s, f in zip(sources, fixed)]
     for s, n, t in zip(sources, available, fixed):
         if t > 0 and n == 0:
-            raise ValueError(f"recipe source {s.dataset!r} asks for {t} triplets but has none in this split")
+            raise UsageError(f"recipe source {s.dataset!r} asks for {t} triplets but has none in this split")
     return fixed

@@ -24,6 +24,7 @@ from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, Zstd
 from zarr.core.metadata import ArrayV3Metadata
 
 from pipeline import location
+from pipeline.errors import InputError
 
 # Items per shard file, one constant per kind of array.
 STORE_SHARD = 32  # frames, for every per-frame array of a store (docs/FORMAT.md)
@@ -45,13 +46,14 @@ class NotNative(ValueError):
     """An array whose codecs are not a chain this module encodes (use Zarr for it)."""
 
 
-class Damaged(ValueError):
+class Damaged(InputError, ValueError):
     """A shard or chunk that is not what its array says it holds. `why` completes a sentence about the shard
-    ("is missing", "is corrupt (...)"); `item` is the item being read (None: the shard file itself)."""
+    ("is missing", "is corrupt (...)"); `item` is the item being read (None: the shard file itself). Readers
+    catch it to name the store; one that escapes is still a one-line input error."""
 
     def __init__(self, shard: int, item: int | None, why: str):
         self.shard, self.item, self.why = shard, item, why
-        super().__init__(f"shard {shard} {why}" + ("" if item is None else f" (reading item {item})"))
+        super().__init__("", f"shard {shard} {why}" + ("" if item is None else f" (reading item {item})"))
 
     def __reduce__(self):  # survive pickling across Dask worker processes
         return Damaged, (self.shard, self.item, self.why)

@@ -18,6 +18,7 @@ import zarr
 from zarr.storage import FsspecStore, LocalStore
 
 from pipeline import location, shards
+from pipeline.errors import MissingInput
 
 FORMAT_VERSION = 1
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
@@ -175,7 +176,7 @@ def open_store(dataset_dir: str | Path) -> zarr.Group:
     """The store.zarr group of an ingested dataset folder, refusing one whose ingest did not complete."""
     dataset_dir = Path(dataset_dir)
     if not (dataset_dir / "ingest.json").is_file():
-        raise FileNotFoundError(f"{dataset_dir}: no ingest.json, so no complete store here (run or rerun ingest)")
+        raise MissingInput(dataset_dir, "no ingest.json, so no complete store here (run or rerun ingest)")
     return zarr.open_group(str(dataset_dir / "store.zarr"), mode="r")
 
 

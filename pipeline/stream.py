@@ -24,12 +24,19 @@ from torch.utils.data import IterableDataset, get_worker_info
 from pipeline import augment as augmentation
 from pipeline import location, shards
 from pipeline.mix.folder import mix_url, read_mix_json
+from pipeline.errors import InputError, UsageError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
 
 
-class ShardError(OSError):
-    """A mix shard that cannot be read: missing, truncated or failing its checksum."""
+class ShardError(InputError, OSError):
+    """A mix shard that cannot be read: missing, truncated or failing its checksum. The message names it."""
+
+    def __init__(self, message: str):
+        super().__init__("", message)
+
+    def __reduce__(self):
+        return type(self), (self.message,)
 
 
 def epoch_order(triplets: int, shard_triplets: int, seed: int, epoch: int, shuffle: bool = True,
@@ -79,9 +86,9 @@ class TripletStream(IterableDataset):
             rank = rank if rank is not None else (torch.distributed.get_rank() if dist else 0)
             world_size = world_size if world_size is not None else (torch.distributed.get_world_size() if dist else 1)
         if not 0 <= rank < world_size:
-            raise ValueError(f"rank {rank} is not in a world of {world_size}")
+            raise UsageError(f"rank {rank} is not in a world of {world_size}")
         if seed < 0 or batch_size < 1 or shuffle_shards < 1 or read_block < 1:
-            raise ValueError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
+            raise UsageError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
         self.path = mix_url(path)
         self.storage_options = storage_options or {}
         self.info = read_mix_json(self.path, self.storage_options)
@@ -113,7 +120,7 @@ class TripletStream(IterableDataset):
         own iterator yielded, right for num_workers=0). The same on every rank in step."""
         n = self._yielded if consumed is None else consumed
         if n < 0:
-            raise ValueError(f"consumed must be >= 0, got {n}")
+            raise UsageError(f"consumed must be >= 0, got {n}")
         n = min(n, len(self))
         position = min(self.start + n * self.world_size, self.triplets)
         return {"seed": self.seed, "epoch": self.epoch, "position": position, "triplets": self.triplets,
@@ -123,10 +130,10 @@ class TripletStream(IterableDataset):
         """Resume: the next iteration yields the epoch's rows at positions >= state["position"], with the
         current world size (which may differ from the saved one)."""
         if state["seed"] != self.seed or state["triplets"] != self.triplets:
-            raise ValueError(f"state is for seed {state['seed']} over {state['triplets']} triplets, this stream "
+            raise UsageError(f"state is for seed {state['seed']} over {state['triplets']} triplets, this stream "
                              f"has seed {self.seed} over {self.triplets}")
         if not 0 <= state["position"] <= self.triplets:
-            raise ValueError(f"state position {state['position']} outside 0..{self.triplets}")
+            raise UsageError(f"state position {state['position']} outside 0..{self.triplets}")
         self.epoch, self.start, self._yielded = int(state["epoch"]), int(state["position"]), 0
 
     def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
@@ -190,11 +197,11 @@ class _Reader:
         self.root, self.rgb, self.K = root, group["rgb"], group["K"]
         self.S = shard_triplets
         if self.rgb.shape[0] != triplets or self.rgb.shape[1] != 3 or self.K.shape != (triplets, 3, 3):
-            raise ValueError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
+            raise UsageError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
         if tuple(self.rgb.shape[2:]) != (size[1], size[0], 3):
-            raise ValueError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
+            raise UsageError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
         if self.rgb.shards is None or self.rgb.shards[0] != shard_triplets:
-            raise ValueError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
+            raise UsageError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
         self.fs, fs_root = location.fs_of(root, storage_options)
         self.rgb_root = f"{fs_root.rstrip('/')}/rgb"
         self.pid = os.getpid()

@@ -6,17 +6,16 @@ from typing import List, Optional
 
 import typer
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
-USER_ERRORS = (InputError, ValueError, KeyError, FileNotFoundError)
+USER_ERRORS = (InputError,)  # only the project's input errors are one line; anything else keeps its traceback
 HELP = {"help_option_names": ["-h", "--help"]}
 
 
-def _fail(exc: BaseException) -> None:
-    msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-    typer.echo(f"error: {msg}", err=True)
+def _fail(exc: InputError) -> None:
+    typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(2)
 
 
@@ -25,7 +24,7 @@ def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, dev
 
     given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
     if given != 1:
-        raise ValueError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
+        raise UsageError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
     return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
 
 
@@ -119,7 +118,7 @@ def trajectory(
 
     try:
         if format is not None and format not in ("tum", "kitti"):
-            raise ValueError(f"--format must be tum or kitti, got {format!r}")
+            raise UsageError(f"--format must be tum or kitti, got {format!r}")
         body = evaluate_trajectory(estimate, groundtruth, TrajectoryOptions(format, align, rpe_delta, snippet, max_dt,
                                                                             offset, out))
     except USER_ERRORS as exc:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from pipeline.evaluate import metrics, report, resample, splits
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
@@ -67,9 +67,9 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
     started = time.time()
     chosen = splits.protocol(options.split, options.cap, options.protocol)
     if (predictor is None) == (predictions is None):
-        raise ValueError("give one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
+        raise UsageError("give one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
     if predictions_are not in ("disparity", "depth"):
-        raise ValueError("--predictions-are must be disparity or depth")
+        raise UsageError("--predictions-are must be disparity or depth")
     selection = splits.select(chosen, options.data, options.sequences, options.frames_step)
     check_found(selection, options.partial)
     given = read_npy(predictions, len(selection.frames), f"frames in split {chosen.split}'s list", 3) \

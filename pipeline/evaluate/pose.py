@@ -18,7 +18,7 @@ import zarr
 
 import manifests
 from pipeline import trajectory
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from pipeline.evaluate import report
 from pipeline.evaluate import trajectory_error as te
 from pipeline.evaluate.depth import read_npy
@@ -34,19 +34,19 @@ def parse_delta(text: str) -> tuple[float, bool]:
     """`--rpe-delta`: `N` frames (an integer) or `Nm` metres -> (N, in metres?)."""
     match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*(m?)\s*", str(text))
     if not match or float(match.group(1)) <= 0 or (not match.group(2) and not float(match.group(1)).is_integer()):
-        raise ValueError(f"--rpe-delta wants N frames (a positive integer) or N metres (e.g. 2m), got {text!r}")
+        raise UsageError(f"--rpe-delta wants N frames (a positive integer) or N metres (e.g. 2m), got {text!r}")
     return float(match.group(1)), bool(match.group(2))
 
 
 def trajectory_errors(estimate: np.ndarray, reference: np.ndarray, mode: str, delta: tuple[float, bool]) -> dict:
     """APE after alignment and RPE of paired camera-to-world poses, with evo's statistics."""
     if len(estimate) < 3:
-        raise ValueError(f"{len(estimate)} paired poses: alignment and APE need at least 3")
+        raise UsageError(f"{len(estimate)} paired poses: alignment and APE need at least 3")
     aligned, alignment = te.align(estimate, reference, mode)
     ape = te.ape_translation(aligned, reference)
     pairs = te.rpe_pairs(aligned, *delta)
     if not len(pairs):
-        raise ValueError(f"--rpe-delta {delta[0]:g}{'m' if delta[1] else ''} gives no pose pairs on this trajectory")
+        raise UsageError(f"--rpe-delta {delta[0]:g}{'m' if delta[1] else ''} gives no pose pairs on this trajectory")
     rpe = te.rpe_translation(aligned, reference, pairs)
     return {"alignment": alignment, "ape": te.statistics(ape),
             "rpe": {"delta": delta[0], "unit": "m" if delta[1] else "frames", "pairs": len(pairs), **te.statistics(rpe)},
@@ -88,7 +88,7 @@ def read_pair(estimate: Path, groundtruth: Path, fmt: str | None, max_dt: float,
     t_est, est = trajectory.read_tum(estimate)
     t_gt, gt = trajectory.read_tum(groundtruth)
     if max_dt <= 0:
-        raise ValueError("--max-dt must be positive")
+        raise UsageError("--max-dt must be positive")
     pairs = te.associate(t_gt, t_est, max_dt, offset)
     if not len(pairs):
         raise InputError(estimate, f"no timestamp within {max_dt} s of one in {groundtruth} (offset {offset} s)")
@@ -100,7 +100,7 @@ def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: 
     estimate, groundtruth = Path(estimate).expanduser(), Path(groundtruth).expanduser()
     delta = parse_delta(options.rpe_delta)
     if options.align not in te.ALIGNMENTS:
-        raise ValueError(f"--align must be one of {', '.join(te.ALIGNMENTS)}")
+        raise UsageError(f"--align must be one of {', '.join(te.ALIGNMENTS)}")
     fmt, est, gt, counts, stamps = read_pair(estimate, groundtruth, options.format, options.max_dt, options.offset)
     out = report.prepare(options.out)
     result = trajectory_errors(est, gt, options.align, delta)
@@ -179,9 +179,9 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
     trajectory; with options.out also per_frame.csv (one row per snippet), trajectory files and top views."""
     started = time.time()
     if (predictor is None) == (not predictions):
-        raise ValueError("give one of --run RUN, --checkpoint FILE or --predictions FILE.npy (one per sequence)")
+        raise UsageError("give one of --run RUN, --checkpoint FILE or --predictions FILE.npy (one per sequence)")
     if predictions and len(predictions) != len(options.sequences):
-        raise ValueError(f"{len(predictions)} --predictions files for {len(options.sequences)} sequences: one each, "
+        raise UsageError(f"{len(predictions)} --predictions files for {len(options.sequences)} sequences: one each, "
                          "in the order of --sequences")
     delta = parse_delta(options.rpe_delta)
     store = Path(options.data).expanduser() / DATASET

@@ -16,13 +16,14 @@ from tqdm import tqdm
 
 from model.checkpoint import Trained, find_checkpoint, load_trained
 from model.train import pick_device
+from pipeline.errors import UsageError
 
 
 class Predictor:
     def __init__(self, trained: Trained, device: torch.device, batch_size: int = 8,
                  size: tuple[int, int] | None = None):
         if batch_size < 1:
-            raise ValueError("--batch-size must be at least 1")
+            raise UsageError("--batch-size must be at least 1")
         self.trained, self.model, self.device = trained, trained.model, device
         self.batch_size, self.size = batch_size, size
 
@@ -33,9 +34,9 @@ class Predictor:
         try:
             where = pick_device(device)
         except RuntimeError:
-            raise ValueError(f"--device {device!r} is not a device (auto, cpu, cuda or cuda:N)") from None
+            raise UsageError(f"--device {device!r} is not a device (auto, cpu, cuda or cuda:N)") from None
         if where.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: no CUDA device on this machine")
+            raise UsageError(f"--device {device}: no CUDA device on this machine")
         trained = load_trained(find_checkpoint(run, checkpoint), where)
         return cls(trained, where, batch_size, training_size(trained.path))
 
@@ -67,7 +68,7 @@ class Predictor:
         """T_prev_centre and T_next_centre (each (count - 2, 4, 4)) of the triplets (k-1, k, k+1) centred at
         frames 1 .. count-2 of a sequence whose frame k is read(k). Each frame is encoded once."""
         if count < 3:
-            raise ValueError(f"{count} frames: pose evaluation needs at least 3 consecutive frames")
+            raise UsageError(f"{count} frames: pose evaluation needs at least 3 consecutive frames")
         level = "0" if self.model.cfg.pose_level == "p2" else "1"
         feats: dict[int, torch.Tensor] = {}
         prev, nxt = [], []

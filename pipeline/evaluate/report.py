@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from pipeline import durable
+from pipeline.errors import UsageError
 
 METRICS_FILE = "metrics.json"
 PANEL_WIDTH = 640
@@ -24,7 +25,7 @@ def prepare(out: str | Path | None) -> Path | None:
         return None
     out = Path(out).expanduser()
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+        raise UsageError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     (out / METRICS_FILE).unlink(missing_ok=True)
     return out

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import zarr
 
 import manifests
-from pipeline.errors import InputError
+from pipeline.errors import InputError, UsageError
 from pipeline.store import read_depth
 
 SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")
@@ -64,17 +64,17 @@ GODARD = dict(valid_min=0.0, valid_max=70.0, cap=70.0, log10=True, deltas=False,
 def protocol(split: str, cap: float | None = None, variant: str = "paper") -> Protocol:
     """The protocol of `split`; `cap` only for tum and 7scenes, `variant` godard only for make3d."""
     if split not in PROTOCOLS:
-        raise ValueError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+        raise UsageError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
     chosen = PROTOCOLS[split]
     if variant not in ("paper", "godard") or (variant == "godard" and split != "make3d"):
-        raise ValueError(f"--protocol {variant} is not a protocol of split {split} (make3d has paper and godard)")
+        raise UsageError(f"--protocol {variant} is not a protocol of split {split} (make3d has paper and godard)")
     if variant == "godard":
         chosen = replace(chosen, **GODARD)
     if cap is not None:
         if split not in ("tum", "7scenes"):
-            raise ValueError(f"--cap is fixed by the {split} protocol; it is an option of tum and 7scenes only")
+            raise UsageError(f"--cap is fixed by the {split} protocol; it is an option of tum and 7scenes only")
         if not cap > 1e-3:
-            raise ValueError(f"--cap must be above 1e-3 m, got {cap}")
+            raise UsageError(f"--cap must be above 1e-3 m, got {cap}")
         chosen = replace(chosen, valid_max=cap, cap=cap)
     return chosen
 
@@ -109,9 +109,9 @@ def select(chosen: Protocol, data: str | Path, sequences: list[str] | None = Non
         raise InputError(store, f"no complete {chosen.dataset} store here (no ingest.json): split {chosen.split} "
                                 f"needs `simvodis-data ingest {chosen.dataset} ... --out {data}`")
     if frames_step < 1:
-        raise ValueError("--frames-step must be at least 1")
+        raise UsageError("--frames-step must be at least 1")
     if sequences and chosen.split not in ("tum", "7scenes"):
-        raise ValueError(f"--sequences picks tum and 7scenes test sequences; split {chosen.split} has a fixed list")
+        raise UsageError(f"--sequences picks tum and 7scenes test sequences; split {chosen.split} has a fixed list")
     table = pq.read_table(store / "frames.parquet", columns=["sequence", "frame", "source_rgb", "split"]).to_pandas()
     if chosen.split in ("eigen", "eigen_benchmark"):
         frames = _kitti_list(table, chosen.split)

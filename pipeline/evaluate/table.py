@@ -11,6 +11,7 @@ from pipeline import durable
 from pipeline.evaluate import report
 from pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from pipeline.evaluate.predict import Predictor
+from pipeline.errors import UsageError
 
 COLUMNS = (("KITTI", "eigen", "outdoor"), ("Make3D", "make3d", "outdoor"), ("RGB-D", "tum", "indoor"),
            ("7-Scenes", "7scenes", "indoor"))
@@ -25,12 +26,12 @@ def parse_runs(specs: list[str]) -> dict[str, Path]:
     for spec in specs:
         label, sep, path = spec.partition("=")
         if not sep or not label or not path:
-            raise ValueError(f"--run wants LABEL=RUN_FOLDER (e.g. k=runs/k), got {spec!r}")
+            raise UsageError(f"--run wants LABEL=RUN_FOLDER (e.g. k=runs/k), got {spec!r}")
         if label in runs:
-            raise ValueError(f"--run {label} is given twice")
+            raise UsageError(f"--run {label} is given twice")
         runs[label] = Path(path).expanduser()
     if not runs:
-        raise ValueError("give at least one --run LABEL=RUN")
+        raise UsageError("give at least one --run LABEL=RUN")
     return dict(sorted(runs.items(), key=lambda kv: (ORDER.index(kv[0]) if kv[0] in ORDER else len(ORDER), kv[0])))
 
 

@@ -7,6 +7,7 @@ evo itself where it installs).
 from __future__ import annotations
 
 import numpy as np
+from pipeline.errors import UsageError
 
 STATS = ("rmse", "mean", "median", "std", "min", "max", "sse")
 ALIGNMENTS = ("se3", "sim3", "scale", "none")
@@ -43,7 +44,7 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray,
     var_x = np.sum((x - mx) ** 2) / len(x)
     U, D, Vt = np.linalg.svd((y - my).T @ (x - mx) / len(x))
     if np.count_nonzero(D > np.finfo(D.dtype).eps) < 2:
-        raise ValueError("degenerate trajectory: its positions do not span a plane, so no alignment exists")
+        raise UsageError("degenerate trajectory: its positions do not span a plane, so no alignment exists")
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1
@@ -56,7 +57,7 @@ def align(estimate: np.ndarray, reference: np.ndarray, mode: str = "sim3") -> tu
     """The estimate's poses moved onto the reference's by Umeyama on the positions, as evo aligns them:
     se3 (rotation + translation), sim3 (and scale), scale (the Sim(3) fit's scale alone, about the origin), none."""
     if mode not in ALIGNMENTS:
-        raise ValueError(f"--align must be one of {', '.join(ALIGNMENTS)}, got {mode!r}")
+        raise UsageError(f"--align must be one of {', '.join(ALIGNMENTS)}, got {mode!r}")
     poses = np.array(estimate, np.float64)
     if mode == "none":
         return poses, {"mode": mode}
@@ -131,9 +132,9 @@ def snippet_ates(pred_steps: np.ndarray, gt_steps: np.ndarray, length: int = 5) 
     """ATE and scale of the snippet of `length` frames starting at every frame (the last ones shorter), from
     steps T_{k+1<-k} of prediction and ground truth (the same count)."""
     if len(pred_steps) != len(gt_steps):
-        raise ValueError(f"{len(pred_steps)} predicted steps for {len(gt_steps)} ground-truth steps")
+        raise UsageError(f"{len(pred_steps)} predicted steps for {len(gt_steps)} ground-truth steps")
     if length < 2:
-        raise ValueError("--snippet must be at least 2 frames")
+        raise UsageError("--snippet must be at least 2 frames")
     out = [compute_ate(snippet_positions(gt_steps[i:i + length - 1]), snippet_positions(pred_steps[i:i + length - 1]))
            for i in range(len(gt_steps))]
     out = np.array(out).reshape(-1, 2)

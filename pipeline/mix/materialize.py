@@ -18,7 +18,7 @@ import zarr
 
 from pipeline import location, shards
 from pipeline.cluster import dask_client_soon, run_tasks
-from pipeline.errors import BadValue, ExistingOutput
+from pipeline.errors import ExistingOutput, UsageError
 from pipeline.location import Folder
 from pipeline.mix.folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
 from pipeline.mix.frames import source_frames
@@ -55,7 +55,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     so = storage_options or {}
     folder = Folder(out, so)
     if not 1 <= shard_triplets <= 4096:
-        raise BadValue("--shard-triplets", "must be within 1..4096")
+        raise UsageError("--shard-triplets must be within 1..4096")
     t0 = time.time()
     resolved = as_recipe(recipe)
     # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds).

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import location
-from pipeline.errors import BadValue, InputError, MissingInput
+from pipeline.errors import InputError, MissingInput, UsageError
 from pipeline.mix import guard, order
 from pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
 from pipeline.normalize import make_plan, transform_K
@@ -54,7 +54,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     so = storage_options or {}
     data = str(data)
     if split not in SPLITS:
-        raise BadValue("--split", f"must be one of {', '.join(SPLITS)}")
+        raise UsageError(f"--split must be one of {', '.join(SPLITS)}")
     label = f"{recipe.kind} {recipe.name}"
     infos = _open_sources(recipe, data, so, label)
     names = _select(recipe, infos)
@@ -67,7 +67,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     parts = [_read_entry(i, infos[s.dataset], seqs, split, so, sel_salt)
              for i, (s, seqs) in enumerate(zip(recipe.sources, names)) if seqs]
     if not parts:
-        raise BadValue(label, "selects no sequences")
+        raise UsageError(f"{label} selects no sequences")
     import dask.dataframe as dd  # here, not at the top: shard tasks in worker processes need none of it
 
     checked = dd.concat(parts).persist()
@@ -78,7 +78,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
         raise guard.refuse(label, live, counts)
     ordered = _weighted_order(recipe, checked, per_seq, order_salt)
     if len(ordered) == 0:
-        raise BadValue(label, f"selects no {split} triplets")
+        raise UsageError(f"{label} selects no {split} triplets")
     return _finish_plan(ordered, infos, size, so, dropped)
 
 
@@ -117,8 +117,8 @@ def _select(recipe: Recipe, infos: dict[str, SourceInfo]) -> list[list[str]]:
     for i, (s, seqs) in enumerate(zip(recipe.sources, names)):
         for q in seqs:
             if (s.dataset, q) in seen:
-                raise BadValue(f"{recipe.kind} {recipe.name}", f"sources #{seen[(s.dataset, q)] + 1} and #{i + 1} "
-                               f"both take {s.dataset}/{q}; a triplet's weight must come from one source")
+                raise UsageError(f"recipe sources #{seen[(s.dataset, q)] + 1} and #{i + 1} both take {s.dataset}/{q}; "
+                                 "a triplet's weight must come from one source")
             seen[(s.dataset, q)] = i
     return names
 
@@ -182,8 +182,8 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
         entry["sequences"][q] = attrs.get("checksums", {}).get("rgb")
     if size is None and len(set(sizes)) > 1:
         found = sorted({f"{w}x{h}" for w, h in sizes})
-        raise BadValue("--size", f"the sources have different sizes ({', '.join(found)}); ingest them at one size "
-                       "or pass --size WxH to resize them (K follows)")
+        raise UsageError(f"the sources have different sizes ({', '.join(found)}); ingest them at one size "
+                         "or pass --size WxH to resize them (K follows)")
     target = tuple(size) if size is not None else sizes[0]
     Kt = np.stack([transform_K(K, make_plan(s, target, "resize")) if s != target else K for K, s in zip(Ks, sizes)])
     seq_id = pd.MultiIndex.from_frame(pairs).get_indexer(pd.MultiIndex.from_frame(ordered[["dataset", "sequence"]]))

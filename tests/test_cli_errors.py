@@ -1,0 +1,40 @@
+"""The CLI's two kinds of failure: a user's mistake is one `error:` line and exit code 2; a bug keeps its
+traceback and exits 1, whatever builtin exception it is (ValueError and KeyError included)."""
+from __future__ import annotations
+
+import pytest
+
+import pipeline.ingest
+import pipeline.mix.materialize
+from conftest import cli
+from pipeline.errors import InputError, MissingInput, UsageError
+
+
+def _raiser(exc: BaseException):
+    def run(*args, **kwargs):
+        raise exc
+    return run
+
+
+@pytest.mark.parametrize("bug", [ZeroDivisionError("division by zero"), ValueError("an internal invariant"),
+                                 KeyError("a missing dict key"), FileNotFoundError("a file the code forgot")])
+def test_a_bug_keeps_its_traceback_and_exit_1(bug, tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline.ingest, "ingest", _raiser(bug))
+    res = cli("ingest", "tum", tmp_path, "--out", tmp_path / "data", "--quiet")
+    assert res.exit_code == 1 and res.exception is bug and res.exc_info[2] is not None
+    assert "error:" not in res.output
+
+
+@pytest.mark.parametrize("user", [InputError("/data/x.txt", "bad line", line=3), UsageError("--size wants WxH"),
+                                  MissingInput("/data/tum", "no ingest.json")])
+def test_an_input_error_is_one_line_and_exit_2(user, tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline.mix.materialize, "mix", _raiser(user))
+    res = cli("mix", "--variant", "r", "--data", tmp_path, "--out", tmp_path / "mix", "--quiet")
+    assert res.exit_code == 2 and res.stderr.strip().splitlines() == [f"error: {user}"]
+
+
+def test_option_mistakes_are_input_errors(tmp_path):
+    res = cli("ingest", "tum", tmp_path, "--out", tmp_path / "data", "--size", "big", "--quiet")
+    assert res.exit_code == 2 and res.stderr.strip() == "error: --size wants WIDTHxHEIGHT, e.g. 640x192; got 'big'"
+    res = cli("mix", "--data", tmp_path, "--out", tmp_path / "mix")
+    assert res.exit_code == 2 and res.stderr.strip() == "error: give one of --variant NAME or --recipe FILE"
