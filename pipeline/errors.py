@@ -48,3 +48,7 @@ class UnknownName(UsageError, KeyError):
 
     def __str__(self) -> str:  # KeyError's own would quote the message
         return self.message
+
+
+class MissingExtra(UsageError, ImportError):
+    """An optional extra the asked-for feature needs is not installed; the message says how to install it."""

@@ -34,7 +34,7 @@ from pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
 from pipeline.infer_source import Source, open_source
 from pipeline.trajectory import chain_camera_to_world, steps_from_triplets
 from pipeline.triplets import GAP_TOLERANCE
-from pipeline.errors import ExistingOutput, UsageError
+from pipeline.errors import ExistingOutput, MissingExtra, UsageError
 
 TOOL = "simvodis-data infer"
 MARKER = ".simvodis-infer"  # in OUT.partial: the folder is infer's own, so a rerun may remove it
@@ -245,7 +245,7 @@ def _import_rerun() -> None:
     try:
         import rerun  # noqa: F401
     except ImportError:
-        raise UsageError("--rerun needs rerun-sdk, the optional extra `rerun`: "
+        raise MissingExtra("--rerun needs rerun-sdk, the optional extra `rerun`: "
                           "pip install 'simvodis-data[rerun]'") from None
 
 
