@@ -277,9 +277,10 @@ def write_manifest_only(data: Path, total: int) -> None:
             trips.append(pa.table({"dataset": [ds] * len(c), "sequence": [name] * len(c), "prev": c - 1, "center": c,
                                    "next": c + 1, "dt_prev": np.full(len(c), 0.1), "dt_next": np.full(len(c), 0.1),
                                    "split": split[c], "environment": [env] * len(c)}))
-            test = ds == "kitti" and i < len(eigen) // 4  # what the KITTI adapter records for an Eigen test drive
+            drive = name.removesuffix("_sync_image_02")
+            test = ds == "kitti" and drive in eigen  # what the KITTI adapter records for an Eigen test drive
             seqs[name] = {"frames": n, "checksums": {}, "test_scene": test,
-                          "test_scene_reason": f"Eigen test drive {eigen[i]}" if test else None, "derived_from": []}
+                          "test_scene_reason": f"Eigen test drive {drive}" if test else None, "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
         (folder / "ingest.json").write_text(json.dumps({"dataset": ds, "sequences": seqs}))
