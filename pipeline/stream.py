@@ -11,11 +11,9 @@ goes on from there.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -25,17 +23,20 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline import augment as augmentation
 from pipeline import location, shards, verify
-from pipeline.errors import InputError
+from pipeline.mix.folder import mix_url, read_mix_json
+from pipeline.errors import InputError, UsageError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
-# Bounds on what mix.json may claim, since it sizes allocations: the epoch order takes 8 bytes a triplet (0.5 GiB
-# at 2**26, ~290 times a variant-a mix), a triplet 9 bytes a pixel (75 MB at 2**23 pixels, 4096 x 2048).
-MAX_TRIPLETS = 2**26
-MAX_PIXELS = 2**23
 
 
-class ShardError(OSError):
-    """A mix shard that cannot be read: missing, truncated or failing its checksum."""
+class ShardError(InputError, OSError):
+    """A mix shard that cannot be read: missing, truncated or failing its checksum. The message names it."""
+
+    def __init__(self, message: str):
+        super().__init__("", message)
+
+    def __reduce__(self):
+        return type(self), (self.message,)
 
 
 def epoch_order(triplets: int, shard_triplets: int, seed: int, epoch: int, shuffle: bool = True,
@@ -85,12 +86,12 @@ class TripletStream(IterableDataset):
             rank = rank if rank is not None else (torch.distributed.get_rank() if dist else 0)
             world_size = world_size if world_size is not None else (torch.distributed.get_world_size() if dist else 1)
         if not 0 <= rank < world_size:
-            raise ValueError(f"rank {rank} is not in a world of {world_size}")
+            raise UsageError(f"rank {rank} is not in a world of {world_size}")
         if seed < 0 or batch_size < 1 or shuffle_shards < 1 or read_block < 1:
-            raise ValueError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
-        self.path = str(path) if "://" in str(path) else str(Path(path).expanduser())
+            raise UsageError("seed must be >= 0; batch_size, shuffle_shards and read_block >= 1")
+        self.path = mix_url(path)
         self.storage_options = storage_options or {}
-        self.info = self._read_info()
+        self.info = read_mix_json(self.path, self.storage_options)
         self.triplets = int(self.info["triplets"])
         self.shard_triplets = int(self.info["shard_triplets"])
         self.size = tuple(self.info["size"])  # W, H
@@ -101,30 +102,6 @@ class TripletStream(IterableDataset):
         self.start = 0  # global position this epoch resumes from
         self._yielded = 0  # samples yielded by the in-process iterator (num_workers=0)
         self._reader = None
-
-    def _read_info(self) -> dict:
-        """mix.json, with every field that sizes an allocation bounded (a crafted file is refused before any)."""
-        fs, path = location.fs_of(f"{self.path.rstrip('/')}/mix.json", self.storage_options)
-        url = f"{self.path.rstrip('/')}/mix.json"
-        try:
-            raw = fs.cat_file(path)
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{self.path}: no mix.json, so not a complete mix") from None
-        try:
-            info = json.loads(raw)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(url, f"not valid JSON ({exc})") from None
-        if not isinstance(info, dict):
-            raise InputError(url, "not a JSON object")
-        for key, lo, hi in (("triplets", 0, MAX_TRIPLETS), ("shard_triplets", 1, 4096)):
-            value = info.get(key)
-            if type(value) is not int or not lo <= value <= hi:
-                raise InputError(url, f"{key} is {value!r}, not an integer within {lo}..{hi}")
-        size = info.get("size")
-        if not (isinstance(size, list) and len(size) == 2 and all(type(v) is int and 1 <= v <= 8192 for v in size)
-                and size[0] * size[1] <= MAX_PIXELS):
-            raise InputError(url, f"size is {size!r}, not [W, H] within 1..8192 and {MAX_PIXELS} pixels")
-        return info
 
     def __getstate__(self) -> dict:
         # Worker processes open the store themselves: zarr's event loop and thread pools do not cross processes.
@@ -143,7 +120,7 @@ class TripletStream(IterableDataset):
         own iterator yielded, right for num_workers=0). The same on every rank in step."""
         n = self._yielded if consumed is None else consumed
         if n < 0:
-            raise ValueError(f"consumed must be >= 0, got {n}")
+            raise UsageError(f"consumed must be >= 0, got {n}")
         n = min(n, len(self))
         position = min(self.start + n * self.world_size, self.triplets)
         return {"seed": self.seed, "epoch": self.epoch, "position": position, "triplets": self.triplets,
@@ -153,10 +130,10 @@ class TripletStream(IterableDataset):
         """Resume: the next iteration yields the epoch's rows at positions >= state["position"], with the
         current world size (which may differ from the saved one)."""
         if state["seed"] != self.seed or state["triplets"] != self.triplets:
-            raise ValueError(f"state is for seed {state['seed']} over {state['triplets']} triplets, this stream "
+            raise UsageError(f"state is for seed {state['seed']} over {state['triplets']} triplets, this stream "
                              f"has seed {self.seed} over {self.triplets}")
         if not 0 <= state["position"] <= self.triplets:
-            raise ValueError(f"state position {state['position']} outside 0..{self.triplets}")
+            raise UsageError(f"state position {state['position']} outside 0..{self.triplets}")
         self.epoch, self.start, self._yielded = int(state["epoch"]), int(state["position"]), 0
 
     def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
@@ -216,17 +193,17 @@ class _Reader:
 
     def __init__(self, path: str, storage_options: dict, shard_triplets: int, triplets: int,
                  size: tuple[int, int], K_check: verify.KCheck | None = None):
-        root = f"{path.rstrip('/')}/triplets.zarr"
+        root = location.join(path, "triplets.zarr")
         self.K_check = K_check  # each row's K against mix.json's record of its sequence's K
         group = zarr.open_group(root, mode="r", **location.zarr_options(root, storage_options))
         self.root, self.rgb, self.K = root, group["rgb"], group["K"]
         self.S = shard_triplets
         if self.rgb.shape[0] != triplets or self.rgb.shape[1] != 3 or self.K.shape != (triplets, 3, 3):
-            raise ValueError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
+            raise UsageError(f"{root}: rgb {self.rgb.shape} / K {self.K.shape} do not hold {triplets} triplets")
         if tuple(self.rgb.shape[2:]) != (size[1], size[0], 3):
-            raise ValueError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
+            raise UsageError(f"{root}/rgb: frames {self.rgb.shape[2:]} are not the {size[0]}x{size[1]} of mix.json")
         if self.rgb.shards is None or self.rgb.shards[0] != shard_triplets:
-            raise ValueError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
+            raise UsageError(f"{root}/rgb: shards {self.rgb.shards} do not hold {shard_triplets} triplets each")
         self.fs, fs_root = location.fs_of(root, storage_options)
         self.rgb_root = f"{fs_root.rstrip('/')}/rgb"
         self.pid = os.getpid()
@@ -239,7 +216,7 @@ class _Reader:
             self.shards = None
         self.K_cache: dict[int, np.ndarray] = {}
         # Threads hide an object store's latency; on local files they only contend for the GIL.
-        self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if "://" in root else None
+        self.pool = ThreadPoolExecutor(REMOTE_READ_THREADS) if location.is_url(root) else None
 
     @property
     def layout(self) -> shards.Layout | None:

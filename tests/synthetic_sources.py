@@ -59,7 +59,8 @@ def write_sources(data: Path, seed: int = 0) -> Path:
                                    "center": c, "next": c + 1, "dt_prev": np.full(len(c), 0.1),
                                    "dt_next": np.full(len(c), 0.1), "split": ["train"] * len(c),
                                    "environment": ["indoor"] * len(c)}))
-            seqs[name] = {"frames": n, "checksums": {"rgb": digest}}
+            seqs[name] = {"frames": n, "checksums": {"rgb": digest}, "test_scene": False, "test_scene_reason": None,
+                          "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
         (folder / "ingest.json").write_text(json.dumps({"format_version": 1, "dataset": dataset, "sequences": seqs}))
@@ -83,7 +84,7 @@ def source_frames(data: Path) -> dict[tuple[str, str], np.ndarray]:
 
 
 def make_reference(folder: Path) -> dict:
-    """Mix the sources with pipeline/mix.py as it is and keep its manifest and checksums (how the fixture was made)."""
+    """Mix the sources with pipeline/mix/ as it is and keep its manifest and checksums (how the fixture was made)."""
     from pipeline.mix import mix
 
     data = write_sources(folder / "data")
