@@ -10,11 +10,14 @@ metres; K in pixels with pixel centres at integer coordinates; depth is z-depth 
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
 import io
 import math
 import os
 import re
+import threading
 import warnings
 from array import array
 from dataclasses import dataclass, field
@@ -255,9 +258,47 @@ def read_uint16(path: str | os.PathLike, size: tuple[int, int] | None = None) ->
     return img
 
 
+_READ_TEXTS: list[dict[str, str]] = []  # the open `recording_texts` blocks (any thread's reads count)
+_READ_LOCK = threading.Lock()
+_SHIPPED = Path(__file__).resolve().parents[1] / "manifests"  # lists the project ships: versioned with the adapters
+
+
+@contextlib.contextmanager
+def recording_texts() -> Iterator[dict[str, str]]:
+    """Within the block, every text file read through `read_text` (listings, poses, timestamps, calibration),
+    as absolute path -> sha256 of its bytes: what a sequence is made of besides its images."""
+    record: dict[str, str] = {}
+    with _READ_LOCK:
+        _READ_TEXTS.append(record)
+    try:
+        yield record
+    finally:
+        with _READ_LOCK:
+            _READ_TEXTS.remove(record)
+
+
+def listings(sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, dict[str, str]]:
+    """The default adapter hook: per sequence, the text files its discovery read (`recording_texts`) that define
+    it: those inside its source, and those inside no sequence's source (shared ones, e.g. a date folder's
+    calibration), which then count for every sequence. An adapter module may define its own `listings`."""
+    roots = {s.name: Path(s.source).resolve() for s in sources}
+    out: dict[str, dict[str, str]] = {name: {} for name in roots}
+    for path, digest in texts.items():
+        owners = [name for name, root in roots.items() if Path(path).is_relative_to(root)] or list(roots)
+        for name in owners:
+            out[name][path] = digest
+    return out
+
+
 def read_text(path: str | os.PathLike) -> str:
     """A UTF-8 text file of at most MAX_TEXT_BYTES (a BOM is dropped)."""
     data = read_bytes(str(path), MAX_TEXT_BYTES)
+    if _READ_TEXTS:
+        where = Path(path).resolve()
+        if not where.is_relative_to(_SHIPPED):
+            with _READ_LOCK:
+                for record in _READ_TEXTS:
+                    record[str(where)] = hashlib.sha256(data).hexdigest()
     try:
         return data.decode("utf-8-sig", errors="strict")
     except UnicodeDecodeError:

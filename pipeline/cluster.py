@@ -80,10 +80,12 @@ def dask_client_soon(scheduler: str | None, workers: int) -> Iterator[Callable[[
 
 
 def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int], total: int, desc: str,
-              progress: bool = True, workers: int = 2, unit: str = "frame") -> list:
-    """fn(*a) for every a in args, results in input order; the bar advances by each task's weight.
+              progress: bool = True, workers: int = 2, unit: str = "frame",
+              done: Callable[[int, object], None] | None = None) -> list:
+    """fn(*a) for every a in args, results in input order; the bar advances by each task's weight. `done(i,
+    result)` runs in this thread as each task lands (the others go on meanwhile).
 
-    The first failure cancels what has not started and is raised as it was raised in the task.
+    The first failure (of a task or of `done`) cancels what has not started and is raised as it was raised.
     """
     results = [None] * len(args)
     bar = tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
@@ -93,8 +95,11 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
                 futures = {pool.submit(fn, *a): i for i, a in enumerate(args)}
                 try:
                     for fut in as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        bar.update(weights[futures[fut]])
+                        i = futures[fut]
+                        results[i] = fut.result()
+                        if done is not None:
+                            done(i, results[i])
+                        bar.update(weights[i])
                 except BaseException:
                     for fut in futures:
                         fut.cancel()
@@ -106,8 +111,11 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
             index = {f.key: i for i, f in enumerate(futures)}
             try:
                 for fut in dask_completed(futures, loop=client.loop):  # the client is not the default one
-                    results[index[fut.key]] = fut.result()
-                    bar.update(weights[index[fut.key]])
+                    i = index[fut.key]
+                    results[i] = fut.result()
+                    if done is not None:
+                        done(i, results[i])
+                    bar.update(weights[i])
             except BaseException:
                 client.cancel(futures)
                 raise

@@ -1,8 +1,10 @@
 """Ingest: dataset files -> DATA/<dataset>/ (store.zarr, frames.parquet, triplets.parquet, ingest.json).
 
 The work is one task per shard of frames (read, undistort, crop/resize, quantize, write one shard file),
-run on Dask across and within sequences. ingest.json is written last: until it exists the folder is not a
-store, and a rerun keeps the sequences that were finished with the same options and redoes the rest.
+run on Dask across and within sequences. Each landed shard leaves a done marker (partial/<seq>.shards/, its
+digests); a sequence is finished (partial/<seq>.*) as soon as its last shard lands. ingest.json is written
+last: until it exists the folder is not a store, and a rerun keeps the finished sequences and the marked shards
+made with the same options and listing files, and redoes the rest. An unreadable partial file is unfinished work.
 
 OUT may be a local folder or an fsspec URL (s3://..., with `storage_options`): every file is written whole
 (pipeline/location.py), shard files by pipeline/shards.py, so a task needs no shared file system.
@@ -12,7 +14,9 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
+import re
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -25,8 +29,10 @@ import pyarrow.parquet as pq
 import zarr
 
 import adapters
+from adapters import base
 from adapters.base import FrameData, FrameRef, InputError, SequenceSource
 from pipeline import durable, location, motion, shards, store
+from pipeline.recipes import is_name
 from pipeline.location import Folder
 from pipeline.cluster import dask_client, run_tasks
 from pipeline.normalize import Normalizer, make_plan, transform_K
@@ -43,6 +49,7 @@ class IngestOptions:
     split: str = "train"  # split of frames no standard list names
     min_motion: tuple[float, float] = (0.01, 0.5)  # metres, degrees
     on_error: str = "fail"  # or "skip"
+    max_skipped: float = 0.5  # with on_error="skip": the largest fraction of a sequence's frames that may be bad
     overwrite: bool = False
     workers: int = 2
     scheduler: str | None = None  # None: threads in this process; "processes": a local cluster; or an address
@@ -66,23 +73,28 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     options = options or IngestOptions()
     adapter = adapters.get(dataset)
     _check_options(adapter, options)
+    if not is_name(dataset):
+        raise ValueError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
     _prepare_target(target, options.overwrite, inputs)
-    sources = adapter.discover(inputs, options.extra)
+    with base.recording_texts() as texts:
+        sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
+    _check_sources(sources)
+    listed = getattr(adapter, "listings", base.listings)(sources, texts)
     dt = options.triplet_dt if options.triplet_dt is not None else adapter.default_triplet_dt(options.extra)
+    _check_dt(dt)
     root = zarr.open_group(target.url_of("store.zarr"), mode="a", **location.zarr_options(target.url, target.options))
     target.makedirs("partial")
     todo = []
     for src in sources:
-        fingerprint = _fingerprint(adapter, src, options, dt)
+        fingerprint = _fingerprint(adapter, src, options, dt, listed.get(src.name, {}))
         if not _finished(root, target, src.name, fingerprint):
-            todo.append((src, fingerprint))
+            todo.append(Pending(src, fingerprint))
     t0 = time.time()
-    results = _write_sequences(root, target, todo, options, dataset, progress)
-    for (src, fingerprint), res in zip(todo, results):
-        _finish(root, target, src, res, options, dataset, dt, fingerprint, adapter)
+    _write_sequences(root, target, todo, options, dataset, progress,
+                     lambda job: _finish(root, target, job, options, dataset, dt, adapter))
     return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
 
 
@@ -97,13 +109,36 @@ def _check_options(adapter, options: IngestOptions) -> None:
         raise ValueError(f"--split must be one of {', '.join(SPLITS)}")
     if options.on_error not in ("fail", "skip"):
         raise ValueError("--on-error must be 'fail' or 'skip'")
+    if options.triplet_dt is not None:
+        _check_dt(options.triplet_dt)
+    if not (isinstance(options.max_skipped, (int, float)) and 0 <= options.max_skipped <= 1):
+        raise ValueError(f"--max-skipped must be a fraction from 0 to 1, got {options.max_skipped}")
+
+
+def _check_dt(dt: float) -> None:
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"--triplet-dt must be a positive number of seconds, got {dt}")
+
+
+def _check_sources(sources: list[SequenceSource]) -> None:
+    """Each sequence becomes a folder DATA/<dataset>/store.zarr/<name>: a plain, unique name, and some frames."""
+    seen: dict[str, str] = {}
+    for src in sources:
+        if not is_name(src.name):
+            raise InputError(src.source, f"sequence name {src.name!r} (from the folder or file name) is not usable: "
+                                         "[A-Za-z0-9._-]+, not . or ..; give the folder by its name")
+        if src.name in seen:
+            raise InputError(src.source, f"gives sequence {src.name}, as {seen[src.name]} does: give only one")
+        seen[src.name] = src.source
+        if not src.frames:
+            raise InputError(src.source, "holds no frames: nothing to ingest")
 
 
 # What ingest writes at DATA/<dataset>/ (ingest.json.tmp and *.tmp are its temporaries): nothing else is removed.
 OWNED = {"store.zarr", "frames.parquet", "triplets.parquet", "ingest.json", "ingest.json.tmp", "frames.tmp",
          "triplets.tmp", "partial", "preview.png", "motion.png"}
 PARTIAL_SUFFIXES = (".frames.parquet", ".triplets.parquet", ".report.json", ".frames.tmp", ".triplets.tmp",
-                    ".report.json.tmp", ".thumbs")
+                    ".report.json.tmp", ".thumbs", ".shards")
 
 
 def _prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None:
@@ -162,50 +197,172 @@ def _select(sources: list[SequenceSource], names: list[str] | None) -> list[Sequ
     return [s for s in sources if s.name in names]
 
 
-def _fingerprint(adapter, src: SequenceSource, options: IngestOptions, dt: float) -> str:
+def _fingerprint(adapter, src: SequenceSource, options: IngestOptions, dt: float, listings: dict[str, str]) -> str:
+    """What a finished sequence or a done shard was made from: a rerun keeps it only when this is unchanged.
+    `listings` (path -> sha256) are the listing files the adapter read: an edited rgb.txt redoes its sequence."""
     key = {"adapter": adapter.NAME, "version": adapter.VERSION, "source": src.source, "frames": len(src.frames),
            "size": list(options.size), "fit": options.fit, "dt": dt, "split": options.split,
            "min_motion": list(options.min_motion), "on_error": options.on_error,
-           "extra": {k: str(v) for k, v in sorted(options.extra.items())}, "format": store.FORMAT_VERSION}
+           "extra": {k: str(v) for k, v in sorted(options.extra.items())}, "format": store.FORMAT_VERSION,
+           "listings": sorted(listings.items())}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _finished(root: zarr.Group, target: Folder, name: str, fingerprint: str) -> bool:
-    if name not in root:
+    """The sequence was finished with this fingerprint and its partial files read back whole."""
+    if name not in root or root[name].attrs.get("fingerprint") != fingerprint:
         return False
-    attrs = root[name].attrs
-    return attrs.get("fingerprint") == fingerprint and target.exists("partial", f"{name}.frames.parquet") \
-        and target.exists("partial", f"{name}.triplets.parquet")
+    try:
+        for kind in ("frames", "triplets"):
+            _read_parquet(target, "partial", f"{name}.{kind}.parquet")
+        _read_report(target, name)
+    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException):  # missing, truncated, not ours: redo
+        return False
+    return True
+
+
+def _read_report(target: Folder, name: str) -> dict:
+    report = json.loads(target.read("partial", f"{name}.report.json"))
+    if not (isinstance(report.get("errors"), list) and isinstance(report.get("dropped"), dict)):
+        raise ValueError(f"partial/{name}.report.json: not a report")
+    return report
 
 
 # --- the parallel part: one task per shard ----------------------------------------------------------
 
 
-def _write_sequences(root: zarr.Group, target: Folder, todo: list, options: IngestOptions, dataset: str,
-                     progress: bool) -> list:
-    """Create each sequence's arrays, then run the shard tasks; returns per sequence its shard results."""
-    tasks = []
-    for si, (src, _) in enumerate(todo):
-        norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
-        scale = store.depth_scale(src.environment)
-        if src.name in root:
-            del root[src.name]
-        group = store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale,
-                                      src.depth_full_size, src.extra_depth_sizes)
-        files = _array_files(group, target, src.name)
-        light = replace(src, frames=[])  # each task carries only its own refs
-        thumbs = _thumbs_dir(target, src)
-        for start in range(0, len(src.frames), shards.STORE_SHARD):
-            refs = src.frames[start:start + shards.STORE_SHARD]
-            tasks.append((si, start, len(refs), (files, light, norm, start, refs, scale, options.on_error, thumbs)))
-    per_seq = [[] for _ in todo]
-    total = sum(len(src.frames) for src, _ in todo)
-    with dask_client(options.scheduler, options.workers, many=len(todo) > 1) as client:
-        results = run_tasks(client, _shard_task, [t[3] for t in tasks], weights=[t[2] for t in tasks],
-                            total=total, desc=f"ingest {dataset}", progress=progress, workers=options.workers)
-    for (si, start, _, _), res in zip(tasks, results):
-        per_seq[si].append((start, res))
-    return per_seq
+@dataclass
+class Pending:
+    """A sequence to write: its source, fingerprint, and the results of its shards landed so far (by first frame)."""
+    src: SequenceSource
+    fingerprint: str
+    results: dict[int, dict] = field(default_factory=dict)
+    missing: int = 0  # shards still to land
+
+
+@dataclass
+class ShardTask:
+    """One shard task's arguments: where to write, the source without its frames, this shard's frames."""
+    files: dict[str, store.ArrayFiles]
+    src: SequenceSource  # its `frames` left out: each task carries only its own refs
+    norm: Normalizer
+    start: int
+    refs: list[FrameRef]
+    scale: float
+    on_error: str
+    thumbs: tuple[str, dict] | None  # where the motion filter's thumbnails go (sources without poses)
+
+
+def _write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], options: IngestOptions, dataset: str,
+                     progress: bool, finish) -> None:
+    """Write the shards each sequence still lacks; `finish(job)` runs for a sequence once its last shard landed
+    (at once for one whose shards all survived a kill)."""
+    tasks, owners = [], []
+    for job in todo:
+        mine = _plan_sequence(root, target, job, options)
+        tasks += mine
+        owners += [job] * len(mine)
+    for job in todo:
+        if not job.missing:
+            finish(job)
+
+    def landed(i: int, result: dict) -> None:
+        job, start = owners[i], tasks[i].start
+        _mark(target, job, start, result)
+        job.results[start] = result
+        job.missing -= 1
+        if not job.missing:
+            finish(job)
+
+    if not tasks:
+        return
+    many = len({id(job) for job in owners}) > 1
+    with dask_client(options.scheduler, options.workers, many=many) as client:
+        run_tasks(client, _shard_task, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
+                  total=sum(len(t.refs) for t in tasks), desc=f"ingest {dataset}", progress=progress,
+                  workers=options.workers, done=landed)
+
+
+def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[ShardTask]:
+    """The shard tasks of a sequence, less the shards a killed run of the same fingerprint left marked done."""
+    src = job.src
+    norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
+    scale = store.depth_scale(src.environment)
+    group, job.results = _resume_or_create(root, target, job, norm, scale, options)
+    files = _array_files(group, target, src.name)
+    light, thumbs = replace(src, frames=[]), _thumbs_dir(target, src)
+    tasks = [ShardTask(files, light, norm, start, src.frames[start:start + shards.STORE_SHARD], scale,
+                       options.on_error, thumbs)
+             for start in range(0, len(src.frames), shards.STORE_SHARD) if start not in job.results]
+    job.missing = len(tasks)
+    return tasks
+
+
+def _resume_or_create(root: zarr.Group, target: Folder, job: Pending, norm: Normalizer, scale: float,
+                      options: IngestOptions) -> tuple[zarr.Group, dict[int, dict]]:
+    """The sequence's group and its shards already done: those marked with this fingerprint whose files are whole,
+    in a group of the expected arrays; otherwise a fresh group (its old marks removed first, so a mark is only
+    ever found beside shards written under the same fingerprint)."""
+    src = job.src
+    marks = _read_marks(target, src.name, job.fingerprint)
+    if marks and src.name in root:
+        group = root[src.name]
+        want = {name: (max(len(src.frames), 1),) + shape for name, (shape, _) in _frame_shapes(src, norm).items()}
+        if {name: tuple(group[name].shape) for name in store.frame_arrays(group)} == want:
+            files = _array_files(group, target, src.name)
+            return group, {start: r for start, r in marks.items() if _whole(files, start, len(r["kept"]) + len(r["errors"]))}
+    for folder in (f"{src.name}.shards", f"{src.name}.thumbs"):
+        target.remove("partial", folder)
+    if src.name in root:
+        del root[src.name]
+    group = store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale,
+                                  src.depth_full_size, src.extra_depth_sizes)
+    return group, {}
+
+
+def _mark(target: Folder, job: Pending, start: int, result: dict) -> None:
+    """The done marker of a landed shard: its digests and what the shard task returned. Written behind (no
+    fsync): a marker is believed only where its shard files read back whole (`_whole`), and a lost one is redone."""
+    mark = {"fingerprint": job.fingerprint, "start": start, **result}
+    if "mad" in mark:
+        mark["mad"] = [float(v) for v in mark["mad"]]
+    path = target.path_of("partial", f"{job.src.name}.shards", f"{start:09d}.json")
+    location.write_whole(target.fs, path, json.dumps(mark).encode(), sync=False)
+
+
+_MARK = re.compile(r"^\d{9}\.json$")
+
+
+def _read_marks(target: Folder, name: str, fingerprint: str) -> dict[int, dict]:
+    """The readable done markers of a sequence made under `fingerprint`; any other is unfinished work."""
+    marks = {}
+    for entry in target.names("partial", f"{name}.shards"):
+        if not _MARK.match(entry):
+            continue
+        try:
+            mark = json.loads(target.read("partial", f"{name}.shards", entry))
+            start, result = int(mark.pop("start")), mark
+            if mark.pop("fingerprint") != fingerprint or start != int(entry[:9]) or start % shards.STORE_SHARD:
+                continue
+            result = {"digests": dict(mark["digests"]), "kept": [int(k) for k in mark["kept"]],
+                      "errors": [str(e) for e in mark["errors"]],
+                      **({"mad": np.array(mark["mad"], np.float64)} if "mad" in mark else {})}
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        marks[start] = result
+    return marks
+
+
+def _whole(files: dict[str, store.ArrayFiles], start: int, count: int) -> bool:
+    """Every array's shard file from frame `start` is there and its index (CRC-checked) holds its `count` frames."""
+    for arr in files.values():
+        try:
+            index = arr.reader().index(start // arr.layout.chunks)
+        except shards.Damaged:
+            return False
+        if count != min(arr.layout.chunks, arr.length - start) or (index[:count, 0] == shards.EMPTY).any():
+            return False
+    return True
 
 
 def _array_files(group: zarr.Group, target: Folder, name: str) -> dict[str, store.ArrayFiles]:
@@ -220,10 +377,11 @@ def _thumbs_dir(target: Folder, src: SequenceSource) -> tuple[str, dict] | None:
     return (target.url_of("partial", f"{src.name}.thumbs"), target.options) if src.min_flow is not None else None
 
 
-def _shard_task(files: dict[str, store.ArrayFiles], src: SequenceSource, norm: Normalizer, start: int,
-                refs: list[FrameRef], scale: float, on_error: str, thumbs_dir: tuple[str, dict] | None = None) -> dict:
+def _shard_task(task: ShardTask) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
-    `thumbs_dir`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
+    `task.thumbs`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
+    files, src, norm, start, refs, scale = task.files, task.src, task.norm, task.start, task.refs, task.scale
+    on_error, thumbs_dir = task.on_error, task.thumbs
     shapes = _frame_shapes(src, norm)
     slabs = {name: [] for name in shapes}
     kept, errors = [], []
@@ -289,14 +447,21 @@ def _read_or_error(src: SequenceSource, ref: FrameRef):
 # --- per-sequence bookkeeping ----------------------------------------------------------------------
 
 
-def _finish(root: zarr.Group, target: Folder, src: SequenceSource, shard_results: list, options: IngestOptions,
-            dataset: str, dt: float, fingerprint: str, adapter) -> None:
-    shard_results.sort(key=lambda r: r[0])
+def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions, dataset: str, dt: float,
+            adapter) -> None:
+    """A sequence whose shards all landed: compact skipped frames away, write its timestamps, poses, attributes
+    and checksums, then its partial files (frames, triplets, report), the report last."""
+    src, fingerprint = job.src, job.fingerprint
+    shard_results = sorted(job.results.items())
     kept = np.array([p for _, r in shard_results for p in r["kept"]], dtype=np.int64)
     errors = [e for _, r in shard_results for e in r["errors"]]
+    if len(errors) > options.max_skipped * len(src.frames):
+        raise InputError(src.source, f"{len(errors)} of {len(src.frames)} frames could not be read, more than "
+                                     f"--max-skipped {options.max_skipped:g} allows; the first: {errors[0]}")
     group = root[src.name]
     digests = [r["digests"] for _, r in shard_results]
     if len(kept) < len(src.frames):
+        target.remove("partial", f"{src.name}.shards")  # the shards are rewritten in place: their marks no longer hold
         digests = store.move_frames(group, kept)
     refs = [src.frames[i] for i in kept]
     timestamps = np.array([r.timestamp for r in refs], np.float64)
@@ -338,6 +503,7 @@ def _finish(root: zarr.Group, target: Folder, src: SequenceSource, shard_results
         **{name: pa.array(values, pa.float64()) for name, values in motion_columns.items()},
     })
     location.sync_tree(target.fs, target.path_of("store.zarr", src.name))  # durable before declared finished
+    target.remove("partial", f"{src.name}.report.json")  # a report is written last, only over new frames/triplets
     target.write(_parquet_bytes(frames_table), "partial", f"{src.name}.frames.parquet")
     target.write(_parquet_bytes(triplet_table), "partial", f"{src.name}.triplets.parquet")
     target.write(json.dumps({"errors": errors, "dropped": dropped}).encode(), "partial", f"{src.name}.report.json")
@@ -416,7 +582,8 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     trips = pa.concat_tables([_read_parquet(target, "partial", f"{n}.triplets.parquet") for n in names])
     target.write(_parquet_bytes(frames), "frames.parquet")
     target.write(_parquet_bytes(trips), "triplets.parquet")
-    reports = {n: json.loads(target.read("partial", f"{n}.report.json")) for n in names}
+    reports = {n: _read_report(target, n) for n in names}
+    _refuse_no_triplets(trips.num_rows, sources, reports, dt)
     summary = {
         "format_version": store.FORMAT_VERSION, "dataset": target.url.rstrip("/").rsplit("/", 1)[-1],
         "adapter": adapter.NAME, "adapter_version": adapter.VERSION,
@@ -434,5 +601,27 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
     _remove_partial(target)
     _remove_temps(target)
+    _sync_store_root(target)
     target.write(text.encode(), "ingest.json")
     return summary
+
+
+def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:
+    """A store of frames without a single triplet trains nothing: not a success (stills are never triplets)."""
+    if count or all(s.stills for s in sources):
+        return
+    where = sources[0].source if len(sources) == 1 else os.path.commonpath([s.source for s in sources])
+    static = sum(r["dropped"]["static"] for r in reports.values())
+    boundary = sum(r["dropped"]["split_boundary"] for r in reports.values())
+    frames = sum(len(s.frames) for s in sources)
+    raise InputError(where, f"gives no triplets: {frames} frames, triplet step {dt:g} s, dropped {static} static "
+                            f"(--min-motion) and {boundary} across a split boundary")
+
+
+def _sync_store_root(target: Folder) -> None:
+    """store.zarr's own zarr.json (Zarr wrote it, unsynced) and the folders' entries, before ingest.json."""
+    if not target.local:
+        return
+    durable.fsync_file(target.path_of("store.zarr", "zarr.json"))
+    durable.fsync_dir(target.path_of("store.zarr"))
+    durable.fsync_dir(target.path)

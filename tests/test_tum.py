@@ -87,7 +87,7 @@ def test_manifests_and_attributes(tum_store, tum_sequence):
 
 
 def test_static_triplets_dropped(tmp_path):
-    """A camera that does not move gives no triplets, and the count of dropped ones is reported."""
+    """A camera that does not move gives no triplets: not a success (issue 16), and the error says why."""
     from pipeline.scenegen.tum import write_tum
 
     seq = write_tum(tmp_path / "raw", frames=12, freiburg=3, name="still")
@@ -95,8 +95,9 @@ def test_static_triplets_dropped(tmp_path):
     lines = gt.read_text().splitlines()
     first_pose = lines[3].split()[1:]
     gt.write_text("\n".join(lines[:3] + [" ".join([l.split()[0], *first_pose]) for l in lines[3:]]) + "\n")
-    info = ingest("tum", [seq], tmp_path / "out", IngestOptions(triplet_dt=0.1), progress=False)
-    assert info["counts"]["triplets"] == 0 and info["counts"]["dropped_static"] > 0
+    with pytest.raises(InputError, match=r"still: gives no triplets: 12 frames, .* dropped 6 static"):
+        ingest("tum", [seq], tmp_path / "out", IngestOptions(triplet_dt=0.1), progress=False)
+    assert not (tmp_path / "out" / "tum" / "ingest.json").exists()
 
 
 # --- real files ------------------------------------------------------------------------------------------
