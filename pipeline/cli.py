@@ -35,6 +35,23 @@ def _storage_options(text: str | None) -> dict | None:
     return options
 
 
+# The dataset name was checked when the subcommand was built: a KeyError from ingest is a bug, and keeps its
+# traceback rather than printing as its bare key.
+INGEST_ERRORS = tuple(e for e in USER_ERRORS if e is not KeyError)
+
+
+def _min_motion(text: str) -> tuple[float, float]:
+    import math
+
+    try:
+        trans, rot = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--min-motion wants METRES,DEGREES (two numbers), got {text!r}") from None
+    if not (math.isfinite(trans) and math.isfinite(rot) and trans >= 0 and rot >= 0):
+        raise ValueError(f"--min-motion wants two numbers of at least 0, got {text!r}")
+    return trans, rot
+
+
 def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str, triplet_dt: Optional[float],
                split: str, min_motion: str, on_error: str, max_skipped: float, overwrite: bool, workers: int, scheduler: Optional[str],
                sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
@@ -43,14 +60,14 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
     from pipeline.normalize import parse_size
 
     try:
-        trans, rot = (float(v) for v in min_motion.split(","))
+        trans, rot = _min_motion(min_motion)
         options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
                                 min_motion=(trans, rot), on_error=on_error, max_skipped=max_skipped, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
                                 extra={k: v for k, v in extra.items() if v is not None})
         summary = ingest(dataset, paths, out, options, progress=not quiet,
                          storage_options=_storage_options(storage_options))
-    except (*USER_ERRORS, StoreExistsError) as exc:
+    except (*INGEST_ERRORS, StoreExistsError) as exc:
         fail(exc)
     c = summary["counts"]
     typer.echo(f"{dataset_dir(out, dataset)}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "

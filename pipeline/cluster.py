@@ -35,7 +35,7 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                               "distributed.worker.profile.enabled": False}), \
                 LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                             silence_logs=logging.ERROR) as cluster, Client(cluster, set_as_default=False) as client:
+                             silence_logs=logging.CRITICAL) as cluster, Client(cluster, set_as_default=False) as client:
             client.run(_one_core)
             yield client
     else:

@@ -607,8 +607,9 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
 
 
 def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:
-    """A store of frames without a single triplet trains nothing: not a success (stills are never triplets)."""
-    if count or all(s.stills for s in sources):
+    """A store of frames without a single triplet trains nothing: not a success. Stills (Make3D, NYU labeled)
+    never form triplets: a store holding them is for evaluation and needs none."""
+    if count or any(s.stills for s in sources):
         return
     where = sources[0].source if len(sources) == 1 else os.path.commonpath([s.source for s in sources])
     static = sum(r["dropped"]["static"] for r in reports.values())
