@@ -53,7 +53,7 @@ def _min_motion(text: str) -> tuple[float, float]:
 
 
 def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str, triplet_dt: Optional[float],
-               split: str, min_motion: str, on_error: str, max_skipped: float, overwrite: bool, workers: int, scheduler: Optional[str],
+               split: str, min_motion: str, on_error: str, max_skipped: float, allow_no_triplets: bool, overwrite: bool, workers: int, scheduler: Optional[str],
                sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
     """`ingest DATASET PATHS...` (pipeline/ingest_cli.py builds one per adapter, with the adapter's options)."""
     from pipeline.ingest import IngestOptions, StoreExistsError, dataset_dir, ingest
@@ -62,7 +62,7 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
     try:
         trans, rot = _min_motion(min_motion)
         options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
-                                min_motion=(trans, rot), on_error=on_error, max_skipped=max_skipped, overwrite=overwrite, workers=workers,
+                                min_motion=(trans, rot), on_error=on_error, max_skipped=max_skipped, allow_no_triplets=allow_no_triplets, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
                                 extra={k: v for k, v in extra.items() if v is not None})
         summary = ingest(dataset, paths, out, options, progress=not quiet,

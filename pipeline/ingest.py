@@ -50,6 +50,7 @@ class IngestOptions:
     min_motion: tuple[float, float] = (0.01, 0.5)  # metres, degrees
     on_error: str = "fail"  # or "skip"
     max_skipped: float = 0.5  # with on_error="skip": the largest fraction of a sequence's frames that may be bad
+    allow_no_triplets: bool = False  # True: a store that gives no triplet (frames for evaluation only) is a success
     overwrite: bool = False
     workers: int = 2
     scheduler: str | None = None  # None: threads in this process; "processes": a local cluster; or an address
@@ -583,11 +584,12 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     target.write(_parquet_bytes(frames), "frames.parquet")
     target.write(_parquet_bytes(trips), "triplets.parquet")
     reports = {n: _read_report(target, n) for n in names}
-    _refuse_no_triplets(trips.num_rows, sources, reports, dt)
+    if not options.allow_no_triplets:
+        _refuse_no_triplets(trips.num_rows, sources, reports, dt)
     summary = {
         "format_version": store.FORMAT_VERSION, "dataset": target.url.rstrip("/").rsplit("/", 1)[-1],
         "adapter": adapter.NAME, "adapter_version": adapter.VERSION,
-        "options": {**{k: v for k, v in asdict(options).items() if k not in ("extra", "scheduler", "workers", "overwrite")},
+        "options": {**{k: v for k, v in asdict(options).items() if k not in ("extra", "scheduler", "workers", "overwrite", "max_skipped", "allow_no_triplets")},
                     "triplet_dt": dt, "extra": {k: v for k, v in options.extra.items() if v not in (None, False)}},
         "counts": {"sequences": len(names), "frames": frames.num_rows, "triplets": trips.num_rows,
                    "skipped_frames": sum(len(r["errors"]) for r in reports.values()),
@@ -615,8 +617,9 @@ def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict
     static = sum(r["dropped"]["static"] for r in reports.values())
     boundary = sum(r["dropped"]["split_boundary"] for r in reports.values())
     frames = sum(len(s.frames) for s in sources)
-    raise InputError(where, f"gives no triplets: {frames} frames, triplet step {dt:g} s, dropped {static} static "
-                            f"(--min-motion) and {boundary} across a split boundary")
+    raise InputError(where, f"gives no triplets: {frames} frames, triplet step {dt:g} s, dropped {static} as static "
+                            f"(too little motion) and {boundary} across a split boundary; --allow-no-triplets to keep "
+                            "such a store")
 
 
 def _sync_store_root(target: Folder) -> None:

@@ -44,6 +44,7 @@ def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspe
             min_motion: str = typer.Option("0.01,0.5", help="Static filter: metres,degrees between centre and a neighbour."),
             on_error: str = typer.Option("fail", help="fail: stop at the first bad frame; skip: skip bad frames, report them."),
             max_skipped: float = typer.Option(0.5, help="With --on-error skip: fail a sequence if more than this fraction of its frames are bad (0-1)."),
+            allow_no_triplets: bool = typer.Option(False, help="Succeed even when no triplet is formed (a frames-only store, e.g. for depth evaluation)."),
             overwrite: bool = typer.Option(False, help="Replace a complete store at the target."),
             workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers)."),
             scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address."),

@@ -118,6 +118,9 @@ def test_real_pair_ingests(real_samples, tmp_path):
     shutil.copy(real_samples / "nyu" / "NYU_depth.pgm", scene / "d-1300917867.243587-2209236012.pgm")
     assert read_rgb(scene / "r-1300917867.250227-2209795024.ppm").shape == (480, 640, 3)
     res = cli("ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--size", "160x120", "--quiet")
+    assert res.exit_code == 2 and "gives no triplets: 1 frames" in res.stderr  # one frame: no training data
+    res = cli("ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--size", "160x120", "--quiet",
+              "--allow-no-triplets")
     assert res.exit_code == 0, res.stderr
     group = zarr.open_group(str(tmp_path / "out" / "nyu" / "store.zarr"), mode="r")["living_room_0001"]
     depth = group["depth"][0] * group["depth"].attrs["scale"]

@@ -124,7 +124,8 @@ def test_index_reads_headers_only(scannet_root):
 
 def test_exporter_folders(tmp_path):
     write_scannet(tmp_path, frames=4, name="scene0001_00", color_size=COLOR, depth_size=DEPTH, lost=[2], export=True)
-    ingest("scannet", [tmp_path / "scans"], tmp_path / "out", IngestOptions(size=(256, 96)), progress=False)
+    ingest("scannet", [tmp_path / "scans"], tmp_path / "out", IngestOptions(size=(256, 96), allow_no_triplets=True),
+           progress=False)
     group = zarr.open_group(str(tmp_path / "out" / "scannet" / "store.zarr"), mode="r")["scene0001_00"]
     np.testing.assert_allclose(group["timestamp"][:], np.arange(4) / 30)
     poses = group["pose"][:]
@@ -194,7 +195,7 @@ def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     _fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{sens}#4", "colour image is empty", tmp_path / "out")
     res = cli("ingest", "scannet", sens, "--out", tmp_path / "out2", "--size", "128x48", "--on-error", "skip",
-              "--scheduler", "threads", "--quiet")
+              "--scheduler", "threads", "--quiet", "--allow-no-triplets")
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "out2" / "scannet" / "ingest.json").read_text())
     assert summary["counts"]["frames"] == 11 and summary["counts"]["skipped_frames"] == 1

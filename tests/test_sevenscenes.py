@@ -92,7 +92,8 @@ def test_real_depth_and_splits(real_samples):
 
 
 def test_real_samples_ingest(real_samples, tmp_path):
-    res = cli("ingest", "7scenes", real_samples / "7scenes", "--out", tmp_path, "--size", "320x96", "--quiet")
+    res = cli("ingest", "7scenes", real_samples / "7scenes", "--out", tmp_path, "--size", "320x96", "--quiet",
+              "--allow-no-triplets")  # 3 frames a sequence: none 1/3 s apart
     assert res.exit_code == 0, res.stderr
     frames = pq.read_table(tmp_path / "7scenes" / "frames.parquet").to_pandas()
     assert len(frames) == 12 and frames.source_rgb.str.endswith(".color.jpg").all()

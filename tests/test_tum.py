@@ -95,7 +95,7 @@ def test_static_triplets_dropped(tmp_path):
     lines = gt.read_text().splitlines()
     first_pose = lines[3].split()[1:]
     gt.write_text("\n".join(lines[:3] + [" ".join([l.split()[0], *first_pose]) for l in lines[3:]]) + "\n")
-    with pytest.raises(InputError, match=r"still: gives no triplets: 12 frames, .* dropped 6 static"):
+    with pytest.raises(InputError, match=r"still: gives no triplets: 12 frames, .* dropped 6 as static"):
         ingest("tum", [seq], tmp_path / "out", IngestOptions(triplet_dt=0.1), progress=False)
     assert not (tmp_path / "out" / "tum" / "ingest.json").exists()
 

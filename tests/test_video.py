@@ -213,8 +213,10 @@ def test_folder_keeps_moving_triplets_and_tells_static_from_frozen(clip, folder_
 
 
 def test_min_flow_option_moves_the_threshold(clip, clip_files, tmp_path):
-    ingest("video", [clip_files["video"]], tmp_path, IngestOptions(size=SIZE, extra={
-        "intrinsics": intrinsics_arg(clip.K), "environment": "indoor", "min_flow": 1e6}), progress=False)
+    options = dict(size=SIZE, extra={"intrinsics": intrinsics_arg(clip.K), "environment": "indoor", "min_flow": 1e6})
+    with pytest.raises(InputError, match=r"gives no triplets: \d+ frames, .* dropped [1-9]\d* as static"):
+        ingest("video", [clip_files["video"]], tmp_path, IngestOptions(**options), progress=False)
+    ingest("video", [clip_files["video"]], tmp_path, IngestOptions(**options, allow_no_triplets=True), progress=False)
     info = json.loads((tmp_path / "video" / "ingest.json").read_text())
     assert info["counts"]["triplets"] == 0 and info["counts"]["dropped_static"] > 0
 
