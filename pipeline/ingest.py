@@ -147,6 +147,7 @@ def _prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None
     _refuse_inputs_inside(target, inputs)
     _refuse_foreign(target)
     if target.exists("ingest.json") and not overwrite:
+        _tidy(target)  # what a run killed just after writing ingest.json left
         raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
     if overwrite and target.exists():
         if target.exists("ingest.json"):
@@ -601,11 +602,18 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
         "seconds": round(seconds, 2),
     }
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
-    _remove_partial(target)
-    _remove_temps(target)
     _sync_store_root(target)
     target.write(text.encode(), "ingest.json")
+    _tidy(target)  # after: a kill before ingest.json lands keeps every finished sequence
     return summary
+
+
+def _tidy(target: Folder) -> None:
+    """Remove ingest's bookkeeping and a killed run's temps from a complete store."""
+    _remove_partial(target)
+    _remove_temps(target)
+    if target.local:
+        durable.fsync_dir(target.path)
 
 
 def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:
