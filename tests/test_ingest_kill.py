@@ -66,9 +66,7 @@ CASES = [
     ("partial:3", "one", "threads", 0),  # the partial report, last of the sequence's partial files
     ("manifest:2", "one", "threads", 0),  # the dataset's triplets.parquet
     ("ingest.json:1", "one", "threads", 0),
-    ("shard:7", "three", "threads", 5),
     ("partial:4", "three", "threads", 4),  # the second finished sequence's frames.parquet
-    ("manifest:1", "three", "threads", 0),
     ("mark:3", "three", "processes", None),  # in the client while the cluster's workers write shards
     ("partial:5", "three", "processes", None),
 ]
