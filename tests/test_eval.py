@@ -33,7 +33,9 @@ SCALE = 3.0  # perfect predictors are off by this constant: median scaling must 
 
 
 def _ingest(dataset, path, out, *extra):
-    res = cli("ingest", dataset, path, "--out", out, "--size", SIZE, "--scheduler", "threads", "--quiet", *extra)
+    # Stores for evaluation only: a few frames each, too few for a triplet.
+    res = cli("ingest", dataset, path, "--out", out, "--size", SIZE, "--scheduler", "threads", "--quiet",
+              "--allow-no-triplets", *extra)
     assert res.exit_code == 0, res.output
 
 
