@@ -457,9 +457,7 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
     shard_results = sorted(job.results.items())
     kept = np.array([p for _, r in shard_results for p in r["kept"]], dtype=np.int64)
     errors = [e for _, r in shard_results for e in r["errors"]]
-    if len(errors) > options.max_skipped * len(src.frames):
-        raise InputError(src.source, f"{len(errors)} of {len(src.frames)} frames could not be read, more than "
-                                     f"--max-skipped {options.max_skipped:g} allows; the first: {errors[0]}")
+    _check_skipped(src, errors, options.max_skipped)
     group = root[src.name]
     digests = [r["digests"] for _, r in shard_results]
     if len(kept) < len(src.frames):
@@ -509,6 +507,13 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
     target.write(_parquet_bytes(frames_table), "partial", f"{src.name}.frames.parquet")
     target.write(_parquet_bytes(triplet_table), "partial", f"{src.name}.triplets.parquet")
     target.write(json.dumps({"errors": errors, "dropped": dropped}).encode(), "partial", f"{src.name}.report.json")
+
+
+def _check_skipped(src: SequenceSource, errors: list[str], max_skipped: float) -> None:
+    """A sequence mostly skipped under --on-error skip is not a success: say so, with the first reason."""
+    if len(errors) > max_skipped * len(src.frames):
+        raise InputError(src.source, f"{len(errors)} of {len(src.frames)} frames could not be read, more than "
+                                     f"--max-skipped {max_skipped:g} allows; the first: {errors[0]}")
 
 
 def _motion(group: zarr.Group, target: Folder, src: SequenceSource, triplets: np.ndarray, shard_results: list,

@@ -210,18 +210,38 @@ class Measured:
     peak_rss: int  # bytes, of the ingest process itself
 
 
+# The CLI, reporting its own peak RSS (VmHWM of its address space) on the fd argv[1] names as it exits. The child's rusage will
+# not do: Linux carries the parent's RSS at fork into the child's ru_maxrss across exec, so a child of a 1.1 GB
+# pytest process "peaked" at 1.1 GB whatever it did.
+_PEAK_REPORTING_CLI = """
+import atexit, os, runpy, sys
+def report():
+    with open('/proc/self/status') as f:
+        os.write(fd, next(l.split()[1] for l in f if l.startswith('VmHWM:')).encode())
+fd = int(sys.argv.pop(1))
+atexit.register(report)
+sys.argv = ['simvodis-data', *sys.argv[1:]]
+runpy.run_module('pipeline.cli', run_name='__main__', alter_sys=True)
+"""
+
+
 def measure_ingest(args: tuple[str, ...], out: str | Path, memory_limit: int = 4 << 30) -> Measured:
     """`simvodis-data ingest ARGS --out OUT` in a fresh process (address space capped at `memory_limit`, so a
-    regression fails instead of eating the machine): exit code, stderr, wall seconds, its own peak RSS."""
+    regression fails instead of eating the machine): exit code, stderr, wall seconds, its own peak RSS (the
+    limit itself if it died without saying)."""
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
 
-    with tempfile.TemporaryFile() as err:
+    read, write = os.pipe()
+    with tempfile.TemporaryFile() as err, os.fdopen(read, "rb") as peak:
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "ingest", *args, "--out", str(out), "--quiet"],
-                                stdout=subprocess.DEVNULL, stderr=err, preexec_fn=cap)
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage, not every child's maximum
+        proc = subprocess.Popen([sys.executable, "-c", _PEAK_REPORTING_CLI, str(write), "ingest", *args, "--out",
+                                 str(out), "--quiet"], stdout=subprocess.DEVNULL, stderr=err, preexec_fn=cap,
+                                pass_fds=(write,))
+        os.close(write)
+        code = proc.wait()
         seconds = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        reported = peak.read()
         err.seek(0)
-        return Measured(proc.returncode, err.read().decode(errors="replace"), seconds, usage.ru_maxrss * 1024)
+        return Measured(code, err.read().decode(errors="replace"), seconds,
+                        int(reported) * 1024 if reported else memory_limit)
