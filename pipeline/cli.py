@@ -36,17 +36,31 @@ def _storage_options(text: str | None) -> dict | None:
     return options
 
 
+def _min_motion(text: str) -> tuple[float, float]:
+    import math
+
+    try:
+        trans, rot = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--min-motion wants METRES,DEGREES (two numbers), got {text!r}") from None
+    if not (math.isfinite(trans) and math.isfinite(rot) and trans >= 0 and rot >= 0):
+        raise UsageError(f"--min-motion wants two numbers of at least 0, got {text!r}")
+    return trans, rot
+
+
 def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str, triplet_dt: Optional[float],
-               split: str, min_motion: str, on_error: str, overwrite: bool, workers: int, scheduler: Optional[str],
+               split: str, min_motion: str, on_error: str, max_skipped: float, allow_no_triplets: bool,
+               overwrite: bool, workers: int, scheduler: Optional[str],
                sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
     """`ingest DATASET PATHS...` (pipeline/ingest_cli.py builds one per adapter, with the adapter's options)."""
     from pipeline.ingest import IngestOptions, dataset_dir, ingest
     from pipeline.normalize import parse_size
 
     try:
-        trans, rot = (float(v) for v in min_motion.split(","))
+        trans, rot = _min_motion(min_motion)
         options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
-                                min_motion=(trans, rot), on_error=on_error, overwrite=overwrite, workers=workers,
+                                min_motion=(trans, rot), on_error=on_error, max_skipped=max_skipped,
+                                allow_no_triplets=allow_no_triplets, overwrite=overwrite, workers=workers,
                                 scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
                                 extra={k: v for k, v in extra.items() if v is not None})
         summary = ingest(dataset, paths, out, options, progress=not quiet,
