@@ -133,10 +133,12 @@ class Adapter(Protocol):
     READS: str  # one line: what files it reads
     OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
     DEPTH_COST: str  # one line for `ingest --list`: what reading its depth costs a frame
-
     def default_triplet_dt(self, options: dict) -> float: ...  # the step when --triplet-dt is not given
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
+
+    # {sequence: {listing file: sha256}}, for the fingerprint; most adapters import the default rule, `listings`
+    def listings(self, sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, dict[str, str]]: ...
 
 
 # --- checked readers shared by adapters -------------------------------------------------------------
@@ -285,7 +287,7 @@ def recording_texts() -> Iterator[dict[str, str]]:
 def listings(sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, dict[str, str]]:
     """The default adapter hook: per sequence, the text files its discovery read (`recording_texts`) that define
     it: those inside its source, and those inside no sequence's source (shared ones, e.g. a date folder's
-    calibration), which then count for every sequence. An adapter module may define its own `listings`."""
+    calibration), which then count for every sequence. An adapter module imports it or defines its own."""
     roots = {s.name: Path(s.source).resolve() for s in sources}
     out: dict[str, dict[str, str]] = {name: {} for name in roots}
     for path, digest in texts.items():

@@ -26,6 +26,7 @@ from PIL import Image, UnidentifiedImageError
 
 from adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
                            read_image)
+from adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 natural_key, recording_options, safe_name, sequence_names, user_camera)
 from pipeline.errors import UsageError

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
+from adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 natural_key, recording_options, safe_name, sequence_names, user_camera)
 

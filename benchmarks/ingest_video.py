@@ -139,7 +139,7 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     import zarr
 
     from pipeline import store
-    from pipeline.ingest import _stored_frame
+    from pipeline.ingest_shards import stored_frame
     from pipeline.normalize import Normalizer
 
     src = video.discover([path], {"intrinsics": ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))})[0]
@@ -147,7 +147,7 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
     cpu = lambda fn: timed(fn)[1:]
     t_read, decoded = cpu(lambda: [f for a in range(0, 96, 32) for f in src.read_iter(refs[a:a + 32])])
     norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, (640, 192), "crop")
-    t_norm, small = cpu(lambda: np.stack([_stored_frame(f, src, norm, 1 / 256)["rgb"] for f in decoded]))
+    t_norm, small = cpu(lambda: np.stack([stored_frame(f, src, norm, 1 / 256)["rgb"] for f in decoded]))
     root = zarr.open_group(str(store_dir / "breakdown.zarr"), mode="w")
     group = store.create_sequence(root, "s", 96, (640, 192), False, 1 / 256)
     t_sha, _ = cpu(lambda: hashlib.sha256(small.tobytes()).hexdigest())

@@ -12,17 +12,14 @@ OUT may be a local folder or an fsspec URL (s3://..., with `storage_options`): e
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
-import re
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -30,14 +27,15 @@ import zarr
 
 import adapters
 from adapters import base
-from adapters.base import FrameData, FrameRef, InputError, SequenceSource
-from pipeline import durable, location, lock, motion, shards, store
+from adapters.base import InputError, SequenceSource
+from pipeline import location, lock, motion, store
 from pipeline.recipes import is_name
 from pipeline.location import Folder
-from pipeline.cluster import dask_client, run_tasks
-from pipeline.normalize import Normalizer, make_plan, transform_K
+from pipeline.normalize import make_plan, transform_K
 from pipeline.triplets import select_triplets, static_mask
 from pipeline.errors import UsageError
+from pipeline.ingest_shards import Pending, thumbs_dir, write_sequences
+from pipeline.ingest_target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
 
 SPLITS = ("train", "val", "test")
 
@@ -59,10 +57,6 @@ class IngestOptions:
     extra: dict = field(default_factory=dict)  # adapter-specific options by name
 
 
-class StoreExistsError(UsageError, FileExistsError):
-    """DATA/<dataset>/ already holds a complete store (and --overwrite was not given)."""
-
-
 def dataset_dir(out: str | os.PathLike, dataset: str) -> str:
     """DATA/<dataset> of a local DATA folder (with ~ expanded) or a URL."""
     return location.join(out if location.is_url(out) else os.path.expanduser(str(out)), dataset)
@@ -80,12 +74,12 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
-    _prepare_target(target, options.overwrite, inputs)
+    prepare_target(target, options.overwrite, inputs)
     with base.recording_texts() as texts:
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     _check_sources(sources)
-    listed = getattr(adapter, "listings", base.listings)(sources, texts)
+    listed = adapter.listings(sources, texts)
     dt = options.triplet_dt if options.triplet_dt is not None else adapter.default_triplet_dt(options.extra)
     _check_dt(dt)
     root = zarr.open_group(target.url_of("store.zarr"), mode="a", **location.zarr_options(target.url, target.options))
@@ -96,7 +90,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         if not _finished(root, target, src.name, fingerprint):
             todo.append(Pending(src, fingerprint))
     t0 = time.time()
-    _write_sequences(root, target, todo, options, dataset, progress,
+    write_sequences(root, target, todo, options, dataset, progress,
                      lambda job: _finish(root, target, job, options, dataset, dt, adapter))
     return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
 
@@ -135,60 +129,6 @@ def _check_sources(sources: list[SequenceSource]) -> None:
         seen[src.name] = src.source
         if not src.frames:
             raise InputError(src.source, "holds no frames: nothing to ingest")
-
-
-# What ingest writes at DATA/<dataset>/ (ingest.json.tmp and *.tmp are its temporaries): nothing else is removed.
-OWNED = {"store.zarr", "frames.parquet", "triplets.parquet", "ingest.json", "ingest.json.tmp", "frames.tmp",
-         "triplets.tmp", "partial", "preview.png", "motion.png"}
-PARTIAL_SUFFIXES = (".frames.parquet", ".triplets.parquet", ".report.json", ".frames.tmp", ".triplets.tmp",
-                    ".report.json.tmp", ".thumbs", ".shards")
-
-
-def _prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None:
-    """Make `target` ready for an ingest, removing only what an ingest wrote there; refuse anything else."""
-    _refuse_inputs_inside(target, inputs)
-    _refuse_foreign(target)
-    if target.exists("ingest.json") and not overwrite:
-        _tidy(target)  # what a run killed just after writing ingest.json left
-        raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
-    if overwrite and target.exists():
-        if target.exists("ingest.json"):
-            target.remove("ingest.json")  # first, so an interrupted overwrite never looks complete
-        for name in target.names():
-            if _owned(name):
-                target.remove(name)
-    target.makedirs()
-
-
-def _owned(name: str) -> bool:
-    return name in OWNED or durable.temp_of(name) in OWNED
-
-
-def _owned_partial(name: str) -> bool:
-    return name.endswith(PARTIAL_SUFFIXES) or (durable.temp_of(name) or "").endswith(PARTIAL_SUFFIXES)
-
-
-def _refuse_inputs_inside(target: Folder, inputs: list[Path]) -> None:
-    where = location.local_path(target.url)
-    if where is None:  # an object store holds no input folder
-        return
-    where = where.resolve()
-    for path in inputs:
-        if path.resolve().is_relative_to(where):
-            raise UsageError(f"{path}: input lies inside the output folder {target}; give another --out")
-
-
-def _refuse_foreign(target: Folder) -> None:
-    """A file ingest did not write, at the target or in its partial/, is the user's: stop rather than touch it."""
-    if not target.exists():
-        return
-    if target.local and not os.path.isdir(target.path):
-        raise UsageError(f"{target}: exists and is not a folder")
-    foreign = [name for name in target.names() if not _owned(name)]
-    foreign += [f"partial/{name}" for name in target.names("partial") if not _owned_partial(name)]
-    if foreign:
-        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise UsageError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
 
 
 def _select(sources: list[SequenceSource], names: list[str] | None) -> list[SequenceSource]:
@@ -230,222 +170,6 @@ def _read_report(target: Folder, name: str) -> dict:
     if not (isinstance(report.get("errors"), list) and isinstance(report.get("dropped"), dict)):
         raise ValueError(f"partial/{name}.report.json: not a report")
     return report
-
-
-# --- the parallel part: one task per shard ----------------------------------------------------------
-
-
-@dataclass
-class Pending:
-    """A sequence to write: its source, fingerprint, and the results of its shards landed so far (by first frame)."""
-    src: SequenceSource
-    fingerprint: str
-    results: dict[int, dict] = field(default_factory=dict)
-    missing: int = 0  # shards still to land
-
-
-@dataclass
-class ShardTask:
-    """One shard task's arguments: where to write, the source without its frames, this shard's frames."""
-    files: dict[str, store.ArrayFiles]
-    src: SequenceSource  # its `frames` left out: each task carries only its own refs
-    norm: Normalizer
-    start: int
-    refs: list[FrameRef]
-    scale: float
-    on_error: str
-    thumbs: tuple[str, dict] | None  # where the motion filter's thumbnails go (sources without poses)
-
-
-def _write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], options: IngestOptions, dataset: str,
-                     progress: bool, finish) -> None:
-    """Write the shards each sequence still lacks; `finish(job)` runs for a sequence once its last shard landed
-    (at once for one whose shards all survived a kill)."""
-    tasks, owners = [], []
-    for job in todo:
-        mine = _plan_sequence(root, target, job, options)
-        tasks += mine
-        owners += [job] * len(mine)
-    for job in todo:
-        if not job.missing:
-            finish(job)
-
-    def landed(i: int, result: dict) -> None:
-        job, start = owners[i], tasks[i].start
-        _mark(target, job, start, result)
-        job.results[start] = result
-        job.missing -= 1
-        if not job.missing:
-            finish(job)
-
-    if not tasks:
-        return
-    many = len({id(job) for job in owners}) > 1
-    with dask_client(options.scheduler, options.workers, many=many) as client:
-        run_tasks(client, _shard_task, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
-                  total=sum(len(t.refs) for t in tasks), desc=f"ingest {dataset}", progress=progress,
-                  workers=options.workers, done=landed)
-
-
-def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[ShardTask]:
-    """The shard tasks of a sequence, less the shards a killed run of the same fingerprint left marked done."""
-    src = job.src
-    norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
-    scale = store.depth_scale(src.environment)
-    group, job.results = _resume_or_create(root, target, job, norm, scale, options)
-    files = _array_files(group, target, src.name)
-    light, thumbs = replace(src, frames=[]), _thumbs_dir(target, src)
-    tasks = [ShardTask(files, light, norm, start, src.frames[start:start + shards.STORE_SHARD], scale,
-                       options.on_error, thumbs)
-             for start in range(0, len(src.frames), shards.STORE_SHARD) if start not in job.results]
-    job.missing = len(tasks)
-    return tasks
-
-
-def _resume_or_create(root: zarr.Group, target: Folder, job: Pending, norm: Normalizer, scale: float,
-                      options: IngestOptions) -> tuple[zarr.Group, dict[int, dict]]:
-    """The sequence's group and its shards already done: those marked with this fingerprint whose files are whole,
-    in a group of the expected arrays; otherwise a fresh group (its old marks removed first, so a mark is only
-    ever found beside shards written under the same fingerprint)."""
-    src = job.src
-    marks = _read_marks(target, src.name, job.fingerprint)
-    if marks and src.name in root:
-        group = root[src.name]
-        want = {name: (max(len(src.frames), 1),) + shape for name, (shape, _) in _frame_shapes(src, norm).items()}
-        if {name: tuple(group[name].shape) for name in store.frame_arrays(group)} == want:
-            files = _array_files(group, target, src.name)
-            return group, {start: r for start, r in marks.items() if _whole(files, start, len(r["kept"]) + len(r["errors"]))}
-    for folder in (f"{src.name}.shards", f"{src.name}.thumbs"):
-        target.remove("partial", folder)
-    if src.name in root:
-        del root[src.name]
-    group = store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale,
-                                  src.depth_full_size, src.extra_depth_sizes)
-    return group, {}
-
-
-def _mark(target: Folder, job: Pending, start: int, result: dict) -> None:
-    """The done marker of a landed shard: its digests and what the shard task returned. Written behind (no
-    fsync): a marker is believed only where its shard files read back whole (`_whole`), and a lost one is redone."""
-    mark = {"fingerprint": job.fingerprint, "start": start, **result}
-    if "mad" in mark:
-        mark["mad"] = [float(v) for v in mark["mad"]]
-    path = target.path_of("partial", f"{job.src.name}.shards", f"{start:09d}.json")
-    location.write_whole(target.fs, path, json.dumps(mark).encode(), sync=False)
-
-
-_MARK = re.compile(r"^\d{9}\.json$")
-
-
-def _read_marks(target: Folder, name: str, fingerprint: str) -> dict[int, dict]:
-    """The readable done markers of a sequence made under `fingerprint`; any other is unfinished work."""
-    marks = {}
-    for entry in target.names("partial", f"{name}.shards"):
-        if not _MARK.match(entry):
-            continue
-        try:
-            mark = json.loads(target.read("partial", f"{name}.shards", entry))
-            start, result = int(mark.pop("start")), mark
-            if mark.pop("fingerprint") != fingerprint or start != int(entry[:9]) or start % shards.STORE_SHARD:
-                continue
-            result = {"digests": dict(mark["digests"]), "kept": [int(k) for k in mark["kept"]],
-                      "errors": [str(e) for e in mark["errors"]],
-                      **({"mad": np.array(mark["mad"], np.float64)} if "mad" in mark else {})}
-        except (OSError, ValueError, KeyError, TypeError):
-            continue
-        marks[start] = result
-    return marks
-
-
-def _whole(files: dict[str, store.ArrayFiles], start: int, count: int) -> bool:
-    """Every array's shard file from frame `start` is there and its index (CRC-checked) holds its `count` frames."""
-    for arr in files.values():
-        try:
-            index = arr.reader().index(start // arr.layout.chunks)
-        except shards.Damaged:
-            return False
-        if count != min(arr.layout.chunks, arr.length - start) or (index[:count, 0] == shards.EMPTY).any():
-            return False
-    return True
-
-
-def _array_files(group: zarr.Group, target: Folder, name: str) -> dict[str, store.ArrayFiles]:
-    """Where the shard tasks write a sequence's arrays: the target's URL and options (a task opens no Zarr)."""
-    base = target.url_of("store.zarr", name)
-    return {a: store.ArrayFiles(location.join(base, a), shards.layout(group[a]), group[a].shape[0], target.options)
-            for a in store.frame_arrays(group)}
-
-
-def _thumbs_dir(target: Folder, src: SequenceSource) -> tuple[str, dict] | None:
-    """Where shard tasks leave the motion filter's thumbnails (sources without poses only): URL and options."""
-    return (target.url_of("partial", f"{src.name}.thumbs"), target.options) if src.min_flow is not None else None
-
-
-def _shard_task(task: ShardTask) -> dict:
-    """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
-    `task.thumbs`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
-    files, src, norm, start, refs, scale = task.files, task.src, task.norm, task.start, task.refs, task.scale
-    on_error, thumbs_dir = task.on_error, task.thumbs
-    shapes = _frame_shapes(src, norm)
-    slabs = {name: [] for name in shapes}
-    kept, errors = [], []
-    frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r) for r in refs)
-    for k, item in enumerate(frames):
-        if isinstance(item, InputError):
-            if on_error != "skip":
-                raise item
-            errors.append(str(item))
-            item = None
-        if item is None:  # keeps the shard aligned; _finish compacts skipped frames away
-            stored = {name: np.zeros(shape, dtype) for name, (shape, dtype) in shapes.items()}
-        else:
-            kept.append(start + k)
-            stored = _stored_frame(item, src, norm, scale)
-        for name, arr in stored.items():
-            slabs[name].append(arr)
-    slabs = {name: np.stack(frames) for name, frames in slabs.items()}
-    result = {"digests": store.write_slab(files, start, slabs), "kept": kept, "errors": errors}
-    if thumbs_dir is not None:
-        thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
-        buf = io.BytesIO()
-        np.save(buf, thumbs)
-        folder = Folder(*thumbs_dir)  # read by this run's _finish only (a rerun redoes the sequence): no fsync
-        location.write_whole(folder.fs, folder.path_of(motion.SavedShards.path(Path(), start).name), buf.getvalue(),
-                             sync=False)
-    return result
-
-
-def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tuple, type]]:
-    """Per stored array of the sequence: the shape and dtype of one frame."""
-    W, H = norm.plan.size
-    shapes = {"rgb": ((H, W, 3), np.uint8)}
-    if src.has_depth:
-        shapes["depth"] = ((H, W), np.uint16)
-    native = {"depth_full": src.depth_full_size} if src.depth_full_size is not None else {}
-    for name, (w, h) in {**native, **src.extra_depth_sizes}.items():
-        shapes[name] = ((h, w), np.uint16)
-    return shapes
-
-
-def _stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: float) -> dict[str, np.ndarray]:
-    """One decoded frame as the arrays the store holds: normalized rgb and depth, native ground truths as they are."""
-    rgb = norm.rgb(item.rgb)
-    out = {"rgb": cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb}
-    if src.has_depth:
-        depth = None if item.depth is None else norm.depth(item.depth)
-        out["depth"] = store.quantize(depth, norm.plan.size[::-1], scale)
-    native = {"depth_full": (src.depth_full_size, item.depth_full)} if src.depth_full_size is not None else {}
-    native.update({name: (size, item.extra_depth.get(name)) for name, size in src.extra_depth_sizes.items()})
-    for name, (size, depth) in native.items():
-        out[name] = store.quantize(depth, size[::-1], scale)
-    return out
-
-
-def _read_or_error(src: SequenceSource, ref: FrameRef):
-    try:
-        return src.read(ref)
-    except InputError as exc:
-        return exc
 
 
 # --- per-sequence bookkeeping ----------------------------------------------------------------------
@@ -526,7 +250,7 @@ def _motion(group: zarr.Group, target: Folder, src: SequenceSource, triplets: np
     if not aligned:
         return motion.filter_triplets(group["rgb"], triplets, src.min_flow, workers, None)
     mad = {start: r["mad"] for start, r in shard_results}
-    url, _ = _thumbs_dir(target, src)
+    url, _ = thumbs_dir(target, src)
     if target.local:
         return motion.filter_triplets(group["rgb"], triplets, src.min_flow, workers,
                                       motion.SavedShards(group["rgb"], Path(location.local_path(url)), mad))
@@ -564,23 +288,6 @@ def _read_parquet(target: Folder, *parts: str) -> pa.Table:
     return pq.read_table(pa.BufferReader(target.read(*parts)))
 
 
-def _remove_partial(target: Folder) -> None:
-    """partial/ holds only what ingest wrote (checked at the start): remove those, and the folder once empty."""
-    for name in target.names("partial"):
-        if _owned_partial(name):
-            target.remove("partial", name)
-    if not target.names("partial"):
-        target.remove("partial")
-
-
-def _remove_temps(target: Folder) -> None:
-    """Temp files of a killed earlier run (at the top, in store.zarr): ours or Zarr's, never a user's."""
-    for name in target.names():
-        if durable.temp_of(name) in OWNED or (name.endswith(".tmp") and name in OWNED):
-            target.remove(name)
-    location.remove_temps(target.fs, target.path_of("store.zarr"))
-
-
 def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,
               dt: float, seconds: float) -> dict:
     names = [s.name for s in sources]
@@ -613,19 +320,11 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
         "seconds": round(seconds, 2),
     }
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
-    _sync_store_root(target)
+    sync_store_root(target)
     lock.confirm(target)  # still this run's lock: else no ingest.json
     target.write(text.encode(), "ingest.json")
-    _tidy(target)  # after: a kill before ingest.json lands keeps every finished sequence
+    tidy(target)  # after: a kill before ingest.json lands keeps every finished sequence
     return summary
-
-
-def _tidy(target: Folder) -> None:
-    """Remove ingest's bookkeeping and a killed run's temps from a complete store."""
-    _remove_partial(target)
-    _remove_temps(target)
-    if target.local:
-        durable.fsync_dir(target.path)
 
 
 def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:
@@ -642,10 +341,3 @@ def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict
                             "such a store")
 
 
-def _sync_store_root(target: Folder) -> None:
-    """store.zarr's own zarr.json (Zarr wrote it, unsynced) and the folders' entries, before ingest.json."""
-    if not target.local:
-        return
-    durable.fsync_file(target.path_of("store.zarr", "zarr.json"))
-    durable.fsync_dir(target.path_of("store.zarr"))
-    durable.fsync_dir(target.path)

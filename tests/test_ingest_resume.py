@@ -17,6 +17,7 @@ import adapters.tum as tum
 from adapters import base
 from conftest import cli
 from pipeline import ingest as ingest_mod
+from pipeline import ingest_shards
 from pipeline.errors import InputError
 from pipeline.ingest import IngestOptions, ingest
 
@@ -58,13 +59,13 @@ def same_as(got: Path, want: Path) -> None:
 
 def count_shard_tasks(monkeypatch) -> list:
     started = []
-    real = ingest_mod._shard_task
+    real = ingest_shards.shard_task
 
     def counting(task):
         started.append((task.src.name, task.start))
         return real(task)
 
-    monkeypatch.setattr(ingest_mod, "_shard_task", counting)
+    monkeypatch.setattr(ingest_shards, "shard_task", counting)
     return started
 
 
