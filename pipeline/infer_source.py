@@ -78,10 +78,10 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
 
 def _recording(kind: str, path: Path, size: tuple[int, int], fit: str, options: dict) -> Source:
     """A video or image folder through its adapter, as `ingest video|folder` reads it."""
-    from pipeline.ingest import IngestOptions, _check_options  # ingest's option check: the same messages
+    from pipeline.ingest import IngestOptions, check_options  # ingest's option check: the same messages
 
     adapter = adapters.get(kind)
-    _check_options(adapter, IngestOptions(extra=options))
+    check_options(adapter, IngestOptions(extra=options))
     found = adapter.discover([path], options)
     if len(found) != 1:
         raise InputError(path, f"holds {len(found)} image folders ({', '.join(s.name for s in found[:4])}"

@@ -8,6 +8,8 @@ made with the same options and listing files, and redoes the rest. An unreadable
 
 OUT may be a local folder or an fsspec URL (s3://..., with `storage_options`): every file is written whole
 (pipeline/location.py), shard files by pipeline/shards.py, so a task needs no shared file system.
+The shard tasks and their markers are in ingest_shards.py; what ingest may write or remove at DATA/<dataset>/
+in ingest_target.py.
 """
 from __future__ import annotations
 
@@ -69,7 +71,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     `storage_options`); returns the ingest.json content."""
     options = options or IngestOptions()
     adapter = adapters.get(dataset)
-    _check_options(adapter, options)
+    check_options(adapter, options)
     if not is_name(dataset):
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
@@ -95,7 +97,8 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
 
 
-def _check_options(adapter, options: IngestOptions) -> None:
+def check_options(adapter, options: IngestOptions) -> None:
+    """The common options and the adapter's own, checked before any file is read (infer takes the same)."""
     allowed = {o.name for o in adapter.OPTIONS}
     unknown = [k for k, v in options.extra.items() if v not in (None, False, ()) and k not in allowed]
     if unknown:
