@@ -56,6 +56,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from model import records
 from model.losses import LossConfig, compute_losses
 from model.network import ModelConfig, SimVODIS
 from pipeline import durable
@@ -223,7 +224,7 @@ class _Run:
             for folder in (self.cfg.run_dir, self.ckpt_dir):
                 _remove_stale_temps(folder)
             self.cut_logs()
-            self.writer = _tensorboard(self.cfg.run_dir, purge_step=self.step + 1)
+            self.writer = records.tensorboard(self.cfg.run_dir, purge_step=self.step + 1)
         self.whole = True
 
     @contextmanager
@@ -290,7 +291,7 @@ class _Run:
         appends what follows, and no line stands twice."""
         metrics = os.path.join(self.cfg.run_dir, "metrics.jsonl")
         if os.path.exists(metrics):
-            kept = [line for line, record in _jsonl_lines(metrics) if record.get("step", self.step + 1) <= self.step]
+            kept = [line for line, record in records.jsonl_lines(metrics) if record.get("step", self.step + 1) <= self.step]
             durable.write_text(metrics, "".join(kept))
         val = os.path.join(self.cfg.run_dir, "val.jsonl")
         if os.path.exists(val):
@@ -390,7 +391,7 @@ class _Run:
         if self.bar is not None:
             self.bar.set_postfix(loss=f"{loss:.4f}", ex_s=f"{record['examples_per_s']:.1f}",
                                  wait=f"{record['data_wait_frac']:.0%}")
-        _append_jsonl(os.path.join(self.cfg.run_dir, "metrics.jsonl"), record)
+        records.append_jsonl(os.path.join(self.cfg.run_dir, "metrics.jsonl"), record)
         if self.writer is not None:
             for key in ("loss", "photometric", "smoothness", "lr", "examples_per_s", "data_wait_frac"):
                 self.writer.add_scalar(f"train/{key}", record[key], self.step)
@@ -421,14 +422,14 @@ class _Run:
             if len(panels) < self.cfg.val_images:
                 disp = out["disp"][0]
                 for i in range(min(disp.shape[0], self.cfg.val_images - len(panels))):
-                    panels.append(_depth_panel(batch["frames"][i, 1], disp[i, 0]))
+                    panels.append(records.depth_panel(batch["frames"][i, 1], disp[i, 0]))
         self.core.train()
         if count and val_factory is not None:
             record = {"step": self.step, "epoch": self.epoch,
                       **{f"val_{k}": v / count for k, v in sums.items()}}
             self.val_history.append(record)
             if self.rank == 0:
-                _append_jsonl(os.path.join(self.cfg.run_dir, "val.jsonl"), record)
+                records.append_jsonl(os.path.join(self.cfg.run_dir, "val.jsonl"), record)
                 if self.writer is not None:
                     self.writer.add_scalar("val/loss", record["val_loss"], self.step)
         return panels
@@ -438,7 +439,7 @@ class _Run:
             return
         with self.busy():  # val_history grows before the PNG is written: no checkpoint in between
             panels = self.validate(val_factory)
-            image = _report_image(self.history, self.val_history, panels)
+            image = records.report_image(self.history, self.val_history, panels)
             durable.write_bytes(os.path.join(self.cfg.run_dir, f"epoch_{self.epoch:03d}.png"),
                                 cv2.imencode(".png", image)[1].tobytes())
 
@@ -516,25 +517,6 @@ def _len_or_none(x) -> Optional[int]:
         return None
 
 
-def _append_jsonl(path: str, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-
-
-def _jsonl_lines(path: str) -> list[tuple[str, dict]]:
-    """(line, record) of each line that parses; a kill mid-append leaves the last one cut."""
-    out = []
-    with open(path, errors="replace") as f:
-        for line in f:
-            try:
-                record = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(record, dict):
-                out.append((line.rstrip("\n") + "\n", record))
-    return out
-
-
 def _remove_stale_temps(folder: str) -> None:
     """Temp files a killed write left (pipeline/durable.py's names, and the `last.pt.tmp` of older versions);
     a temp of a process still alive is its write in progress and stays."""
@@ -551,62 +533,3 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # someone else's process
         return True
     return True
-
-
-def _tensorboard(run_dir: str, purge_step: int):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional
-        return None
-    # purge_step hides the events a killed run wrote past the checkpoint it resumes from
-    return SummaryWriter(os.path.join(run_dir, "tb"), purge_step=purge_step)
-
-
-def _depth_panel(frame: torch.Tensor, disp: torch.Tensor) -> np.ndarray:
-    """RGB frame above its colour-mapped disparity (BGR uint8 for OpenCV)."""
-    rgb = frame.permute(1, 2, 0).cpu().numpy()[..., ::-1]
-    d = disp.cpu().numpy()
-    lo, hi = np.percentile(d, 1), np.percentile(d, 99)
-    norm = np.clip((d - lo) / max(hi - lo, 1e-8), 0, 1)
-    colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    return np.concatenate([np.ascontiguousarray(rgb), colour], 0)
-
-
-def _plot(canvas: np.ndarray, xs, ys, x_range, y_range, colour) -> None:
-    h, w = canvas.shape[:2]
-    m = 40
-    px = m + (np.asarray(xs, float) - x_range[0]) / max(x_range[1] - x_range[0], 1e-9) * (w - 2 * m)
-    py = h - m - (np.asarray(ys, float) - y_range[0]) / max(y_range[1] - y_range[0], 1e-9) * (h - 2 * m)
-    pts = np.stack([px, py], 1).round().astype(np.int32)
-    if len(pts) == 1:
-        cv2.circle(canvas, tuple(int(v) for v in pts[0]), 3, colour, -1)
-    else:
-        cv2.polylines(canvas, [pts], False, colour, 2, cv2.LINE_AA)
-
-
-def _report_image(history: list, val_history: list, panels: list, width: int = 960) -> np.ndarray:
-    """Loss curves (train blue, val red) above a row of validation depth maps."""
-    canvas = np.full((300, width, 3), 255, np.uint8)
-    series = [([r["step"] for r in history], [r["loss"] for r in history], (200, 80, 0)),
-              ([r["step"] for r in val_history], [r["val_loss"] for r in val_history], (0, 0, 220))]
-    allx = [x for s in series for x in s[0]]
-    ally = [y for s in series for y in s[1]]
-    cv2.rectangle(canvas, (40, 40), (width - 40, 260), (0, 0, 0), 1)
-    if allx:
-        xr, yr = (min(allx), max(allx) + 1e-9), (min(ally), max(ally) + 1e-9)
-        for xs, ys, colour in series:
-            if xs:
-                _plot(canvas, xs, ys, xr, yr, colour)
-        font = cv2.FONT_HERSHEY_SIMPLEX
-        cv2.putText(canvas, f"{yr[1]:.4f}", (44, 54), font, 0.4, (0, 0, 0), 1)
-        cv2.putText(canvas, f"{yr[0]:.4f}", (44, 276), font, 0.4, (0, 0, 0), 1)
-        cv2.putText(canvas, f"step {int(xr[1])}", (width - 110, 290), font, 0.4, (0, 0, 0), 1)
-    cv2.putText(canvas, "loss: train (blue), val (red)", (44, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                (0, 0, 0), 1)
-    if not panels:
-        return canvas
-    row = np.concatenate(panels, 1)
-    scale = width / row.shape[1]
-    row = cv2.resize(row, (width, max(1, int(round(row.shape[0] * scale)))),
-                     interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST)
-    return np.concatenate([canvas, row], 0)

@@ -37,6 +37,7 @@ def die():
 
 import torch
 import model.train as T
+from model import records
 from pipeline import durable
 
 if point == "run.json":  # half of run.json in its temp file
@@ -71,7 +72,7 @@ elif point == "rename":  # a checkpoint whole and synced in its temp file, not r
         return replace(tmp, path)
     durable.replace = patched
 elif point == "metrics":  # half a line of metrics.jsonl
-    append = T._append_jsonl
+    append = records.append_jsonl
 
     def patched(path, record):
         if path.endswith("metrics.jsonl") and due():
@@ -79,15 +80,15 @@ elif point == "metrics":  # half a line of metrics.jsonl
                 f.write(json.dumps(record)[:25])
             die()
         return append(path, record)
-    T._append_jsonl = patched
+    records.append_jsonl = patched
 elif point == "val":  # epoch end: val.jsonl written, the PNG and the checkpoint not
-    report_image = T._report_image
+    report_image = records.report_image
 
     def patched(*args):
         if due():
             die()
         return report_image(*args)
-    T._report_image = patched
+    records.report_image = patched
 elif point != "none":  # "step": killed before step `count`; "sigterm": its process group gets SIGTERM there;
     # "slow": 1 s more a step, for a kill from outside
     train_step = T._Run.train_step

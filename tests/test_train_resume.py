@@ -106,12 +106,12 @@ def test_a_resumed_run_logs_each_step_once(tmp_path, reference):
 
 
 def test_a_crash_between_validation_and_checkpoint_validates_once(tmp_path, reference, monkeypatch):
-    import model.train
+    from model import records
 
     def broken(*args):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(model.train, "_report_image", broken)  # after val.jsonl got epoch 0's line
+    monkeypatch.setattr(records, "report_image", broken)  # after val.jsonl got epoch 0's line
     with pytest.raises(RuntimeError, match="disk full"):
         train(_config(tmp_path, **RUN), _Epochs(), lambda: VAL)
     assert len(_val(tmp_path)) == 1 and _trainable(tmp_path)[1]["step"] == 2

@@ -1,0 +1,88 @@
+"""What a training run leaves for people to read: metrics.jsonl and val.jsonl, TensorBoard events, and
+report.png (the loss curves above validation depth maps)."""
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+import torch
+
+
+def append_jsonl(path: str, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def jsonl_lines(path: str) -> list[tuple[str, dict]]:
+    """(line, record) of each line that parses; a kill mid-append leaves the last one cut."""
+    out = []
+    with open(path, errors="replace") as f:
+        for line in f:
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(record, dict):
+                out.append((line.rstrip("\n") + "\n", record))
+    return out
+
+
+def tensorboard(run_dir: str, purge_step: int):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional
+        return None
+    # purge_step hides the events a killed run wrote past the checkpoint it resumes from
+    return SummaryWriter(os.path.join(run_dir, "tb"), purge_step=purge_step)
+
+
+def depth_panel(frame: torch.Tensor, disp: torch.Tensor) -> np.ndarray:
+    """RGB frame above its colour-mapped disparity (BGR uint8 for OpenCV)."""
+    rgb = frame.permute(1, 2, 0).cpu().numpy()[..., ::-1]
+    d = disp.cpu().numpy()
+    lo, hi = np.percentile(d, 1), np.percentile(d, 99)
+    norm = np.clip((d - lo) / max(hi - lo, 1e-8), 0, 1)
+    colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    return np.concatenate([np.ascontiguousarray(rgb), colour], 0)
+
+
+def _plot(canvas: np.ndarray, xs, ys, x_range, y_range, colour) -> None:
+    h, w = canvas.shape[:2]
+    m = 40
+    px = m + (np.asarray(xs, float) - x_range[0]) / max(x_range[1] - x_range[0], 1e-9) * (w - 2 * m)
+    py = h - m - (np.asarray(ys, float) - y_range[0]) / max(y_range[1] - y_range[0], 1e-9) * (h - 2 * m)
+    pts = np.stack([px, py], 1).round().astype(np.int32)
+    if len(pts) == 1:
+        cv2.circle(canvas, tuple(int(v) for v in pts[0]), 3, colour, -1)
+    else:
+        cv2.polylines(canvas, [pts], False, colour, 2, cv2.LINE_AA)
+
+
+def report_image(history: list, val_history: list, panels: list, width: int = 960) -> np.ndarray:
+    """Loss curves (train blue, val red) above a row of validation depth maps."""
+    canvas = np.full((300, width, 3), 255, np.uint8)
+    series = [([r["step"] for r in history], [r["loss"] for r in history], (200, 80, 0)),
+              ([r["step"] for r in val_history], [r["val_loss"] for r in val_history], (0, 0, 220))]
+    allx = [x for s in series for x in s[0]]
+    ally = [y for s in series for y in s[1]]
+    cv2.rectangle(canvas, (40, 40), (width - 40, 260), (0, 0, 0), 1)
+    if allx:
+        xr, yr = (min(allx), max(allx) + 1e-9), (min(ally), max(ally) + 1e-9)
+        for xs, ys, colour in series:
+            if xs:
+                _plot(canvas, xs, ys, xr, yr, colour)
+        font = cv2.FONT_HERSHEY_SIMPLEX
+        cv2.putText(canvas, f"{yr[1]:.4f}", (44, 54), font, 0.4, (0, 0, 0), 1)
+        cv2.putText(canvas, f"{yr[0]:.4f}", (44, 276), font, 0.4, (0, 0, 0), 1)
+        cv2.putText(canvas, f"step {int(xr[1])}", (width - 110, 290), font, 0.4, (0, 0, 0), 1)
+    cv2.putText(canvas, "loss: train (blue), val (red)", (44, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (0, 0, 0), 1)
+    if not panels:
+        return canvas
+    row = np.concatenate(panels, 1)
+    scale = width / row.shape[1]
+    row = cv2.resize(row, (width, max(1, int(round(row.shape[0] * scale)))),
+                     interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST)
+    return np.concatenate([canvas, row], 0)
