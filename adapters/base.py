@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
+from simvodis_data.pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
 
 # Untrusted headers size allocations: everything below is checked before anything is allocated from it.
 MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)

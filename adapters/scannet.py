@@ -22,10 +22,10 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
-from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
+from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
                            read_number_rows, read_rgb, read_uint16, register_depth, fixed_triplet_dt)
-from adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
-from pipeline.errors import UsageError
+from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from simvodis_data.pipeline.errors import UsageError
 
 NAME = "scannet"
 VERSION = "1"

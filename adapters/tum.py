@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
+from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
                            find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
                            nearest, read_rgb, read_table, read_uint16, fixed_triplet_dt)
-from adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "tum"
 VERSION = "1"

@@ -31,9 +31,9 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
-from adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
-from adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
+from simvodis_data.adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
+from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from simvodis_data.adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
                                 natural_key, recording_options, safe_name, sequence_names, user_camera)
 
 NAME = "video"

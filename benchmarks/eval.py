@@ -24,9 +24,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from pipeline.evaluate import splits  # noqa: E402
-from pipeline.evaluate.depth import DepthOptions, score_frame  # noqa: E402
-from pipeline.evaluate.metrics import METRICS, summarise  # noqa: E402
+from simvodis_data.pipeline.evaluate import splits  # noqa: E402
+from simvodis_data.pipeline.evaluate.depth import DepthOptions, score_frame  # noqa: E402
+from simvodis_data.pipeline.evaluate.metrics import METRICS, summarise  # noqa: E402
 
 EIGEN_FRAMES, KITTI = 697, (1242, 375)
 CROP = (0, 1, 1242, 373)  # the store's default 640x192 crop of a 1242x375 frame
@@ -140,10 +140,10 @@ def bench_metrics() -> None:
 
 
 def bench_trajectory(poses: int = 4500) -> None:
-    from pipeline.evaluate import trajectory_error as te
-    from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
-    from pipeline.scenegen.render import outdoor_path
-    from pipeline.trajectory import write_kitti
+    from simvodis_data.pipeline.evaluate import trajectory_error as te
+    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+    from simvodis_data.pipeline.scenegen.render import outdoor_path
+    from simvodis_data.pipeline.trajectory import write_kitti
 
     folder = Path(tempfile.mkdtemp(prefix="bench-traj-"))
     gt = outdoor_path(np.arange(poses) * 0.1)
@@ -186,10 +186,10 @@ def bench_trajectory(poses: int = 4500) -> None:
 
 
 def bench_predict(device: torch.device, frames: int = 8, batch: int = 4) -> None:
-    from model.checkpoint import Trained
-    from model.network import SimVODIS
-    from model.train import TrainConfig
-    from pipeline.evaluate.predict import Predictor
+    from simvodis_data.model.checkpoint import Trained
+    from simvodis_data.model.network import SimVODIS
+    from simvodis_data.model.train import TrainConfig
+    from simvodis_data.pipeline.evaluate.predict import Predictor
 
     config = TrainConfig(run_dir="bench", backbone="resnet50", pretrained=False)
     torch.manual_seed(0)

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from adapters import kitti
-from pipeline.cluster import dask_client
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.scenegen.kitti import write_kitti_raw
+from simvodis_data.adapters import kitti
+from simvodis_data.pipeline.cluster import dask_client
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.scenegen.kitti import write_kitti_raw
 
 
 def drive_names(count: int) -> list[str]:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from pipeline.scenegen.tum import write_tum  # noqa: E402
+from simvodis_data.pipeline.scenegen.tum import write_tum  # noqa: E402
 
 ARGS = ["--triplet-dt", "0.1", "--scheduler", "threads", "--workers", "2", "--quiet"]
 
@@ -43,7 +43,7 @@ def ingest_cmd(raw: Path, out: Path) -> list[str]:
 def killed_then_rerun(code_root: Path, point: str, raw: Path, out: Path) -> tuple[float, float]:
     kill = [sys.executable, str(code_root / "tests" / "kill_at.py"), point, *ingest_cmd(raw, out)]
     t_kill = timed(kill, code_root, -9)
-    return t_kill, timed([sys.executable, "-m", "pipeline.cli", *ingest_cmd(raw, out)], code_root, 0)
+    return t_kill, timed([sys.executable, "-m", "simvodis_data.pipeline.cli", *ingest_cmd(raw, out)], code_root, 0)
 
 
 def main() -> None:
@@ -63,7 +63,7 @@ def main() -> None:
         load = lambda: open("/proc/loadavg").read().split()[0]
         print(f"{a.sequences} sequences x {a.frames} frames, {shards} shard files; kill at shard file {at} "
               f"({at / shards:.0%}); load {load()} at the start")
-        clean = timed([sys.executable, "-m", "pipeline.cli", *ingest_cmd(raw, tmp / "clean")], ROOT, 0)
+        clean = timed([sys.executable, "-m", "simvodis_data.pipeline.cli", *ingest_cmd(raw, tmp / "clean")], ROOT, 0)
         _, nothing = killed_then_rerun(ROOT, "ingest.json:1", raw, tmp / "nothing")
         t_kill, rerun = killed_then_rerun(ROOT, f"shard:{at}", raw, tmp / "new")
         rows = [("clean run", clean), ("killed run (until the kill)", t_kill), ("rerun, this code", rerun),

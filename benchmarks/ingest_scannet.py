@@ -31,11 +31,11 @@ import numpy as np
 import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from adapters import base, scannet  # noqa: E402
-from pipeline import shards, store  # noqa: E402
-from pipeline.scenegen.hostile import measure_ingest  # noqa: E402
-from pipeline.scenegen.render import indoor_path  # noqa: E402
-from pipeline.scenegen.scannet import (COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, encode_frame,  # noqa: E402
+from simvodis_data.adapters import base, scannet  # noqa: E402
+from simvodis_data.pipeline import shards, store  # noqa: E402
+from simvodis_data.pipeline.scenegen.hostile import measure_ingest  # noqa: E402
+from simvodis_data.pipeline.scenegen.render import indoor_path  # noqa: E402
+from simvodis_data.pipeline.scenegen.scannet import (COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, encode_frame,  # noqa: E402
                                        render_frames, sens_frame, sens_header, write_sens)
 
 STORED = (640, 192)

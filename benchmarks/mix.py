@@ -42,11 +42,11 @@ from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from adapters import kitti  # noqa: E402
-from pipeline import mix as mixmod  # noqa: E402
-from pipeline import shards  # noqa: E402
-from pipeline.ingest import IngestOptions, ingest  # noqa: E402
-from pipeline.scenegen.tum import write_tum  # noqa: E402
+from simvodis_data.adapters import kitti  # noqa: E402
+from simvodis_data.pipeline import mix as mixmod  # noqa: E402
+from simvodis_data.pipeline import shards  # noqa: E402
+from simvodis_data.pipeline.ingest import IngestOptions, ingest  # noqa: E402
+from simvodis_data.pipeline.scenegen.tum import write_tum  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 SIZE = (640, 192)
@@ -158,7 +158,7 @@ def zarr_path_seconds(plan: mixmod.MixPlan, out: Path, S: int, workers: int) -> 
 MIX_CHILD = """
 import resource, sys, time
 sys.path.insert(0, {repo!r})
-from pipeline.mix import mix
+from simvodis_data.pipeline.mix import mix
 cpu = lambda who: resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
 t0, c0 = time.perf_counter(), cpu(resource.RUSAGE_SELF)
 summary = mix({recipe!r}, {data!r}, {out!r}, seed=0, workers={workers}, scheduler={scheduler!r}, shard_triplets={S},
@@ -295,7 +295,7 @@ def pd_frame(ds: str, name: str, split: np.ndarray) -> pa.Table:
 PLAN_CHILD = """
 import resource, sys, time, dask
 sys.path.insert(0, {repo!r})
-from pipeline.mix import plan_mix
+from simvodis_data.pipeline.mix import plan_mix
 t0 = time.perf_counter()
 with dask.config.set(scheduler="threads", num_workers={workers}):
     plan = plan_mix("a", {data!r}, seed=1)

@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.scenegen.hostile import craft_all, measure_ingest  # noqa: E402
+from simvodis_data.pipeline.scenegen.hostile import craft_all, measure_ingest  # noqa: E402
 
 
 def main() -> None:

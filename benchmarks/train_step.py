@@ -20,9 +20,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from model.losses import LossConfig, compute_losses  # noqa: E402
-from model.network import ModelConfig, SimVODIS  # noqa: E402
-from model.synthetic import plane_batch  # noqa: E402
+from simvodis_data.model.losses import LossConfig, compute_losses  # noqa: E402
+from simvodis_data.model.network import ModelConfig, SimVODIS  # noqa: E402
+from simvodis_data.model.synthetic import plane_batch  # noqa: E402
 
 STAGES = ("data", "encoder", "pose", "depth", "loss", "backward")
 

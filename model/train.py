@@ -56,11 +56,11 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from model import records
-from model.losses import LossConfig, compute_losses
-from model.network import ModelConfig, SimVODIS
-from pipeline import durable
-from pipeline.errors import InputError
+from simvodis_data.model import records
+from simvodis_data.model.losses import LossConfig, compute_losses
+from simvodis_data.model.network import ModelConfig, SimVODIS
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.errors import InputError
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 LAST = "last.pt"
@@ -215,7 +215,7 @@ class _Run:
         """Resume from the newest checkpoint that loads (if asked and there is one), cut the logs back to
         it, remove the temp files a killed write left, open the TensorBoard writer."""
         if self.cfg.resume:
-            from model.checkpoint import newest_loadable  # not at the top: model.checkpoint imports this module
+            from simvodis_data.model.checkpoint import newest_loadable  # not at the top: model.checkpoint imports this module
 
             found = newest_loadable(self.cfg.run_dir, warn=None if self.rank == 0 else lambda line: None)
             if found is not None:

@@ -7,8 +7,8 @@ from typing import List, Optional
 
 import typer
 
-from pipeline.errors import InputError, UsageError
-from pipeline.ingest_cli import group as ingest_group
+from simvodis_data.pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline.ingest_cli import group as ingest_group
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
@@ -53,8 +53,8 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
                overwrite: bool, workers: int, scheduler: Optional[str],
                sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
     """`ingest DATASET PATHS...` (pipeline/ingest_cli.py builds one per adapter, with the adapter's options)."""
-    from pipeline.ingest import IngestOptions, dataset_dir, ingest
-    from pipeline.normalize import parse_size
+    from simvodis_data.pipeline.ingest import IngestOptions, dataset_dir, ingest
+    from simvodis_data.pipeline.normalize import parse_size
 
     try:
         trans, rot = _min_motion(min_motion)
@@ -79,7 +79,7 @@ app.add_typer(ingest_group(run_ingest), name="ingest")
 @app.command()
 def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> folder, or a mix folder.")) -> None:
     """Print a table of what a store holds and write a preview PNG beside it."""
-    from pipeline.inspect import inspect_dataset, inspect_mix
+    from simvodis_data.pipeline.inspect import inspect_dataset, inspect_mix
 
     try:
         if (path.expanduser() / "mix.json").is_file():
@@ -108,9 +108,9 @@ def mix(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Mix ingested stores into one shuffled, sharded training set (MIX/: triplets.zarr, manifest.parquet, mix.json)."""
-    from pipeline.mix import mix as run_mix
-    from pipeline.normalize import parse_size
-    from pipeline.recipes import variant as shipped
+    from simvodis_data.pipeline.mix import mix as run_mix
+    from simvodis_data.pipeline.normalize import parse_size
+    from simvodis_data.pipeline.recipes import variant as shipped
 
     try:
         if (variant is None) == (recipe is None):
@@ -134,7 +134,7 @@ def verify_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Check every shard file against the checksums ingest.json / mix.json record; name each damaged, missing or extra file."""
-    from pipeline.verify import verify
+    from simvodis_data.pipeline.verify import verify
 
     try:
         report = verify(path, _storage_options(storage_options), progress=not quiet)
@@ -178,8 +178,8 @@ def train(
     """Train SimVODIS from a mix (CPU or CUDA; DDP under torchrun)."""
     import json
 
-    from model.train import Stopped, TrainConfig
-    from pipeline.training import load_run, train_from_mix
+    from simvodis_data.model.train import Stopped, TrainConfig
+    from simvodis_data.pipeline.training import load_run, train_from_mix
 
     try:
         if resume is not None:
@@ -233,8 +233,8 @@ def infer(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Camera trajectory, depth, boxes, classes and masks of a video in one pass of a trained SimVODIS."""
-    from pipeline.infer import InferOptions, infer as run_infer
-    from pipeline.normalize import parse_size
+    from simvodis_data.pipeline.infer import InferOptions, infer as run_infer
+    from simvodis_data.pipeline.normalize import parse_size
 
     try:
         camera = {"intrinsics": intrinsics, "calib": calib, "fov": fov, "fps": fps, "environment": environment}
@@ -253,13 +253,13 @@ def infer(
 def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo in (default: a temporary one)."),
          frames: int = typer.Option(48, help="Frames of the generated sequence.")) -> None:
     """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train, eval."""
-    from pipeline.demo import run_demo
+    from simvodis_data.pipeline.demo import run_demo
 
     run_demo(out, frames, echo=typer.echo)
 
 
 # `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)
-from pipeline.evaluate.cli import app as eval_app  # noqa: E402
+from simvodis_data.pipeline.evaluate.cli import app as eval_app  # noqa: E402
 
 app.add_typer(eval_app, name="eval")
 

@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from pipeline import verify
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.inspect import inspect_dataset
-from pipeline.scenegen.tum import write_tum
+from simvodis_data.pipeline import verify
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.inspect import inspect_dataset
+from simvodis_data.pipeline.scenegen.tum import write_tum
 
 DEMO_SIZE = (320, 96)
 
@@ -39,9 +39,9 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
 
 
 def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
-    from pipeline.inspect import inspect_mix
-    from pipeline.mix import mix
-    from pipeline.recipes import variant
+    from simvodis_data.pipeline.inspect import inspect_mix
+    from simvodis_data.pipeline.mix import mix
+    from simvodis_data.pipeline.recipes import variant
 
     echo("[3/7] mix --variant r")
     mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
@@ -50,7 +50,7 @@ def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
 
 
 def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) -> None:
-    from pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream import TripletStream
 
     echo("[4/7] stream: TripletStream(augment=True) through a DataLoader")
     stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=4)
@@ -64,8 +64,8 @@ def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) ->
 
 
 def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None]) -> None:
-    from model.train import TrainConfig
-    from pipeline.training import train_from_mix
+    from simvodis_data.model.train import TrainConfig
+    from simvodis_data.pipeline.training import train_from_mix
 
     echo(f"[5/7] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
     config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
@@ -76,11 +76,11 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
 
 def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 16) -> None:
     """`eval depth --split tum` and `eval trajectory` on a generated test sequence (another stretch of the room)."""
-    from pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
-    from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
-    from pipeline.evaluate.predict import Predictor
-    from pipeline.store import open_store
-    from pipeline.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
+    from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
+    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from simvodis_data.pipeline.evaluate.predict import Predictor
+    from simvodis_data.pipeline.store import open_store
+    from simvodis_data.pipeline.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
 
     echo(f"[6/7] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
     seq = write_tum(root / "raw_test", frames=frames, freiburg=1, name="demo_test", seed=1)
@@ -99,8 +99,8 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
 
 
 def infer_demo(root: Path, run_dir: Path, echo: Callable[[str], None]) -> Path:
-    from pipeline.infer import InferOptions, infer
-    from pipeline.scenegen.video import make_clip, write_video
+    from simvodis_data.pipeline.infer import InferOptions, infer
+    from simvodis_data.pipeline.scenegen.video import make_clip, write_video
 
     echo("[7/7] infer: the trained run over a generated 4 s video clip (trajectory, depth, detections)")
     clip = make_clip([("move", 4.0)], fps=10.0, size=(320, 240), environment="indoor")

@@ -26,15 +26,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.checkpoint import MODEL_FIELDS, find_checkpoint, load_trained
-from model.network import SimVODIS
-from model.train import pick_device
-from pipeline import durable
-from pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
-from pipeline.infer_source import Source, open_source
-from pipeline.trajectory import chain_camera_to_world, steps_from_triplets
-from pipeline.triplets import GAP_TOLERANCE
-from pipeline.errors import ExistingOutput, MissingExtra, UsageError
+from simvodis_data.model.checkpoint import MODEL_FIELDS, find_checkpoint, load_trained
+from simvodis_data.model.network import SimVODIS
+from simvodis_data.model.train import pick_device
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
+from simvodis_data.pipeline.infer_source import Source, open_source
+from simvodis_data.pipeline.trajectory import chain_camera_to_world, steps_from_triplets
+from simvodis_data.pipeline.triplets import GAP_TOLERANCE
+from simvodis_data.pipeline.errors import ExistingOutput, MissingExtra, UsageError
 
 TOOL = "simvodis-data infer"
 MARKER = ".simvodis-infer"  # in OUT.partial: the folder is infer's own, so a rerun may remove it

@@ -20,8 +20,8 @@ import zarr
 from pycocotools import mask as coco_mask
 from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
 
-from pipeline import durable, shards, trajectory
-from pipeline.infer_source import Source
+from simvodis_data.pipeline import durable, shards, trajectory
+from simvodis_data.pipeline.infer_source import Source
 
 # torchvision's COCO label i is COCO category id i; "N/A" marks the ids COCO leaves unused.
 LABEL_NAMES = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.meta["categories"]

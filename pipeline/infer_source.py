@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 import zarr
 
-import adapters
-from pipeline import shards, store, verify
-from pipeline.errors import InputError, UsageError
-from pipeline.normalize import Normalizer
-from pipeline.triplets import sample_frames
+from simvodis_data import adapters
+from simvodis_data.pipeline import shards, store, verify
+from simvodis_data.pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline.normalize import Normalizer
+from simvodis_data.pipeline.triplets import sample_frames
 
 MIN_FRAMES = 3  # a triplet
 DECODE_AHEAD_BYTES = 64 << 20  # native frames a video read holds at once (the adapter decodes a call ahead)
@@ -78,7 +78,7 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
 
 def _recording(kind: str, path: Path, size: tuple[int, int], fit: str, options: dict) -> Source:
     """A video or image folder through its adapter, as `ingest video|folder` reads it."""
-    from pipeline.ingest import IngestOptions, check_options  # ingest's option check: the same messages
+    from simvodis_data.pipeline.ingest import IngestOptions, check_options  # ingest's option check: the same messages
 
     adapter = adapters.get(kind)
     check_options(adapter, IngestOptions(extra=options))

@@ -27,17 +27,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-import adapters
-from adapters import base
-from adapters.base import InputError, SequenceSource
-from pipeline import location, lock, motion, store
-from pipeline.recipes import is_name
-from pipeline.location import Folder
-from pipeline.normalize import make_plan, transform_K
-from pipeline.triplets import select_triplets, static_mask
-from pipeline.errors import UsageError
-from pipeline.ingest_shards import Pending, thumbs_dir, write_sequences
-from pipeline.ingest_target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
+from simvodis_data import adapters
+from simvodis_data.adapters import base
+from simvodis_data.adapters.base import InputError, SequenceSource
+from simvodis_data.pipeline import location, lock, motion, store
+from simvodis_data.pipeline.recipes import is_name
+from simvodis_data.pipeline.location import Folder
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.triplets import select_triplets, static_mask
+from simvodis_data.pipeline.errors import UsageError
+from simvodis_data.pipeline.ingest_shards import Pending, thumbs_dir, write_sequences
+from simvodis_data.pipeline.ingest_target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
 
 SPLITS = ("train", "val", "test")
 

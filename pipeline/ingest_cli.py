@@ -13,9 +13,7 @@ from typing import Callable, List, Optional
 import typer
 from typer.core import TyperGroup
 
-import adapters
-
-
+from simvodis_data import adapters
 def adapter_list() -> str:
     lines = []
     for name in adapters.names():

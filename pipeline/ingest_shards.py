@@ -14,14 +14,14 @@ import cv2
 import numpy as np
 import zarr
 
-from adapters.base import FrameData, FrameRef, InputError, SequenceSource
-from pipeline import location, motion, shards, store
-from pipeline.cluster import dask_client, run_tasks
-from pipeline.location import Folder
-from pipeline.normalize import Normalizer
+from simvodis_data.adapters.base import FrameData, FrameRef, InputError, SequenceSource
+from simvodis_data.pipeline import location, motion, shards, store
+from simvodis_data.pipeline.cluster import dask_client, run_tasks
+from simvodis_data.pipeline.location import Folder
+from simvodis_data.pipeline.normalize import Normalizer
 
 if TYPE_CHECKING:
-    from pipeline.ingest import IngestOptions
+    from simvodis_data.pipeline.ingest import IngestOptions
 
 
 @dataclass

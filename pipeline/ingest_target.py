@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pipeline import durable, location
-from pipeline.errors import UsageError
-from pipeline.location import Folder
+from simvodis_data.pipeline import durable, location
+from simvodis_data.pipeline.errors import UsageError
+from simvodis_data.pipeline.location import Folder
 
 
 class StoreExistsError(UsageError, FileExistsError):

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import location, motion, verify
-from pipeline.store import open_store, read_depth, read_ingest_json
+from simvodis_data.pipeline import location, motion, verify
+from simvodis_data.pipeline.store import open_store, read_depth, read_ingest_json
 
 
 def folder_bytes(path: Path) -> int:
@@ -141,7 +141,7 @@ def inspect_dataset(path: str | Path) -> str:
 
 def inspect_mix(path: str | Path, storage_options: dict | None = None) -> str:
     """What `simvodis-data inspect` prints for a mix folder."""
-    from pipeline.mix.folder import mix_url, read_mix_json
+    from simvodis_data.pipeline.mix.folder import mix_url, read_mix_json
 
     info = read_mix_json(path, storage_options)
     fs, root = location.fs_of(mix_url(path), storage_options)

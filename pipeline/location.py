@@ -22,7 +22,7 @@ from typing import Iterable
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from pipeline import durable
+from simvodis_data.pipeline import durable
 
 
 def join(url: str | os.PathLike, *parts: str) -> str:

@@ -23,9 +23,9 @@ import uuid
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
-from pipeline import durable
-from pipeline.errors import InputError
-from pipeline.location import Folder
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.location import Folder
 
 _HELD: dict[str, "Held"] = {}  # folder url -> this process's lock on it
 LEASE_SETTLE_S = 0.5  # object stores: wait this long before reading a new lease back (see _take_lease)

@@ -18,8 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from pipeline.shards import STORE_SHARD as SHARD  # thumbnails come a store shard at a time
-from pipeline.errors import UsageError
+from simvodis_data.pipeline.shards import STORE_SHARD as SHARD  # thumbnails come a store shard at a time
+from simvodis_data.pipeline.errors import UsageError
 
 THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenths of a stored pixel precise
 # Mean absolute grey difference (levels, stored frames) to the previous frame below which a frame repeats it.

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from pipeline.errors import UsageError
+from simvodis_data.pipeline.errors import UsageError
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -22,8 +22,8 @@ import tomllib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from pipeline.errors import InputError, UsageError
-from manifests import ROOT as MANIFESTS
+from simvodis_data.pipeline.errors import InputError, UsageError
+from simvodis_data.manifests import ROOT as MANIFESTS
 
 RECIPES = MANIFESTS / "recipes"
 WEIGHTS = ("repeat", "proportion", "choose")

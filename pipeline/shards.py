@@ -23,8 +23,8 @@ import zarr
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 from zarr.core.metadata import ArrayV3Metadata
 
-from pipeline import location
-from pipeline.errors import InputError
+from simvodis_data.pipeline import location
+from simvodis_data.pipeline.errors import InputError
 
 # Items per shard file, one constant per kind of array.
 STORE_SHARD = 32  # frames, for every per-frame array of a store (docs/FORMAT.md)

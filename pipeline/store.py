@@ -17,8 +17,8 @@ import numpy as np
 import zarr
 from zarr.storage import FsspecStore, LocalStore
 
-from pipeline import location, shards
-from pipeline.errors import MissingInput
+from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline.errors import MissingInput
 
 FORMAT_VERSION = 1
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own
@@ -186,7 +186,7 @@ def read_ingest_json(dataset_dir: str | Path) -> dict:
 
 def read_depth(group: zarr.Group, index, name: str = "depth") -> np.ndarray:
     """Depth in metres (float32) from a sequence group; 0 = unknown."""
-    from pipeline import verify  # checked reads (never fill values); verify imports this module
+    from simvodis_data.pipeline import verify  # checked reads (never fill values); verify imports this module
 
     arr = group[name]
     return (verify.read(group, name, index).astype(np.float32) * np.float32(arr.attrs["scale"])).astype(np.float32)

@@ -21,10 +21,10 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from pipeline import augment as augmentation
-from pipeline import location, shards, verify
-from pipeline.mix.folder import mix_url, read_mix_json
-from pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline import augment as augmentation
+from simvodis_data.pipeline import location, shards, verify
+from simvodis_data.pipeline.mix.folder import mix_url, read_mix_json
+from simvodis_data.pipeline.errors import InputError, UsageError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
 

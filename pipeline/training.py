@@ -15,12 +15,12 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from pipeline import durable
-from pipeline.errors import InputError
-from pipeline.stream import ShardError, TripletStream
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.stream import ShardError, TripletStream
 
 if TYPE_CHECKING:
-    from model.train import TrainConfig
+    from simvodis_data.model.train import TrainConfig
 # model.train is imported where it is used: DataLoader workers import this module for _quiet_worker and
 # need none of the network (1.6 s more at every worker start).
 
@@ -47,7 +47,7 @@ def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, c
 
 def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
     """(mix, val_mix, workers, config) of a run folder; `overrides` that are not None replace config fields."""
-    from model.train import TrainConfig
+    from simvodis_data.model.train import TrainConfig
 
     path = Path(run).expanduser() / RUN_FILE
     if not path.is_file():
@@ -90,7 +90,7 @@ def shard_error(exc: ShardError, mix: str) -> InputError:
 def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, workers: int = 2,
                    storage_options: dict | None = None) -> dict:
     """Train on the mix at `mix` (local path or fsspec URL); returns model.train.train's summary."""
-    from model.train import train
+    from simvodis_data.model.train import train
 
     started = _init_distributed()
     try:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.errors import InputError
+from simvodis_data.pipeline.errors import InputError
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import zarr
 
-from pipeline import location, shards
-from pipeline.errors import InputError
+from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline.errors import InputError
 
 WHOLE = ("timestamp", "pose")  # a store's arrays whose checksum is the sha256 of all their bytes, not per shard
 
@@ -82,7 +82,7 @@ def _array(group: zarr.Group, name: str) -> Array:
     entry holds the group, so its id is not reused for another group meanwhile."""
     key = (id(group), name)
     if key not in _ARRAYS or _ARRAYS[key][0] is not group:
-        from pipeline.store import store_url  # here: store.read_depth reads through this module
+        from simvodis_data.pipeline.store import store_url  # here: store.read_depth reads through this module
 
         root, options = store_url(group.store)
         base = location.join(root, group.path) if group.path else root

@@ -42,8 +42,8 @@ def triplet_error(group, prev: int, center: int, nxt: int, pose_offset: np.ndarr
 
     `pose_offset` (4x4) perturbs the centre pose, for checking that a wrong pose is caught.
     """
-    from pipeline import verify
-    from pipeline.store import read_depth
+    from simvodis_data.pipeline import verify
+    from simvodis_data.pipeline.store import read_depth
 
     K = np.array(group.attrs["K"])
     poses = np.stack([verify.read(group, "pose", i) for i in (prev, center, nxt)])

@@ -18,7 +18,7 @@ import signal
 import sys
 import time
 
-from pipeline import durable, location
+from simvodis_data.pipeline import durable, location
 
 KINDS = {
     "shard": lambda path: "/c/" in path,  # a shard file of a store or a mix
@@ -75,7 +75,7 @@ def parse(spec: str) -> tuple[int, str, str | None]:
 
 def main() -> None:
     install(*parse(sys.argv[1]))
-    from pipeline.cli import app
+    from simvodis_data.pipeline.cli import app
 
     app(sys.argv[2:], prog_name="simvodis-data")
 

@@ -85,7 +85,7 @@ def source_frames(data: Path) -> dict[tuple[str, str], np.ndarray]:
 
 def make_reference(folder: Path) -> dict:
     """Mix the sources with pipeline/mix/ as it is and keep its manifest and checksums (how the fixture was made)."""
-    from pipeline.mix import mix
+    from simvodis_data.pipeline.mix import mix
 
     data = write_sources(folder / "data")
     (folder / "before.toml").write_text(RECIPE)

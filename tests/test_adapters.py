@@ -6,15 +6,15 @@ from pathlib import Path
 
 import pytest
 
-import adapters
-from adapters.base import Adapter
+from simvodis_data import adapters
+from simvodis_data.adapters.base import Adapter
 from conftest import cli
 
 PLUGIN = '''
 """A dataset this project does not know: one module, nothing else edited."""
 from pathlib import Path
 
-from adapters.base import InputError, Option, listings
+from simvodis_data.adapters.base import InputError, Option, listings
 
 NAME = "toy"
 VERSION = "1"

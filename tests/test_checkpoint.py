@@ -8,10 +8,10 @@ import shutil
 import pytest
 import torch
 
-from model.checkpoint import find_checkpoint, load_trained
-from model.train import train
-from pipeline.errors import InputError
-from pipeline.training import save_run
+from simvodis_data.model.checkpoint import find_checkpoint, load_trained
+from simvodis_data.model.train import train
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.training import save_run
 from test_train import _batches, _config
 
 

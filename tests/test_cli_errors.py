@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-import pipeline.ingest
-import pipeline.mix.materialize
+import simvodis_data.pipeline.ingest
+
+from simvodis_data import pipeline
+import simvodis_data.pipeline.mix.materialize  # noqa: F401 (binds pipeline.mix.materialize)
 from conftest import cli
-from pipeline.errors import InputError, MissingInput, UsageError
+from simvodis_data.pipeline.errors import InputError, MissingInput, UsageError
 
 
 def _raiser(exc: BaseException):

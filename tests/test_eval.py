@@ -11,19 +11,19 @@ import numpy as np
 import pytest
 import zarr
 
-from adapters import kitti
-from adapters.base import read_uint16
-from adapters.tum import associate, read_list
+from simvodis_data.adapters import kitti
+from simvodis_data.adapters.base import read_uint16
+from simvodis_data.adapters.tum import associate, read_list
 from conftest import cli
-from pipeline.evaluate.depth import DepthOptions, evaluate_depth
-from pipeline.evaluate.pose import PoseOptions, evaluate_pose
-from pipeline.scenegen import kitti as gen
-from pipeline.scenegen.make3d import write_make3d
-from pipeline.scenegen.nyu import labeled_frames, write_nyu_labeled
-from pipeline.scenegen.render import outdoor_path
-from pipeline.scenegen.sevenscenes import write_7scenes
-from pipeline.scenegen.tum import write_tum
-from pipeline.trajectory import steps_from_poses
+from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
+from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose
+from simvodis_data.pipeline.scenegen import kitti as gen
+from simvodis_data.pipeline.scenegen.make3d import write_make3d
+from simvodis_data.pipeline.scenegen.nyu import labeled_frames, write_nyu_labeled
+from simvodis_data.pipeline.scenegen.render import outdoor_path
+from simvodis_data.pipeline.scenegen.sevenscenes import write_7scenes
+from simvodis_data.pipeline.scenegen.tum import write_tum
+from simvodis_data.pipeline.trajectory import steps_from_poses
 
 ZHOU, TEST = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"  # an Eigen-Zhou drive, an Eigen test drive
 KITTI_SIZE, KITTI_FRAMES = (248, 75), 16

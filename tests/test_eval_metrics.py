@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.evaluate import metrics
-from pipeline.evaluate.trajectory_error import compute_ate, snippet_ates, snippet_positions
-from pipeline.trajectory import steps_from_poses
+from simvodis_data.pipeline.evaluate import metrics
+from simvodis_data.pipeline.evaluate.trajectory_error import compute_ate, snippet_ates, snippet_positions
+from simvodis_data.pipeline.trajectory import steps_from_poses
 
 
 def test_median_scaled_hand_case():

@@ -9,11 +9,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import cli
-from pipeline.errors import InputError
-from pipeline.evaluate import trajectory_error as te
-from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
-from pipeline.scenegen.render import indoor_path, outdoor_path
-from pipeline.trajectory import read_kitti, read_tum, write_kitti, write_tum
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.evaluate import trajectory_error as te
+from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+from simvodis_data.pipeline.scenegen.render import indoor_path, outdoor_path
+from simvodis_data.pipeline.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
 
 def _sim3(scale: float, seed: int = 0) -> np.ndarray:

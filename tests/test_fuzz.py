@@ -16,9 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from adapters import base, kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, tum
-from pipeline.errors import InputError
-from pipeline.recipes import RECIPES, load_recipe
+from simvodis_data.adapters import base, kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, tum
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.recipes import RECIPES, load_recipe
 
 REAL = Path(__file__).resolve().parent / "data" / "real"
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))

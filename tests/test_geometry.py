@@ -2,9 +2,9 @@ import math
 
 import torch
 
-from model.geometry import (axis_angle_to_matrix, backproject, disp_to_depth, matrix_to_axis_angle,
+from simvodis_data.model.geometry import (axis_angle_to_matrix, backproject, disp_to_depth, matrix_to_axis_angle,
                             pixel_grid, project, transformation_from_parameters, warp)
-from model.synthetic import intrinsics, plane_triplet
+from simvodis_data.model.synthetic import intrinsics, plane_triplet
 
 
 def test_backproject_project_round_trip():

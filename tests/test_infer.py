@@ -24,15 +24,15 @@ from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from conftest import cli
-from model.checkpoint import find_checkpoint, load_trained
-from model.train import train
-from pipeline.errors import InputError
-from pipeline.infer import FeatureWindow, InferOptions, infer
-from pipeline.infer_source import open_source
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.scenegen.video import make_clip, write_video
-from pipeline.training import save_run
-from pipeline.triplets import sample_frames
+from simvodis_data.model.checkpoint import find_checkpoint, load_trained
+from simvodis_data.model.train import train
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.infer import FeatureWindow, InferOptions, infer
+from simvodis_data.pipeline.infer_source import open_source
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.scenegen.video import make_clip, write_video
+from simvodis_data.pipeline.training import save_run
+from simvodis_data.pipeline.triplets import sample_frames
 from test_train import _batches, _config
 
 SIZE = (128, 64)  # stored W, H: the 256x192 clip cropped to 256x128, halved
@@ -52,8 +52,8 @@ def _fewer_proposals(model):
 @pytest.fixture(autouse=True, scope="module")
 def fewer_proposals():
     """Every network infer loads in this process keeps fewer RPN proposals (the suite must stay fast)."""
-    import pipeline.infer
-
+    import simvodis_data.pipeline.infer
+    from simvodis_data import pipeline
     real = pipeline.infer.load_trained
 
     def load(*args, **kw):
@@ -411,7 +411,7 @@ def test_rerun_without_the_extra_names_it(clip, run_dir, tmp_path, monkeypatch):
 
 
 def test_an_error_while_writing_leaves_nothing(clip, run_dir, tmp_path, monkeypatch):
-    from pipeline import infer_outputs
+    from simvodis_data.pipeline import infer_outputs
 
     real = infer_outputs.Outputs._write_frame
 
@@ -432,7 +432,7 @@ def test_a_killed_infer_leaves_no_out_and_a_rerun_completes(clip, run_dir, tmp_p
             "--size", "128x64", "--environment", "indoor", "--score", str(SCORE), "--max-detections", "1",
             "--batch-size", "1", "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], env=env, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-m", "simvodis_data.pipeline.cli", *args], env=env, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
         while not (out.with_name("out.partial") / "overlay" / "000001.png").exists():

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import ingest as ingest_mod
-from pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline import ingest as ingest_mod
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
 from test_ingest_resume import count_shard_tasks, same_as
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,7 +91,7 @@ def test_a_failing_task_on_the_cluster_is_one_line(tum_sequence, tmp_path):
         shutil.copytree(tum_sequence, raw / f"rgbd_dataset_freiburg1_{name}")
     bad = sorted((raw / "rgbd_dataset_freiburg1_b" / "rgb").iterdir())[3]
     bad.write_bytes(b"")
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "tum", str(raw), "--out", str(tmp_path / "o"),
+    res = subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", "ingest", "tum", str(raw), "--out", str(tmp_path / "o"),
                           "--scheduler", "processes", *ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2, res.stderr
     assert res.stderr.strip().splitlines() == [f"error: {bad}: file is empty"], res.stderr

@@ -13,13 +13,13 @@ import pyarrow.parquet as pq
 import pytest
 import zarr
 
-import adapters.tum as tum
-from adapters import base
+import simvodis_data.adapters.tum as tum
+from simvodis_data.adapters import base
 from conftest import cli
-from pipeline import ingest as ingest_mod
-from pipeline import ingest_shards
-from pipeline.errors import InputError
-from pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline import ingest as ingest_mod
+from simvodis_data.pipeline import ingest_shards
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
 
 OPTIONS = dict(size=(64, 32), triplet_dt=0.1, scheduler="threads", workers=1)
 NAMES = ("rgbd_dataset_freiburg1_a", "rgbd_dataset_freiburg1_b")

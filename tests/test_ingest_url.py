@@ -12,8 +12,8 @@ import pytest
 import zarr
 
 from conftest import cli
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.mix import mix
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.mix import mix
 
 ROOT = Path(__file__).resolve().parents[1]
 OPTIONS = dict(size=(64, 32), triplet_dt=0.1, scheduler="threads")

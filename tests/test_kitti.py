@@ -14,12 +14,12 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from adapters import kitti
-from adapters.base import InputError, read_uint16
-from pipeline.cli import app
-from pipeline.normalize import make_plan, transform_K
-from pipeline.scenegen import kitti as gen
-from pipeline.scenegen.render import outdoor_path, render
+from simvodis_data.adapters import kitti
+from simvodis_data.adapters.base import InputError, read_uint16
+from simvodis_data.pipeline.cli import app
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.scenegen import kitti as gen
+from simvodis_data.pipeline.scenegen.render import outdoor_path, render
 
 ZHOU, TEST = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"  # an Eigen-Zhou drive, an Eigen test drive
 SIZE, FRAMES = (248, 75), 12  # a fifth of KITTI's 1242x375
@@ -27,7 +27,7 @@ TEST_FRAMES = [0, 3, 6, 9]  # Eigen test frames of drive 0002 below 12
 
 
 def run_cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args)], capture_output=True, text=True)
 
 
 def invoke(*args):

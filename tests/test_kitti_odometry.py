@@ -15,20 +15,20 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from adapters import kitti_odometry as odo
-from adapters.base import InputError
-from pipeline.cli import app
-from pipeline.normalize import make_plan, transform_K
-from pipeline.scenegen import kitti as gen
-from pipeline.scenegen.render import outdoor_path, render
-from pipeline.warp import warp_into
+from simvodis_data.adapters import kitti_odometry as odo
+from simvodis_data.adapters.base import InputError
+from simvodis_data.pipeline.cli import app
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.scenegen import kitti as gen
+from simvodis_data.pipeline.scenegen.render import outdoor_path, render
+from simvodis_data.pipeline.warp import warp_into
 
 SIZE, FRAMES = (640, 194), 8  # about half of odometry 00's 1241x376
 STORED = (640, 192)  # a 1-row crop, no resampling
 
 
 def run_cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args)], capture_output=True, text=True)
 
 
 def invoke(*args):

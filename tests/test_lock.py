@@ -18,8 +18,8 @@ import pytest
 import zarr
 
 import synthetic_sources as synth
-from pipeline import lock
-from pipeline.location import Folder
+from simvodis_data.pipeline import lock
+from simvodis_data.pipeline.location import Folder
 
 ROOT = Path(__file__).resolve().parents[1]
 MIX_ARGS = ["--scheduler", "threads", "--workers", "1", "--shard-triplets", "4", "--size", "32x16", "--quiet"]
@@ -47,7 +47,7 @@ def start_paused(args: list[str], flag: Path, match: str = "/c/", n: int = 3) ->
 
 
 def run_cli(args: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=300)
 
 

@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-from model.losses import (LossConfig, combine_reprojection, compute_losses, photometric_error,
+from simvodis_data.model.losses import (LossConfig, combine_reprojection, compute_losses, photometric_error,
                           smoothness, ssim)
-from model.synthetic import plane_batch
+from simvodis_data.model.synthetic import plane_batch
 
 
 def test_ssim_identical_images_is_zero():

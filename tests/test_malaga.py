@@ -13,11 +13,11 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from adapters import malaga
-from adapters.base import InputError
-from pipeline.cli import app
-from pipeline.normalize import make_plan, transform_K
-from pipeline.scenegen import malaga as gen
+from simvodis_data.adapters import malaga
+from simvodis_data.adapters.base import InputError
+from simvodis_data.pipeline.cli import app
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.scenegen import malaga as gen
 
 SIZE, FRAMES = (256, 192), 8  # a quarter of the 1024x768 rectified images
 EXTRACT = "malaga-urban-dataset-extract-02"  # SimVODIS lists its frame 1 as val, 2-11 as train, 0 nowhere
@@ -25,7 +25,7 @@ OTHER = "malaga-urban-dataset-extract-08"  # in neither SimVODIS list
 
 
 def run_cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args)], capture_output=True, text=True)
 
 
 def invoke(*args):

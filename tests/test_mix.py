@@ -19,14 +19,14 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from adapters.base import InputError
-from pipeline import mix as mixmod
-from pipeline.cli import app
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.inspect import inspect_mix
-from pipeline.mix import LeakageError, materialize, mix, plan_mix
-from pipeline.normalize import make_plan, transform_K
-from pipeline.recipes import load_recipe, target_counts, variant, variants
+from simvodis_data.adapters.base import InputError
+from simvodis_data.pipeline import mix as mixmod
+from simvodis_data.pipeline.cli import app
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.inspect import inspect_mix
+from simvodis_data.pipeline.mix import LeakageError, materialize, mix, plan_mix
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.recipes import load_recipe, target_counts, variant, variants
 
 SIZE = (64, 32)
 EIGEN_DRIVE = "2011_09_26_drive_0002_sync_image_02"
@@ -258,7 +258,7 @@ TOY = '''
 """A dataset with a test split of its own, unknown to the mix: scenes 1 and 3 are its benchmark's."""
 import numpy as np
 
-from adapters.base import Camera, FrameData, FrameRef, SequenceSource, fixed_triplet_dt
+from simvodis_data.adapters.base import Camera, FrameData, FrameRef, SequenceSource, fixed_triplet_dt
 
 NAME, VERSION, ENVIRONMENT, DEFAULT_TRIPLET_DT = "toyscenes", "1", "indoor", 0.1
 READS, DEPTH_COST, OPTIONS = "nothing: frames are made up", "none", ()
@@ -279,8 +279,7 @@ def discover(paths, options):
 def test_a_new_dataset_with_its_own_test_scenes_needs_no_change_in_the_mix(tmp_path, monkeypatch):
     import textwrap
 
-    import adapters
-
+    from simvodis_data import adapters
     (tmp_path / "plugins").mkdir()
     (tmp_path / "plugins" / "toyscenes.py").write_text(textwrap.dedent(TOY))
     monkeypatch.setattr(adapters, "__path__", [*adapters.__path__, str(tmp_path / "plugins")])
@@ -392,7 +391,7 @@ def test_recipes_shipped_and_checked(tmp_path):
 
 
 def test_target_counts():
-    from pipeline.recipes import Source
+    from simvodis_data.pipeline.recipes import Source
 
     s = [Source("a", None, "repeat", 2.0), Source("b", None, "choose", 30.0), Source("c", None, "proportion", 0.5)]
     assert target_counts(s, [10, 7, 4]) == [20, 30, 50]  # fixed 50 = the other half

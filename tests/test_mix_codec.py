@@ -20,10 +20,10 @@ import zarr
 import kill_at
 import synthetic_sources as synth
 from conftest import cli
-from pipeline import shards
-from pipeline.errors import InputError
-from pipeline.mix import mix
-from pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline import shards
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.mix import mix
+from simvodis_data.pipeline.normalize import make_plan, transform_K
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,7 +14,7 @@ import pytest
 
 import synthetic_sources as synth
 from conftest import cli
-from pipeline.verify import verify
+from simvodis_data.pipeline.verify import verify
 
 ROOT = Path(__file__).resolve().parents[1]
 # (kill_at.py spec, what is being written when the process dies, (rerun resumed, shards it kept))

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from model.network import ModelConfig, SimVODIS, build_maskrcnn
+from simvodis_data.model.network import ModelConfig, SimVODIS, build_maskrcnn
 
 H, W, B = 64, 128, 2
 

@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 
-from pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
 from conftest import cli
 
 
@@ -60,7 +60,7 @@ def test_an_input_inside_the_target_is_refused(tum_sequence, tmp_path, overwrite
 
 
 def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
-    from pipeline import durable
+    from simvodis_data.pipeline import durable
 
     path = durable.write_text(tmp_path / "ingest.json", "{}")
     assert path.read_text() == "{}" and [p.name for p in tmp_path.iterdir()] == ["ingest.json"]
@@ -70,7 +70,7 @@ def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
 
 
 def test_a_crash_left_temp_of_ingest_is_not_a_user_file(tum_sequence, tmp_path):
-    from pipeline import durable
+    from simvodis_data.pipeline import durable
 
     target = tmp_path / "tum"
     target.mkdir()

@@ -12,12 +12,12 @@ import pytest
 import zarr
 from conftest import assert_cli_fails, cli
 
-from adapters import scannet
-from adapters.base import InputError, register_depth
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.scenegen.render import indoor_path, render, room_scene
-from pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
-from pipeline.warp import triplet_error
+from simvodis_data.adapters import scannet
+from simvodis_data.adapters.base import InputError, register_depth
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
+from simvodis_data.pipeline.warp import triplet_error
 
 COLOR, DEPTH = (324, 242), (160, 120)  # a quarter of ScanNet's sizes: the format takes any
 SCENE = "scene0000_00"
@@ -233,7 +233,7 @@ def test_resampled_depth_takes_the_sample_nearest_each_colour_ray():
 
 def test_sens_index_is_arrays_not_objects(tmp_path):
     """The frame index costs its 96-byte headers and an offset a frame, whatever the frame count."""
-    from pipeline.scenegen.scannet import sens_frame, sens_header
+    from simvodis_data.pipeline.scenegen.scannet import sens_frame, sens_header
 
     jpeg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))[1].tobytes()
     depth = zlib.compress(bytes(16 * 12 * 2))

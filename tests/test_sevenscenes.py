@@ -11,9 +11,9 @@ import pytest
 import zarr
 from conftest import assert_cli_fails, cli
 
-from adapters import sevenscenes
-from pipeline.scenegen.sevenscenes import format_number, write_7scenes
-from pipeline.warp import triplet_error
+from simvodis_data.adapters import sevenscenes
+from simvodis_data.pipeline.scenegen.sevenscenes import format_number, write_7scenes
+from simvodis_data.pipeline.warp import triplet_error
 
 
 

@@ -9,7 +9,7 @@ import pytest
 import zarr
 from fsspec.implementations.local import LocalFileSystem
 
-from pipeline import shards
+from simvodis_data.pipeline import shards
 
 
 def _array(path, n: int, item: tuple, dtype: str, codecs, per_shard: int) -> zarr.Array:

@@ -7,7 +7,7 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import shards, store
+from simvodis_data.pipeline import shards, store
 
 
 def test_shards_written_here_read_back_through_zarr(tmp_path):

@@ -19,8 +19,8 @@ import zarr
 from hypothesis import given, settings, strategies as st
 from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
-from pipeline import augment
-from pipeline.stream import (ShardError, TripletStream, epoch_order, rank_count, worker_positions)
+from simvodis_data.pipeline import augment
+from simvodis_data.pipeline.stream import (ShardError, TripletStream, epoch_order, rank_count, worker_positions)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -245,7 +245,7 @@ def cv2_smooth(rng, shape):
 @pytest.fixture(scope="session")
 def scene_mix(tmp_path_factory):
     """One rendered triplet (known poses and depth) stored 8 times, K off-centre so a wrong cx shows."""
-    from pipeline.scenegen.render import indoor_path, render, room_scene
+    from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 
     W, H = 256, 96  # the smallest size at which the scene's texture is not aliased
     K = np.array([[140.0, 0, 80.0], [0, 140.0, 40.0], [0, 0, 1]])
@@ -258,7 +258,7 @@ def scene_mix(tmp_path_factory):
 
 
 def test_flip_keeps_geometry(scene_mix):
-    from pipeline.warp import photometric_error, warp_into
+    from simvodis_data.pipeline.warp import photometric_error, warp_into
 
     path, poses, depth, K0 = scene_mix
 
@@ -290,7 +290,7 @@ def test_flip_keeps_geometry(scene_mix):
 
 RESUME = textwrap.dedent("""
     import hashlib, json, sys
-    from pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream import TripletStream
     path, state = sys.argv[1], json.loads(sys.argv[2])
     out = {}
     for world in (2, 3):
@@ -459,7 +459,7 @@ def test_corrupt_shard_in_worker_raises(mix, tmp_path):
 @pytest.fixture(scope="session")
 def tum_mix(tum_store, tmp_path_factory):
     """A mix made by pipeline/mix/ from the generated TUM store (640x192), shards of 8."""
-    from pipeline.mix import mix
+    from simvodis_data.pipeline.mix import mix
 
     root = tmp_path_factory.mktemp("tum_mix")
     (root / "t.toml").write_text('name = "t"\n[[source]]\ndataset = "tum"\n')
@@ -469,8 +469,8 @@ def tum_mix(tum_store, tmp_path_factory):
 
 
 def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
-    from pipeline.store import read_depth
-    from pipeline.warp import photometric_error, warp_into
+    from simvodis_data.pipeline.store import read_depth
+    from simvodis_data.pipeline.warp import photometric_error, warp_into
 
     manifest = pq.read_table(tum_mix / "manifest.parquet").to_pandas()
     store = zarr.open_group(str(tum_store / "store.zarr"), mode="r")
@@ -538,7 +538,7 @@ def test_stream_from_s3(mix, s3):
 ])
 def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, what):
     """Issue 16: a crafted mix.json must not make the stream allocate: one line naming the file."""
-    from pipeline.errors import InputError
+    from simvodis_data.pipeline.errors import InputError
 
     bad = copy_of(mix, tmp_path)
     info = json.loads((bad / "mix.json").read_text())
@@ -551,8 +551,8 @@ def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, 
 
 HUGE = textwrap.dedent("""
     import json, sys, time
-    from pipeline.errors import InputError
-    from pipeline.stream import TripletStream
+    from simvodis_data.pipeline.errors import InputError
+    from simvodis_data.pipeline.stream import TripletStream
 
     def peak():  # this process's own high-water mark (ru_maxrss would carry the parent's over exec)
         line = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))

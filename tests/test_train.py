@@ -8,8 +8,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from model.synthetic import plane_batch
-from model.train import TrainConfig, train
+from simvodis_data.model.synthetic import plane_batch
+from simvodis_data.model.train import TrainConfig, train
 
 H, W = 32, 64
 

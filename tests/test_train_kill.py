@@ -36,9 +36,9 @@ def die():
 
 
 import torch
-import model.train as T
-from model import records
-from pipeline import durable
+import simvodis_data.model.train as T
+from simvodis_data.model import records
+from simvodis_data.pipeline import durable
 
 if point == "run.json":  # half of run.json in its temp file
     write_bytes = durable.write_bytes
@@ -103,7 +103,7 @@ elif point != "none":  # "step": killed before step `count`; "sigterm": its proc
         return train_step(self, batch)
     T._Run.train_step = patched
 
-from pipeline.cli import main
+from simvodis_data.pipeline.cli import main
 sys.argv = ["simvodis-data"] + sys.argv[3:]
 main()
 '''

@@ -16,10 +16,10 @@ import pytest
 import torch
 
 from conftest import cli
-from model.checkpoint import find_checkpoint
-from model.network import SimVODIS
-from model.train import Stopped, drop_padding, loss_for_batch, train
-from pipeline.errors import InputError
+from simvodis_data.model.checkpoint import find_checkpoint
+from simvodis_data.model.network import SimVODIS
+from simvodis_data.model.train import Stopped, drop_padding, loss_for_batch, train
+from simvodis_data.pipeline.errors import InputError
 from test_stream import random_mix
 from test_train import H, W, _batches, _config, _metrics, _trainable
 
@@ -106,7 +106,7 @@ def test_a_resumed_run_logs_each_step_once(tmp_path, reference):
 
 
 def test_a_crash_between_validation_and_checkpoint_validates_once(tmp_path, reference, monkeypatch):
-    from model import records
+    from simvodis_data.model import records
 
     def broken(*args):
         raise RuntimeError("disk full")

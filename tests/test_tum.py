@@ -13,10 +13,10 @@ import pyarrow.parquet as pq
 import pytest
 import zarr
 
-from adapters import tum
-from adapters.base import InputError
-from pipeline.ingest import IngestOptions, StoreExistsError, ingest
-from pipeline.warp import triplet_error
+from simvodis_data.adapters import tum
+from simvodis_data.adapters.base import InputError
+from simvodis_data.pipeline.ingest import IngestOptions, StoreExistsError, ingest
+from simvodis_data.pipeline.warp import triplet_error
 
 SEQ = "rgbd_dataset_freiburg1_gen"
 
@@ -28,7 +28,7 @@ def shifted(dx: float) -> np.ndarray:
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args)], capture_output=True, text=True)
 
 
 # --- geometry ----------------------------------------------------------------------------------------
@@ -88,7 +88,7 @@ def test_manifests_and_attributes(tum_store, tum_sequence):
 
 def test_static_triplets_dropped(tmp_path):
     """A camera that does not move gives no triplets: not a success (issue 16), and the error says why."""
-    from pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.scenegen.tum import write_tum
 
     seq = write_tum(tmp_path / "raw", frames=12, freiburg=3, name="still")
     gt = seq / "groundtruth.txt"

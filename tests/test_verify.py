@@ -14,10 +14,10 @@ from zarr.codecs import Crc32cCodec, ShardingCodec
 
 import synthetic_sources as synth
 from conftest import cli
-from pipeline import shards, verify
-from pipeline.errors import InputError
-from pipeline.mix import mix
-from pipeline.stream import TripletStream
+from simvodis_data.pipeline import shards, verify
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.mix import mix
+from simvodis_data.pipeline.stream import TripletStream
 
 MIX_ARGS = ["--scheduler", "threads", "--workers", "1", "--shard-triplets", "8", "--size", "32x16", "--quiet"]
 
@@ -127,9 +127,9 @@ def test_mix_verify_and_plain_mix_refuse_a_damaged_source(sources, tmp_path, how
 
 
 def test_store_read_paths_never_return_zeros_for_a_missing_shard(tum_store, tmp_path):
-    from pipeline.infer_source import open_source
-    from pipeline.inspect import preview
-    from pipeline.store import read_depth
+    from simvodis_data.pipeline.infer_source import open_source
+    from simvodis_data.pipeline.inspect import preview
+    from simvodis_data.pipeline.store import read_depth
 
     store = tmp_path / "tum"
     shutil.copytree(tum_store, store)

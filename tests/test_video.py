@@ -16,16 +16,16 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from adapters import folder as folder_adapter
-from adapters import video as video_adapter
-from adapters.base import InputError
-from adapters.recording import read_calibration, user_camera
-from pipeline import motion
-from pipeline.cli import app
-from pipeline.ingest import IngestOptions, ingest
-from pipeline.scenegen.render import render
-from pipeline.scenegen.video import T0, make_clip, write_folder, write_video
-from pipeline.triplets import select_triplets
+from simvodis_data.adapters import folder as folder_adapter
+from simvodis_data.adapters import video as video_adapter
+from simvodis_data.adapters.base import InputError
+from simvodis_data.adapters.recording import read_calibration, user_camera
+from simvodis_data.pipeline import motion
+from simvodis_data.pipeline.cli import app
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.scenegen.render import render
+from simvodis_data.pipeline.scenegen.video import T0, make_clip, write_folder, write_video
+from simvodis_data.pipeline.triplets import select_triplets
 
 SEGMENTS = [("move", 1.2), ("stop", 2.0), ("move", 1.2), ("freeze", 1.5), ("move", 1.2)]
 SIZE = (192, 96)  # stored: the 256x192 frames are centre-cropped to 256x128, then resized by 0.75
@@ -466,7 +466,7 @@ def test_several_videos_are_several_sequences(clip_files, tmp_path):
 @pytest.mark.parametrize("cut", ["empty", "no_moov", "moov_cut"])
 def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut):
     """In a real process (FFmpeg writes to the C-level stderr): exactly our line, saying why."""
-    from pipeline.scenegen.hostile import measure_ingest
+    from simvodis_data.pipeline.scenegen.hostile import measure_ingest
 
     data = clip_files["video"].read_bytes()
     boxes, _ = video_adapter.top_level_boxes(clip_files["video"])
@@ -506,7 +506,7 @@ def test_a_calibration_that_hangs_opencvs_yaml_parser_is_refused(tmp_path):
 
     path = tmp_path / "camera.yaml"
     path.write_text("   cols: 3\n--1--\n")
-    code = ("import sys; from adapters.recording import read_calibration; from pipeline.errors import InputError\n"
+    code = ("import sys; from simvodis_data.adapters.recording import read_calibration; from simvodis_data.pipeline.errors import InputError\n"
             "try: read_calibration(sys.argv[1])\nexcept InputError as exc: print(exc)")
     res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
     assert res.stdout.startswith(f"{path}:") and "not OpenCV YAML" in res.stdout, res.stdout + res.stderr

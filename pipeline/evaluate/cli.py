@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline.errors import InputError, UsageError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
@@ -20,7 +20,7 @@ def _fail(exc: InputError) -> None:
 
 
 def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, device: str, batch_size: int):
-    from pipeline.evaluate.predict import Predictor
+    from simvodis_data.pipeline.evaluate.predict import Predictor
 
     given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
     if given != 1:
@@ -55,7 +55,7 @@ def depth(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
-    from pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
+    from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
 
     try:
         predictor = _predictor(run, checkpoint, predictions, device, batch_size)
@@ -87,7 +87,7 @@ def pose(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Snippet ATE on KITTI odometry (monodepth2's protocol), with APE/RPE of the whole predicted trajectories."""
-    from pipeline.evaluate.pose import PoseOptions, evaluate_pose, format_pose
+    from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose, format_pose
 
     try:
         predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
@@ -114,7 +114,7 @@ def trajectory(
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and a top view."),
 ) -> None:
     """APE and RPE of a trajectory against ground truth, with evo's definitions."""
-    from pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:
         if format is not None and format not in ("tum", "kitti"):
@@ -139,8 +139,8 @@ def table(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
-    from pipeline.evaluate.depth import DepthOptions
-    from pipeline.evaluate.table import heterogeneity_table, markdown, parse_runs
+    from simvodis_data.pipeline.evaluate.depth import DepthOptions
+    from simvodis_data.pipeline.evaluate.table import heterogeneity_table, markdown, parse_runs
 
     try:
         runs = parse_runs(run)

@@ -16,15 +16,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
-import manifests
-from pipeline import trajectory, verify
-from pipeline.errors import InputError, UsageError
-from pipeline.evaluate import report
-from pipeline.evaluate import trajectory_error as te
-from pipeline.evaluate.depth import read_npy
+from simvodis_data import manifests
+from simvodis_data.pipeline import trajectory, verify
+from simvodis_data.pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline.evaluate import report
+from simvodis_data.pipeline.evaluate import trajectory_error as te
+from simvodis_data.pipeline.evaluate.depth import read_npy
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
-    from pipeline.evaluate.predict import Predictor
+    from simvodis_data.pipeline.evaluate.predict import Predictor
 
 DATASET = "kitti-odometry"
 SNIPPET_COLUMNS = ["sequence", "start", "frames", "ate", "scale"]

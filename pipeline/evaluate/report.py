@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline import durable
-from pipeline.errors import UsageError
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.errors import UsageError
 
 METRICS_FILE = "metrics.json"
 PANEL_WIDTH = 640

@@ -13,10 +13,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
-import manifests
-from pipeline import verify
-from pipeline.errors import InputError, UsageError
-from pipeline.store import read_depth
+from simvodis_data import manifests
+from simvodis_data.pipeline import verify
+from simvodis_data.pipeline.errors import InputError, UsageError
+from simvodis_data.pipeline.store import read_depth
 
 SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")
 MAKE3D_TEST = 134  # Test134

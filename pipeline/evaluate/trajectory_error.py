@@ -7,7 +7,7 @@ evo itself where it installs).
 from __future__ import annotations
 
 import numpy as np
-from pipeline.errors import UsageError
+from simvodis_data.pipeline.errors import UsageError
 
 STATS = ("rmse", "mean", "median", "std", "min", "max", "sse")
 ALIGNMENTS = ("se3", "sim3", "scale", "none")

@@ -4,8 +4,8 @@ from __future__ import annotations
 import json
 import os
 
-from pipeline import location
-from pipeline.errors import InputError, MissingInput
+from simvodis_data.pipeline import location
+from simvodis_data.pipeline.errors import InputError, MissingInput
 
 FORMAT_VERSION = 1
 MANIFEST_COLUMNS = ["index", "dataset", "sequence", "prev", "center", "next", "environment", "shard"]

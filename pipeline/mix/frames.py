@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import zarr
 
-from pipeline import location, shards
-from pipeline.errors import InputError
-from pipeline.mix.sources import SourceArray
+from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.mix.sources import SourceArray
 
 
 def source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so: dict) -> tuple[np.ndarray, list]:

@@ -17,15 +17,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from pipeline import durable, location, lock, shards, verify
-from pipeline.cluster import dask_client_soon, run_tasks
-from pipeline.errors import ExistingOutput, UsageError
-from pipeline.location import Folder
-from pipeline.mix.folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
-from pipeline.mix.frames import source_frames
-from pipeline.mix.plan import MixPlan, as_recipe, plan_mix
-from pipeline.mix.sources import SourceArray, sha
-from pipeline.recipes import Recipe
+from simvodis_data.pipeline import durable, location, lock, shards, verify
+from simvodis_data.pipeline.cluster import dask_client_soon, run_tasks
+from simvodis_data.pipeline.errors import ExistingOutput, UsageError
+from simvodis_data.pipeline.location import Folder
+from simvodis_data.pipeline.mix.folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
+from simvodis_data.pipeline.mix.frames import source_frames
+from simvodis_data.pipeline.mix.plan import MixPlan, as_recipe, plan_mix
+from simvodis_data.pipeline.mix.sources import SourceArray, sha
+from simvodis_data.pipeline.recipes import Recipe
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline import location
-from pipeline.errors import InputError, MissingInput, UsageError
-from pipeline.mix import guard, order
-from pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
-from pipeline.normalize import make_plan, transform_K
-from pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
+from simvodis_data.pipeline import location
+from simvodis_data.pipeline.errors import InputError, MissingInput, UsageError
+from simvodis_data.pipeline.mix import guard, order
+from simvodis_data.pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
+from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
 SPLITS = ("train", "val")
 COLUMNS = ["sequence", "prev", "center", "next", "split", "environment"]

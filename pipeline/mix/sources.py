@@ -13,8 +13,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from zarr.core.metadata import ArrayV3Metadata
 
-from pipeline import location, shards
-from pipeline.errors import InputError, MissingInput
+from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline.errors import InputError, MissingInput
 
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 SCENE_KEYS = ("test_scene", "test_scene_reason", "derived_from")  # ingest.json, per sequence (docs/FORMAT.md)

@@ -23,7 +23,7 @@ import cv2
 import h5py
 import numpy as np
 
-from pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, sens_frame, sens_header
+from simvodis_data.pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, sens_frame, sens_header
 
 BLOCK = 1 << 24
 ADLER_MOD = 65521
@@ -221,7 +221,7 @@ def report():
 fd = int(sys.argv.pop(1))
 atexit.register(report)
 sys.argv = ['simvodis-data', *sys.argv[1:]]
-runpy.run_module('pipeline.cli', run_name='__main__', alter_sys=True)
+runpy.run_module('simvodis_data.pipeline.cli', run_name='__main__', alter_sys=True)
 """
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.scenegen.render import Scene, outdoor_path, render, street_scene
+from simvodis_data.pipeline.scenegen.render import Scene, outdoor_path, render, street_scene
 
 RAW_SIZE = (1242, 375)  # 2011_09_26
 ODOMETRY_SIZE = (1241, 376)  # sequences 00-02

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from pipeline.scenegen.render import outdoor_path, render, street_scene
+from simvodis_data.pipeline.scenegen.render import outdoor_path, render, street_scene
 
 IMAGE_SIZE = (1704, 2272)  # W, H: Make3D's portrait stills
 GRID_SIZE = (305, 55)  # W, H of Position3DGrid's first two axes as (rows, columns) = (55, 305)

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.scenegen.render import outdoor_path, render, street_scene
+from simvodis_data.pipeline.scenegen.render import outdoor_path, render, street_scene
 
 NATIVE_SIZE = (1024, 768)
 K_1024 = (795.11588, 517.12973, 395.59665)  # fx = fy, cx, cy of the rectified 1024x768 images

@@ -15,7 +15,7 @@ import cv2
 import h5py
 import numpy as np
 
-from pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 
 T0 = 1294439283.0
 

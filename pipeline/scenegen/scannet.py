@@ -14,7 +14,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
-from pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 
 COLOR_SIZE, DEPTH_SIZE = (1296, 968), (640, 480)
 K_COLOR = np.array([[1169.62, 0.0, 646.30], [0.0, 1167.11, 489.93], [0.0, 0.0, 1.0]])  # scene0000_00's

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 
 K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
 SIZE = (640, 480)

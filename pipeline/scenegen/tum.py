@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 
 CAMERAS = {  # native K and distortion of the three freiburg sensors (the values the adapter must know)
     1: ((517.306408, 516.469215, 318.643040, 255.313989), (0.262383, -0.953104, -0.005358, 0.002628, 1.163314)),

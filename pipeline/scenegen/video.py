@@ -14,7 +14,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from pipeline.scenegen.render import Scene, indoor_path, outdoor_path, render, room_scene, street_scene
+from simvodis_data.pipeline.scenegen.render import Scene, indoor_path, outdoor_path, render, room_scene, street_scene
 
 T0 = 1_700_000_000.0  # unix seconds of the first frame, for time-named folders
 NOISE = 2.0  # grey levels (std) of the sensor noise added to every fresh frame
