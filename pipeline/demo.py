@@ -84,7 +84,9 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
 
     echo(f"[6/7] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
     seq = write_tum(root / "raw_test", frames=frames, freiburg=1, name="demo_test", seed=1)
-    ingest("tum", [seq], root / "test_data", IngestOptions(size=DEMO_SIZE, split="test", overwrite=True), progress=False)
+    # a frames-only store: 16 frames span too little time for one triplet, and evaluation needs none
+    ingest("tum", [seq], root / "test_data", IngestOptions(size=DEMO_SIZE, split="test", overwrite=True,
+                                                          allow_no_triplets=True), progress=False)
     predictor = Predictor.load(run=run, device="cpu")
     body = evaluate_depth(DepthOptions(split="tum", data=root / "test_data", out=root / "eval" / "depth",
                                        progress=False), predictor)
