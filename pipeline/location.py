@@ -11,6 +11,7 @@ files, mix.json) first calls `sync_tree`, which costs little once the background
 """
 from __future__ import annotations
 
+import json
 import os
 import queue
 import re
@@ -23,6 +24,18 @@ import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
 from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.errors import InputError
+
+
+def json_object(raw: bytes, where: str) -> dict:
+    """A JSON file's content that must be an object (ingest.json, mix.json): InputError naming `where` otherwise."""
+    try:
+        doc = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(where, f"not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise InputError(where, "not a JSON object")
+    return doc
 
 
 def join(url: str | os.PathLike, *parts: str) -> str:

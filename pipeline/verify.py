@@ -9,7 +9,6 @@ sha256 over the per-shard sha256 digests of the raw items) and names each damage
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -128,16 +127,6 @@ class Report:
                 f"{self.seconds:.2f} s ({rate:.0f} MB/s)")
 
 
-def _json(folder: location.Folder, name: str) -> dict:
-    try:
-        doc = json.loads(folder.read(name))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(folder.url_of(name), f"not valid JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise InputError(folder.url_of(name), "not a JSON object")
-    return doc
-
-
 def verify(path: str, storage_options: dict | None = None, progress: bool = True) -> Report:
     """Check every file of a store (DATA/<dataset>) or a mix against its ingest.json / mix.json."""
     t0 = time.time()
@@ -207,7 +196,8 @@ def _open(folder: location.Folder, *parts: str) -> zarr.Group:
 
 def _store_arrays(folder: location.Folder) -> tuple[Report, str, list]:
     """(report, "store.zarr", [(path in store.zarr, Array, recorded checksum)]) of a store; missing arrays noted."""
-    info, report, arrays = _json(folder, "ingest.json"), Report(folder.url, "store"), []
+    info = location.json_object(folder.read("ingest.json"), folder.url_of("ingest.json"))
+    report, arrays = Report(folder.url, "store"), []
     root = _open(folder, "store.zarr") if folder.exists("store.zarr", "zarr.json") else None
     for seq, entry in sorted((info.get("sequences") or {}).items()):
         if root is None or seq not in root:
@@ -228,7 +218,9 @@ def _store_arrays(folder: location.Folder) -> tuple[Report, str, list]:
 
 def _mix_arrays(folder: location.Folder) -> tuple[Report, str, list]:
     """(report, "triplets.zarr", [(name, Array, recorded checksum)]) of a mix; missing arrays noted."""
-    info, report, arrays = _json(folder, "mix.json"), Report(folder.url, "mix"), []
+    from simvodis_data.pipeline.mix.folder import read_mix_json  # bounded: mix.json sizes the manifest check
+
+    info, report, arrays = read_mix_json(folder.url, folder.options), Report(folder.url, "mix"), []
     group = _open(folder, "triplets.zarr") if folder.exists("triplets.zarr", "zarr.json") else None
     for name, want in sorted((info.get("checksums") or {}).items()):
         where = folder.url_of("triplets.zarr", name)

@@ -109,6 +109,17 @@ def test_verify_names_a_damaged_mix_file(a_mix, tmp_path, array, how):
     assert res.exit_code == 2 and len(problems) == 1 and problems[0].startswith(f"{shard}: array "), problems
 
 
+def test_verify_refuses_a_mix_json_claiming_2_36_triplets_before_allocating(a_mix, tmp_path):
+    """mix.json sizes verify's manifest check: it is read through the stream's bounded reader."""
+    out = tmp_path / "mix"
+    shutil.copytree(a_mix, out)
+    info = json.loads((out / "mix.json").read_text())
+    (out / "mix.json").write_text(json.dumps({**info, "triplets": 2 ** 36}))
+    res, problems = verify_cli(out)
+    assert res.exit_code == 2 and len(problems) == 1, problems
+    assert problems[0].startswith(f"error: {out / 'mix.json'}: triplets is 68719476736"), problems
+
+
 @pytest.mark.parametrize("how", ["remove", "zero", "flip"])
 def test_mix_verify_and_plain_mix_refuse_a_damaged_source(sources, tmp_path, how):
     data = tmp_path / "data"

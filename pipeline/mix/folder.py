@@ -1,7 +1,6 @@
 """The mix folder's names and its mix.json, read once for every reader (the stream, `inspect`, a resumed mix)."""
 from __future__ import annotations
 
-import json
 import os
 
 from simvodis_data.pipeline import location
@@ -30,12 +29,7 @@ def read_mix_json(path: str | os.PathLike, storage_options: dict | None = None) 
         raw = fs.cat_file(file)
     except FileNotFoundError:
         raise MissingInput(path, "no mix.json, so not a complete mix") from None
-    try:
-        info = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(url, f"not valid JSON ({exc})") from None
-    if not isinstance(info, dict):
-        raise InputError(url, "not a JSON object")
+    info = location.json_object(raw, url)
     for key, lo, hi in (("triplets", 0, MAX_TRIPLETS), ("shard_triplets", 1, 4096)):
         value = info.get(key)
         if type(value) is not int or not lo <= value <= hi:

@@ -51,10 +51,7 @@ def open_source(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo
         raise MissingInput(data, f"{needed_by} needs {url}, which {state}: run `simvodis-data ingest {dataset} ... "
                                  f"--out {data}`")
     raw = fs.cat_file(location.join(path, "ingest.json"))
-    try:
-        ingest = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(location.join(url, "ingest.json"), f"not valid JSON: {exc}") from None
+    ingest = location.json_object(raw, location.join(url, "ingest.json"))
     frames = _frames(fs, path, url)
     lengths = frames.groupby("sequence", sort=True).size()
     offsets = np.concatenate([[0], np.cumsum(lengths.to_numpy())[:-1]]).astype(np.int64)
