@@ -521,15 +521,7 @@ def _remove_stale_temps(folder: str) -> None:
     """Temp files a killed write left (pipeline/durable.py's names, and the `last.pt.tmp` of older versions);
     a temp of a process still alive is its write in progress and stays."""
     for name in os.listdir(folder):
-        if name.endswith(".pt.tmp") or (durable.temp_of(name) and not _alive(int(name.split(".")[-3]))):
+        if name.endswith(".pt.tmp") or durable.stale_temp(name):
             os.remove(os.path.join(folder, name))
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return True

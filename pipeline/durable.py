@@ -11,7 +11,7 @@ import re
 import uuid
 from pathlib import Path
 
-_TEMP = re.compile(r"^\.(.+)\.\d+\.[0-9a-f]{8}\.tmp$")
+_TEMP = re.compile(r"^\.(.+)\.(\d+)\.[0-9a-f]{8}\.tmp$")
 
 
 def temp_name(path: str | os.PathLike) -> Path:
@@ -24,6 +24,23 @@ def temp_of(name: str) -> str | None:
     """The file name a temp name from `temp_name` stands for (None for any other name): a crash may leave one."""
     match = _TEMP.match(name)
     return match.group(1) if match else None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists on this host (one we may not signal is someone else's, alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def stale_temp(name: str) -> bool:
+    """A temp name from `temp_name` whose writing process is gone: a killed write's leftover, safe to remove."""
+    match = _TEMP.match(name)
+    return bool(match) and not pid_alive(int(match.group(2)))
 
 
 def fsync_file(path: str | os.PathLike) -> None:

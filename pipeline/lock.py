@@ -71,12 +71,8 @@ def _alive(record: dict) -> bool:
     """False only when the holder surely is gone: same host, and its pid is dead or now another process."""
     if record.get("host") != socket.gethostname() or not isinstance(record.get("pid"), int):
         return True
-    try:
-        os.kill(record["pid"], 0)
-    except ProcessLookupError:
+    if not durable.pid_alive(record["pid"]):
         return False
-    except PermissionError:  # someone else's live process
-        return True
     started = _process_start(record["pid"])
     return record.get("pid_start") is None or started is None or started == record["pid_start"]
 
