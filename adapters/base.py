@@ -90,6 +90,9 @@ class SequenceSource:
     fps: float  # native frame rate
     frames: list[FrameRef]
     read: Callable[[FrameRef], FrameData]  # thread-safe, one frame
+    # Where colour is JPEG: read_reduced(ref, s) is the frame decoded at 1/s of its size (s = 2, 4 or 8; the DCT
+    # skips the detail a smaller stored frame drops), depth registered onto that grid (`reduced_camera`).
+    read_reduced: Callable[[FrameRef, int], FrameData] | None = None
     has_depth: bool = False
     has_pose: bool = False
     splits: dict[int, str] = field(default_factory=dict)  # frame position -> split, where a standard list says
@@ -226,6 +229,33 @@ def decode_image(path: str | os.PathLike, data: bytes, flags: int = cv2.IMREAD_U
         raise InputError(path, f"cannot decode image: {exc.err or exc}") from None
     if img is None:
         raise InputError(path, "cannot decode image (truncated or not an image)")
+    return img
+
+
+# cv2.imdecode's flag for colour decoded at 1/s (JPEG: by its DCT scaling, to ceil(W / s) x ceil(H / s)).
+REDUCED_COLOR = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def reduced_camera(K: np.ndarray, size: tuple[int, int], s: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """3x3 K and (W, H) of an image decoded at 1/s: its pixel u covers native pixels s u .. s u + s - 1, centred
+    at s u + (s - 1) / 2, which is a resize by 1/s (fx / s, (cx + 0.5) / s - 0.5; docs/FORMAT.md)."""
+    K = np.array(np.asarray(K, np.float64)[:3, :3], copy=True)
+    K[:2] /= s
+    K[0, 2] += 0.5 / s - 0.5
+    K[1, 2] += 0.5 / s - 0.5
+    return K, (-(-size[0] // s), -(-size[1] // s))
+
+
+def decode_color(path: str | os.PathLike, data: bytes, size: tuple[int, int], s: int = 1) -> np.ndarray:
+    """A colour image of native `size` (its header checked first) as BGR, decoded at 1/s (REDUCED_COLOR)."""
+    W, H, _ = image_header(path, data)
+    if (W, H) != tuple(size):
+        raise InputError(path, f"colour is a {W}x{H} image, expected {size[0]}x{size[1]}")
+    img = decode_image(path, data, REDUCED_COLOR[s], (W, H, ""))
+    want = reduced_camera(np.eye(3), size, s)[1]
+    if img.shape[1::-1] != want:  # a decoder that cannot scale (not a JPEG) shrinks by its own rounding
+        raise InputError(path, f"decoded at 1/{s} to {img.shape[1]}x{img.shape[0]}, expected {want[0]}x{want[1]}")
     return img
 
 

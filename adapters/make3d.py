@@ -14,7 +14,6 @@ import zlib
 from pathlib import Path
 
 import numpy as np
-import scipy.io
 
 from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
                            read_bytes, read_rgb, fixed_triplet_dt)
@@ -44,6 +43,8 @@ def read_grid(path: str | Path) -> np.ndarray:
     path = Path(path)
     data = read_bytes(str(path), MAX_MAT_BYTES)
     check_mat5(path, data)
+    import scipy.io  # here, not above: 0.2 s that every ingest paid, as the registry imports every adapter
+
     try:
         found = [v for v in scipy.io.whosmat(io.BytesIO(data)) if v[0] == "Position3DGrid"][:1]
         if found and (found[0][1] != GRID_SHAPE or found[0][2] not in NUMERIC_CLASSES):

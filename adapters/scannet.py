@@ -19,16 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-import cv2
 import numpy as np
 
-from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_image, image_header,
-                           read_number_rows, read_rgb, read_uint16, register_depth, fixed_triplet_dt)
+from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_color,
+                                         fixed_triplet_dt, image_header, read_bytes, read_number_rows, read_uint16,
+                                         reduced_camera, register_depth, MAX_IMAGE_BYTES)
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from simvodis_data.pipeline.errors import UsageError
 
 NAME = "scannet"
-VERSION = "1"
+VERSION = "2"  # 2: colour decoded at the reduced scale the stored size allows (K and crop follow)
 ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
@@ -166,16 +166,6 @@ def _decode_depth(blob: bytes, where: str, size: tuple[int, int], shift: float) 
     return np.frombuffer(raw, "<u2").reshape(size[1], size[0]).astype(np.float32) / np.float32(shift)
 
 
-def _decode_color(blob: bytes, where: str, size: tuple[int, int]) -> np.ndarray:
-    """The JPEG colour image as BGR, its size checked from its header before it is decoded."""
-    if not blob:
-        raise InputError(where, "colour image is empty (0 bytes)")
-    W, H, _ = image_header(where, blob)
-    if (W, H) != size:
-        raise InputError(where, f"colour is a {W}x{H} image, the header says {size[0]}x{size[1]}")
-    return decode_image(where, blob, cv2.IMREAD_COLOR, (W, H, ""))
-
-
 def depth_mode(options: dict) -> str:
     mode = options.get("depth") or DEPTH_MODES[0]
     if mode not in DEPTH_MODES:
@@ -198,7 +188,7 @@ def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSourc
     max_color = header.color_size[0] * header.color_size[1] * 3 * 2 + (1 << 16)
     max_depth = header.depth_size[0] * header.depth_size[1] * 2 * 2 + (1 << 16)
 
-    def read(ref: FrameRef) -> FrameData:
+    def read(ref: FrameRef, s: int = 1) -> FrameData:
         c_off, c_bytes, d_off, d_bytes = ref.key
         if c_bytes > max_color or d_bytes > max_depth:
             raise InputError(ref.source_rgb, f"colour/depth blobs of {c_bytes}/{d_bytes} bytes are larger than "
@@ -211,16 +201,18 @@ def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSourc
             os.close(fd)
         if len(c_blob) != c_bytes or len(d_blob) != (d_bytes if with_depth else 0):
             raise InputError(ref.source_rgb, "file is truncated")
-        bgr = _decode_color(c_blob, ref.source_rgb, header.color_size)
+        if not c_blob:
+            raise InputError(ref.source_rgb, "colour image is empty (0 bytes)")
+        bgr = decode_color(ref.source_rgb, c_blob, header.color_size, s)
         if not with_depth:
             return FrameData(bgr, bgr=True)
         raw = _decode_depth(d_blob, ref.source_rgb, header.depth_size, header.depth_shift)
-        registered = register_depth(raw, header.K_depth, header.K_color, header.color_size, depth_to_color)
-        return FrameData(bgr, registered, bgr=True)
+        return FrameData(bgr, register_depth(raw, header.K_depth, *reduced_camera(header.K_color, header.color_size, s),
+                                             depth_to_color), bgr=True)
 
     return SequenceSource(name=name, source=str(path), camera=Camera(header.K_color[:3, :3], header.color_size),
-                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=with_depth,
-                          has_pose=True, extra_attrs={"depth": depth})
+                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, read_reduced=read,
+                          has_depth=with_depth, has_pose=True, extra_attrs={"depth": depth})
 
 
 def read_matrix(path: Path, allow_inf: bool = False) -> np.ndarray:
@@ -267,19 +259,20 @@ def load_export(folder: Path, depth: str = "registered") -> SequenceSource:
     frames = [FrameRef(k / FPS, str(colors[i]), _pose(read_matrix(poses[i], allow_inf=True)), key=str(depths[i]))
               for k, i in enumerate(sorted(colors))]
 
-    def read(ref: FrameRef) -> FrameData:
-        rgb = read_rgb(ref.source_rgb)
-        if rgb.shape[1::-1] != color_size:
-            raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, the scene's colour is "
-                                             f"{color_size[0]}x{color_size[1]}")
+    def read(ref: FrameRef, s: int = 1) -> FrameData:
+        data = read_bytes(ref.source_rgb, MAX_IMAGE_BYTES)
+        if not data:
+            raise InputError(ref.source_rgb, "file is empty")
+        bgr = decode_color(ref.source_rgb, data, color_size, s)
         if not with_depth:
-            return FrameData(rgb)
+            return FrameData(bgr, bgr=True)
         depth = read_uint16(ref.key).astype(np.float32) / np.float32(1000.0)  # the exporter writes millimetres
-        return FrameData(rgb, register_depth(depth, K_depth, K_color, color_size, depth_to_color))
+        return FrameData(bgr, register_depth(depth, K_depth, *reduced_camera(K_color, color_size, s), depth_to_color),
+                         bgr=True)
 
     return SequenceSource(name=folder.name, source=str(folder), camera=Camera(K_color[:3, :3], color_size),
-                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_depth=with_depth,
-                          has_pose=True, extra_attrs={"depth": depth})
+                          environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, read_reduced=read,
+                          has_depth=with_depth, has_pose=True, extra_attrs={"depth": depth})
 
 
 def _scene(path: Path, depth: str) -> SequenceSource | None:

@@ -10,7 +10,6 @@ import re
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
                            find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
@@ -87,6 +86,8 @@ def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray, max_gap: 
     ok = (t >= gt_t[0]) & (t <= gt_t[-1]) & (gt_t[j] - gt_t[i] <= max_gap)
     i, j, ts = i[ok], j[ok], t[ok]
     alpha = ((ts - gt_t[i]) / (gt_t[j] - gt_t[i]))[:, None]
+    from scipy.spatial.transform import Rotation  # here: 0.15 s that every ingest paid (the registry imports all)
+
     r0, r1 = Rotation.from_quat(gt[i, 3:]), Rotation.from_quat(gt[j, 3:])
     rot = r0 * Rotation.from_rotvec((r0.inv() * r1).as_rotvec() * alpha)
     poses = np.tile(np.eye(4), (len(ts), 1, 1))

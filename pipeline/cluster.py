@@ -5,6 +5,7 @@ The same task functions run unchanged on all three; `run_tasks` drives them with
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -92,10 +93,11 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
     The first failure (of a task or of `done`) cancels what has not started and is raised as it was raised.
     """
     results = [None] * len(args)
+    keep_freed_memory()
     bar = tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
     try:
         if client is None:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
+            with _opencv_threads(1 if workers > 1 else None), ThreadPoolExecutor(max_workers=workers) as pool:
                 futures = {pool.submit(fn, *a): i for i, a in enumerate(args)}
                 try:
                     for fut in as_completed(futures):
@@ -135,3 +137,38 @@ def _one_core() -> None:
 
     cv2.setNumThreads(1)
     zarr.config.set({"threading.max_workers": 1})
+    keep_freed_memory()
+
+
+@contextlib.contextmanager
+def _opencv_threads(n: int | None) -> Iterator[None]:
+    """OpenCV's own thread count while worker threads run (None: as it is). With two worker threads on two
+    cores, OpenCV splitting each resize across its pool only adds contention."""
+    if n is None:
+        yield
+        return
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def keep_freed_memory() -> None:
+    """Let glibc keep freed frame buffers for the next frame instead of handing them back to the kernel.
+
+    glibc's default raises its mmap threshold to the largest buffer freed so far and trims the heap once more
+    than twice that lies free at its top; a frame's decode output and its scratch copy, freed together, pass
+    that bound, so every frame's buffers were returned and faulted in again page by page (~1,800 page faults a
+    ScanNet frame, ~3 ms; 5 % of a mix's wall time). Fixed thresholds keep up to 64 MiB of freed heap. glibc
+    only (elsewhere a no-op); process-wide, idempotent."""
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest allowed: a buffer up to it comes from the heap
+    mallopt(M_TRIM_THRESHOLD, 64 << 20)

@@ -33,10 +33,9 @@ from simvodis_data.adapters.base import InputError, SequenceSource
 from simvodis_data.pipeline import location, lock, motion, store
 from simvodis_data.pipeline.recipes import is_name
 from simvodis_data.pipeline.location import Folder
-from simvodis_data.pipeline.normalize import make_plan, transform_K
 from simvodis_data.pipeline.triplets import select_triplets, static_mask
 from simvodis_data.pipeline.errors import UsageError
-from simvodis_data.pipeline.ingest_shards import Pending, thumbs_dir, write_sequences
+from simvodis_data.pipeline.ingest_shards import Pending, normalizer, thumbs_dir, write_sequences
 from simvodis_data.pipeline.ingest_target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
 
 SPLITS = ("train", "val", "test")
@@ -196,7 +195,7 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
     timestamps = np.array([r.timestamp for r in refs], np.float64)
     poses = np.stack([r.pose if r.pose is not None else np.full((4, 4), np.nan) for r in refs]) if src.has_pose and refs else (
         np.zeros((0, 4, 4)) if src.has_pose else None)
-    plan = make_plan(src.camera.size, options.size, options.fit)  # K and crop only: no remap tables needed here
+    norm = normalizer(src, options, tables=False)  # K and crop only
     splits = [src.splits.get(int(i), src.default_split or options.split) for i in kept]
     # Stills have made-up timestamps: no two of them are neighbours in time, whatever the step.
     triplets, dropped = _triplets(timestamps[:0] if src.stills else timestamps, poses, splits, dt, options)
@@ -206,8 +205,8 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
                                                                len(kept) == len(src.frames), options.workers)
         dropped = {**dropped, "static": dropped["static"] + more["static"], "duplicate": more["duplicate"]}
     attrs = {
-        "K": transform_K(src.camera.K, plan).tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
-        "size": list(options.size), "fit": options.fit, "crop": list(plan.crop),
+        "K": norm.K.tolist(), "native_K": np.asarray(src.camera.K).tolist(), "native_size": list(src.camera.size),
+        "size": list(options.size), "fit": options.fit, "crop": list(norm.native_crop), "decode_scale": norm.reduce,
         "distortion": None if src.camera.dist is None else np.asarray(src.camera.dist).tolist(),
         "intrinsics_known": src.camera.known, "intrinsics_approximate": src.camera.approximate,
         "environment": src.environment, "fps": src.fps, "source": src.source,

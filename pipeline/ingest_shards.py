@@ -18,7 +18,7 @@ from simvodis_data.adapters.base import FrameData, FrameRef, InputError, Sequenc
 from simvodis_data.pipeline import location, motion, shards, store
 from simvodis_data.pipeline.cluster import dask_client, run_tasks
 from simvodis_data.pipeline.location import Folder
-from simvodis_data.pipeline.normalize import Normalizer
+from simvodis_data.pipeline.normalize import Normalizer, reduction
 
 if TYPE_CHECKING:
     from simvodis_data.pipeline.ingest import IngestOptions
@@ -79,7 +79,7 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
 def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[ShardTask]:
     """The shard tasks of a sequence, less the shards a killed run of the same fingerprint left marked done."""
     src = job.src
-    norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, options.size, options.fit)
+    norm = normalizer(src, options)
     scale = store.depth_scale(src.environment)
     group, job.results = _resume_or_create(root, target, job, norm, scale, options)
     files = _array_files(group, target, src.name)
@@ -89,6 +89,14 @@ def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: Inge
              for start in range(0, len(src.frames), shards.STORE_SHARD) if start not in job.results]
     job.missing = len(tasks)
     return tasks
+
+
+def normalizer(src: SequenceSource, options: IngestOptions, tables: bool = True) -> Normalizer:
+    """How the sequence's frames become stored ones, decoded at the reduced scale the stored size allows where
+    the adapter can (`read_reduced`: a 1296x968 JPEG stored at 640x192 is decoded at 648x484)."""
+    camera = src.camera
+    s = reduction(camera.size, options.size, options.fit, src.read_reduced is not None and not src.sequential)
+    return Normalizer(camera.K, camera.size, camera.dist, options.size, options.fit, reduce=s, tables=tables)
 
 
 def _resume_or_create(root: zarr.Group, target: Folder, job: Pending, norm: Normalizer, scale: float,
@@ -178,7 +186,7 @@ def shard_task(task: ShardTask) -> dict:
     shapes = _frame_shapes(src, norm)
     slabs = {name: [] for name in shapes}
     kept, errors = [], []
-    frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r) for r in refs)
+    frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r, norm.reduce) for r in refs)
     for k, item in enumerate(frames):
         if isinstance(item, InputError):
             if on_error != "skip":
@@ -230,8 +238,8 @@ def stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: 
     return out
 
 
-def _read_or_error(src: SequenceSource, ref: FrameRef):
+def _read_or_error(src: SequenceSource, ref: FrameRef, reduce: int):
     try:
-        return src.read(ref)
+        return src.read(ref) if reduce == 1 else src.read_reduced(ref, reduce)
     except InputError as exc:
         return exc

@@ -3,6 +3,10 @@
 Pixel centres sit at integer coordinates. Cropping by (x0, y0) moves the principal point by (-x0, -y0).
 Resizing a width W to w maps a coordinate u to (u + 0.5) * w / W - 0.5 (OpenCV's resize uses the same
 half-pixel convention), so fx' = fx * sx and cx' = (cx + 0.5) * sx - 0.5.
+
+A JPEG decoded at 1/s of its size (its DCT scaling: `SequenceSource.read_reduced`) is that same resize by 1/s
+(adapters/base.py `reduced_camera`), so the crop and resize below start from the reduced image and K follows by
+the same formulas; `native_crop` is the crop in native pixels.
 """
 from __future__ import annotations
 
@@ -10,7 +14,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from simvodis_data.adapters.base import reduced_camera
 from simvodis_data.pipeline.errors import UsageError
+
+# Below this scale a resize averages (INTER_AREA); above it bilinear, whose 2x2 footprint still covers the
+# pixels between two samples (and costs a fifth of OpenCV's area path for a non-integer factor).
+AREA_BELOW = 0.8
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -53,6 +63,16 @@ def make_plan(native_size: tuple[int, int], size: tuple[int, int], fit: str) -> 
     return Plan(native_size, ((W - cw) // 2, (H - ch) // 2, cw, ch), size, fit)
 
 
+def reduction(native_size: tuple[int, int], size: tuple[int, int], fit: str, reducible: bool) -> int:
+    """The largest s of 8, 4, 2 by which a decoder may shrink the native image and still leave at least the stored
+    size inside the crop (s dividing the native size, so the crop stays whole native pixels); else 1."""
+    if not reducible:
+        return 1
+    _, _, cw, ch = make_plan(native_size, size, fit).crop
+    W, H = native_size
+    return next((s for s in (8, 4, 2) if cw >= s * size[0] and ch >= s * size[1] and W % s == 0 and H % s == 0), 1)
+
+
 def transform_K(K: np.ndarray, plan: Plan) -> np.ndarray:
     """K of the stored image, from K of the (undistorted) native one."""
     x0, y0, _, _ = plan.crop
@@ -69,18 +89,28 @@ def transform_K(K: np.ndarray, plan: Plan) -> np.ndarray:
 
 
 class Normalizer:
-    """Undistort + crop + resize for one camera; the remap tables are built once per sequence."""
+    """Undistort + crop + resize for one camera; the remap tables are built once per sequence (`tables`).
+
+    With `reduce` s > 1 the images it is given are the native ones decoded at 1/s (`read_reduced`): `plan` is in
+    their pixels, `native_crop` in native ones."""
 
     def __init__(self, K: np.ndarray, native_size: tuple[int, int], dist: np.ndarray | None,
-                 size: tuple[int, int], fit: str):
+                 size: tuple[int, int], fit: str, reduce: int = 1, tables: bool = True):
+        self.reduce = reduce
+        if reduce > 1:
+            K, native_size = reduced_camera(K, native_size, reduce)
         self.plan = make_plan(native_size, size, fit)
         self.native_K = np.asarray(K, dtype=np.float64)
         self.K = transform_K(self.native_K, self.plan)
         self.maps = None
-        if dist is not None and np.any(np.asarray(dist) != 0):
+        if tables and dist is not None and np.any(np.asarray(dist) != 0):
             # Undistort onto the same K, so the crop/resize formulas above apply unchanged.
             self.maps = cv2.initUndistortRectifyMap(self.native_K, np.asarray(dist, dtype=np.float64), None,
                                                     self.native_K, native_size, cv2.CV_32FC1)
+
+    @property
+    def native_crop(self) -> tuple[int, int, int, int]:
+        return tuple(v * self.reduce for v in self.plan.crop)
 
     def _prepare(self, img: np.ndarray, interp: int) -> np.ndarray:
         if self.maps is not None:
@@ -92,8 +122,8 @@ class Normalizer:
         img = self._prepare(img, cv2.INTER_LINEAR)
         if img.shape[1::-1] == self.plan.size:
             return np.ascontiguousarray(img)
-        shrink = img.shape[1] > self.plan.size[0]
-        return cv2.resize(img, self.plan.size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        area = min(self.plan.size[0] / img.shape[1], self.plan.size[1] / img.shape[0]) < AREA_BELOW
+        return cv2.resize(img, self.plan.size, interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         # Nearest, never averaged across an edge: a mean of foreground and background depth is nowhere.

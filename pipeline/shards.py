@@ -75,6 +75,7 @@ class Layout:
     key_encoding: object  # Zarr's chunk key encoding of the array
     ndim: int
     fill: object = 0
+    sharded: bool = True  # False: each file is one chunk of `chunks` items, encoded together (`write_chunk`)
 
     @property
     def index_bytes(self) -> int:
@@ -115,16 +116,35 @@ def layout(arr: zarr.Array | ArrayV3Metadata, name: str | None = None) -> Layout
     chunk, shard = tuple(sharding.chunk_shape), tuple(meta.chunk_grid.chunk_shape)
     if chunk[0] != 1 or chunk[1:] != shape[1:] or shard[1:] != chunk[1:]:
         raise NotNative(f"{name}: chunks {chunk} are not one item of shape {shape[1:]}")
-    inner = list(sharding.codecs)
-    if not inner or not isinstance(inner[0], BytesCodec) or (dtype.itemsize > 1 and inner[0].endian.value != "little"):
-        raise NotNative(f"{name}: inner codecs do not start with little-endian bytes")
-    crc = isinstance(inner[-1], Crc32cCodec)
-    middle = inner[1:len(inner) - crc]
-    if len(middle) > 1:
-        raise NotNative(f"{name}: more than one compressor")
-    compressor = _compressor(middle[0], dtype, name) if middle else None
+    compressor, crc = _chain(list(sharding.codecs), dtype, name)
     return Layout(name, shard[0], chunk[1:], dtype, compressor, crc, meta.chunk_key_encoding, len(shape),
                   meta.fill_value)
+
+
+def chunk_layout(arr: zarr.Array) -> Layout:
+    """The layout of an unsharded array chunked along axis 0 only (the mix's K): each file one chunk of
+    `chunks` items, Bytes [+ Blosc or Zstd] [+ CRC32C]; NotNative otherwise."""
+    meta, name = arr.metadata, arr.path
+    if not isinstance(meta, ArrayV3Metadata) or arr.shards is not None:
+        raise NotNative(f"{name}: not an unsharded Zarr v3 array")
+    shape, chunk = tuple(meta.shape), tuple(meta.chunk_grid.chunk_shape)
+    if chunk[1:] != shape[1:]:
+        raise NotNative(f"{name}: chunks {chunk} split more than axis 0 of {shape}")
+    dtype = np.dtype(meta.data_type.to_native_dtype())
+    compressor, crc = _chain(list(meta.codecs), dtype, name)
+    return Layout(name, chunk[0], chunk[1:], dtype, compressor, crc, meta.chunk_key_encoding, len(shape),
+                  meta.fill_value, sharded=False)
+
+
+def _chain(codecs: list, dtype: np.dtype, name: str) -> tuple[numcodecs.abc.Codec | None, bool]:
+    """(compressor, crc) of a codec chain Bytes [+ one compressor] [+ CRC32C]; NotNative for any other."""
+    if not codecs or not isinstance(codecs[0], BytesCodec) or (dtype.itemsize > 1 and codecs[0].endian.value != "little"):
+        raise NotNative(f"{name}: codecs do not start with little-endian bytes")
+    crc = isinstance(codecs[-1], Crc32cCodec)
+    middle = codecs[1:len(codecs) - crc]
+    if len(middle) > 1:
+        raise NotNative(f"{name}: more than one compressor")
+    return (_compressor(middle[0], dtype, name) if middle else None), crc
 
 
 def _compressor(codec, dtype: np.dtype, name: str) -> numcodecs.abc.Codec:
@@ -219,6 +239,18 @@ def write_shard(fs, root: str, lay: Layout, shard: int, items: Iterable[np.ndarr
     file and a rename locally, one PUT on object stores, so no reader ever sees it half written. Locally it is
     synced behind the writer: location.sync_tree before declaring it complete. Bytes written."""
     return location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(shard)}", encode_parts(lay, items), sync=False)
+
+
+def write_chunk(fs, root: str, lay: Layout, chunk: int, items: np.ndarray) -> int:
+    """Chunk `chunk` of an unsharded array (`chunk_layout`) holding `items` (at most lay.chunks; the rest is the
+    fill value, as Zarr pads an edge chunk), written whole like a shard: the bytes Zarr writes. Bytes written."""
+    if lay.sharded or len(items) > lay.chunks or tuple(items.shape[1:]) != lay.chunk_shape:
+        raise ValueError(f"{lay.name}: {items.shape} does not fit a chunk of {lay.chunks} x {lay.chunk_shape}")
+    full = np.full((lay.chunks,) + lay.chunk_shape, lay.fill, lay.dtype.newbyteorder("<"))
+    full[:len(items)] = items
+    data = lay.compressor.encode(full) if lay.compressor else full.tobytes()
+    parts = [data, crc(data)] if lay.crc else [data]
+    return location.write_whole(fs, f"{root.rstrip('/')}/{lay.key(chunk)}", parts, sync=False)
 
 
 class ShardReader:

@@ -2,6 +2,7 @@
 
     python tests/kill_at.py N ingest tum RAW --out DATA ...            # the N-th shard-file write
     python tests/kill_at.py KIND:N ingest tum RAW --out DATA ...       # the N-th file of KIND (see KINDS)
+    python tests/kill_at.py chunk:2 mix ...                            # the second chunk of a mix's K
     python tests/kill_at.py mix.json:1 mix ...                         # the first write of a name ending so
     python tests/kill_at.py pause:/c/:2:FLAG mix ...                   # no kill: wait at the 2nd shard write
 
@@ -21,7 +22,8 @@ import time
 from simvodis_data.pipeline import durable, location
 
 KINDS = {
-    "shard": lambda path: "/c/" in path,  # a shard file of a store or a mix
+    "shard": lambda path: "/c/" in path and "/K/c/" not in path,  # a shard file of a store or a mix
+    "chunk": lambda path: "/K/c/" in path,  # a chunk of a mix's K (one a shard)
     "mark": lambda path: ".shards/" in path,  # an ingest shard's done marker
     "partial": lambda path: "/partial/" in path and path.endswith((".parquet", ".report.json")),  # a sequence's
     "manifest": lambda path: path.endswith(("/frames.parquet", "/triplets.parquet")) and "/partial/" not in path,

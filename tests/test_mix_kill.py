@@ -1,4 +1,4 @@
-"""Kill -9 harness for `simvodis-data mix` (issue 13): the real CLI in a subprocess, SIGKILLed at 7 points (the
+"""Kill -9 harness for `simvodis-data mix` (issue 13): the real CLI in a subprocess, SIGKILLed at 8 points (the
 plan, the first and a later shard file, a shard's done marker, the manifest, mix.json), then rerun: the rerun
 takes over the dead run's lock with one warning and ends with the clean run's mix, by checksums, manifest and
 `verify`."""
@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 POINTS = [("plan.json:1", "partial/plan.json, the first file of a run", (False, 0)),
           ("/c/:1", "the first shard file", (True, 0)),
           ("/c/:4", "a shard file half way through the run", (True, 3)),
+          ("chunk:2", "shard 1's K chunk, its rgb shard written", (True, 1)),
           ("0000002.json:1", "shard 2's done marker", (True, 2)),
           ("plan.json:2", "the plan, re-stamped with the run id", (True, 0)),
           ("manifest.parquet:1", "manifest.parquet, every shard written", (True, 16)),

@@ -13,8 +13,10 @@ import zarr
 from conftest import assert_cli_fails, cli
 
 from simvodis_data.adapters import scannet
-from simvodis_data.adapters.base import InputError, register_depth
+from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth
+from simvodis_data.pipeline import store
 from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.normalize import Normalizer
 from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 from simvodis_data.pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
 from simvodis_data.pipeline.warp import triplet_error
@@ -246,3 +248,70 @@ def test_sens_index_is_arrays_not_objects(tmp_path):
     assert isinstance(index, np.ndarray) and len(index) == len(offsets) == frames
     assert index.nbytes + offsets.nbytes == frames * (96 + 8)
     assert offsets[-1] + len(jpeg) + len(depth) == path.stat().st_size
+
+
+HALF = (648, 484)  # half of ScanNet's colour size: stored at 256x96 it is decoded at 1/2 (a 648x243 crop)
+
+
+@pytest.fixture(scope="module")
+def reduced(tmp_path_factory):
+    """A scene whose colour is at least twice the stored size, ingested (colour decoded at 1/2)."""
+    root = tmp_path_factory.mktemp("scannet_half")
+    write_scannet(root, frames=12, name=SCENE, color_size=HALF, depth_size=DEPTH)
+    out = tmp_path_factory.mktemp("scannet_half_data")
+    ingest("scannet", [root / "scans"], out, IngestOptions(size=(256, 96), triplet_dt=0.1, scheduler="threads"),
+           progress=False)
+    return root / "scans" / SCENE, out / "scannet"
+
+
+def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
+    """Decoding at 1/2 is a resize by 1/2 (pixel u covers native 2u, 2u + 1): the stored K, crop, depth and
+    colour agree with what the scene renders to at that K, and with the full-size decode's picture."""
+    scene, store_dir = reduced
+    group = zarr.open_group(str(store_dir / "store.zarr"), mode="r")[SCENE]
+    K = np.array(group.attrs["K"])
+    assert group.attrs["decode_scale"] == 2 and group.attrs["crop"] == [0, 120, 648, 244]
+    for i in (2, 9):
+        _, truth = render(room_scene(0), K, (256, 96), indoor_path([i / 30])[0])
+        depth = group["depth"][i].astype(np.float32) * store.depth_scale("indoor")
+        both = (depth > 0) & (truth > 0)
+        rel = np.abs(depth[both] - truth[both]) / truth[both]
+        assert both.mean() > 0.9 and np.median(rel) < 0.003 and np.mean(rel < 0.02) > 0.95
+    src = scannet.discover([scene], {})[0]
+    full = Normalizer(src.camera.K, src.camera.size, None, (256, 96), "crop")  # decoded whole, resized by area
+    np.testing.assert_allclose(K, full.K, rtol=0.005, atol=0.3)  # the crops differ by a native pixel (244, 243 rows)
+    reference = cv2.cvtColor(full.rgb(src.read(src.frames[5]).rgb), cv2.COLOR_BGR2RGB).astype(np.float32)
+    stored = group["rgb"][5].astype(np.float32)
+    same = np.abs(stored - reference).mean()
+    shifted_one = np.abs(stored[:, 1:] - reference[:, :-1]).mean()  # a pixel off: clearly worse
+    assert same < 4.0 and shifted_one > 3 * same, (same, shifted_one)
+
+
+def test_warp_with_colour_decoded_at_half_scale(reduced):
+    _, store_dir = reduced
+    group = zarr.open_group(str(store_dir / "store.zarr"), mode="r")[SCENE]
+    trips = pq.read_table(store_dir / "triplets.parquet").to_pandas()
+    assert len(trips) >= 3
+    for row in trips.itertuples():
+        good = triplet_error(group, row.prev, row.center, row.next)
+        bad = triplet_error(group, row.prev, row.center, row.next, pose_offset=shifted(0.05))
+        assert good < 4.0 and bad > 3 * good, (good, bad)
+
+
+def test_reduced_camera_is_a_resize_by_the_factor():
+    """base.reduced_camera against OpenCV's own JPEG decode at 1/2 and 1/4 of a rendered frame: the decode lines
+    up with an area resize by the same factor, and K follows the resize formula."""
+    K = scaled_K(K_COLOR, COLOR_SIZE, HALF)
+    rgb, _ = render(room_scene(0), K, HALF, indoor_path([0.2])[0])
+    data = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    for s in (2, 4):
+        Ks, size = reduced_camera(K, HALF, s)
+        assert size == (HALF[0] // s, HALF[1] // s)
+        np.testing.assert_allclose(Ks[:2, :2], K[:2, :2] / s)
+        np.testing.assert_allclose(Ks[:2, 2], (K[:2, 2] + 0.5) / s - 0.5)
+        decoded = decode_color("frame.jpg", data, HALF, s).astype(np.float32)
+        area = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        assert np.abs(decoded - area).mean() < 2.5
+        assert np.abs(decoded[:, 1:] - area[:, :-1]).mean() > 1.5 * np.abs(decoded - area).mean()
+    with pytest.raises(InputError, match="frame.jpg: colour is a 648x484 image, expected 640x480"):
+        decode_color("frame.jpg", data, (640, 480), 2)

@@ -49,6 +49,26 @@ def test_zarr_writes_the_bytes_written_here_and_reads_them(tmp_path, codecs, ite
     del ours
 
 
+def test_zarr_writes_the_chunks_write_chunk_writes(tmp_path):
+    """The mix's K (unsharded, S items a chunk, zstd + CRC32C): write_chunk writes Zarr's bytes under Zarr's key,
+    the edge chunk padded with the fill value as Zarr pads it, and Zarr reads them back."""
+    K = np.random.default_rng(4).normal(size=(45, 3, 3)).astype(np.float32)
+    make = lambda path: zarr.create_array(str(path), shape=(45, 3, 3), dtype="float32", chunks=(16, 3, 3),
+                                          fill_value=0, compressors=shards.MIX_K_CODEC)
+    theirs, ours = make(tmp_path / "zarr"), make(tmp_path / "ours")
+    theirs[:] = K
+    lay = shards.chunk_layout(ours)
+    assert lay.chunks == 16 and not lay.sharded
+    for c in range(3):  # the last chunk holds 13 items
+        shards.write_chunk(LocalFileSystem(), str(tmp_path / "ours"), lay, c, K[16 * c:16 * (c + 1)])
+        assert (tmp_path / "ours" / lay.key(c)).read_bytes() == (tmp_path / "zarr" / lay.key(c)).read_bytes()
+    np.testing.assert_array_equal(zarr.open_array(str(tmp_path / "ours"), mode="r")[:], K)
+    with pytest.raises(ValueError, match="does not fit"):
+        shards.write_chunk(LocalFileSystem(), str(tmp_path / "ours"), lay, 0, K[:17])
+    with pytest.raises(shards.NotNative):
+        shards.chunk_layout(_array(tmp_path / "sharded", 4, (3, 3), "float32", shards.MIX_K_CODEC, 2))
+
+
 @pytest.fixture()
 def stored(tmp_path):
     """Two shards of 8 frames (the second holds 4) written here, and a reader over them."""

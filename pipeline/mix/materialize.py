@@ -41,6 +41,7 @@ class ShardTask:
     arrays: dict[int, SourceArray]  # sequence id -> its rgb array, for the ids in refs
     size: tuple[int, int]  # (W, H) of the mix
     lay: shards.Layout  # of the output rgb array
+    K_lay: shards.Layout  # of the output K array (one chunk a shard)
     fingerprint: str
 
 
@@ -69,9 +70,9 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
-        resumed, lay = _prepare_out(folder, plan, S, fp, overwrite)
+        resumed, lays = _prepare_out(folder, plan, S, fp, overwrite)
         lock.stamp(folder, "partial", "plan.json")  # this run's id: checked before mix.json
-        tasks = _tasks(folder, plan, S, lay, fp)
+        tasks = _tasks(folder, plan, S, lays, fp)
         results = run_tasks(client(), shard_task, [(t,) for t in tasks], weights=[1] * len(tasks), total=len(tasks),
                             desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
     buf = pa.BufferOutputStream()
@@ -86,13 +87,13 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     return summary
 
 
-def _tasks(folder: Folder, plan: MixPlan, S: int, lay: shards.Layout, fp: str) -> list[ShardTask]:
+def _tasks(folder: Folder, plan: MixPlan, S: int, lays: tuple[shards.Layout, shards.Layout], fp: str) -> list[ShardTask]:
     refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy(np.int64)]).astype(np.int64)
     tasks = []
     for s in range(math.ceil(len(plan.manifest) / S)):
         r = refs[s * S:(s + 1) * S]
         tasks.append(ShardTask(folder.url, folder.options, s, s * S, r, plan.K[s * S:(s + 1) * S],
-                               {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, lay, fp))
+                               {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, *lays, fp))
     return tasks
 
 
@@ -110,8 +111,9 @@ def _fingerprint(plan: MixPlan, S: int) -> str:
     return h.hexdigest()
 
 
-def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -> tuple[bool, shards.Layout]:
-    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb shard layout."""
+def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool
+                 ) -> tuple[bool, tuple[shards.Layout, shards.Layout]]:
+    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb and K layouts."""
     for name in out.names():  # half a manifest.parquet or mix.json of a killed run (the lock: no live writer's)
         if durable.temp_of(name) in OUR_NAMES:
             out.remove(name)
@@ -126,9 +128,9 @@ def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -
     zkw = location.zarr_options(out.url, out.options)
     if out.exists("partial", "plan.json") and json.loads(out.read("partial", "plan.json")).get("fingerprint") == fp:
         try:
-            rgb = zarr.open_array(out.url_of("triplets.zarr", "rgb"), mode="r", **zkw)
-            if tuple(rgb.shape) == (M, 3, H, W, 3):
-                return True, shards.layout(rgb)
+            group = zarr.open_group(out.url_of("triplets.zarr"), mode="r", **zkw)
+            if tuple(group["rgb"].shape) == (M, 3, H, W, 3) and tuple(group["K"].shape) == (M, 3, 3):
+                return True, (shards.layout(group["rgb"]), shards.chunk_layout(group["K"]))
         except (FileNotFoundError, KeyError, ValueError):
             pass
     for name in ("partial", "triplets.zarr", "manifest.parquet"):
@@ -138,10 +140,10 @@ def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool) -
     rgb = group.create_array("rgb", shape=(M, 3, H, W, 3), dtype="uint8", chunks=(1, 3, H, W, 3),
                              shards=(S, 3, H, W, 3), compressors=shards.MIX_CODEC, fill_value=0,
                              attributes={"shard_triplets": S})
-    group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0,
-                       compressors=shards.MIX_K_CODEC)
+    K = group.create_array("K", shape=(M, 3, 3), dtype="float32", chunks=(S, 3, 3), fill_value=0,
+                           compressors=shards.MIX_K_CODEC)
     out.write(json.dumps({"fingerprint": fp}).encode(), "partial", "plan.json")
-    return False, shards.layout(rgb)
+    return False, (shards.layout(rgb), shards.chunk_layout(K))
 
 
 def shard_task(task: ShardTask) -> dict:
@@ -149,19 +151,19 @@ def shard_task(task: ShardTask) -> dict:
     folder = Folder(task.out, task.so)
     marker = ("partial", "done", f"{task.shard:07d}.json")
     rgb_root = folder.path_of("triplets.zarr", "rgb")
-    K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r+", **location.zarr_options(task.out, task.so))
     stop = task.start + len(task.refs)
     if folder.exists(*marker):
         done = _marker(folder, marker)
+        K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r", **location.zarr_options(task.out, task.so))
         reader = shards.ShardReader(folder.fs, rgb_root, task.lay, K_out.shape[0])
         if _verified(done, task.fingerprint, reader, K_out, task.start, stop):
             return {"rgb": done["rgb"], "K": done["K"], "kept": True}
     digest = hashlib.sha256()
     shards.write_shard(folder.fs, rgb_root, task.lay, task.shard, _triplets(task, digest))
     K = np.ascontiguousarray(task.K, np.float32)
-    # A left-over chunk (damaged, or cut off mid-write) would be read and merged by Zarr for a partial chunk.
-    folder.remove("triplets.zarr", "K", K_out.metadata.encode_chunk_key((task.shard, 0, 0)))
-    K_out[task.start:stop] = K
+    # Written whole, as the shard (not through Zarr: ~5 ms a task of its event loop, and no merging with a
+    # left-over chunk of a killed run).
+    shards.write_chunk(folder.fs, folder.path_of("triplets.zarr", "K"), task.K_lay, task.shard, K)
     result = {"fingerprint": task.fingerprint, "rgb": digest.hexdigest(), "K": sha(K.tobytes())}
     # Synced behind, as the shard: a marker lost or emptied by a power loss only means the shard is rebuilt.
     location.write_whole(folder.fs, folder.path_of(*marker), json.dumps(result).encode(), sync=False)
