@@ -69,14 +69,23 @@ class FrameData:
     """A decoded frame at native resolution."""
 
     rgb: np.ndarray  # uint8 (H, W, 3), RGB; BGR where `bgr` is set
-    depth: np.ndarray | None = None  # float32 (H, W), metres, 0 = unknown, registered to rgb
+    depth: np.ndarray | None = None  # float32, metres, 0 = unknown: registered to rgb, unless depth_affine is set
     depth_full: np.ndarray | None = None  # float32 native ground truth kept unresized (e.g. KITTI velodyne)
     extra_depth: dict[str, np.ndarray] = field(default_factory=dict)  # further native ground truths, by array name
     # A decoder's own channel order, left for ingest to swap after resizing: a 1080p frame has 17x the pixels.
     bgr: bool = False
+    # Set: `depth` is still on the depth camera's pixels, and this 2x3 takes an rgb pixel to the depth pixel it
+    # sees (cameras sharing centre and axes: `resampling`). Left for ingest to compose with its crop and resize,
+    # so each stored pixel is sampled once; `registered_depth` gives it on rgb's pixels.
+    depth_affine: np.ndarray | None = None
 
     def as_rgb(self) -> np.ndarray:
         return cv2.cvtColor(self.rgb, cv2.COLOR_BGR2RGB) if self.bgr else self.rgb
+
+    def registered_depth(self) -> np.ndarray | None:
+        if self.depth is None or self.depth_affine is None:
+            return self.depth
+        return resample(self.depth, self.depth_affine, self.rgb.shape[1::-1])
 
 
 @dataclass
@@ -497,22 +506,32 @@ def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
 
     The result is colour-frame z on the colour camera's raw pixels (with `color_dist`, distorted as they are).
     Cameras that share their centre and axes (no `depth_to_color` motion, no distortion: ScanNet's) see each
-    ray alike, so each colour pixel takes the depth sample nearest its ray (`_resample_depth`, ~1 ms). Otherwise
+    ray alike, so each colour pixel takes the depth sample nearest its ray (`resampling`, ~1 ms). Otherwise
     every depth pixel is moved into the colour camera and z-buffered (`_project_depth`)."""
+    affine = resampling(K_depth, K_color, depth_to_color, depth_dist, color_dist)
+    if affine is not None:
+        return resample(depth, affine, color_size)
     moved = depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
-    if not moved and depth_dist is None and color_dist is None:
-        return _resample_depth(depth, K_depth, K_color, color_size)
     return _project_depth(depth, K_depth, K_color, color_size, depth_to_color if moved else None, depth_dist,
                           color_dist)
 
 
-def _resample_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray,
-                    color_size: tuple[int, int]) -> np.ndarray:
-    """Colour pixel p sees the ray K_color^-1 p, which the depth camera images at K_depth K_color^-1 p: an affine
-    map; the depth sample nearest that point (rounded, as OpenCV's nearest does) is the colour pixel's z."""
+def resampling(K_depth: np.ndarray, K_color: np.ndarray, depth_to_color: np.ndarray | None = None,
+               depth_dist: np.ndarray | None = None, color_dist: np.ndarray | None = None) -> np.ndarray | None:
+    """Where the cameras share centre and axes and neither is distorted: colour pixel p sees the ray
+    K_color^-1 p, which the depth camera images at K_depth K_color^-1 p, an affine map (2x3, returned). None
+    where registration needs parallax (`_project_depth`)."""
+    moved = depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
+    if moved or depth_dist is not None or color_dist is not None:
+        return None
     Kd, Kc = np.asarray(K_depth, np.float64)[:3, :3], np.asarray(K_color, np.float64)[:3, :3]
-    M = (Kd @ np.linalg.inv(Kc))[:2]
-    return cv2.warpAffine(np.asarray(depth, np.float32), M, tuple(color_size),
+    return (Kd @ np.linalg.inv(Kc))[:2]
+
+
+def resample(depth: np.ndarray, affine: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Depth at each pixel p of a (W, H) = size grid: the sample nearest affine @ (p, 1) (rounded, as OpenCV's
+    nearest does; 0 outside), never averaged across an edge."""
+    return cv2.warpAffine(np.asarray(depth, np.float32), np.asarray(affine, np.float64), tuple(size),
                           flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 

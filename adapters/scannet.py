@@ -23,7 +23,7 @@ import numpy as np
 
 from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_color,
                                          fixed_triplet_dt, image_header, read_bytes, read_number_rows, read_uint16,
-                                         reduced_camera, register_depth, MAX_IMAGE_BYTES)
+                                         reduced_camera, register_depth, resampling, MAX_IMAGE_BYTES)
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from simvodis_data.pipeline.errors import UsageError
 
@@ -33,7 +33,7 @@ ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "scans/scene*/scene*.sens (streamed), or exported color/ depth/ pose/ intrinsic/ folders"
-DEPTH_COST = "zlib inflate + resampling onto the colour pixels (~3 ms a frame); --depth none skips both"
+DEPTH_COST = "zlib inflate (~1 ms a frame), sampled once onto the stored grid (~0.1 ms); --depth none skips both"
 OPTIONS = (Option("depth", "registered (default): depth registered to the colour pixels; none: no depth "
                           "(training only, and faster)"),)
 DEPTH_MODES = ("registered", "none")
@@ -166,6 +166,16 @@ def _decode_depth(blob: bytes, where: str, size: tuple[int, int], shift: float) 
     return np.frombuffer(raw, "<u2").reshape(size[1], size[0]).astype(np.float32) / np.float32(shift)
 
 
+def _with_depth(bgr: np.ndarray, depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray,
+                color_size: tuple[int, int], depth_to_color: np.ndarray) -> FrameData:
+    """The frame with its depth: left on the depth camera's pixels with the affine that registers it where the
+    cameras share a centre (ingest samples it once, straight onto the stored grid), registered here otherwise."""
+    affine = resampling(K_depth, K_color, depth_to_color)
+    if affine is not None:
+        return FrameData(bgr, depth, bgr=True, depth_affine=affine)
+    return FrameData(bgr, register_depth(depth, K_depth, K_color, color_size, depth_to_color), bgr=True)
+
+
 def depth_mode(options: dict) -> str:
     mode = options.get("depth") or DEPTH_MODES[0]
     if mode not in DEPTH_MODES:
@@ -207,8 +217,8 @@ def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSourc
         if not with_depth:
             return FrameData(bgr, bgr=True)
         raw = _decode_depth(d_blob, ref.source_rgb, header.depth_size, header.depth_shift)
-        return FrameData(bgr, register_depth(raw, header.K_depth, *reduced_camera(header.K_color, header.color_size, s),
-                                             depth_to_color), bgr=True)
+        return _with_depth(bgr, raw, header.K_depth, *reduced_camera(header.K_color, header.color_size, s),
+                           depth_to_color)
 
     return SequenceSource(name=name, source=str(path), camera=Camera(header.K_color[:3, :3], header.color_size),
                           environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, read_reduced=read,
@@ -267,8 +277,7 @@ def load_export(folder: Path, depth: str = "registered") -> SequenceSource:
         if not with_depth:
             return FrameData(bgr, bgr=True)
         depth = read_uint16(ref.key).astype(np.float32) / np.float32(1000.0)  # the exporter writes millimetres
-        return FrameData(bgr, register_depth(depth, K_depth, *reduced_camera(K_color, color_size, s), depth_to_color),
-                         bgr=True)
+        return _with_depth(bgr, depth, K_depth, *reduced_camera(K_color, color_size, s), depth_to_color)
 
     return SequenceSource(name=folder.name, source=str(folder), camera=Camera(K_color[:3, :3], color_size),
                           environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, read_reduced=read,

@@ -1,16 +1,20 @@
 """ScanNet .sens ingest against its floor, with depth and with `--depth none`, and its peak memory.
 
 Writes a .sens of full-size frames (1296x968 JPEG colour, 640x480 zlib depth) by repeating the encoded bytes of
-a few rendered frames (rendering thousands would take hours; the reader cannot tell). In the same run:
+a few rendered frames (rendering thousands would take hours; the reader cannot tell), and links it as three
+scenes for a longer run. In the same run:
 
 - floor: the work no ingest can avoid, with the same number of threads and no framework: read each frame's
   blobs, decode the JPEG colour, inflate the zlib depth, and encode the stored frame (640x192 rgb and depth) with
   the store's own shard encoder (pipeline/shards.py: Blosc LZ4 bitshuffle + CRC32C). `--depth none`'s floor
-  leaves out the depth.
+  leaves out the depth. Two floors: the issue's, which decodes the JPEG at full size, and the strict one, which
+  decodes it at the reduced scale ingest itself uses for a 640x192 store (1/2: libjpeg's DCT scaling).
 - ours: `simvodis-data ingest scannet ... --workers W --scheduler threads --quiet` in a fresh process, its own
-  wall time (start-up included) and peak RSS (os.wait4).
-- registration alone, CPU ms a frame: the resampling ScanNet's cameras take, and the forward z-buffer used when
-  the two cameras do not share a centre.
+  wall time (start-up included) and peak RSS (os.wait4): one scene, then the three scenes in one call, and
+  the marginal rate between the two (start-up cancelled: what a whole ScanNet of 1513 scenes runs at).
+- registration alone, CPU ms a frame: depth sampled once straight onto the stored grid (what ingest does for
+  ScanNet's cameras, which share a centre), resampled onto the full colour grid, and the forward z-buffer used
+  when the two cameras do not share a centre.
 
     python benchmarks/ingest_scannet.py [--frames 1500] [--workers 2] [--workdir /tmp]
 """
@@ -33,6 +37,7 @@ import zarr
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simvodis_data.adapters import base, scannet  # noqa: E402
 from simvodis_data.pipeline import shards, store  # noqa: E402
+from simvodis_data.pipeline.normalize import Normalizer  # noqa: E402
 from simvodis_data.pipeline.scenegen.hostile import measure_ingest  # noqa: E402
 from simvodis_data.pipeline.scenegen.render import indoor_path  # noqa: E402
 from simvodis_data.pipeline.scenegen.scannet import (COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, encode_frame,  # noqa: E402
@@ -60,8 +65,10 @@ def store_layouts(work: Path) -> dict[str, shards.Layout]:
     return {name: shards.layout(group[name]) for name in ("rgb", "depth")}
 
 
-def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with_depth: bool, work: Path) -> float:
-    """Read blobs + JPEG decode + zlib inflate (+ nothing else) + the store's encode of stored-size frames."""
+def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with_depth: bool, work: Path,
+              scale: int = 1) -> float:
+    """Read blobs + JPEG decode (at 1/scale) + zlib inflate (+ nothing else) + the store's encode of stored-size
+    frames."""
     _, index, offsets = scannet.index_sens(sens)
     layouts = store_layouts(work)
     W, H = STORED
@@ -76,7 +83,7 @@ def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with
         try:
             for i in range(start, min(start + shards.STORE_SHARD, len(offsets))):
                 c_off, c_bytes, d_bytes = int(offsets[i]), int(index["c_bytes"][i]), int(index["d_bytes"][i])
-                cv2.imdecode(np.frombuffer(os.pread(fd, c_bytes, c_off), np.uint8), cv2.IMREAD_COLOR)
+                cv2.imdecode(np.frombuffer(os.pread(fd, c_bytes, c_off), np.uint8), base.REDUCED_COLOR[scale])
                 rgb.append(rgb_stored[i % len(encoded)])
                 if with_depth:
                     zlib.decompress(os.pread(fd, d_bytes, c_off + c_bytes))
@@ -95,8 +102,12 @@ def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with
 def registration_ms(encoded: list[tuple[bytes, bytes]]) -> dict[str, float]:
     """CPU ms a frame of registering one ScanNet depth frame onto the colour pixels, each way."""
     raw = np.frombuffer(zlib.decompress(encoded[1][1]), "<u2").reshape(DEPTH_SIZE[::-1]).astype(np.float32) / 1000
+    K_half, half = base.reduced_camera(K_COLOR, COLOR_SIZE, 2)
+    stored = Normalizer(K_COLOR, COLOR_SIZE, None, STORED, "crop", reduce=2)
+    affine = base.resampling(K_DEPTH, K_half)
     out = {}
-    for name, run in (("resampling (shared centre: ScanNet)", lambda: base.register_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE)),
+    for name, run in (("sampled once onto the stored 640x192 grid (ScanNet's ingest)", lambda: stored.depth(raw, affine)),
+                      ("resampling onto the 1296x968 colour pixels", lambda: base.register_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE)),
                       ("forward z-buffer (cameras apart)", lambda: base._project_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE,
                                                                                          None, None, None))):
         run()
@@ -107,6 +118,16 @@ def registration_ms(encoded: list[tuple[bytes, bytes]]) -> dict[str, float]:
     return out
 
 
+def ingest_run(scans: Path, depth: str, workers: int, out: Path) -> tuple[float, int]:
+    """(seconds, peak RSS bytes) of one `simvodis-data ingest scannet` call in a fresh process."""
+    run = measure_ingest(("scannet", str(scans), "--workers", str(workers), "--scheduler", "threads", "--depth", depth),
+                         out, memory_limit=16 << 30)
+    if run.code != 0:
+        sys.exit(f"ingest failed: {run.stderr.strip()}")
+    shutil.rmtree(out)
+    return run.seconds, run.peak_rss
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1500)
@@ -115,23 +136,34 @@ def main() -> None:
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="sens_bench_", dir=args.workdir))
     try:
-        sens = work / "scans" / "scene0000_00" / "scene0000_00.sens"
+        one, three = work / "one" / "scans", work / "three" / "scans"
+        sens = one / "scene0000_00" / "scene0000_00.sens"
         encoded = write_big_sens(sens, args.frames)
+        for k in range(3):  # the same bytes as three scenes: one file, hard-linked
+            (three / f"scene000{k}_00").mkdir(parents=True)
+            os.link(sens, three / f"scene000{k}_00" / f"scene000{k}_00.sens")
         print(f"{sens.stat().st_size / 2**30:.2f} GiB, {args.frames} frames; load average {os.getloadavg()[0]:.1f}; "
               f"{args.workers} workers (threads)", flush=True)
         for name, ms in registration_ms(encoded).items():
             print(f"registration, {name}: {ms:.1f} ms CPU a frame")
+        print("| --depth | floor, full decode (f/s) | strict floor, 1/2 decode (f/s) | run | frames | seconds | "
+              "ingest f/s | / floor | / strict floor | peak RSS MiB |\n| --- | ---: | ---: | --- | ---: | ---: | ---: | "
+              "---: | ---: | ---: |", flush=True)
         for depth in ("registered", "none"):
-            floor = floor_fps(sens, encoded, args.workers, depth == "registered", work)
-            run = measure_ingest(("scannet", str(sens.parent), "--workers", str(args.workers), "--scheduler", "threads",
-                                  "--depth", depth), work / f"data_{depth}", memory_limit=16 << 30)
-            if run.code != 0:
-                sys.exit(f"ingest failed: {run.stderr.strip()}")
-            ours = args.frames / run.seconds
-            print(f"--depth {depth}: floor {floor:.1f} frames/s, ingest {ours:.1f} frames/s "
-                  f"({run.seconds:.1f} s, start-up included), ratio {ours / floor:.2f}, peak RSS "
-                  f"{run.peak_rss / 2**20:.0f} MiB; load average {os.getloadavg()[0]:.1f}", flush=True)
-            shutil.rmtree(work / f"data_{depth}")
+            with_depth = depth == "registered"
+            floor = floor_fps(sens, encoded, args.workers, with_depth, work)
+            strict = floor_fps(sens, encoded, args.workers, with_depth, work, scale=2)
+            t1, rss1 = ingest_run(one / "scene0000_00", depth, args.workers, work / "data1")
+            t3, rss3 = ingest_run(three, depth, args.workers, work / "data3")
+            n = args.frames
+            rows = [("one scene", n, t1, rss1), ("three scenes", 3 * n, t3, rss3),
+                    ("marginal (three minus one)", 2 * n, t3 - t1, None)]
+            for label, frames, seconds, rss in rows:
+                rate = frames / seconds
+                print(f"| {depth} | {floor:.0f} | {strict:.0f} | {label} | {frames} | {seconds:.2f} | {rate:.0f} | "
+                      f"{rate / floor:.2f} | {rate / strict:.2f} | {'' if rss is None else f'{rss / 2**20:.0f}'} |",
+                      flush=True)
+        print(f"load average at the end {os.getloadavg()[0]:.1f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -137,7 +137,6 @@ def _one_core() -> None:
 
     cv2.setNumThreads(1)
     zarr.config.set({"threading.max_workers": 1})
-    keep_freed_memory()
 
 
 @contextlib.contextmanager
@@ -162,9 +161,11 @@ def keep_freed_memory() -> None:
 
     glibc's default raises its mmap threshold to the largest buffer freed so far and trims the heap once more
     than twice that lies free at its top; a frame's decode output and its scratch copy, freed together, pass
-    that bound, so every frame's buffers were returned and faulted in again page by page (~1,800 page faults a
-    ScanNet frame, ~3 ms; 5 % of a mix's wall time). Fixed thresholds keep up to 64 MiB of freed heap. glibc
-    only (elsewhere a no-op); process-wide, idempotent."""
+    that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
+    decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 64 MiB of freed
+    heap: an ingest's or a mix's system time drops by a sixth to a quarter (benchmarks/RESULTS.md). Dask's
+    worker processes keep glibc's own adaptive rule (pipeline/cluster.py above; no gain measured there).
+    glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):

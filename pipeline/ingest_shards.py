@@ -229,7 +229,7 @@ def stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: 
     rgb = norm.rgb(item.rgb)
     out = {"rgb": cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb}
     if src.has_depth:
-        depth = None if item.depth is None else norm.depth(item.depth)
+        depth = None if item.depth is None else norm.depth(item.depth, item.depth_affine)
         out["depth"] = store.quantize(depth, norm.plan.size[::-1], scale)
     native = {"depth_full": (src.depth_full_size, item.depth_full)} if src.depth_full_size is not None else {}
     native.update({name: (size, item.extra_depth.get(name)) for name, size in src.extra_depth_sizes.items()})

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from simvodis_data.adapters.base import reduced_camera
+from simvodis_data.adapters.base import reduced_camera, resample
 from simvodis_data.pipeline.errors import UsageError
 
 # Below this scale a resize averages (INTER_AREA); above it bilinear, whose 2x2 footprint still covers the
@@ -108,6 +108,11 @@ class Normalizer:
             self.maps = cv2.initUndistortRectifyMap(self.native_K, np.asarray(dist, dtype=np.float64), None,
                                                     self.native_K, native_size, cv2.CV_32FC1)
 
+    def _stored_to_image(self) -> np.ndarray:
+        """3x3: a stored pixel to the (undistorted) image pixel it was resized from (the module's formula)."""
+        (x0, y0, cw, ch), (w, h) = self.plan.crop, self.plan.size
+        return np.array([[cw / w, 0, x0 + 0.5 * cw / w - 0.5], [0, ch / h, y0 + 0.5 * ch / h - 0.5], [0, 0, 1]])
+
     @property
     def native_crop(self) -> tuple[int, int, int, int]:
         return tuple(v * self.reduce for v in self.plan.crop)
@@ -125,8 +130,14 @@ class Normalizer:
         area = min(self.plan.size[0] / img.shape[1], self.plan.size[1] / img.shape[0]) < AREA_BELOW
         return cv2.resize(img, self.plan.size, interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
 
-    def depth(self, depth: np.ndarray) -> np.ndarray:
-        # Nearest, never averaged across an edge: a mean of foreground and background depth is nowhere.
+    def depth(self, depth: np.ndarray, affine: np.ndarray | None = None) -> np.ndarray:
+        """Nearest, never averaged across an edge: a mean of foreground and background depth is nowhere. With
+        `affine` (FrameData.depth_affine) `depth` is on the depth camera's pixels, sampled once for each stored
+        pixel through the crop, the resize and the affine together."""
+        if affine is not None:
+            if self.maps is None:
+                return resample(depth, np.asarray(affine, np.float64) @ self._stored_to_image(), self.plan.size)
+            depth = resample(depth, affine, self.plan.native_size)  # onto the image's pixels, undistorted below
         depth = self._prepare(depth, cv2.INTER_NEAREST)
         if depth.shape[1::-1] == self.plan.size:
             return np.ascontiguousarray(depth)

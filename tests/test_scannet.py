@@ -13,7 +13,7 @@ import zarr
 from conftest import assert_cli_fails, cli
 
 from simvodis_data.adapters import scannet
-from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth
+from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
 from simvodis_data.pipeline import store
 from simvodis_data.pipeline.ingest import IngestOptions, ingest
 from simvodis_data.pipeline.normalize import Normalizer
@@ -86,11 +86,13 @@ def test_warp_with_registered_depth(scannet_store):
 def test_depth_is_registered_to_colour(scannet_root):
     src = scannet.discover([scannet_root / "scans" / SCENE], {})[0]
     frame = src.read(src.frames[7])
+    assert frame.depth.shape == DEPTH[::-1] and frame.depth_affine is not None  # registered once, by ingest
+    depth = frame.registered_depth()
     K = scaled_K(K_COLOR, COLOR_SIZE, COLOR)
     _, truth = render(room_scene(0), K, COLOR, indoor_path([7 / 30])[0])
-    both = (frame.depth > 0) & (truth > 0)
+    both = (depth > 0) & (truth > 0)
     assert both.mean() > 0.9  # the depth camera covers nearly all of the colour view
-    rel = np.abs(frame.depth[both] - truth[both]) / truth[both]
+    rel = np.abs(depth[both] - truth[both]) / truth[both]
     assert np.median(rel) < 0.002 and np.mean(rel < 0.02) > 0.95
     assert frame.rgb.shape == (COLOR[1], COLOR[0], 3)
 
@@ -231,6 +233,28 @@ def test_resampled_depth_takes_the_sample_nearest_each_colour_ray():
     want = np.zeros(COLOR[::-1], np.float32)
     want[inside] = depth[vd[inside], ud[inside]]
     np.testing.assert_array_equal(out, want)
+
+
+def test_stored_depth_samples_the_depth_camera_once():
+    """Depth left on the depth camera's pixels (FrameData.depth_affine): each stored pixel takes the depth pixel
+    nearest the point its crop, resize and the registration map it to, exactly; and agrees with registering
+    first, then cropping and resizing, except where the two roundings part (edges of pixels)."""
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.5, 5.0, DEPTH[::-1]).astype(np.float32)
+    Kc, Kd = scaled_K(K_COLOR, COLOR_SIZE, COLOR), scaled_K(K_DEPTH, DEPTH_SIZE, DEPTH)
+    norm = Normalizer(Kc, COLOR, None, (256, 96), "crop")
+    affine = resampling(Kd, Kc)
+    out = norm.depth(depth, affine)
+    (x0, y0, cw, ch), (w, h) = norm.plan.crop, norm.plan.size
+    v, u = np.mgrid[0:h, 0:w]
+    uc, vc = x0 + (u + 0.5) * cw / w - 0.5, y0 + (v + 0.5) * ch / h - 0.5
+    ud, vd = np.rint(affine[0, 0] * uc + affine[0, 2]).astype(int), np.rint(affine[1, 1] * vc + affine[1, 2]).astype(int)
+    inside = (ud >= 0) & (ud < DEPTH[0]) & (vd >= 0) & (vd < DEPTH[1])
+    want = np.zeros((h, w), np.float32)
+    want[inside] = depth[vd[inside], ud[inside]]
+    np.testing.assert_array_equal(out, want)
+    twice = norm.depth(register_depth(depth, Kd, Kc, COLOR))
+    assert np.mean(twice == out) > 0.5  # random depth: every rounding difference shows
 
 
 def test_sens_index_is_arrays_not_objects(tmp_path):
