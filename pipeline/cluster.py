@@ -163,8 +163,8 @@ def keep_freed_memory() -> None:
     than twice that lies free at its top; a frame's decode output and its scratch copy, freed together, pass
     that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
     decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 64 MiB of freed
-    heap: an ingest's or a mix's system time drops by a sixth to a quarter (benchmarks/RESULTS.md). Dask's
-    worker processes keep glibc's own adaptive rule (pipeline/cluster.py above; no gain measured there).
+    heap: an ingest's or a mix's system time drops by a sixth to a quarter, for ~60 MB more peak RSS
+    (benchmarks/RESULTS.md). Dask's worker processes keep glibc's adaptive rule (no gain measured there).
     glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
