@@ -162,9 +162,9 @@ def keep_freed_memory() -> None:
     glibc's default raises its mmap threshold to the largest buffer freed so far and trims the heap once more
     than twice that lies free at its top; a frame's decode output and its scratch copy, freed together, pass
     that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
-    decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 64 MiB of freed
-    heap: an ingest's or a mix's system time drops by a sixth to a quarter, for ~60 MB more peak RSS
-    (benchmarks/RESULTS.md). Dask's worker processes keep glibc's adaptive rule (no gain measured there).
+    decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 32 MiB of freed
+    heap (64 MiB let a long ingest's peak RSS creep up): an ingest's or a mix's system time drops by a sixth to
+    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md). Dask's worker processes keep glibc's adaptive rule (no gain measured there).
     glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
@@ -172,4 +172,4 @@ def keep_freed_memory() -> None:
         return
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
     mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest allowed: a buffer up to it comes from the heap
-    mallopt(M_TRIM_THRESHOLD, 64 << 20)
+    mallopt(M_TRIM_THRESHOLD, 32 << 20)
