@@ -164,8 +164,8 @@ def keep_freed_memory() -> None:
     that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
     decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 32 MiB of freed
     heap (64 MiB let a long ingest's peak RSS creep up): an ingest's or a mix's system time drops by a sixth to
-    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md). Dask's worker processes keep glibc's adaptive rule (no gain measured there).
-    glibc only (elsewhere a no-op); process-wide, idempotent."""
+    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md). Dask's worker processes
+    keep glibc's adaptive rule (no gain measured there). glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
