@@ -16,7 +16,7 @@ from simvodis_data.adapters import scannet
 from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
 from simvodis_data.pipeline import store
 from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.normalize import Normalizer
+from simvodis_data.pipeline.normalize import Normalizer, Plan, transform_K
 from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
 from simvodis_data.pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
 from simvodis_data.pipeline.warp import triplet_error
@@ -304,7 +304,13 @@ def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     src = scannet.discover([scene], {})[0]
     full = Normalizer(src.camera.K, src.camera.size, None, (256, 96), "crop")  # decoded whole, resized by area
     np.testing.assert_allclose(K, full.K, rtol=0.005, atol=0.3)  # the crops differ by a native pixel (244, 243 rows)
-    reference = cv2.cvtColor(full.rgb(src.read(src.frames[5]).rgb), cv2.COLOR_BGR2RGB).astype(np.float32)
+    # The same native crop, decoded whole: its K is the stored K exactly, and its pixels are the stored ones.
+    x0, y0, cw, ch = group.attrs["crop"]
+    same_crop = Plan(HALF, (x0, y0, cw, ch), (256, 96), "crop")
+    np.testing.assert_allclose(K, transform_K(src.camera.K, same_crop), rtol=0, atol=1e-9)
+    whole = src.read(src.frames[5]).rgb[y0:y0 + ch, x0:x0 + cw]
+    reference = cv2.cvtColor(cv2.resize(whole, (256, 96), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+    reference = reference.astype(np.float32)
     stored = group["rgb"][5].astype(np.float32)
     same = np.abs(stored - reference).mean()
     shifted_one = np.abs(stored[:, 1:] - reference[:, :-1]).mean()  # a pixel off: clearly worse
@@ -339,3 +345,15 @@ def test_reduced_camera_is_a_resize_by_the_factor():
         assert np.abs(decoded[:, 1:] - area[:, :-1]).mean() > 1.5 * np.abs(decoded - area).mean()
     with pytest.raises(InputError, match="frame.jpg: colour is a 648x484 image, expected 640x480"):
         decode_color("frame.jpg", data, (640, 480), 2)
+
+
+def test_mild_shrinks_are_bilinear_strong_ones_averaged():
+    """Normalizer.rgb averages (INTER_AREA) below a shrink to AREA_BELOW and is bilinear above it, as after a
+    decode at 1/2 (648 columns to 640)."""
+    img = np.random.default_rng(3).integers(0, 256, (195, 648, 3), dtype=np.uint8)
+    K = np.array([[500.0, 0, 324], [0, 500, 97], [0, 0, 1]])
+    for size, interp in (((640, 192), cv2.INTER_LINEAR), ((256, 76), cv2.INTER_AREA)):
+        norm = Normalizer(K, (648, 195), None, size, "crop")
+        x0, y0, cw, ch = norm.plan.crop
+        want = cv2.resize(img[y0:y0 + ch, x0:x0 + cw], size, interpolation=interp)
+        np.testing.assert_array_equal(norm.rgb(img), want)
