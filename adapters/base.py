@@ -100,7 +100,8 @@ class SequenceSource:
     frames: list[FrameRef]
     read: Callable[[FrameRef], FrameData]  # thread-safe, one frame
     # Where colour is JPEG: read_reduced(ref, s) is the frame decoded at 1/s of its size (s = 2, 4 or 8; the DCT
-    # skips the detail a smaller stored frame drops), depth registered onto that grid (`reduced_camera`).
+    # skips the detail a smaller stored frame drops), its depth as `read` gives it but for that grid
+    # (`reduced_camera`): registered onto it, or with a depth_affine that takes its pixels to the depth camera's.
     read_reduced: Callable[[FrameRef, int], FrameData] | None = None
     has_depth: bool = False
     has_pose: bool = False
@@ -253,7 +254,12 @@ def reduced_camera(K: np.ndarray, size: tuple[int, int], s: int) -> tuple[np.nda
     K[:2] /= s
     K[0, 2] += 0.5 / s - 0.5
     K[1, 2] += 0.5 / s - 0.5
-    return K, (-(-size[0] // s), -(-size[1] // s))
+    return K, reduced_size(size, s)
+
+
+def reduced_size(size: tuple[int, int], s: int) -> tuple[int, int]:
+    """(W, H) of an image decoded at 1/s: libjpeg rounds up."""
+    return -(-size[0] // s), -(-size[1] // s)
 
 
 def decode_color(path: str | os.PathLike, data: bytes, size: tuple[int, int], s: int = 1) -> np.ndarray:
@@ -262,7 +268,7 @@ def decode_color(path: str | os.PathLike, data: bytes, size: tuple[int, int], s:
     if (W, H) != tuple(size):
         raise InputError(path, f"colour is a {W}x{H} image, expected {size[0]}x{size[1]}")
     img = decode_image(path, data, REDUCED_COLOR[s], (W, H, ""))
-    want = reduced_camera(np.eye(3), size, s)[1]
+    want = reduced_size(size, s)
     if img.shape[1::-1] != want:  # a decoder that cannot scale (not a JPEG) shrinks by its own rounding
         raise InputError(path, f"decoded at 1/{s} to {img.shape[1]}x{img.shape[0]}, expected {want[0]}x{want[1]}")
     return img
@@ -511,9 +517,8 @@ def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
     affine = resampling(K_depth, K_color, depth_to_color, depth_dist, color_dist)
     if affine is not None:
         return resample(depth, affine, color_size)
-    moved = depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
-    return _project_depth(depth, K_depth, K_color, color_size, depth_to_color if moved else None, depth_dist,
-                          color_dist)
+    return _project_depth(depth, K_depth, K_color, color_size, depth_to_color if _moves(depth_to_color) else None,
+                          depth_dist, color_dist)
 
 
 def resampling(K_depth: np.ndarray, K_color: np.ndarray, depth_to_color: np.ndarray | None = None,
@@ -521,11 +526,14 @@ def resampling(K_depth: np.ndarray, K_color: np.ndarray, depth_to_color: np.ndar
     """Where the cameras share centre and axes and neither is distorted: colour pixel p sees the ray
     K_color^-1 p, which the depth camera images at K_depth K_color^-1 p, an affine map (2x3, returned). None
     where registration needs parallax (`_project_depth`)."""
-    moved = depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
-    if moved or depth_dist is not None or color_dist is not None:
+    if _moves(depth_to_color) or depth_dist is not None or color_dist is not None:
         return None
     Kd, Kc = np.asarray(K_depth, np.float64)[:3, :3], np.asarray(K_color, np.float64)[:3, :3]
     return (Kd @ np.linalg.inv(Kc))[:2]
+
+
+def _moves(depth_to_color: np.ndarray | None) -> bool:
+    return depth_to_color is not None and not np.array_equal(depth_to_color, np.eye(4))
 
 
 def resample(depth: np.ndarray, affine: np.ndarray, size: tuple[int, int]) -> np.ndarray:
