@@ -37,9 +37,12 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
         # tens of MB of frame buffers then go back to the kernel and are faulted in again by the next task (a mix
         # spent 40 % of its workers' CPU in the kernel so). glibc's own adaptive threshold reuses them.
         # Nor do the workers sample their own stacks every 10 ms for the dashboard's profile (which no one reads).
+        # No dashboard; the scheduler's HTTP server (health routes) listens on a free local port, not Dask's
+        # default 8787, which a second cluster (two ingests at once) finds taken and warns about in 3 lines.
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                               "distributed.worker.profile.enabled": False}), \
                 LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                             scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                              silence_logs=logging.CRITICAL) as cluster, Client(cluster, set_as_default=False) as client:
             client.run(_one_core)
             yield client

@@ -4,9 +4,11 @@ for several sequences, with threads and with the local Dask cluster; the rerun f
 clean run in manifests (bytes), ingest.json, arrays and attributes, with nothing left over."""
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -85,13 +87,20 @@ def test_ingest_killed_at_a_point_reruns_to_the_clean_store(raws, clean, tmp_pat
 
 
 def test_a_failing_task_on_the_cluster_is_one_line(tum_sequence, tmp_path):
-    """Issue 16: an input error inside a cluster worker prints one line, not the worker's log of the failure."""
+    """Issue 16: an input error inside a cluster worker prints one line, not the worker's log of the failure;
+    also while another cluster holds Dask's default HTTP port 8787 (two ingests at once: Dask warned in 3 lines)."""
     raw = tmp_path / "raw"
     for name in "ab":
         shutil.copytree(tum_sequence, raw / f"rgbd_dataset_freiburg1_{name}")
     bad = sorted((raw / "rgbd_dataset_freiburg1_b" / "rgb").iterdir())[3]
     bad.write_bytes(b"")
-    res = subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", "ingest", "tum", str(raw), "--out", str(tmp_path / "o"),
-                          "--scheduler", "processes", *ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(socket.create_server(("127.0.0.1", 8787)))
+        except OSError:  # held already: by another run's cluster, which is the case this covers
+            pass
+        res = subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", "ingest", "tum", str(raw), "--out",
+                              str(tmp_path / "o"), "--scheduler", "processes", *ARGS], cwd=ROOT, capture_output=True,
+                             text=True, timeout=300)
     assert res.returncode == 2, res.stderr
     assert res.stderr.strip().splitlines() == [f"error: {bad}: file is empty"], res.stderr
