@@ -12,11 +12,13 @@ scenes for a longer run. In the same run:
 - ours: `simvodis-data ingest scannet ... --workers W --scheduler threads --quiet` in a fresh process, its own
   wall time (start-up included) and peak RSS (os.wait4): one scene, then the three scenes in one call, and
   the marginal rate between the two (start-up cancelled: what a whole ScanNet of 1513 scenes runs at).
+  Floors and ingest alternate `--repeat` times; the table keeps the best of each (this machine's speed moves by
+  a fifth from minute to minute), and the repeats are printed above it.
 - registration alone, CPU ms a frame: depth sampled once straight onto the stored grid (what ingest does for
   ScanNet's cameras, which share a centre), resampled onto the full colour grid, and the forward z-buffer used
   when the two cameras do not share a centre.
 
-    python benchmarks/ingest_scannet.py [--frames 1500] [--workers 2] [--workdir /tmp]
+    python benchmarks/ingest_scannet.py [--frames 1500] [--workers 2] [--repeat 2] [--workdir /tmp]
 """
 from __future__ import annotations
 
@@ -132,6 +134,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1500)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each; the table keeps the best of each")
     ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()))
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="sens_bench_", dir=args.workdir))
@@ -151,10 +154,17 @@ def main() -> None:
               "---: | ---: | ---: |", flush=True)
         for depth in ("registered", "none"):
             with_depth = depth == "registered"
-            floor = floor_fps(sens, encoded, args.workers, with_depth, work)
-            strict = floor_fps(sens, encoded, args.workers, with_depth, work, scale=2)
-            t1, rss1 = ingest_run(one / "scene0000_00", depth, args.workers, work / "data1")
-            t3, rss3 = ingest_run(three, depth, args.workers, work / "data3")
+            runs = []  # floor, strict floor and ingest alternate, so that each repeat sees the same machine
+            for _ in range(args.repeat):
+                runs.append((floor_fps(sens, encoded, args.workers, with_depth, work),
+                             floor_fps(sens, encoded, args.workers, with_depth, work, scale=2),
+                             *ingest_run(one / "scene0000_00", depth, args.workers, work / "data1"),
+                             *ingest_run(three, depth, args.workers, work / "data3")))
+            floor, strict = max(r[0] for r in runs), max(r[1] for r in runs)  # the best of the repeats, each
+            t1, rss1 = min(r[2] for r in runs), max(r[3] for r in runs)
+            t3, rss3 = min(r[4] for r in runs), max(r[5] for r in runs)
+            print(f"{depth}: each repeat's floor, strict floor (f/s), one scene, three scenes (s): "
+                  + "; ".join(f"{r[0]:.0f}, {r[1]:.0f}, {r[2]:.2f}, {r[4]:.2f}" for r in runs), flush=True)
             n = args.frames
             rows = [("one scene", n, t1, rss1), ("three scenes", 3 * n, t3, rss3),
                     ("marginal (three minus one)", 2 * n, t3 - t1, None)]

@@ -163,32 +163,37 @@ cpu = lambda who: resource.getrusage(who).ru_utime + resource.getrusage(who).ru_
 t0, c0 = time.perf_counter(), cpu(resource.RUSAGE_SELF)
 summary = mix({recipe!r}, {data!r}, {out!r}, seed=0, workers={workers}, scheduler={scheduler!r}, shard_triplets={S},
               progress=False)
-# the call's CPU: this process's, and the local cluster's processes (reaped when the call closed the cluster)
-print(time.perf_counter() - t0, cpu(resource.RUSAGE_SELF) - c0 + cpu(resource.RUSAGE_CHILDREN), summary["triplets"])
+# this process's CPU in the call; its child processes' (the local cluster's) the parent samples
+print(time.perf_counter() - t0, cpu(resource.RUSAGE_SELF) - c0, summary["triplets"])
 """
 
 
 def mix_in_child(recipe: Path, data: Path, out: Path, workers: int, scheduler: str | None, S: int) -> dict:
-    """One `mix` call in a fresh process: its seconds (from the call, imports excluded) and the peak RSS of its
-    process tree (the main process and, with the local cluster, its nanny and worker processes), sampled."""
+    """One `mix` call in a fresh process: its seconds (from the call, imports excluded), CPU seconds, and the
+    peak RSS of its process tree (the main process and, with the local cluster, the fork server and worker
+    processes), sampled. The children's CPU is sampled too: worker processes forked by the fork server are not
+    this child's to reap, so RUSAGE_CHILDREN would miss them."""
     code = MIX_CHILD.format(repo=str(REPO), recipe=str(recipe), data=str(data), out=str(out), workers=workers,
                             scheduler=scheduler, S=S)
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    proc, peak_tree, peak_main = psutil.Process(child.pid), 0, 0
+    proc, peak_tree, peak_main, kids_cpu = psutil.Process(child.pid), 0, 0, {}
     while child.poll() is None:
         try:
-            main_rss = proc.memory_info().rss
-            tree = main_rss + sum(p.memory_info().rss for p in proc.children(recursive=True))
+            main_rss, tree = proc.memory_info().rss, 0
+            for p in proc.children(recursive=True):
+                with p.oneshot():
+                    tree += p.memory_info().rss
+                    kids_cpu[p.pid] = sum(p.cpu_times()[:2])
         except psutil.Error:
             continue
-        peak_main, peak_tree = max(peak_main, main_rss), max(peak_tree, tree)
+        peak_main, peak_tree = max(peak_main, main_rss), max(peak_tree, main_rss + tree)
         time.sleep(0.05)
     stdout, stderr = child.communicate()
     if child.returncode:
         raise RuntimeError(f"mix failed: {stderr[-2000:]}")
     seconds, cpu_s, triplets = stdout.split()[-3:]
     shutil.rmtree(out)
-    return {"seconds": float(seconds), "cpu_s": float(cpu_s), "triplets": int(triplets),
+    return {"seconds": float(seconds), "cpu_s": float(cpu_s) + sum(kids_cpu.values()), "triplets": int(triplets),
             "peak_rss_main_gib": peak_main / 2**30, "peak_rss_tree_gib": peak_tree / 2**30}
 
 

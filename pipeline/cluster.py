@@ -7,7 +7,9 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import os
 import threading
+from multiprocessing import forkserver
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Callable, Iterator, Sequence
 
@@ -22,24 +24,32 @@ def scheduler_mode(scheduler: str | None, workers: int, many: bool) -> str:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iterator[object]:
-    """The scheduler_mode's client: a distributed.Client, or None for the in-process thread pool."""
+def dask_client(scheduler: str | None, workers: int, many: bool = False, preload: Sequence[str] = ()) -> Iterator[object]:
+    """The scheduler_mode's client: a distributed.Client, or None for the in-process thread pool.
+
+    preload: the modules the tasks need, imported once for all of a local cluster's worker processes."""
     mode = scheduler_mode(scheduler, workers, many)
     if mode == "threads":
         yield None
         return
+    if mode == "processes":
+        _start_fork_server(preload)
     import dask
     from distributed import Client, LocalCluster
 
     # Not the default scheduler: only the tasks handed to run_tasks go to the cluster (planning stays local).
     if mode == "processes":
-        # Dask sets MALLOC_TRIM_THRESHOLD_ in its workers, which fixes glibc's mmap threshold at 128 kB: each task's
-        # tens of MB of frame buffers then go back to the kernel and are faulted in again by the next task (a mix
-        # spent 40 % of its workers' CPU in the kernel so). glibc's own adaptive threshold reuses them.
-        # Nor do the workers sample their own stacks every 10 ms for the dashboard's profile (which no one reads).
-        # No dashboard; the scheduler's HTTP server (health routes) listens on a free local port, not Dask's
-        # default 8787, which a second cluster (two ingests at once) finds taken and warns about in 3 lines.
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+        # Worker processes are forked from one server that imported the tasks' modules once (_start_fork_server), and
+        # keep freed frame buffers as this process does (keep_freed_memory: 258,000 page faults a worker in a
+        # 4,560-triplet mix, 17,000 so). Dask's own housekeeping runs less often: its event-loop tick (20 ms),
+        # system monitor (0.5 s) and memory monitor (0.1 s, in each worker and each nanny) cost an idle 2-worker
+        # cluster 100 ms of CPU a second, 23 ms at 1 s, 5 s and 1 s. Nor do the workers sample their own stacks
+        # for the dashboard's profile, which no one reads. No dashboard; the scheduler's HTTP server (health
+        # routes) listens on a free local port, not Dask's 8787, which a second cluster finds taken (3 lines).
+        with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
+                              "distributed.admin.tick.interval": "1s",
+                              "distributed.admin.system-monitor.interval": "5s",
+                              "distributed.worker.memory.monitor-interval": "1s",
                               "distributed.worker.profile.enabled": False}), \
                 LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
@@ -52,7 +62,8 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False) -> Iter
 
 
 @contextlib.contextmanager
-def dask_client_soon(scheduler: str | None, workers: int, many: bool = False) -> Iterator[Callable[[], object]]:
+def dask_client_soon(scheduler: str | None, workers: int, many: bool = False,
+                     preload: Sequence[str] = ()) -> Iterator[Callable[[], object]]:
     """dask_client, started in a background thread while the caller goes on: yields a function that waits for
     the client (None for threads) and returns it. A local cluster's start (1.5-3 s) then overlaps the caller's
     own work (the mix's planning) instead of preceding it."""
@@ -63,7 +74,7 @@ def dask_client_soon(scheduler: str | None, workers: int, many: bool = False) ->
 
     def hold() -> None:
         try:
-            with dask_client(scheduler, workers, many) as client:
+            with dask_client(scheduler, workers, many, preload) as client:
                 box["client"] = client
                 ready.set()
                 done.wait()
@@ -133,13 +144,37 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
     return results
 
 
+# What Dask's nanny sets before it starts a worker process (its pre-spawn environ): a worker is one core.
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def _start_fork_server(preload: Sequence[str]) -> None:
+    """Start the server local worker processes are forked from, importing `preload` (and Dask) once instead of
+    in each spawned worker (~1 s of CPU a worker, on the cores the caller's planning runs on). Started before
+    this process imports Dask's distributed and starts the scheduler, so that those overlap its imports; in
+    the environment Dask would give its worker processes (the server's children inherit the server's)."""
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    forkserver.set_forkserver_preload(["distributed", *preload])
+    os.environ.update(ONE_THREAD)
+    try:
+        forkserver.ensure_running()  # a no-op once running: one server for the life of this process
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _one_core() -> None:
-    """A local worker process is one core of parallelism: keep OpenCV and Zarr from adding threads of their own."""
+    """A local worker process is one core of parallelism: keep OpenCV and Zarr from adding threads of their own;
+    and its freed frame buffers, as this process does."""
     import cv2
     import zarr
 
     cv2.setNumThreads(1)
     zarr.config.set({"threading.max_workers": 1})
+    keep_freed_memory()
 
 
 @contextlib.contextmanager
@@ -167,8 +202,8 @@ def keep_freed_memory() -> None:
     that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
     decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 32 MiB of freed
     heap (64 MiB let a long ingest's peak RSS creep up): an ingest's or a mix's system time drops by a sixth to
-    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md). Dask's worker processes
-    keep glibc's adaptive rule (no gain measured there). glibc only (elsewhere a no-op); process-wide, idempotent."""
+    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md); a local cluster's workers
+    call it too (_one_core). glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):

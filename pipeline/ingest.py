@@ -215,21 +215,19 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
         "test_scene": src.test_scene is not None, "test_scene_reason": src.test_scene, "derived_from": list(src.derived_from),
     }
     store.finish_sequence(group, timestamps, poses, digests, attrs)
-    frames_table = pa.table({
+    frames_table = _table({
         "dataset": [dataset] * len(refs), "sequence": [src.name] * len(refs),
         "frame": np.arange(len(refs), dtype=np.int64), "timestamp": timestamps,
         "source_rgb": [r.source_rgb for r in refs], "split": splits,
     })
-    triplet_table = pa.table({
-        # Typed string columns: an empty table (stills) must concatenate with the other sequences' tables.
-        "dataset": pa.array([dataset] * len(triplets), pa.string()),
-        "sequence": pa.array([src.name] * len(triplets), pa.string()),
+    empty = np.zeros(0)
+    triplet_table = _table({
+        "dataset": [dataset] * len(triplets), "sequence": [src.name] * len(triplets),
         "prev": triplets[:, 0], "center": triplets[:, 1], "next": triplets[:, 2],
-        "dt_prev": timestamps[triplets[:, 1]] - timestamps[triplets[:, 0]] if len(triplets) else np.zeros(0),
-        "dt_next": timestamps[triplets[:, 2]] - timestamps[triplets[:, 1]] if len(triplets) else np.zeros(0),
-        "split": pa.array([splits[c] for c in triplets[:, 1]], pa.string()),
-        "environment": pa.array([src.environment] * len(triplets), pa.string()),
-        **{name: pa.array(values, pa.float64()) for name, values in motion_columns.items()},
+        "dt_prev": timestamps[triplets[:, 1]] - timestamps[triplets[:, 0]] if len(triplets) else empty,
+        "dt_next": timestamps[triplets[:, 2]] - timestamps[triplets[:, 1]] if len(triplets) else empty,
+        "split": [splits[c] for c in triplets[:, 1]], "environment": [src.environment] * len(triplets),
+        **{name: np.asarray(values, np.float64) for name, values in motion_columns.items()},
     })
     location.sync_tree(target.fs, target.path_of("store.zarr", src.name))  # durable before declared finished
     target.remove("partial", f"{src.name}.report.json")  # a report is written last, only over new frames/triplets
@@ -280,6 +278,25 @@ def _triplets(timestamps: np.ndarray, poses: np.ndarray | None, splits: list[str
     return trip.reshape(-1, 3), dropped
 
 
+def _table(columns: dict[str, np.ndarray | list[str]]) -> pa.Table:
+    """An Arrow table of numpy columns and lists of strings (typed even when empty, so that a sequence without
+    triplets concatenates with the others). Built from buffers: pa.array and pa.table import pandas to check
+    what they were given, 0.3 s of every ingest's serial end."""
+    return pa.Table.from_arrays([_column(v) for v in columns.values()], names=list(columns))
+
+
+def _column(values: np.ndarray | list[str]) -> pa.Array:
+    if isinstance(values, np.ndarray):
+        v = np.ascontiguousarray(values)
+        if v.dtype.kind not in "iuf":  # Arrow packs booleans in bits: not a numpy buffer
+            raise TypeError(f"no Arrow column from a {v.dtype} array")
+        return pa.Array.from_buffers(pa.from_numpy_dtype(v.dtype), len(v), [None, pa.py_buffer(v)])
+    data = [s.encode() for s in values]
+    offsets = np.zeros(len(data) + 1, np.int32)
+    np.cumsum([len(d) for d in data], out=offsets[1:])
+    return pa.Array.from_buffers(pa.string(), len(data), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+
+
 def _parquet_bytes(table: pa.Table) -> bytes:
     buf = pa.BufferOutputStream()
     pq.write_table(table, buf)
@@ -287,7 +304,7 @@ def _parquet_bytes(table: pa.Table) -> bytes:
 
 
 def _read_parquet(target: Folder, *parts: str) -> pa.Table:
-    return pq.read_table(pa.BufferReader(target.read(*parts)))
+    return pq.ParquetFile(pa.BufferReader(target.read(*parts))).read()  # read_table's dataset path imports pandas
 
 
 def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,

@@ -70,7 +70,8 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
     if not tasks:
         return
     many = len({id(job) for job in owners}) > 1
-    with dask_client(options.scheduler, options.workers, many=many) as client:
+    readers = {getattr(getattr(job.src.read, "func", job.src.read), "__module__", None) for job in todo} - {None}
+    with dask_client(options.scheduler, options.workers, many=many, preload=[__name__, *sorted(readers)]) as client:
         run_tasks(client, shard_task, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
                   total=sum(len(t.refs) for t in tasks), desc=f"ingest {dataset}", progress=progress,
                   workers=options.workers, done=landed)

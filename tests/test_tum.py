@@ -318,3 +318,28 @@ def test_cli_ingest_and_inspect(tum_sequence, tmp_path):
     assert preview is not None and preview.shape[1] == 3 * 416
     res = run_cli("ingest", "--list")
     assert res.returncode == 0 and "tum" in res.stdout
+
+
+def test_ingest_tables_without_pandas(tum_sequence, tmp_path):
+    """Importing pandas (which pa.array and pq.read_table do) cost every ingest 0.3 s of its serial end."""
+    code = ("import sys; from simvodis_data.pipeline.ingest import IngestOptions, ingest; "
+            f"ingest('tum', [{str(tum_sequence)!r}], {str(tmp_path)!r}, IngestOptions(size=(416, 128), triplet_dt=0.1), "
+            "progress=False); print('pandas' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split()[-1] == "False"
+    frames = pq.read_table(tmp_path / "tum" / "frames.parquet")
+    assert frames.column("sequence").to_pylist() == [SEQ] * 40 and frames.column("frame").to_pylist() == list(range(40))
+    assert str(frames.schema.field("timestamp").type) == "double"
+
+
+def test_ingest_table_columns_round_trip():
+    from simvodis_data.pipeline.ingest import _table
+
+    t = _table({"s": ["a", "", "é/ü"], "i": np.array([1, -2, 3]), "f": np.arange(6.0)[::2]})
+    assert t.column("s").to_pylist() == ["a", "", "é/ü"] and t.column("i").to_pylist() == [1, -2, 3]
+    assert t.column("f").to_pylist() == [0.0, 2.0, 4.0]  # a strided view, copied
+    empty = _table({"s": [], "i": np.zeros(0, np.int64), "f": np.zeros(0)})
+    assert empty.schema == t.schema and empty.num_rows == 0
+    with pytest.raises(TypeError):
+        _table({"b": np.array([True, False])})

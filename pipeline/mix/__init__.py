@@ -5,7 +5,8 @@ The rooms, in the order a mix runs through them:
 - guard.py: the leakage guard, which refuses any mix that would hold a frame of a test scene;
 - order.py: the seeded order, a pure function of the seed and each triplet's identity;
 - plan.py: selecting, checking, weighting and ordering the triplets (a Dask dataframe job);
-- frames.py: reading a shard's source frames; materialize.py: one task per output shard, then mix.json;
+- frames.py: reading a shard's source frames; shard.py: the task that builds one output shard;
+- materialize.py: the output folder, one task per output shard, then mix.json;
 - folder.py: the mix folder's names and its mix.json, shared with the stream and `inspect`.
 
 Paths may be fsspec URLs (s3://...), opened with `storage_options`.
@@ -14,7 +15,7 @@ import importlib
 
 # Loaded on first use: the stream reads mix.json through folder.py and needs none of planning's pandas and Dask.
 _WHERE = {"FORMAT_VERSION": "folder", "MANIFEST_COLUMNS": "folder", "read_mix_json": "folder",
-          "LeakageError": "guard", "ShardTask": "materialize", "mix": "materialize", "SPLITS": "plan",
+          "LeakageError": "guard", "ShardTask": "shard", "mix": "materialize", "SPLITS": "plan",
           "MixPlan": "plan", "plan_mix": "plan", "SourceArray": "sources", "SourceInfo": "sources",
           "open_source": "sources"}
 __all__ = sorted(_WHERE)

@@ -1,0 +1,93 @@
+"""One mix task: build one output shard from its triplets' source frames (or keep the one a killed run
+finished), with a done marker holding the shard's checksums. Imported by every worker process, so it carries
+none of planning's pandas and Dask."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import zarr
+
+from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline.location import Folder
+from simvodis_data.pipeline.mix.frames import source_frames
+from simvodis_data.pipeline.mix.sources import SourceArray, sha
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One output shard to build: rows start .. start + len(refs) of the mix at `out`."""
+
+    out: str
+    so: dict
+    shard: int
+    start: int
+    refs: np.ndarray  # (n, 4) int64 of (sequence id, prev, center, next)
+    K: np.ndarray  # (n, 3, 3) of those rows
+    arrays: dict[int, SourceArray]  # sequence id -> its rgb array, for the ids in refs
+    size: tuple[int, int]  # (W, H) of the mix
+    lay: shards.Layout  # of the output rgb array
+    K_lay: shards.Layout  # of the output K array (one chunk a shard)
+    fingerprint: str
+
+
+def shard_task(task: ShardTask) -> dict:
+    """Build (or verify and keep) one output shard. Returns the sha256 of the shard's rgb and K bytes."""
+    folder = Folder(task.out, task.so)
+    marker = ("partial", "done", f"{task.shard:07d}.json")
+    rgb_root = folder.path_of("triplets.zarr", "rgb")
+    stop = task.start + len(task.refs)
+    if folder.exists(*marker):
+        done = _marker(folder, marker)
+        K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r", **location.zarr_options(task.out, task.so))
+        reader = shards.ShardReader(folder.fs, rgb_root, task.lay, K_out.shape[0])
+        if _verified(done, task.fingerprint, reader, K_out, task.start, stop):
+            return {"rgb": done["rgb"], "K": done["K"], "kept": True}
+    digest = hashlib.sha256()
+    shards.write_shard(folder.fs, rgb_root, task.lay, task.shard, _triplets(task, digest))
+    K = np.ascontiguousarray(task.K, np.float32)
+    # Written whole, as the shard (not through Zarr: ~5 ms a task of its event loop, and no merging with a
+    # left-over chunk of a killed run).
+    shards.write_chunk(folder.fs, folder.path_of("triplets.zarr", "K"), task.K_lay, task.shard, K)
+    result = {"fingerprint": task.fingerprint, "rgb": digest.hexdigest(), "K": sha(K.tobytes())}
+    # Synced behind, as the shard: a marker lost or emptied by a power loss only means the shard is rebuilt.
+    location.write_whole(folder.fs, folder.path_of(*marker), json.dumps(result).encode(), sync=False)
+    return {"rgb": result["rgb"], "K": result["K"], "kept": False}
+
+
+def _triplets(task: ShardTask, digest):
+    """The shard's triplets, assembled one at a time as the encoder takes them: the raw shard is never whole."""
+    refs, (W, H) = task.refs, task.size
+    frames = {int(sid): source_frames(task.arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), task.size, task.so)
+              for sid in np.unique(refs[:, 0])}
+    triplet = np.empty((3, H, W, 3), np.uint8)
+    for sid, *positions in refs:
+        want, decoded = frames[int(sid)]
+        for j, k in enumerate(np.searchsorted(want, positions)):
+            triplet[j] = decoded[k]  # a frame at a time: 4x cheaper than np.take's fancy copy
+        digest.update(triplet)
+        yield triplet
+
+
+def _marker(folder: Folder, marker: tuple[str, ...]) -> dict:
+    try:
+        done = json.loads(folder.read(*marker))
+    except (OSError, ValueError):  # unreadable (a crash while it was written): the shard is redone
+        return {}
+    return done if isinstance(done, dict) else {}
+
+
+def _verified(done: dict, fp: str, rgb: shards.ShardReader, K: zarr.Array, start: int, stop: int) -> bool:
+    """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
+    if done.get("fingerprint") != fp:
+        return False
+    digest = hashlib.sha256()
+    triplet = np.empty(rgb.lay.chunk_shape, np.uint8)
+    try:
+        for row in range(start, stop):
+            digest.update(rgb.read(row, triplet))
+        return done.get("rgb") == digest.hexdigest() and done.get("K") == sha(np.ascontiguousarray(K[start:stop]).tobytes())
+    except Exception:  # whatever a damaged shard raises on decode (checksum, truncation): rebuild it
+        return False
