@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import dask
+import dask.threaded
 import numpy as np
 import pandas as pd
 import pyarrow as pa
@@ -44,9 +45,11 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     resolved = as_recipe(recipe)
     if verify_sources:  # `mix --verify`: every source file checked against its ingest.json before any is read
         verify.check_sources(str(data), [s.dataset for s in resolved.sources], so, progress)
-    # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds).
+    # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds). The threaded
+    # scheduler given as its function, not as "threads": Dask then does not import distributed to look for a
+    # default client (0.3 s); and a function, unlike an executor, pickles into the config workers are given.
     with dask_client_soon(scheduler, workers, many=True, preload=[shard_task.__module__]) as client, \
-            dask.config.set(scheduler="threads", num_workers=workers):
+            dask.config.set(scheduler=dask.threaded.get, num_workers=workers):
         plan = plan_mix(resolved, data, seed, split, size, so)
         S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
