@@ -9,8 +9,8 @@ import ctypes
 import logging
 import os
 import threading
-from multiprocessing import forkserver
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from multiprocessing import forkserver
 from typing import Callable, Iterator, Sequence
 
 from tqdm import tqdm
@@ -24,7 +24,8 @@ def scheduler_mode(scheduler: str | None, workers: int, many: bool) -> str:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int, many: bool = False, preload: Sequence[str] = ()) -> Iterator[object]:
+def dask_client(scheduler: str | None, workers: int, many: bool = False,
+                preload: Sequence[str] = ()) -> Iterator[object]:
     """The scheduler_mode's client: a distributed.Client, or None for the in-process thread pool.
 
     preload: the modules the tasks need, imported once for all of a local cluster's worker processes."""
@@ -39,9 +40,9 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False, preload
 
     # Not the default scheduler: only the tasks handed to run_tasks go to the cluster (planning stays local).
     if mode == "processes":
-        # Worker processes are forked from one server that imported the tasks' modules once (_start_fork_server), and
-        # keep freed frame buffers as this process does (keep_freed_memory: 258,000 page faults a worker in a
-        # 4,560-triplet mix, 17,000 so). Dask's own housekeeping runs less often: its event-loop tick (20 ms),
+        # Worker processes are forked from one server that imported the tasks' modules once (_start_fork_server),
+        # and keep freed frame buffers as this process does (keep_freed_memory: 258,000 page faults a worker in
+        # a 4,560-triplet mix, 17,000 so). Dask's own housekeeping runs less often: its event-loop tick (20 ms),
         # system monitor (0.5 s) and memory monitor (0.1 s, in each worker and each nanny) cost an idle 2-worker
         # cluster 100 ms of CPU a second, 23 ms at 1 s, 5 s and 1 s. Nor do the workers sample their own stacks
         # for the dashboard's profile, which no one reads. No dashboard; the scheduler's HTTP server (health
@@ -152,7 +153,9 @@ def _start_fork_server(preload: Sequence[str]) -> None:
     """Start the server local worker processes are forked from, importing `preload` (and Dask) once instead of
     in each spawned worker (~1 s of CPU a worker, on the cores the caller's planning runs on). Started before
     this process imports Dask's distributed and starts the scheduler, so that those overlap its imports; in
-    the environment Dask would give its worker processes (the server's children inherit the server's)."""
+    the environment Dask would give its worker processes. Workers take this process's working directory and
+    sys.path at their start, but the environment the server had at its own (later changes to os.environ in
+    this process do not reach them; storage credentials travel in storage_options)."""
     saved = {k: os.environ.get(k) for k in ONE_THREAD}
     forkserver.set_forkserver_preload(["distributed", *preload])
     os.environ.update(ONE_THREAD)
