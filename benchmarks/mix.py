@@ -1,11 +1,13 @@
 """Mix benchmarks: throughput against the codec floor, peak memory, planning a variant-a-sized mix, the rgb codec.
 
-    python benchmarks/mix.py [--frames 120] [--repeat 2] [--workers 2] [--plan-triplets 230000]
+    python benchmarks/mix.py [--frames 120] [--repeat 2] [--mix-repeat 2] [--workers 2] [--plan-triplets 230000]
                              [--parts plan,throughput,codecs] [--out FILE.json]
 
 Throughput: two generated TUM sequences ingested at 640x192, mixed with recipe `repeat = R` and `repeat = 10 R`
 (the same rooms, ten times the triplets), each with `mix --scheduler threads` and with the local Dask cluster
-`mix` starts itself (its start counted), every call in a fresh process whose tree's peak RSS is sampled.
+`mix` starts itself (its start counted), every call in a fresh process whose tree's peak RSS is sampled;
+the two ways alternate `--mix-repeat` times and each keeps its fastest call, as the floor keeps the faster of
+its two runs (every call's seconds are in the JSON).
 The floor is the work no mix can avoid, on the same planned triplets with the same number of threads and no
 framework: per output shard, decode each distinct source frame chunk it needs (Blosc LZ4), then encode each
 triplet (Blosc zstd 1 bitshuffle) and CRC32C it; the source chunks' bytes are read into memory first. The
@@ -217,11 +219,13 @@ def format_throughput(rows: dict) -> str:
     out.append(f"Marginal rate (large minus small) against the floor's: threads {rows['threads_marginal_ratio']:.2f}, "
                f"local cluster {rows['local_cluster_marginal_ratio']:.2f}. Peak RSS large / small: threads "
                f"{rows['threads_rss_ratio']:.2f}, local cluster {rows['local_cluster_rss_ratio']:.2f}. Load average "
-               f"at the end: {' '.join(f'{v:.1f}' for v in rows['load_average'])}.")
+               f"at the end: {' '.join(f'{v:.1f}' for v in rows['load_average'])}. Every call (s): " + "; ".join(
+                   f"{label} {key} {', '.join(f'{t:.2f}' for t in row[key]['all_seconds'])}"
+                   for label, row in rows["sizes"].items() for key in ("threads", "local_cluster")) + ".")
     return "\n".join(out)
 
 
-def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dict:
+def throughput(data: Path, root: Path, workers: int, S: int, repeat: int, mix_repeat: int) -> dict:
     rows = {"workers": workers, "shard_triplets": S, "sizes": {}}
     for label, r in (("small", repeat), ("large", 10 * repeat)):
         recipe = root / f"bench_{label}.toml"
@@ -230,8 +234,13 @@ def throughput(data: Path, root: Path, workers: int, S: int, repeat: int) -> dic
         M = len(plan.manifest)
         row = {"repeat": r, "triplets": M}
         row["floor_s"], row["floor_cpu_s"] = min(floor_seconds(plan, S, workers) for _ in range(2))
-        for name, scheduler in (("threads", "threads"), ("local_cluster", None)):
-            row[name] = mix_in_child(recipe, data, root / f"mix_{label}_{name}", workers, scheduler, S)
+        runs = {"threads": [], "local_cluster": []}
+        for _ in range(mix_repeat):  # alternating, so that each way sees the same minutes of the machine
+            for name, scheduler in (("threads", "threads"), ("local_cluster", None)):
+                runs[name].append(mix_in_child(recipe, data, root / f"mix_{label}_{name}", workers, scheduler, S))
+        for name, done in runs.items():  # the fastest, as for the floor (best of 2)
+            row[name] = min(done, key=lambda r: r["seconds"])
+            row[name]["all_seconds"] = [round(r["seconds"], 2) for r in done]
             row[name]["ratio"] = row["floor_s"] / row[name]["seconds"]
             row[name]["cpu_ratio"] = row["floor_cpu_s"] / row[name]["cpu_s"]
         if label == "small":
@@ -391,6 +400,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=120, help="frames per generated source sequence (2 sequences)")
     ap.add_argument("--repeat", type=int, default=2, help="repeat of the small mix (the large one: 10 times it)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--mix-repeat", type=int, default=2, help="calls of each mix way; the table keeps the fastest")
     ap.add_argument("--shard-triplets", type=int, default=shards.MIX_SHARD)
     ap.add_argument("--plan-triplets", type=int, default=230_000)
     ap.add_argument("--parts", default="plan,throughput,codecs", help="comma-separated: plan, throughput, codecs")
@@ -405,7 +415,8 @@ def main() -> None:
             print("planning", json.dumps(results["planning"]), flush=True)
         data = make_sources(root, args.frames if "throughput" in parts else 40, args.workers)
         if "throughput" in parts:
-            results["throughput"] = throughput(data, root, args.workers, args.shard_triplets, args.repeat)
+            results["throughput"] = throughput(data, root, args.workers, args.shard_triplets, args.repeat,
+                                               args.mix_repeat)
             print(format_throughput(results["throughput"]), flush=True)
         if "codecs" not in parts:
             return _save(args.out, results)
