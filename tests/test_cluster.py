@@ -12,8 +12,9 @@ from simvodis_data.pipeline.cluster import dask_client
 def _worker_view() -> dict:
     import cv2
 
+    parent = psutil.Process(psutil.Process().ppid())
     return {"cwd": os.getcwd(), "omp": os.environ.get("OMP_NUM_THREADS"), "cv2_threads": cv2.getNumThreads(),
-            "parent": psutil.Process().ppid()}
+            "parent": parent.pid, "server_blas": parent.environ().get("OPENBLAS_NUM_THREADS")}
 
 
 def test_local_cluster_workers_run_where_the_caller_does(tmp_path, monkeypatch):
@@ -25,3 +26,5 @@ def test_local_cluster_workers_run_where_the_caller_does(tmp_path, monkeypatch):
         assert view["cwd"] == str(tmp_path)  # relative paths in tasks mean what they mean to the caller
         assert view["omp"] == "1" and view["cv2_threads"] == 1  # a worker is one core
         assert view["parent"] != os.getpid()  # forked by the server, not spawned by this process
+        # The server loaded numpy's BLAS (its thread pool sized at load) in a one-thread environment too.
+        assert view["server_blas"] == "1"
