@@ -17,6 +17,7 @@ import io
 import math
 import os
 import re
+import sys
 import threading
 import warnings
 from array import array
@@ -34,6 +35,7 @@ from simvodis_data.pipeline.errors import InputError, UsageError  # noqa: F401  
 MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)
 MAX_IMAGE_BYTES = 256 << 20  # an image file; a compressed one is never larger than its raw pixels
 MAX_TEXT_BYTES = 32 << 20  # a listing, pose or calibration text file (the longest real one is ~2 MB)
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a pose file's 3x3 part: TUM's quaternion norms have the same
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 HEADER_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, IndexError, TypeError,
@@ -363,16 +365,18 @@ def text_lines(path: str | os.PathLike) -> Iterator[tuple[int, str]]:
         yield n, line.removesuffix("\r")
 
 
-def number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> Iterator[tuple[int, list[str]]]:
+def number_rows(path: str | os.PathLike, width: int | tuple[int, ...],
+                commas: bool = False) -> Iterator[tuple[int, list[str]]]:
     """Rows of whitespace-separated fields, skipping blank and `#` lines; each row must have `width` fields.
 
-    Yields (line number, fields). Handles CRLF and tabs, as real dataset files have them."""
+    Yields (line number, fields). Handles CRLF and tabs, as real dataset files have them; with `commas`, a comma
+    separates fields too (the TUM tools read their files so)."""
     widths = (width,) if isinstance(width, int) else width
     for n, line in text_lines(path):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        fields = line.split()
+        fields = (line.replace(",", " ") if commas else line).split()
         if len(fields) not in widths:
             want = " or ".join(str(w) for w in widths)
             raise InputError(path, f"expected {want} fields, found {len(fields)}", line=n)
@@ -384,12 +388,12 @@ def read_number_rows(path: str | os.PathLike, width: int | tuple[int, ...]) -> l
     return list(number_rows(path, width))
 
 
-def read_table(path: str | os.PathLike, width: int) -> tuple[np.ndarray, np.ndarray]:
+def read_table(path: str | os.PathLike, width: int, commas: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """A file of rows of `width` finite numbers: (line numbers (N,), values (N, width) float64).
 
     Kept in flat arrays while parsing: a long file is its numbers (8 bytes each), not a list per row."""
     lines, values = array("q"), array("d")
-    for n, fields in number_rows(path, width):
+    for n, fields in number_rows(path, width, commas):
         lines.append(n)
         values.extend(parse_float(path, n, v) for v in fields)
     return np.frombuffer(lines, np.int64), np.frombuffer(values, np.float64).reshape(-1, width)
@@ -449,6 +453,44 @@ def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
     if not math.isfinite(value):
         raise InputError(path, f"not a finite number: {text!r}", line=line)
     return value
+
+
+def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None:
+    """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
+    where = f"{path}:{line}" if line is not None else str(path)
+    print(f"warning: {where}: {message}", file=sys.stderr)
+
+
+def latest_per_stamp(path: str | os.PathLike, lines, stamps) -> np.ndarray:
+    """Which rows to keep, in time order, reading a timestamped file as the TUM tools do (associate.py puts the
+    rows in a dict by timestamp, then sorts): of rows sharing a timestamp the later one wins, and an unsorted file
+    is sorted. Repeats are reported in one warning line (their count, the first repeating line); not an error:
+    the benchmark's own fr2/desk groundtruth.txt repeats a stamp."""
+    stamps = np.asarray(stamps, np.float64)
+    _, last = np.unique(stamps[::-1], return_index=True)  # unique sorts: `keep` is in time order
+    keep = len(stamps) - 1 - last
+    if len(keep) < len(stamps):
+        repeats = np.ones(len(stamps), bool)
+        repeats[np.unique(stamps, return_index=True)[1]] = False
+        first = int(np.flatnonzero(repeats)[0])
+        count = len(stamps) - len(keep)
+        warn(path, f"{count} line{'s' if count > 1 else ''} repeat{'' if count > 1 else 's'} an earlier timestamp "
+                   f"(first {stamps[first]:.6f}): the later line of each is kept, as the TUM tools read them",
+             line=int(lines[first]))
+    return keep
+
+
+def check_rotations(path: str | Path, lines, R: np.ndarray) -> None:
+    """Each (3, 3) of R (N, 3, 3) must be a rotation: max |R^T R - I| within ROTATION_TOLERANCE (KITTI's
+    files carry 7 to 9 digits) and det R > 0, the rule TUM quaternions follow; the error names the first line that is not."""
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test, as they must
+        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+    bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | ~(det > 0))
+    if len(bad):
+        k = int(bad[0])
+        raise InputError(path, f"the 3x3 part is not a rotation (max |R^T R - I| = {error[k]:.3g}, det R = "
+                               f"{det[k]:.3g})", line=int(lines[k]))
 
 
 def check_increasing(path: str | os.PathLike, lines, stamps) -> None:

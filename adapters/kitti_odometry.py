@@ -19,7 +19,7 @@ import numpy as np
 
 from simvodis_data import manifests
 from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
-                           check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
+                           check_increasing, check_rotations, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
                            read_split_list, read_table, fixed_triplet_dt)
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
@@ -35,7 +35,6 @@ OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 FPS = 10.0
 SEQUENCE = re.compile(r"^\d\d$")
 TEST_LISTS = {"09": "test_files_09.txt", "10": "test_files_10.txt"}  # the pose table's sequences
-ROTATION_TOLERANCE = 1e-3  # the files carry 7 significant digits
 # The KITTI raw drive (and its frame range) each posed sequence was cut from, per the odometry devkit. Several
 # are Eigen test drives (00, 04, 05, 07): test scenes too, so that a mix keeps them out of depth training.
 RAW_DRIVES = {
@@ -89,12 +88,7 @@ def read_poses(path: Path) -> np.ndarray:
     lines, values = read_table(path, 12)
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     poses[:, :3] = values.reshape(-1, 3, 4)
-    R = poses[:, :3, :3]
-    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test below, as they must
-        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | (np.linalg.det(R) < 0))
-    if len(bad):
-        raise InputError(path, "the 3x3 part is not a rotation", line=int(lines[bad[0]]))
+    check_rotations(path, lines, poses[:, :3, :3])
     return poses
 
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_increasing,
-                           find_folders, inside, intrinsics_matrix, number_rows, parse_float, parse_intrinsics,
+from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders,
+                           inside, intrinsics_matrix, latest_per_stamp, number_rows, parse_float, parse_intrinsics,
                            nearest, read_rgb, read_table, read_uint16, fixed_triplet_dt)
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
@@ -52,27 +52,28 @@ def camera_for(folder: Path, intrinsics: str | None) -> Camera:
 
 
 def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    """rgb.txt / depth.txt: timestamps (strictly increasing) and the files they name, which must lie inside
-    the sequence folder (the listing's own folder)."""
+    """rgb.txt / depth.txt: timestamps and the files they name, which must lie inside the sequence folder (the
+    listing's own folder), in time order; a repeated timestamp keeps its later line (`latest_per_stamp`)."""
     lines, stamps, files = [], [], []
-    for n, (stamp, name) in number_rows(path, 2):
+    for n, (stamp, name) in number_rows(path, 2, commas=True):
         lines.append(n)
         stamps.append(parse_float(path, n, stamp))
         files.append(inside(path.parent, name, path, n))
-    check_increasing(path, lines, stamps)
-    return np.array(stamps, np.float64), files
+    keep = latest_per_stamp(path, lines, stamps)
+    return np.array(stamps, np.float64)[keep], [files[k] for k in keep]
 
 
 def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """groundtruth.txt: timestamps (N,) and rows tx ty tz qx qy qz qw (N, 7), each quaternion of unit length."""
-    lines, values = read_table(path, 8)
-    check_increasing(path, lines, values[:, 0])
+    """groundtruth.txt: timestamps (N,) and rows tx ty tz qx qy qz qw (N, 7), each quaternion of unit length, in
+    time order; a repeated timestamp keeps its later line (`latest_per_stamp`)."""
+    lines, values = read_table(path, 8, commas=True)
     with np.errstate(over="ignore", invalid="ignore"):  # a norm that overflows is refused just below
         norms = np.sqrt(np.sum(values[:, 4:] ** 2, axis=1))
     bad = np.flatnonzero(~(np.abs(norms - 1) <= QUATERNION_TOLERANCE))
     if len(bad):
         q = " ".join(f"{v:g}" for v in values[bad[0], 4:])
         raise InputError(path, f"quaternion {q} is not of unit length (length {norms[bad[0]]:g})", line=int(lines[bad[0]]))
+    values = values[latest_per_stamp(path, lines, values[:, 0])]
     return values[:, 0], values[:, 1:]
 
 

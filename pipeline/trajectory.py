@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from simvodis_data.adapters.base import check_rotations, latest_per_stamp
 from simvodis_data.pipeline.errors import InputError
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
@@ -80,27 +81,28 @@ def trajectory_format(path: str | Path) -> str:
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """A TUM trajectory (`timestamp tx ty tz qx qy qz qw`, '#' comments) as timestamps (N,) and camera-to-world
-    poses (N, 4, 4). Timestamps must increase strictly; quaternions are normalized within 1e-3 of unit length."""
+    poses (N, 4, 4), read as the TUM tools read it: in time order, a repeated timestamp keeping its later line
+    (one warning line, `latest_per_stamp`). Quaternions are normalized within 1e-3 of unit length."""
     lines, values = _numbers(path, FORMATS["tum"], "timestamp tx ty tz qx qy qz qw")
-    stamps = values[:, 0]
-    for k in np.flatnonzero(np.diff(stamps) <= 0):
-        what = "duplicate timestamp" if stamps[k + 1] == stamps[k] else "timestamps out of order"
-        raise InputError(path, f"{what} ({stamps[k + 1]:.6f} after {stamps[k]:.6f})", line=lines[k + 1])
     norms = np.linalg.norm(values[:, 4:], axis=1)
     for k in np.flatnonzero(np.abs(norms - 1) > QUATERNION_TOLERANCE):
         raise InputError(path, f"quaternion of norm {norms[k]:.6f} is not a rotation (qx qy qz qw of unit length)",
                          line=lines[k])
+    keep = latest_per_stamp(path, lines, values[:, 0])
+    values, norms = values[keep], norms[keep]
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:] / norms[:, None]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
-    return stamps, poses
+    return values[:, 0], poses
 
 
 def read_kitti(path: str | Path) -> np.ndarray:
-    """A KITTI trajectory (12 numbers a line: the top 3x4 of a camera-to-world pose, row-major) as (N, 4, 4)."""
-    _, values = _numbers(path, FORMATS["kitti"], "a 3x4 row-major pose")
+    """A KITTI trajectory (12 numbers a line: the top 3x4 of a camera-to-world pose, row-major) as (N, 4, 4);
+    each 3x3 part must be a rotation (`check_rotations`)."""
+    lines, values = _numbers(path, FORMATS["kitti"], "a 3x4 row-major pose")
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     poses[:, :3, :4] = values.reshape(-1, 3, 4)
+    check_rotations(path, lines, poses[:, :3, :3])
     return poses
 
 

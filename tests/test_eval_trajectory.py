@@ -156,8 +156,6 @@ def _damage_tum(tmp_path, edit) -> tuple:
 BAD_TUM = [
     (lambda line, prev: " ".join(line.split()[:7]), "est.txt:4", "expected 8 numbers"),
     (lambda line, prev: line + " 0.5", "est.txt:4", "found 9"),
-    (lambda line, prev: prev, "est.txt:4", "duplicate timestamp"),
-    (lambda line, prev: "1.0 " + " ".join(line.split()[1:]), "est.txt:4", "out of order"),
     (lambda line, prev: " ".join(line.split()[:4] + ["0.5", "0.5", "0.5", "0.6"]), "est.txt:4", "not a rotation"),
     (lambda line, prev: " ".join(line.split()[:3] + ["abc"] + line.split()[4:]), "est.txt:4", "not a number"),
 ]
@@ -171,6 +169,46 @@ def test_bad_tum_files_are_refused_by_line(tmp_path, edit, where, what):
     err = res.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and where in err[0] and what in err[0], res.stderr
     assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_repeated_and_unsorted_tum_lines_are_read_as_the_tum_tools_read_them(tmp_path):
+    """A repeated timestamp keeps the later line (associate.py's dict), with one warning line naming the count and
+    the first repeat; an unsorted file is sorted. fr2/desk's groundtruth.txt repeats a stamp as line 4 here does."""
+    G = indoor_path(np.arange(6) * 0.3)
+    path = write_tum(tmp_path / "gt.txt", np.arange(6) * 0.1 + 7, G)
+    lines = path.read_text().splitlines()  # no comment line: pose k is line k + 1
+    moved = lines[3].split()
+    moved[1] = "9.5"  # the later of two lines stamped 7.3 (line 6 below), not the pose of line 4
+    lines = lines[:4] + [lines[5], " ".join(moved), lines[2]]  # 7.0 7.1 7.2 7.3 | 7.5 7.3' 7.2
+    path.write_text("\n".join(lines) + "\n")
+    est = write_tum(tmp_path / "est.txt", [7.0, 7.1, 7.2, 7.3, 7.5], G[[0, 1, 2, 3, 5]])
+    res = cli("eval", "trajectory", est, path, "--out", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+    assert res.stderr.splitlines() == [f"warning: {path}:6: 2 lines repeat an earlier timestamp (first 7.300000): "
+                                       "the later line of each is kept, as the TUM tools read them"], res.stderr
+    t, poses = read_tum(path)
+    np.testing.assert_allclose(t, [7.0, 7.1, 7.2, 7.3, 7.5])
+    assert poses[3][0, 3] == 9.5 and poses[4][0, 3] == pytest.approx(G[5][0, 3])
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["poses"]["matched"] == 5
+
+
+def test_a_kitti_line_whose_3x3_part_is_not_a_rotation(tmp_path):
+    """R = 0 once gave a 62-line LinAlgError; a reflection (det -1) or a skew beyond 1e-3 changed the metric."""
+    G = outdoor_path(np.arange(6) * 0.1)
+    write_kitti(tmp_path / "gt.txt", G)
+    for what, R in (("zero", np.zeros((3, 3))), ("reflection", np.diag([1.0, 1.0, -1.0])),
+                    ("skewed", np.eye(3) + np.diag([2e-3, 0, 0]))):
+        est = np.array(G)
+        est[3, :3, :3] = R
+        write_kitti(tmp_path / "est.txt", est)
+        res = cli("eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--out", tmp_path / what)
+        assert res.exit_code == 2, (what, res.output)
+        err = res.stderr.strip().splitlines()
+        assert len(err) == 1 and "est.txt:4: the 3x3 part is not a rotation" in err[0], (what, res.stderr)
+        assert not (tmp_path / what / "metrics.json").exists()
+    est = np.array(G)
+    est[3, :3, :3] = np.eye(3) + np.diag([4e-4, 0, 0])  # 9-digit rounding of a real file is far smaller: read
+    np.testing.assert_allclose(read_kitti(write_kitti(tmp_path / "est.txt", est))[3], est[3], atol=1e-9)
 
 
 def test_no_timestamp_within_max_dt(tmp_path):

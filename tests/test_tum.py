@@ -191,13 +191,6 @@ def _damage_gt7(seq: Path) -> tuple[str, str]:
     return "groundtruth.txt:21", "expected 8 fields, found 7"
 
 
-def _damage_order(seq: Path) -> tuple[str, str]:
-    lines = _rows(seq / "rgb.txt")
-    lines[6], lines[7] = lines[7], lines[6]
-    (seq / "rgb.txt").write_text("\n".join(lines) + "\n")
-    return "rgb.txt:8", "out of order"
-
-
 def _quaternion(value: str):
     def damage(seq: Path) -> tuple[str, str]:
         lines = _rows(seq / "groundtruth.txt")
@@ -226,7 +219,7 @@ def _damage_header_only(seq: Path) -> tuple[str, str]:
     return "rgb.txt", "lists no frames"
 
 
-@pytest.mark.parametrize("damage", [_damage_missing, _damage_truncated, _damage_depth8, _damage_gt7, _damage_order,
+@pytest.mark.parametrize("damage", [_damage_missing, _damage_truncated, _damage_depth8, _damage_gt7,
                                     _quaternion("0"), _quaternion("1e200"), _listed("/etc/hostname"),
                                     _listed("../outside.png"), _listed("rgb/../../outside.png"), _damage_header_only])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
@@ -252,6 +245,35 @@ def test_skip_bad_frames(broken, tmp_path):
     trips = pq.read_table(tmp_path / "out" / "tum" / "triplets.parquet").to_pandas()
     row = trips.iloc[len(trips) // 2]
     assert triplet_error(group, row.prev, row.center, row.next) < 4.0
+
+
+def test_repeated_and_unsorted_lines_read_as_the_tum_tools_read_them(broken, tmp_path):
+    """groundtruth.txt repeating a stamp (as fr2/desk's does) and rgb.txt with two lines swapped and one repeated:
+    the later line of a repeat wins, each file gives one warning line, the lines are sorted, and nothing is lost,
+    --on-error skip or not."""
+    gt = _rows(broken / "groundtruth.txt")
+    body = [k for k, line in enumerate(gt) if not line.startswith("#")]
+    repeat = gt[body[30]].split()
+    repeat[1] = f"{float(repeat[1]) + 1e-4:.4f}"  # the later line's pose: it must be the one kept
+    gt.insert(body[30] + 1, " ".join(repeat))
+    (broken / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    rgb = _rows(broken / "rgb.txt")
+    rgb[6], rgb[7] = rgb[7], rgb[6]
+    rgb.insert(12, rgb[11])  # the same frame listed twice
+    (broken / "rgb.txt").write_text("\n".join(rgb) + "\n")
+    res = run_cli("ingest", "tum", broken, "--out", tmp_path / "out", "--quiet", "--triplet-dt", "0.1",
+                  "--on-error", "skip")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.splitlines() == [
+        f"warning: {broken / 'rgb.txt'}:13: 1 line repeats an earlier timestamp (first {rgb[11].split()[0]}): "
+        "the later line of each is kept, as the TUM tools read them",
+        f"warning: {broken / 'groundtruth.txt'}:{body[30] + 2}: 1 line repeats an earlier timestamp (first "
+        f"{float(repeat[0]):.6f}): the later line of each is kept, as the TUM tools read them"], res.stderr
+    frames = pq.read_table(tmp_path / "out" / "tum" / "frames.parquet").to_pandas()
+    assert len(frames) == 40 and np.all(np.diff(frames.timestamp) > 0)
+    t, poses = tum.read_groundtruth(broken / "groundtruth.txt")
+    k = int(np.flatnonzero(t == float(repeat[0]))[0])
+    assert len(t) == len(body) and poses[k, 0] == float(repeat[1])
 
 
 def test_complete_store_is_not_overwritten(tum_sequence, tum_store, tmp_path):
