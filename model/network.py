@@ -1,17 +1,24 @@
 """SimVODIS: Mask R-CNN's FPN features shared by detection, a pose branch and a depth branch.
 
 Input: uint8 frames (B, 3, 3, H, W) = [prev, centre, next], RGB, channels first.
-The frozen Mask R-CNN backbone runs once on all 3B frames (upsampled 2x, ImageNet-normalised
-as torchvision's GeneralizedRCNNTransform expects); its FPN levels P2..P6 feed
+The frozen Mask R-CNN backbone runs once on all 3B frames (upsampled 2x and normalised as its weights
+expect: `input_norm`); its FPN levels P2..P6 feed
   * the pose branch: P2 of [centre, prev, next] concatenated -> 12 numbers -> two 6-DoF poses;
   * the depth branch: a decoder over P6..P2 of the centre frame -> sigmoid disparity;
   * Mask R-CNN's own RPN and ROI heads: detections of the centre frame.
+Both branches are layer for layer those of the official SimVODIS code (docs/MODEL.md has the table).
+`encoder="maskrcnn-benchmark"` gives torchvision's Mask R-CNN the semantics of maskrcnn-benchmark's
+(stride in the 1x1 conv, FrozenBatchNorm without eps, Detectron's anchors), so its weights
+(model/official.py) compute what they computed there.
 """
 from __future__ import annotations
 
+import functools
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
+
+import numpy as np
 
 import torch
 import torch.nn as nn
@@ -26,13 +33,21 @@ from simvodis_data.pipeline.errors import MissingInput, UsageError
 
 FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
 COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
+ENCODERS = ("torchvision", "maskrcnn-benchmark")
+INPUT_NORMS = ("imagenet", "simvodis", "bgr255")
+# maskrcnn-benchmark's INPUT.PIXEL_MEAN (BGR order, 0..255 scale; PIXEL_STD is 1).
+CAFFE_BGR_MEAN = (102.9801, 115.9465, 122.7717)
+IN_CHECKPOINT = "checkpoint"  # maskrcnn_weights: the Mask R-CNN's weights travel inside the checkpoint
 
 
 @dataclass
 class ModelConfig:
     backbone: str = "resnet50"              # "resnet18" only for fast tests (random weights)
     pretrained: bool = True                 # False must be asked for explicitly: random Mask R-CNN
-    maskrcnn_weights: str = "coco"          # "coco" (torch.hub cache) or a state-dict file path
+    maskrcnn_weights: str = "coco"          # "coco" (torch.hub cache), a state-dict file path, or
+                                            # "checkpoint" (the caller loads them: imported models)
+    encoder: str = "torchvision"            # or "maskrcnn-benchmark": that code's ResNet/anchor semantics
+    input_norm: str = "imagenet"            # "simvodis": the official trainer's input; "bgr255": maskrcnn-benchmark's own
     finetune_encoder: bool = False
     pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)  # released code; paper table: (7, 5, 3, 7)
     pose_level: str = "p2"                  # "p3": 4x fewer pose-branch MACs
@@ -59,21 +74,70 @@ def _load_state_dict(path: str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def detectron_cell_anchors(stride: int, size: int, ratios=(0.5, 1.0, 2.0)) -> torch.Tensor:
+    """Detectron's base anchors of one FPN level (the +1 pixel convention: a box [x1, x2] is x2 - x1 + 1
+    wide, centred on the stride cell's centre (stride - 1) / 2), in the order of the ratios (h / w)."""
+    centre = (stride - 1) / 2.0
+    ratios = np.asarray(ratios, dtype=np.float64)
+    ws = np.round(np.sqrt(stride * stride / ratios))   # np.round rounds half to even, as Detectron does
+    hs = np.round(ws * ratios)
+    ws, hs = ws * (size / stride), hs * (size / stride)
+    boxes = np.stack([centre - (ws - 1) / 2, centre - (hs - 1) / 2, centre + (ws - 1) / 2, centre + (hs - 1) / 2], 1)
+    return torch.from_numpy(boxes).float()
+
+
+def _benchmark_semantics(model: MaskRCNN) -> None:
+    """maskrcnn-benchmark's R-50 (RESNETS.STRIDE_IN_1X1): each stage's first block strides in its 1x1 conv,
+    torchvision's in its 3x3; the output sizes are the same, so only the strides move. Its RPN uses
+    Detectron's anchors (sizes 32..512 on strides 4..64), not torchvision's zero-centred ones."""
+    body = model.backbone.body
+    for name in ("layer2", "layer3", "layer4"):
+        first = getattr(body, name)[0]
+        first.conv1.stride, first.conv2.stride = first.conv2.stride, (1, 1)
+    model.rpn.anchor_generator.cell_anchors = [
+        detectron_cell_anchors(stride, size) for stride, size in zip((4, 8, 16, 32, 64), (32, 64, 128, 256, 512))]
+
+
 def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
-                   weights: str = "coco") -> MaskRCNN:
-    """Mask R-CNN with FrozenBatchNorm (the layout of torchvision's COCO checkpoint)."""
-    fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None,
-                              norm_layer=FrozenBatchNorm2d, trainable_layers=5)
+                   weights: str = "coco", encoder: str = "torchvision") -> MaskRCNN:
+    """Mask R-CNN with FrozenBatchNorm (the layout of torchvision's COCO checkpoint); with
+    encoder="maskrcnn-benchmark" it computes as maskrcnn-benchmark's model of the same weights."""
+    if encoder not in ENCODERS:
+        raise UsageError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
+    # maskrcnn-benchmark's FrozenBatchNorm divides by sqrt(running_var) with no eps.
+    norm = functools.partial(FrozenBatchNorm2d, eps=0.0) if encoder == "maskrcnn-benchmark" else FrozenBatchNorm2d
+    fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm, trainable_layers=5)
     model = MaskRCNN(fpn, num_classes=91)
-    if not pretrained:
+    if encoder == "maskrcnn-benchmark":
+        _benchmark_semantics(model)
+    if not pretrained or weights == IN_CHECKPOINT:
         return model
     if weights == "coco":
         if backbone != "resnet50":
             raise UsageError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
                              "pass a state-dict path or pretrained=False")
         weights = coco_weights_path()
-    model.load_state_dict(_load_state_dict(weights))
+    model.load_state_dict(_weights_for(_load_state_dict(weights), weights, encoder))
     return model
+
+
+def _weights_for(state: dict, path: str, encoder: str) -> dict:
+    """The state dict of a weights file; one written by `import-weights maskrcnn-benchmark` says whose
+    semantics it has (model/official.py), and only a network of those semantics may load it."""
+    if "maskrcnn" not in state or "encoder" not in state:
+        return state  # a plain torchvision state dict
+    if state["encoder"] != encoder:
+        raise UsageError(f"{path} holds {state['encoder']} weights; build the network with "
+                         f"encoder={state['encoder']!r} (train: --encoder {state['encoder']})")
+    return state["maskrcnn"]
+
+
+def weights_encoder(path: str) -> str | None:
+    """The semantics a weights file declares (None: a plain state dict, torchvision's)."""
+    if path in ("coco", IN_CHECKPOINT) or not os.path.isfile(path):
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    return state.get("encoder") if isinstance(state, dict) and "maskrcnn" in state else None
 
 
 class _Pad(nn.Module):
@@ -85,7 +149,9 @@ class _Pad(nn.Module):
 
 
 def _conv_block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(_Pad(), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout), nn.ELU(inplace=True))
+    # BatchNorm as the official decoder has it (eps 1e-3, momentum 0.01), not PyTorch's defaults.
+    return nn.Sequential(_Pad(), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+                         nn.ELU(inplace=True))
 
 
 def _disp_head(cin: int) -> nn.Sequential:
@@ -117,34 +183,48 @@ class PoseBranch(nn.Module):
 
 
 class DepthBranch(nn.Module):
-    """Decoder P6 -> P2 with lateral convs, nearest upsampling and concatenation."""
+    """The official depth decoder. Every level P6..P2 gets a lateral conv 256 -> 128 (`lateral[i]` for
+    FPN_LEVELS[i]; official conv5..conv1); the running feature, with that level's lateral concatenated in
+    front of it, is upsampled (nearest) to the next level's size and convolved (`up[0..4]`, official
+    deconv1..5: 128 -> 128 from P6, then 256 -> 128, the last 256 -> 64 at the frame's size); a sigmoid
+    head makes the disparity. With `scales=4` heads on the 128-channel features after up[3], up[2], up[1]
+    give 1/2, 1/4, 1/8 of the frame (official depth_pred1..3)."""
 
     def __init__(self, channels: int = 256, scales: int = 1):
         super().__init__()
         self.scales = scales
         self.lateral = nn.ModuleList(_conv_block(channels, 128) for _ in FPN_LEVELS)
-        # upconv[i] lifts the running feature to level i (P5..P2); first input is P6's lateral.
-        self.upconv = nn.ModuleList(_conv_block(128 if i == 3 else 256, 128) for i in range(4))
-        self.final = _conv_block(256, 32)
-        self.head = _disp_head(32)
-        # Extra heads at P2, P3, P4 resolution = 1/2, 1/4, 1/8 of the (non-upsampled) frame.
-        self.extra = nn.ModuleList(_disp_head(256) for _ in range(scales - 1))
+        self.up = nn.ModuleList(_conv_block(128 if i == 0 else 256, 64 if i == 4 else 128) for i in range(5))
+        self.head = _disp_head(64)
+        self.extra = nn.ModuleList(_disp_head(128) for _ in range(scales - 1))
 
     def forward(self, feats: dict, size: tuple[int, int]) -> list[torch.Tensor]:
         """feats: FPN levels of the centre frame; size: output (H, W). Returns disparities
         full resolution first, then 1/2, 1/4, 1/8 when scales == 4."""
+        # Upsampling to the next level's size is the official x2 wherever sizes halve exactly (frames a
+        # multiple of 32 at upsample 2) and still fits the levels together where they do not.
+        targets = [feats[FPN_LEVELS[i]].shape[-2:] for i in (3, 2, 1, 0)] + [size]
         x = self.lateral[4](feats["pool"])
-        per_level = {}
-        for i in (3, 2, 1, 0):
-            lat = self.lateral[i](feats[FPN_LEVELS[i]])
-            x = self.upconv[i](F.interpolate(x, size=lat.shape[-2:], mode="nearest"))
-            x = torch.cat([x, lat], 1)
-            per_level[i] = x
-        x = self.final(F.interpolate(x, size=size, mode="nearest"))
+        per_step = []
+        for step, level in enumerate((None, 3, 2, 1, 0)):
+            if level is not None:
+                x = torch.cat([self.lateral[level](feats[FPN_LEVELS[level]]), x], 1)
+            x = self.up[step](F.interpolate(x, size=tuple(targets[step]), mode="nearest"))
+            per_step.append(x)
         disps = [self.head(x)]
         for s, head in enumerate(self.extra):
-            disps.append(head(per_level[s]))
+            disps.append(head(per_step[3 - s]))  # after up[3]: 1/2 of the frame; up[2]: 1/4; up[1]: 1/8
         return disps
+
+
+def _pil_bilinear(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """Bilinear upsampling of 0..255 images as PIL's Image.resize does it on uint8 (the official
+    trainer's transforms.Resize): a pass along the width, rounded to integers, then along the height,
+    rounded again. Its triangle weights for upsampling are align_corners=False's."""
+    h, w = x.shape[-2:]
+    size = (round(h * scale), round(w * scale))
+    x = torch.floor(F.interpolate(x, size=(h, size[1]), mode="bilinear", align_corners=False) + 0.5)
+    return torch.floor(F.interpolate(x, size=size, mode="bilinear", align_corners=False) + 0.5).clamp_(0, 255)
 
 
 class SimVODIS(nn.Module):
@@ -154,18 +234,22 @@ class SimVODIS(nn.Module):
             raise UsageError("pose_level must be 'p2' or 'p3'")
         if cfg.scales not in (1, 4):
             raise UsageError("scales must be 1 or 4")
+        if cfg.input_norm not in INPUT_NORMS:
+            raise UsageError(f"input_norm must be one of {', '.join(INPUT_NORMS)}, got {cfg.input_norm!r}")
         self.cfg = cfg
-        self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights)
+        self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights, cfg.encoder)
         self.maskrcnn.requires_grad_(False)
         if cfg.finetune_encoder:
             self.maskrcnn.backbone.requires_grad_(True)
         channels = self.maskrcnn.backbone.out_channels
         self.pose = PoseBranch(cfg.pose_kernels, channels)
         self.depth = DepthBranch(channels, cfg.scales)
-        self.register_buffer("mean", torch.tensor(self.maskrcnn.transform.image_mean).view(1, 3, 1, 1),
-                             persistent=False)
-        self.register_buffer("std", torch.tensor(self.maskrcnn.transform.image_std).view(1, 3, 1, 1),
-                             persistent=False)
+        if cfg.input_norm == "imagenet":
+            mean, std = self.maskrcnn.transform.image_mean, self.maskrcnn.transform.image_std
+        else:
+            mean, std = CAFFE_BGR_MEAN, (1.0, 1.0, 1.0)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         self.train()
 
     def train(self, mode: bool = True):
@@ -177,10 +261,18 @@ class SimVODIS(nn.Module):
         return self
 
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 (..., 3, H, W) -> normalised float (N, 3, sH, sW), leading dimensions flattened in order."""
-        x = frames.reshape(-1, *frames.shape[-3:]).float() / 255.0
-        x = F.interpolate(x, scale_factor=self.cfg.upsample, mode="bilinear", align_corners=False)
-        return (x - self.mean) / self.std
+        """uint8 (..., 3, H, W) -> normalised float (N, 3, sH, sW), leading dimensions flattened in order.
+        imagenet: RGB on [0, 1], torchvision's mean/std. simvodis: the official trainer's input, RGB on
+        0..255 with the BGR means subtracted channel by channel (its "to_bgr" only multiplies by 255),
+        upsampled as PIL does it on uint8. bgr255: maskrcnn-benchmark's own, the channels flipped to BGR."""
+        x = frames.reshape(-1, *frames.shape[-3:]).float()
+        if self.cfg.input_norm == "imagenet":
+            x = F.interpolate(x / 255.0, scale_factor=self.cfg.upsample, mode="bilinear", align_corners=False)
+            return (x - self.mean) / self.std
+        x = _pil_bilinear(x, self.cfg.upsample)
+        if self.cfg.input_norm == "bgr255":
+            x = x.flip(1)
+        return x - self.mean
 
     def encode_frames(self, frames: torch.Tensor) -> tuple[OrderedDict, torch.Tensor]:
         """The frozen backbone on single frames: uint8 (N, 3, H, W) -> FPN levels (N, C, h, w) and the

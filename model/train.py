@@ -92,6 +92,8 @@ class TrainConfig:
     backbone: str = "resnet50"
     pretrained: bool = True
     maskrcnn_weights: str = "coco"
+    encoder: str = "torchvision"
+    input_norm: str = "imagenet"
     finetune_encoder: bool = False
     pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)
     pose_level: str = "p2"
@@ -106,8 +108,8 @@ class TrainConfig:
 
     def model_config(self) -> ModelConfig:
         return ModelConfig(backbone=self.backbone, pretrained=self.pretrained,
-                           maskrcnn_weights=self.maskrcnn_weights,
-                           finetune_encoder=self.finetune_encoder,
+                           maskrcnn_weights=self.maskrcnn_weights, encoder=self.encoder,
+                           input_norm=self.input_norm, finetune_encoder=self.finetune_encoder,
                            pose_kernels=tuple(self.pose_kernels), pose_level=self.pose_level,
                            scales=self.scales, min_depth=self.min_depth, max_depth=self.max_depth)
 
