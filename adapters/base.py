@@ -111,6 +111,9 @@ class SequenceSource:
     default_split: str | None = None  # split of every frame no list names (None: the user's --split)
     depth_full_size: tuple[int, int] | None = None  # (W, H) when frames carry native `depth_full`
     extra_depth_sizes: dict[str, tuple[int, int]] = field(default_factory=dict)  # name -> (W, H), as depth_full_size
+    # extra_depth arrays stored as float32 metres, not uint16 steps: a protocol's ground truth that rounding to the
+    # steps would change (the Eigen split's: velodyne distances rounded to 1/256 m flip pixels at δ thresholds)
+    exact_depth: frozenset[str] = frozenset()
     sequential: bool = False  # True: frames must be read in order through `read_iter` (video)
     stills: bool = False  # True: unrelated still images (Make3D, NYU labeled); no triplets are formed
     read_iter: Callable[[list[FrameRef]], Iterator[FrameData]] | None = None

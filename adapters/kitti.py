@@ -29,7 +29,7 @@ from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "kitti"
-VERSION = "3"  # 2: depth_eigen; 3: scene facts (test_scene)
+VERSION = "4"  # 2: depth_eigen; 3: scene facts (test_scene); 4: depth_eigen float32 (lossless)
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
@@ -268,6 +268,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         depth_full_size=size if velo_P is not None else None,
         extra_depth_sizes={**({"depth_eigen": size} if velo_P is not None else {}),
                            **({"depth_annotated": size} if has_annotated else {})},
+        exact_depth=frozenset({"depth_eigen"}),
         extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=test_scene(drive.name))
 
 

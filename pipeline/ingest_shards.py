@@ -118,7 +118,7 @@ def _resume_or_create(root: zarr.Group, target: Folder, job: Pending, norm: Norm
     if src.name in root:
         del root[src.name]
     group = store.create_sequence(root, src.name, len(src.frames), options.size, src.has_depth, scale,
-                                  src.depth_full_size, src.extra_depth_sizes)
+                                  src.depth_full_size, src.extra_depth_sizes, src.exact_depth)
     return group, {}
 
 
@@ -221,7 +221,7 @@ def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tupl
         shapes["depth"] = ((H, W), np.uint16)
     native = {"depth_full": src.depth_full_size} if src.depth_full_size is not None else {}
     for name, (w, h) in {**native, **src.extra_depth_sizes}.items():
-        shapes[name] = ((h, w), np.uint16)
+        shapes[name] = ((h, w), np.float32 if name in src.exact_depth else np.uint16)
     return shapes
 
 
@@ -235,7 +235,8 @@ def stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: 
     native = {"depth_full": (src.depth_full_size, item.depth_full)} if src.depth_full_size is not None else {}
     native.update({name: (size, item.extra_depth.get(name)) for name, size in src.extra_depth_sizes.items()})
     for name, (size, depth) in native.items():
-        out[name] = store.quantize(depth, size[::-1], scale)
+        out[name] = (store.exact(depth, size[::-1]) if name in src.exact_depth else
+                     store.quantize(depth, size[::-1], scale))
     return out
 
 

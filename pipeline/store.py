@@ -30,8 +30,9 @@ def depth_scale(environment: str) -> float:
 
 def create_sequence(root: zarr.Group, name: str, capacity: int, size: tuple[int, int], has_depth: bool,
                     depth_scale: float, full_size: tuple[int, int] | None = None,
-                    extra_sizes: dict[str, tuple[int, int]] | None = None) -> zarr.Group:
-    """An empty sequence group with per-frame arrays for `capacity` frames (cut to size by finish_sequence)."""
+                    extra_sizes: dict[str, tuple[int, int]] | None = None, exact: Iterable[str] = ()) -> zarr.Group:
+    """An empty sequence group with per-frame arrays for `capacity` frames (cut to size by finish_sequence);
+    the extra arrays named in `exact` hold float32 metres (no `scale`), the others uint16 steps."""
     W, H = size
     group = root.create_group(name, overwrite=True)
     cap = max(capacity, 1)
@@ -42,7 +43,10 @@ def create_sequence(root: zarr.Group, name: str, capacity: int, size: tuple[int,
         fw, fh = full_size
         _create(group, "depth_full", (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
     for extra, (fw, fh) in (extra_sizes or {}).items():  # further native ground truths, laid out as depth_full
-        _create(group, extra, (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
+        if extra in exact:
+            _create(group, extra, (cap, fh, fw), "float32", {"unit": "m", "size": [fw, fh]})
+        else:
+            _create(group, extra, (cap, fh, fw), "uint16", {"scale": depth_scale, "unit": "m", "size": [fw, fh]})
     return group
 
 
@@ -65,6 +69,15 @@ def quantize(depth: np.ndarray | None, shape: tuple[int, int], scale: float) -> 
     steps = np.rint(np.asarray(depth, np.float32) * np.float32(1.0 / scale))
     steps[~((steps >= 0) & (steps <= 65535))] = 0  # also catches NaN and inf
     return steps.astype(np.uint16)
+
+
+def exact(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+    """Metres as float32, unrounded; missing, non-finite or negative depth becomes 0 (unknown)."""
+    if depth is None:
+        return np.zeros(shape, np.float32)
+    out = np.array(depth, np.float32)
+    out[~(out >= 0) | ~np.isfinite(out)] = 0
+    return out
 
 
 @dataclass
@@ -189,4 +202,6 @@ def read_depth(group: zarr.Group, index, name: str = "depth") -> np.ndarray:
     from simvodis_data.pipeline import verify  # checked reads (never fill values); verify imports this module
 
     arr = group[name]
+    if arr.dtype == np.float32:  # stored in metres (`exact`)
+        return verify.read(group, name, index)
     return (verify.read(group, name, index).astype(np.float32) * np.float32(arr.attrs["scale"])).astype(np.float32)

@@ -86,7 +86,8 @@ def _group(data: Path, dataset: str, sequence: str) -> zarr.Group:
 
 
 def _stored(group: zarr.Group, name: str) -> np.ndarray:
-    return group[name][:].astype(np.float64) * group[name].attrs["scale"]
+    scale = group[name].attrs.get("scale", 1.0)  # float32 arrays hold metres (depth_eigen)
+    return group[name][:].astype(np.float64) * scale
 
 
 def _disparity(depth: np.ndarray) -> np.ndarray:
@@ -190,7 +191,7 @@ def test_stored_eigen_ground_truth_of_a_generated_drive(raw, data):
         if frame % 3 == 0:  # the Eigen test frames of the drive below 16: 0, 3, ..., 15
             scan = np.fromfile(drive / "velodyne_points" / "data" / f"{frame:010d}.bin", "<f4").reshape(-1, 4)
             ref = reference_depth_map(raw["kitti"] / "2011_09_26", scan)
-            np.testing.assert_array_equal(stored[frame], np.round(ref.astype(np.float64) * 256) / 256)
+            np.testing.assert_array_equal(stored[frame], ref)  # float32 as monodepth2's export keeps it
         else:
             assert not stored[frame].any()
     full = _stored(group, "depth_full")
