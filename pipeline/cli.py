@@ -6,12 +6,25 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+from typer.core import TyperOption
 
 from simvodis_data.pipeline.errors import InputError, UsageError
 from simvodis_data.pipeline.ingest_cli import group as ingest_group
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# Subcommands inherit the help option names from this context, so -h works on every command.
+HELP = {"help_option_names": ["-h", "--help"]}
+app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings=HELP,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
+
+_type_label = TyperOption.display_type_rich
+
+
+def _flag_label(self: TyperOption, ctx: typer.Context) -> str | None:
+    """Typer labels every flag `<bool>` in the help, which reads as if the flag took a value: flags get no label."""
+    return None if self.is_flag else _type_label(self, ctx)
+
+
+TyperOption.display_type_rich = _flag_label
 
 # Only the project's input errors (pipeline/errors.py) become one line and exit code 2: any other exception is a
 # bug and keeps its traceback (exit code 1).
@@ -67,10 +80,9 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str
                          storage_options=_storage_options(storage_options))
     except USER_ERRORS as exc:
         fail(exc)
-    c = summary["counts"]
-    typer.echo(f"{dataset_dir(out, dataset)}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets; "
-               f"dropped {c['dropped_static']} static and {c.get('dropped_duplicate', 0)} repeated-frame triplets, "
-               f"skipped {c['skipped_frames']} bad frames")
+    from simvodis_data.pipeline.inspect import counts_line
+
+    typer.echo(f"{dataset_dir(out, dataset)}: {counts_line(summary['counts'])}")
 
 
 app.add_typer(ingest_group(run_ingest), name="ingest")
@@ -92,7 +104,7 @@ def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> fo
 
 @app.command(context_settings={"help_option_names": ["-h", "--help"]})
 def mix(
-    variant: Optional[str] = typer.Option(None, help="A shipped variant: k, o (outdoor), r (RGB-D), i (indoor), a (all)."),
+    variant: Optional[str] = typer.Option(None, help="A shipped variant: k (KITTI), o (outdoor: KITTI + Malaga), r (RGB-D: TUM RGB-D), i (indoor: ScanNet + NYU + TUM), a (all five)."),
     recipe: Optional[Path] = typer.Option(None, help="A recipe TOML file (datasets, sequences, weights)."),
     data: str = typer.Option("data", "--data", help="DATA folder (or fsspec URL) holding DATA/<dataset>/ stores."),
     out: str = typer.Option(..., "--out", help="Mix folder (or fsspec URL) to write."),
@@ -100,7 +112,7 @@ def mix(
     split: str = typer.Option("train", help="train, or val for the validation mix."),
     size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to resize every source to (K follows)."),
     workers: int = typer.Option(2, help="Workers of the local Dask cluster (or threads)."),
-    scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: README, where work runs)."),
+    scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: a local cluster of --workers processes when --workers is above 1, else threads in this process)."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
     shard_triplets: int = typer.Option(32, help="Triplets per shard file."),
     overwrite: bool = typer.Option(False, help="Replace a complete mix at --out."),
@@ -140,7 +152,7 @@ def verify_command(
         report = verify(path, _storage_options(storage_options), progress=not quiet)
     except USER_ERRORS as exc:
         fail(exc)
-    for line in report.problems:
+    for line in report.problems + report.notes:
         typer.echo(line, err=True)
     typer.echo(report.summary())
     if not report.ok:
@@ -156,18 +168,21 @@ def train(
     epochs: int = typer.Option(25, help="Epochs (the paper's 25)."),
     batch_size: int = typer.Option(4, help="Triplets per step and process."),
     lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: x0.1 every 15 epochs)."),
-    max_steps: Optional[int] = typer.Option(None, help="Stop after this many steps (short runs)."),
+    max_steps: Optional[int] = typer.Option(None, min=0, help="Stop after this many steps (short runs); 0 saves the initialised network (an untrained baseline with the run's seed)."),
     checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
     log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
     seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
     workers: int = typer.Option(2, help="DataLoader worker processes per training process."),
     device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
     backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (only for fast tests: random weights, no COCO weights exist for it)."),
-    maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path."),
+    maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path (also one of `import-weights maskrcnn-benchmark`)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights and network (a run's, or an imported release: `import-weights`)."),
+    encoder: Optional[str] = typer.Option(None, help="Mask R-CNN semantics: torchvision or maskrcnn-benchmark (default: what --maskrcnn-weights holds)."),
+    input_norm: Optional[str] = typer.Option(None, help="Encoder input: imagenet (torchvision's weights), simvodis (the official trainer's; default for maskrcnn-benchmark's) or bgr255 (maskrcnn-benchmark's own)."),
     no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
     finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
     pose_level: str = typer.Option("p2", help="FPN level of the pose branch: p2 (the paper) or p3 (cheaper)."),
-    pose_kernels: str = typer.Option("7,5,5,3", help="Pose branch kernel sizes (the paper's table: 7,5,3,7)."),
+    pose_kernels: str = typer.Option("7,5,5,3", help="Pose branch kernel sizes. The default is what SimVODIS's released code uses; the paper's architecture table lists 7,5,3,7."),
     scales: int = typer.Option(1, help="Loss scales: 1 (the paper) or 4 (ablation)."),
     no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
     no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
@@ -178,6 +193,9 @@ def train(
     """Train SimVODIS from a mix (CPU or CUDA; DDP under torchrun)."""
     import json
 
+    if resume is None and (not mix or not out):  # before torch is imported: the error comes at once
+        fail(UsageError("give --mix MIX and --out RUN (or --resume RUN)"))
+    from simvodis_data.model.official import network_fields
     from simvodis_data.model.train import Stopped, TrainConfig
     from simvodis_data.pipeline.training import load_run, train_from_mix
 
@@ -187,8 +205,6 @@ def train(
                 resume, run_dir=str(resume.expanduser()), resume=True, progress=not quiet, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every)
         else:
-            if not mix or not out:
-                raise UsageError("give --mix MIX and --out RUN (or --resume RUN)")
             kernels = tuple(int(k) for k in pose_kernels.split(","))
             if len(kernels) != 4:
                 raise UsageError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
@@ -197,7 +213,8 @@ def train(
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level, scales=scales,
-                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
+                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet,
+                **network_fields(init, maskrcnn_weights, encoder, input_norm))
         result = train_from_mix(mix_path, config, val_path, workers=workers,
                                 storage_options=json.loads(storage_options) if storage_options else None)
     except USER_ERRORS as exc:
@@ -207,6 +224,29 @@ def train(
         raise typer.Exit(128 + stop.signum)
     typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
                f"checkpoint {result['checkpoint']}")
+
+
+@app.command(name="import-weights")
+def import_weights(
+    kind: str = typer.Argument(..., help="simvodis (a folder of encoder.pth, depth.pth, pose.pth) or maskrcnn-benchmark (its COCO .pth)."),
+    source: Path = typer.Argument(..., help="The release folder, or the maskrcnn-benchmark checkpoint file."),
+    out: Path = typer.Option(..., "--out", help="simvodis: the checkpoint to write (eval, infer, train --init); maskrcnn-benchmark: the weights file (train --maskrcnn-weights)."),
+) -> None:
+    """Import the official SimVODIS release or maskrcnn-benchmark's COCO Mask R-CNN, weight for weight."""
+    from simvodis_data.model.official import import_maskrcnn_benchmark, import_simvodis
+
+    try:
+        if kind == "simvodis":
+            summary = import_simvodis(source, out)
+            typer.echo(f"{out}: {summary['tensors']} tensors of the SimVODIS release, trained at "
+                       f"{summary['size'][0]}x{summary['size'][1]}; use it with --checkpoint or train --init")
+        elif kind == "maskrcnn-benchmark":
+            summary = import_maskrcnn_benchmark(source, out)
+            typer.echo(f"{out}: {summary['tensors']} Mask R-CNN tensors; use it with train --maskrcnn-weights")
+        else:
+            raise UsageError(f"import-weights: KIND is simvodis or maskrcnn-benchmark, got {kind!r}")
+    except USER_ERRORS as exc:
+        fail(exc)
 
 
 @app.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -220,9 +260,9 @@ def infer(
     calib: Optional[Path] = typer.Option(None, help="Video/folder: OpenCV YAML/XML or JSON calibration file."),
     fov: Optional[float] = typer.Option(None, help="Video/folder: horizontal field of view in degrees (approximate K)."),
     fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
-    triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default by --environment, or the store's)."),
-    environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor (the default triplet step)."),
-    size: Optional[str] = typer.Option(None, help="Video/folder: WIDTHxHEIGHT the network sees (default 640x192)."),
+    triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the run's, else by --environment, or the store's)."),
+    environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor (sets the default triplet step; default: the run's, else outdoor)."),
+    size: Optional[str] = typer.Option(None, help="Video/folder: WIDTHxHEIGHT the network sees (default: the size the run trained on, else 640x192)."),
     fit: str = typer.Option("crop", help="Video/folder: crop (centre-crop to the aspect, then resize) or resize."),
     score: float = typer.Option(0.7, help="Keep detections scoring at least this."),
     max_detections: int = typer.Option(100, help="At most this many detections per frame (the best scoring)."),
@@ -233,7 +273,7 @@ def infer(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Camera trajectory, depth, boxes, classes and masks of a video in one pass of a trained SimVODIS."""
-    from simvodis_data.pipeline.infer import InferOptions, infer as run_infer
+    from simvodis_data.pipeline.infer_plan import InferOptions, plan
     from simvodis_data.pipeline.normalize import parse_size
 
     try:
@@ -242,7 +282,11 @@ def infer(
                                size=parse_size(size) if size else None, camera=camera, score=score,
                                max_detections=max_detections, device=device, batch_size=batch_size, rerun=rerun,
                                overwrite=overwrite, progress=not quiet)
-        summary = run_infer(source, out, options)
+        # every usage error before torch and the model are imported (seconds on a small machine)
+        prepared = plan(source, out, options, warn=lambda line: typer.echo(line, err=True))
+        from simvodis_data.pipeline.infer import infer as run_infer
+
+        summary = run_infer(source, out, options, prepared=prepared)
     except USER_ERRORS as exc:
         fail(exc)
     typer.echo(f"{out}: {summary['frames']} frames ({summary['triplets']} triplets), {summary['detections']} "
@@ -250,12 +294,14 @@ def infer(
 
 
 @app.command()
-def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo in (default: a temporary one)."),
+def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo in (default: a temporary one, removed at the end unless --keep)."),
+         keep: bool = typer.Option(False, "--keep", help="Keep the temporary folder (its path is printed)."),
          frames: int = typer.Option(48, help="Frames of the generated sequence.")) -> None:
-    """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train, eval."""
+    """Run the whole pipeline on a generated TUM-format sequence (no download): ingest, inspect, mix, stream, train,
+    eval, then infer on a generated video clip."""
     from simvodis_data.pipeline.demo import run_demo
 
-    run_demo(out, frames, echo=typer.echo)
+    run_demo(out, frames, echo=typer.echo, keep=keep)
 
 
 # `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)

@@ -7,6 +7,7 @@ of the room and run the trained network over it with `infer`.
 """
 from __future__ import annotations
 
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -20,10 +21,26 @@ from simvodis_data.pipeline.scenegen.tum import write_tum
 DEMO_SIZE = (320, 96)
 
 
-def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print) -> Path:
-    """Generate, ingest, inspect, mix, stream, train, evaluate and infer; returns the demo folder."""
-    root = Path(out) if out else Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
-    echo(f"demo folder: {root}")
+def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print,
+             keep: bool = False) -> Path:
+    """Generate, ingest, inspect, mix, stream, train, evaluate and infer; returns the demo folder. Without `out`
+    the demo runs in a temporary folder, removed at the end (also after an error or Ctrl-C) unless `keep`."""
+    if out is not None:
+        return _stages(Path(out), frames, steps, echo)
+    root = Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
+    try:
+        return _stages(root, frames, steps, echo)
+    finally:
+        if keep:
+            echo(f"kept the demo folder {root}")
+        else:
+            # a demo is some hundred MB: left in the temp folder, every run would add to it
+            shutil.rmtree(root, ignore_errors=True)
+            echo(f"removed the demo folder {root} (--keep or --out DIR keeps it)")
+
+
+def _stages(root: Path, frames: int, steps: int, echo: Callable[[str], None]) -> Path:
+    echo(f"demo folder: {root} (every output below is in it)")
     echo(f"[1/7] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
     seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
     echo("[2/7] ingest tum")

@@ -12,13 +12,11 @@ an interrupted run leaves no OUT, and the next run starts OUT.partial afresh.
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import shutil
 import time
 from collections import defaultdict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -31,12 +29,12 @@ from simvodis_data.model.network import SimVODIS
 from simvodis_data.model.train import pick_device
 from simvodis_data.pipeline import durable
 from simvodis_data.pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
-from simvodis_data.pipeline.infer_source import Source, open_source
+from simvodis_data.pipeline.infer_plan import TOOL, InferOptions, Plan, plan
+from simvodis_data.pipeline.infer_source import Source
 from simvodis_data.pipeline.trajectory import chain_camera_to_world, steps_from_triplets
 from simvodis_data.pipeline.triplets import GAP_TOLERANCE
-from simvodis_data.pipeline.errors import ExistingOutput, MissingExtra, UsageError
+from simvodis_data.pipeline.errors import UsageError
 
-TOOL = "simvodis-data infer"
 MARKER = ".simvodis-infer"  # in OUT.partial: the folder is infer's own, so a rerun may remove it
 PARTS = ("read", "backbone", "depth", "pose", "detection", "waiting_for_writer")
 
@@ -44,24 +42,6 @@ PARTS = ("read", "backbone", "depth", "pose", "detection", "waiting_for_writer")
 # indices (M, 3) -> T (M, 2, 4, 4) = [T_prev_centre, T_next_centre]. The network's pose branch by default;
 # tests put the ground truth here.
 PoseHead = Callable[[torch.Tensor, np.ndarray], "torch.Tensor | np.ndarray"]
-
-
-@dataclass
-class InferOptions:
-    run: str | Path | None = None  # a run folder (its last checkpoint), or
-    checkpoint: str | Path | None = None  # a checkpoint file
-    sequence: str | None = None  # the sequence of an ingested DATA/<dataset>
-    size: tuple[int, int] | None = None  # stored W, H for videos and folders (default 640x192)
-    fit: str = "crop"
-    triplet_dt: float | None = None  # seconds (default: by --environment, or the store's step)
-    camera: dict = field(default_factory=dict)  # intrinsics, calib, fov, fps, environment: as ingest video|folder
-    score: float = 0.7  # detections below this score are dropped (SimVODIS's demo threshold)
-    max_detections: int = 100  # per frame (Mask R-CNN's own default)
-    device: str = "auto"
-    batch_size: int = 4  # frames per backbone call
-    rerun: str | Path | None = None  # also write a Rerun recording here
-    overwrite: bool = False
-    progress: bool = True
 
 
 class Timer:
@@ -129,23 +109,16 @@ class FeatureWindow:
 
 
 def infer(source: str | Path, out: str | Path, options: InferOptions | None = None,
-          pose_head: PoseHead | None = None) -> dict:
+          pose_head: PoseHead | None = None, prepared: Plan | None = None) -> dict:
     """Run a trained SimVODIS over SOURCE (video file, image folder or DATA/<dataset>) and write OUT; returns
-    summary.json's content. Bad input raises InputError (or ValueError) before anything is written."""
+    summary.json's content. Bad input raises InputError (or ValueError) before anything is written. `prepared`:
+    the infer_plan.plan of the same arguments, when the caller checked them before importing this module."""
     options = options or InferOptions()
-    _check_options(options)
-    out = Path(out).expanduser()
-    partial = out.with_name(out.name + ".partial")
-    _refuse_existing(out, options.overwrite)
-    rerun = None if options.rerun is None else Path(options.rerun).expanduser()
-    if rerun is not None:
-        _refuse_existing_file(rerun, options.overwrite)
-        _import_rerun()
-    src = open_source(source, options.sequence, options.size, options.fit, options.camera)
-    if src.path.resolve().is_relative_to(out.resolve()):
-        raise UsageError(f"{src.path}: lies inside the output folder {out}; give another --out")
-    dt = float(options.triplet_dt) if options.triplet_dt is not None else src.default_dt
-    rows = src.sample(dt)
+    planned = plan(source, out, options) if prepared is None else prepared
+    if str(options.device).startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {options.device}: no CUDA device here")
+    out, partial, rerun, src, rows, dt = (planned.out, planned.partial, planned.rerun, planned.source, planned.rows,
+                                          planned.dt)
     trained = load_trained(find_checkpoint(options.run, options.checkpoint), pick_device(options.device))
     heads = trained.model.maskrcnn.roi_heads
     heads.score_thresh, heads.detections_per_img = options.score, options.max_detections
@@ -153,7 +126,7 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
     outputs = None
     try:
         outputs = Outputs(partial, src, rows, _sampled_rate(src, rows), rerun)
-        summary = _run(trained, src, rows, dt, outputs, options, pose_head)
+        summary = _run(trained, src, rows, dt, outputs, options, pose_head, planned.trained_on)
     except BaseException:
         if outputs is not None:
             outputs.abort()
@@ -164,7 +137,7 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
 
 
 def _run(trained, src: Source, rows: np.ndarray, dt: float, outputs: Outputs, options: InferOptions,
-         pose_head: PoseHead | None) -> dict:
+         pose_head: PoseHead | None, trained_on: dict | None = None) -> dict:
     """The network over every sampled frame, the trajectory, and summary.json."""
     start = time.perf_counter()
     window = FeatureWindow(trained.model, src.size, pose_head)
@@ -186,8 +159,10 @@ def _run(trained, src: Source, rows: np.ndarray, dt: float, outputs: Outputs, op
     outputs.finish(poses)
     seconds = window.timer.seconds
     seconds["waiting_for_writer"] = outputs.writer.waited
-    return outputs.write_summary(_summary(trained, src, rows, dt, options, dict(seconds), outputs.writer.busy,
-                                          time.perf_counter() - start))
+    summary = _summary(trained, src, rows, dt, options, dict(seconds), outputs.writer.busy, time.perf_counter() - start)
+    # what the run trained on, the defaults of --size, --triplet-dt and --environment
+    return outputs.write_summary({**summary, "trained_on": {k: list(v) if isinstance(v, tuple) else v
+                                                            for k, v in (trained_on or {}).items()}})
 
 
 def _detections(det: dict) -> dict:
@@ -226,53 +201,6 @@ def _sampled_rate(src: Source, rows: np.ndarray) -> float:
     """Frames per second of source time: the preview plays at the recording's own pace."""
     span = float(src.timestamps[rows[-1]] - src.timestamps[rows[0]])
     return (len(rows) - 1) / span if span > 0 else 1.0
-
-
-def _check_options(options: InferOptions) -> None:
-    if options.batch_size < 1:
-        raise UsageError(f"--batch-size must be 1 or more, got {options.batch_size}")
-    if not 0.0 <= options.score <= 1.0:
-        raise UsageError(f"--score must be between 0 and 1, got {options.score}")
-    if options.max_detections < 1:
-        raise UsageError(f"max_detections must be 1 or more, got {options.max_detections}")
-    if options.device not in ("auto", "cpu") and not str(options.device).startswith("cuda"):
-        raise UsageError(f"--device must be auto, cpu or cuda[:N], got {options.device!r}")
-    if str(options.device).startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {options.device}: no CUDA device here")
-
-
-def _import_rerun() -> None:
-    try:
-        import rerun  # noqa: F401
-    except ImportError:
-        raise MissingExtra("--rerun needs rerun-sdk, the optional extra `rerun`: "
-                          "pip install 'simvodis-data[rerun]'") from None
-
-
-def _is_ours(out: Path) -> bool:
-    try:
-        return json.loads((out / "summary.json").read_text()).get("tool") == TOOL
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def _refuse_existing(out: Path, overwrite: bool) -> None:
-    """An existing OUT is kept unless --overwrite, and even then only one that infer wrote (or an empty folder)."""
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise UsageError(f"{out}: exists and is not a folder")
-    if not overwrite:
-        raise ExistingOutput(out, "already exists; pass --overwrite to replace it")
-    if any(out.iterdir()) and not _is_ours(out):
-        raise UsageError(f"{out}: holds files infer did not write; move them away or give another --out")
-
-
-def _refuse_existing_file(path: Path, overwrite: bool) -> None:
-    if path.exists() and not overwrite:
-        raise ExistingOutput(path, "already exists; pass --overwrite to replace it")
-    if path.is_dir():
-        raise UsageError(f"{path}: is a folder; --rerun wants a file name (FILE.rrd)")
 
 
 def _fresh_partial(partial: Path) -> None:

@@ -45,7 +45,7 @@ def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspe
             allow_no_triplets: bool = typer.Option(False, help="Succeed even when no triplet is formed (a frames-only store, e.g. for depth evaluation)."),
             overwrite: bool = typer.Option(False, help="Replace a complete store at the target."),
             workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers)."),
-            scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: README, where work runs)."),
+            scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: a local cluster of --workers processes when there are several sequences and --workers is above 1, else threads in this process)."),
             sequences: Optional[str] = typer.Option(None, help="Comma-separated sequence names to ingest (default: all)."),
             storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for a URL --out."),
             quiet: bool = typer.Option(False, "--quiet", help="No progress bar.")) -> None:

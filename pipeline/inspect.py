@@ -125,17 +125,26 @@ def motion_histogram(path: str | Path, out: str | Path | None = None) -> Path | 
     return out
 
 
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def counts_line(c: dict) -> str:
+    """ingest.json's counts in the one wording `ingest` and `inspect` both print."""
+    return (f"{plural(c['sequences'], 'sequence')}, {plural(c['frames'], 'frame')}, {plural(c['triplets'], 'triplet')}; "
+            f"dropped {c['dropped_static']} static and {c.get('dropped_duplicate', 0)} repeated-frame triplets, "
+            f"skipped {plural(c['skipped_frames'], 'unreadable frame')}")
+
+
 def inspect_dataset(path: str | Path) -> str:
     """The text `simvodis-data inspect` prints for a dataset folder (and the preview it writes)."""
     info = read_ingest_json(path)
     c = info["counts"]
-    head = (f"{info['dataset']}: {c['sequences']} sequences, {c['frames']} frames, {c['triplets']} triplets "
-            f"(dropped: {c['dropped_static']} static, {c['skipped_frames']} unreadable frames skipped)")
-    lines = [head, format_table(describe_dataset(path)), f"preview: {preview(path)}"]
+    lines = [f"{info['dataset']}: {counts_line(c)}", format_table(describe_dataset(path)), f"preview: {preview(path)}"]
     hist = motion_histogram(path)
     if hist is not None:
-        lines.append(f"motion histogram: {hist} ({c.get('dropped_duplicate', 0)} triplets with a repeated frame "
-                     f"dropped, not in it)")
+        lines.append(f"motion histogram: {hist} (the {c.get('dropped_duplicate', 0)} repeated-frame triplets are "
+                     f"not in it)")
     return "\n".join(lines)
 
 

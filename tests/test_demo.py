@@ -5,7 +5,10 @@ import json
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_the_demo_runs_every_stage_and_leaves_their_outputs(tmp_path):
     res = subprocess.run([sys.executable, "-m", "simvodis_data.pipeline.cli", "demo", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=900)
@@ -20,3 +23,41 @@ def test_the_demo_runs_every_stage_and_leaves_their_outputs(tmp_path):
         assert json.loads((tmp_path / "eval" / metrics / "metrics.json").read_text())
     assert (tmp_path / "infer" / "trajectory.tum").is_file() and (tmp_path / "infer" / "preview.mp4").is_file()
     assert not (tmp_path / "infer.partial").exists()
+
+
+def _fake_stages(seen: list, fail: bool = False):
+    def stages(root, frames, steps, echo):
+        (root / "output.bin").write_bytes(b"x" * 1024)
+        seen.append(root)
+        if fail:
+            raise KeyboardInterrupt
+        return root
+    return stages
+
+
+def test_the_temporary_demo_folder_is_removed_unless_kept(tmp_path, monkeypatch):
+    import tempfile
+
+    from simvodis_data.pipeline import demo
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    seen, lines = [], []
+    monkeypatch.setattr(demo, "_stages", _fake_stages(seen))
+    demo.run_demo(None, echo=lines.append)
+    assert not seen[-1].exists() and str(seen[-1]) in lines[-1]
+    demo.run_demo(None, echo=lines.append, keep=True)
+    assert (seen[-1] / "output.bin").is_file() and str(seen[-1]) in lines[-1]
+    monkeypatch.setattr(demo, "_stages", _fake_stages(seen, fail=True))
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C half way: the folder goes too
+        demo.run_demo(None, echo=lines.append)
+    assert not seen[-1].exists()
+
+
+def test_a_given_demo_folder_is_kept(tmp_path, monkeypatch):
+    from simvodis_data.pipeline import demo
+
+    seen = []
+    monkeypatch.setattr(demo, "_stages", _fake_stages(seen))
+    (tmp_path / "mine").mkdir()
+    demo.run_demo(tmp_path / "mine", echo=lambda line: None)
+    assert (tmp_path / "mine" / "output.bin").is_file()

@@ -412,7 +412,7 @@ def test_cli_ingest_and_inspect_with_histogram(clip, clip_files, tmp_path):
     res = runner.invoke(app, ["ingest", "video", str(clip_files["video"]), "--intrinsics", intrinsics_arg(clip.K),
                               "--environment", "indoor", "--size", "192x96", "--out", str(out), "--quiet"])
     assert res.exit_code == 0, res.output
-    assert "1 sequences, 71 frames" in res.output
+    assert "1 sequence, 71 frames" in res.output
     res = runner.invoke(app, ["inspect", str(out / "video")])
     assert res.exit_code == 0, res.output
     assert "motion histogram:" in res.output

@@ -20,11 +20,11 @@ def _fail(exc: InputError) -> None:
 
 
 def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, device: str, batch_size: int):
-    from simvodis_data.pipeline.evaluate.predict import Predictor
-
     given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
     if given != 1:
         raise UsageError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
+    from simvodis_data.pipeline.evaluate.predict import Predictor  # after the check: it imports torch
+
     return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
 
 

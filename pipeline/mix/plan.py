@@ -17,6 +17,9 @@ from simvodis_data.pipeline.normalize import make_plan, transform_K
 from simvodis_data.pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
 SPLITS = ("train", "val")
+VAL_HINT = ("; val frames are those a split list in manifests/splits/ names val (KITTI's eigen_zhou, SimVODIS's TUM "
+            "RGB-D and Malaga lists) or those of an ingest with --split val (for sequences no list names: "
+            "`simvodis-data ingest tum SEQUENCE --split val --out DATA`)")
 COLUMNS = ["sequence", "prev", "center", "next", "split", "environment"]
 CHECKED_META = pd.DataFrame({"entry": pd.Series(dtype="int64"), "dataset": pd.Series(dtype="object"),
                              "sequence": pd.Series(dtype="object"), "prev": pd.Series(dtype="int64"),
@@ -78,7 +81,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
         raise guard.refuse(label, live, counts)
     ordered = _weighted_order(recipe, checked, per_seq, order_salt)
     if len(ordered) == 0:
-        raise UsageError(f"{label} selects no {split} triplets")
+        raise UsageError(f"{label} selects no {split} triplets" + (VAL_HINT if split == "val" else ""))
     return _finish_plan(ordered, infos, size, so, dropped)
 
 
@@ -178,8 +181,9 @@ def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tupl
               for g, (ds, q), n, size, rgb in zip(groups, pairs.itertuples(index=False), lengths, sizes, rgbs)]
     sources: dict = {}
     for (ds, q), attrs in zip(pairs.itertuples(index=False), metas):
-        entry = sources.setdefault(ds, {"ingest_json": infos[ds].ingest_sha, "sequences": {}})
+        entry = sources.setdefault(ds, {"ingest_json": infos[ds].ingest_sha, "sequences": {}, "triplet_dt": {}})
         entry["sequences"][q] = attrs.get("checksums", {}).get("rgb")
+        entry["triplet_dt"][q] = attrs.get("triplet_dt")  # infer's default step for a run trained on this mix
     if size is None and len(set(sizes)) > 1:
         found = sorted({f"{w}x{h}" for w, h in sizes})
         raise UsageError(f"the sources have different sizes ({', '.join(found)}); ingest them at one size "
