@@ -324,6 +324,64 @@ def test_ground_truth_steps_as_predictions_give_ate_zero(data, tmp_path):
     assert body["sequences"]["09"]["snippet_ate"]["mean"] < 1e-9 and body["snippet_frames"] == 3
 
 
+@pytest.mark.parametrize("split,dataset,test,frames", [("tum", "tum", "rgbd_dataset_freiburg3_test", 10),
+                                                       ("7scenes", "7scenes", "office_seq-02", 8)])
+def test_pose_on_the_indoor_test_sequences(data, tmp_path, split, dataset, test, frames):
+    """By default the store's test-split sequences (those eval depth evaluates), every stored frame."""
+    poses = _group(data, dataset, test)["pose"][:]
+    body = evaluate_pose(PoseOptions(data=data, split=split, progress=False, out=tmp_path), TripletsOfTheTruth(poses))
+    assert list(body["sequences"]) == [test] and body["split"] == split
+    seq = body["sequences"][test]
+    assert seq["steps"] == {"frames": frames, "with_pose": frames, "frames_step": 1, "split": "test"}
+    assert seq["snippet_ate"]["count"] == frames - 1 and seq["snippet_ate"]["mean"] < 1e-9
+    assert seq["trajectory"]["ape"]["rmse"] < 1e-6 and seq["trajectory"]["rpe"]["rmse"] < 1e-6
+    assert (tmp_path / f"{test}_top_view.png").is_file()
+    shifted = TripletsOfTheTruth(np.concatenate([poses, poses[-1:] @ np.linalg.inv(poses[-2:-1]) @ poses[-1:]]), 1)
+    wrong = evaluate_pose(PoseOptions(data=data, split=split, progress=False), shifted)
+    assert wrong["sequences"][test]["snippet_ate"]["mean"] > 1e-4
+
+
+def test_pose_on_a_named_train_sequence_every_second_frame(data, tmp_path):
+    """A held-out sequence of another split, when named; predictions in the evaluated frames' order."""
+    poses = _group(data, "7scenes", "office_seq-01")["pose"][::2]
+    np.save(tmp_path / "p.npy", steps_from_poses(poses))
+    res = cli("eval", "pose", "--split", "7scenes", "--data", data, "--sequences", "office_seq-01", "--frames-step", 2,
+              "--predictions", tmp_path / "p.npy", "--snippet", "3", "--out", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+    body = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    seq = body["sequences"]["office_seq-01"]
+    assert seq["steps"]["split"] == "train" and seq["steps"]["frames"] == len(poses) == 4
+    assert seq["snippet_ate"]["mean"] < 1e-9 and seq["snippet_ate"]["count"] == 3
+    rows = (tmp_path / "out" / "per_frame.csv").read_text().splitlines()
+    assert [r.split(",")[1] for r in rows[1:]] == ["0", "2", "4"]  # each snippet by its stored frame
+    np.save(tmp_path / "long.npy", steps_from_poses(_group(data, "7scenes", "office_seq-01")["pose"][:]))
+    _assert_refused(("eval", "pose", "--split", "7scenes", "--data", data, "--sequences", "office_seq-01",
+                     "--frames-step", 2, "--predictions", tmp_path / "long.npy"), "long.npy",
+                    "holds 7 predictions, the 3 steps between the 4 evaluated frames", tmp_path / "o1")
+    _assert_refused(("eval", "pose", "--split", "7scenes", "--data", data, "--sequences", "office_seq-09",
+                     "--predictions", tmp_path / "p.npy"), "7scenes", "no sequence 'office_seq-09'", tmp_path / "o2")
+    _assert_refused(("eval", "pose", "--split", "tum", "--data", tmp_path, "--predictions", tmp_path / "p.npy"),
+                    str(tmp_path / "tum"), "no complete tum store", tmp_path / "o3")
+
+
+def test_pose_where_the_ground_truth_has_a_gap(tmp_path_factory, tmp_path):
+    """TUM frames without a ground-truth pose: snippets touching one are left out, APE is over the others."""
+    raw = write_tum(tmp_path_factory.mktemp("gap_raw"), frames=14, freiburg=3, name="gap", gt_gap=(0.14, 0.24))
+    data = tmp_path_factory.mktemp("gap_data")
+    _ingest("tum", raw, data, "--split", "test")
+    poses = _group(data, "tum", raw.name)["pose"][:]
+    known = np.isfinite(poses).all(axis=(1, 2))
+    assert 0 < (~known).sum() < 8  # the gap leaves frames without a pose
+    steps = steps_from_poses(np.where(known[:, None, None], poses, np.eye(4)))
+    np.save(tmp_path / "p.npy", steps)
+    body = evaluate_pose(PoseOptions(data=data, split="tum", snippet=3, progress=False), predictions=[tmp_path / "p.npy"])
+    seq = body["sequences"][raw.name]
+    whole = [i for i in range(len(poses) - 1) if known[i:i + 3].all()]  # snippets of frames i .. i+2 (or fewer)
+    assert seq["steps"]["with_pose"] == known.sum() and seq["snippet_ate"]["count"] == len(whole)
+    # the chained steps pass through the identity where the pose is unknown and land on the truth again after it
+    assert seq["snippet_ate"]["mean"] < 1e-9 and seq["trajectory"]["ape"]["rmse"] < 1e-9
+
+
 # --- refusals --------------------------------------------------------------------------------------------------
 
 
@@ -403,3 +461,6 @@ def test_end_to_end_heterogeneity_table(data, runs, tmp_path):
     assert list((tmp_path / "k" / "eigen").glob("panel_*.png"))
     res = cli("eval", "pose", "--run", runs["k"], "--data", data, "--sequences", "9", "--partial", "--quiet")
     assert res.exit_code == 0 and "11 of 1590 steps" in res.stdout, res.output
+    res = cli("eval", "pose", "--split", "tum", "--run", runs["r"], "--data", data, "--quiet", "--out", tmp_path / "tum")
+    assert res.exit_code == 0 and "10 frames (every 1), 10 with a pose, test split" in res.stdout, res.output
+    assert json.loads((tmp_path / "tum" / "metrics.json").read_text())["predictions"]["step"] == 2

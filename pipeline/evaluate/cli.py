@@ -71,29 +71,41 @@ def depth(
 
 @app.command(context_settings=HELP)
 def pose(
-    data: Path = typer.Option(..., "--data", help="DATA folder holding DATA/kitti-odometry."),
-    sequences: List[str] = typer.Option(["09,10"], "--sequences", help="KITTI odometry sequences (their test lists): 09,10 "
-                                                                   "or repeated."),
+    data: Path = typer.Option(..., "--data", help="DATA folder holding DATA/kitti-odometry (or DATA/tum, DATA/7scenes)."),
+    split: str = typer.Option("kitti", "--split", help="kitti (KITTI odometry's test lists), tum or 7scenes (every "
+                                                      "stored frame of the sequences, against their stored poses)."),
+    sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="kitti: odometry sequences (default 09,10); "
+                                                  "tum / 7scenes: store sequences (default: its test-split ones, as "
+                                                  "eval depth; a named sequence may be of any split). Comma-separated "
+                                                  "or repeated."),
     run: Optional[Path] = typer.Option(None, "--run", help="A training run folder (its last checkpoint)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
     predictions: Optional[List[Path]] = typer.Option(None, "--predictions", help="Per sequence (in --sequences order) "
-                                                     "an (N, 4, 4) .npy of relative poses frame k -> k+1 (monodepth2's poses.npy)."),
+                                                     "an (N, 4, 4) .npy of relative poses frame k -> k+1 (monodepth2's "
+                                                     "poses.npy): N = the test list's lines (kitti) or the evaluated "
+                                                     "frames - 1 (tum / 7scenes)."),
     snippet: int = typer.Option(5, help="Snippet length in frames (monodepth2: 5; SimVODIS's own script: 3)."),
     rpe_delta: str = typer.Option("1", help="RPE over N frames, or N metres as Nm."),
+    frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth stored frame (the network's triplets are "
+                                            "consecutive evaluated frames)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv, trajectories, top views."),
-    partial: bool = typer.Option(False, "--partial", help="Evaluate the steps found when the store lacks some."),
+    partial: bool = typer.Option(False, "--partial", help="kitti: evaluate the steps found when the store lacks some."),
     batch_size: int = typer.Option(8, help="Triplets per network call."),
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Snippet ATE on KITTI odometry (monodepth2's protocol), with APE/RPE of the whole predicted trajectories."""
+    """Snippet ATE (monodepth2's protocol) with APE/RPE of the whole predicted trajectories: KITTI odometry, TUM
+    RGB-D or 7-Scenes."""
     from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose, format_pose
 
     try:
         predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
-        names = [n.strip() for s in sequences for n in s.split(",") if n.strip()]
-        options = PoseOptions(data=data, sequences=tuple(f"{int(n):02d}" if n.isdigit() else n for n in names),
-                              out=out, snippet=snippet, rpe_delta=rpe_delta, partial=partial, progress=not quiet)
+        names = [n.strip() for s in sequences or [] for n in s.split(",") if n.strip()]
+        if split == "kitti":
+            names = [f"{int(n):02d}" if n.isdigit() else n for n in names]
+        options = PoseOptions(data=data, sequences=tuple(names) or None, out=out, snippet=snippet,
+                              rpe_delta=rpe_delta, partial=partial, progress=not quiet, split=split,
+                              frames_step=frames_step)
         body = evaluate_pose(options, predictor, predictions or None)
     except USER_ERRORS as exc:
         _fail(exc)

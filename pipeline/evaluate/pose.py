@@ -134,19 +134,36 @@ def format_trajectory(body: dict) -> str:
 
 # --- eval pose ------------------------------------------------------------------------------------------------
 
+POSE_SPLITS = {"kitti": "kitti-odometry", "tum": "tum", "7scenes": "7scenes"}  # --split -> DATA/<dataset>
+KITTI_SEQUENCES = ("09", "10")
+
 
 @dataclass
 class PoseOptions:
     data: str | Path
-    sequences: tuple[str, ...] = ("09", "10")
+    sequences: tuple[str, ...] | None = None  # kitti: 09, 10; tum / 7scenes: the store's test-split sequences
     out: str | Path | None = None
     snippet: int = 5
     rpe_delta: str = "1"
     partial: bool = False
     progress: bool = True
+    split: str = "kitti"
+    frames_step: int = 1  # tum / 7scenes: every Nth stored frame
 
 
-def _sequence_frames(store: Path, seq: str) -> tuple[str, dict[int, int], list[int]]:
+@dataclass
+class _Plan:
+    """One sequence to evaluate: its frames in the store, their ground truth and how steps are labelled."""
+    name: str  # as reported
+    group: str  # the store's sequence
+    frames: list[int]  # store indices of the N frames; the steps are frames[k] -> frames[k + 1]
+    labels: list[int]  # per step, the frame number reported for the snippet starting there
+    truth: np.ndarray  # (N, 4, 4) camera-to-world ground truth, NaN where unknown
+    counts: dict
+    given: np.ndarray | None = None  # (N - 1, 4, 4) predicted steps from a file
+
+
+def _kitti_frames(store: Path, seq: str) -> tuple[str, dict[int, int], list[int]]:
     """The stored sequence of camera 2, its frame number -> position, and the test list's frame numbers."""
     name = f"{seq}_image_2"
     table = pq.read_table(store / "frames.parquet", columns=["sequence", "frame", "source_rgb"]).to_pandas()
@@ -173,54 +190,115 @@ def _steps_found(store: Path, seq: str, listed: list[int], where: dict[int, int]
     return n
 
 
+def _ground_truth(store: Path, group, name: str, frames: list[int]) -> np.ndarray:
+    if "pose" not in group:
+        raise InputError(store / "store.zarr" / name, "no ground-truth poses in this sequence")
+    return verify.read(group, "pose", np.asarray(frames))
+
+
+def _kitti_plan(store: Path, root, seq: str, partial: bool) -> tuple[_Plan, int]:
+    name, where, listed = _kitti_frames(store, seq)
+    n = _steps_found(store, seq, listed, where, partial)
+    frames = [where[f] for f in listed[:n]] + [where[listed[n - 1] + 1]]
+    truth = _ground_truth(store, root[name], name, frames)
+    return _Plan(seq, name, frames, listed[:n], truth, {"listed": len(listed), "evaluated": n}), len(listed)
+
+
+def _sequence_splits(store: Path) -> tuple[dict[str, list[str]], object]:
+    table = pq.read_table(store / "frames.parquet", columns=["sequence", "frame", "split"]).to_pandas()
+    return table.groupby("sequence")["split"].agg(lambda s: sorted(set(s))).to_dict(), table
+
+
+def _indoor_plans(store: Path, root, names: tuple[str, ...] | None, step: int) -> list[_Plan]:
+    """tum / 7scenes: every `step`th stored frame of each sequence. By default the test-split sequences (those
+    `eval depth` evaluates); a sequence named with --sequences may be of any split (a held-out train sequence)."""
+    if step < 1:
+        raise UsageError("--frames-step must be at least 1")
+    splits, table = _sequence_splits(store)
+    test = sorted(seq for seq, s in splits.items() if s == ["test"])
+    for name in names or ():
+        if name not in splits:
+            raise InputError(store, f"no sequence {name!r} (sequences: {', '.join(sorted(splits)) or 'none'})")
+    chosen = list(names or test)
+    if not chosen:
+        raise InputError(store, "holds no test-split sequence (ingest one with --split test, or name sequences "
+                                "with --sequences)")
+    plans = []
+    for name in chosen:
+        frames = [int(f) for f in sorted(table.loc[table["sequence"] == name, "frame"])[::step]]
+        if len(frames) < 3:
+            raise InputError(store, f"sequence {name}: {len(frames)} frames (every {step}th); pose evaluation "
+                                    "needs 3 or more")
+        truth = _ground_truth(store, root[name], name, frames)
+        known = int(np.isfinite(truth).all(axis=(1, 2)).sum())
+        if known < 3:
+            raise InputError(store / "store.zarr" / name, f"{known} of its {len(frames)} frames have a ground-truth "
+                                                          "pose; pose evaluation needs 3 or more")
+        counts = {"frames": len(frames), "with_pose": known, "frames_step": step, "split": "/".join(splits[name])}
+        plans.append(_Plan(name, name, frames, frames[:-1], truth, counts))
+    return plans
+
+
+def _plans(options: PoseOptions, store: Path, root, predictions) -> list[_Plan]:
+    """Every sequence's plan, and every predictions file read and checked, before any work."""
+    if options.split == "kitti":
+        expected, plans = [], []
+        for seq in options.sequences or KITTI_SEQUENCES:
+            plan, listed = _kitti_plan(store, root, seq, options.partial)
+            plans.append(plan)
+            expected.append((listed, f"steps of sequence {seq}'s test list"))
+    else:
+        plans = _indoor_plans(store, root, options.sequences, options.frames_step)
+        expected = [(len(p.frames) - 1, f"steps between the {len(p.frames)} evaluated frames of {p.name}")
+                    for p in plans]
+    if predictions and len(predictions) != len(plans):
+        raise UsageError(f"{len(predictions)} --predictions files for {len(plans)} sequences "
+                         f"({', '.join(p.name for p in plans)}): one each, in that order")
+    for k, (plan, (count, what)) in enumerate(zip(plans, expected)):
+        if predictions:
+            given = read_npy(predictions[k], count, what, 3, (4, 4))
+            if not np.all(np.isfinite(given)):
+                raise InputError(predictions[k], "holds NaN or infinite poses")
+            plan.given = np.asarray(given[:len(plan.frames) - 1], np.float64)
+    return plans
+
+
 def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
                   predictions: list[str | Path] | None = None) -> dict:
     """Per sequence: snippet ATE (mean, population std), APE after Sim(3) alignment and RPE of the whole
-    trajectory; with options.out also per_frame.csv (one row per snippet), trajectory files and top views."""
+    trajectory; with options.out also per_frame.csv (one row per snippet), trajectory files and top views.
+    --split kitti: KITTI odometry's test lists; tum / 7scenes: every stored frame of the chosen sequences."""
     started = time.time()
+    if options.split not in POSE_SPLITS:
+        raise UsageError(f"--split must be one of {', '.join(POSE_SPLITS)}, got {options.split!r}")
     if (predictor is None) == (not predictions):
         raise UsageError("give one of --run RUN, --checkpoint FILE or --predictions FILE.npy (one per sequence)")
-    if predictions and len(predictions) != len(options.sequences):
-        raise UsageError(f"{len(predictions)} --predictions files for {len(options.sequences)} sequences: one each, "
-                         "in the order of --sequences")
+    if options.split != "kitti" and options.partial:
+        raise UsageError("--partial is for the KITTI test lists; tum and 7scenes evaluate the frames stored")
     delta = parse_delta(options.rpe_delta)
-    store = Path(options.data).expanduser() / DATASET
+    dataset = POSE_SPLITS[options.split]
+    store = Path(options.data).expanduser() / dataset
     if not (store / "ingest.json").is_file():
-        raise InputError(store, "no complete kitti-odometry store here (no ingest.json): ingest it first")
-    plans = []
+        raise InputError(store, f"no complete {dataset} store here (no ingest.json): ingest it first")
     root = zarr.open_group(str(store / "store.zarr"), mode="r")
-    for k, seq in enumerate(options.sequences):  # every input checked before any work
-        name, where, listed = _sequence_frames(store, seq)
-        n = _steps_found(store, seq, listed, where, options.partial)
-        if "pose" not in root[name]:
-            raise InputError(store / "store.zarr" / name, "no ground-truth poses (poses/XX.txt was not ingested)")
-        given = None
-        if predictions:
-            given = read_npy(predictions[k], len(listed), f"steps of sequence {seq}'s test list", 3, (4, 4))
-            if not np.all(np.isfinite(given)):
-                raise InputError(predictions[k], "holds NaN or infinite poses")
-        plans.append((seq, name, where, listed, n, given))
+    plans = _plans(options, store, root, predictions)
     out = report.prepare(options.out)
     results, snippets = {}, []
-    for seq, name, where, listed, n, given in plans:
-        group = root[name]
-        frames = [where[f] for f in listed[:n]] + [where[listed[n - 1] + 1]]
-        gt_steps = trajectory.steps_from_poses(verify.read(group, "pose", np.asarray(frames)))
-        if given is not None:
-            pred_steps = np.asarray(given[:n], np.float64)
+    for plan in plans:
+        group = root[plan.group]
+        if plan.given is not None:
+            pred_steps = plan.given
         else:
-            prev, nxt = predictor.triplet_poses(lambda i: verify.read(group, "rgb", frames[i]), len(frames), options.progress)
+            prev, nxt = predictor.triplet_poses(lambda i: verify.read(group, "rgb", plan.frames[i]), len(plan.frames),
+                                                options.progress)
             pred_steps = trajectory.steps_from_triplets(prev, nxt)
-        results[seq], rows, trajectories = score_sequence(seq, pred_steps, gt_steps, options.snippet, delta)
-        results[seq]["steps"] = {"listed": len(listed), "evaluated": n}
-        snippets += [{**r, "start": listed[r["start"]]} for r in rows]
+        results[plan.name], rows, trajectories = score_sequence(plan.name, pred_steps, plan.truth, options.snippet,
+                                                                delta)
+        results[plan.name]["steps"] = plan.counts
+        snippets += [{**r, "start": plan.labels[r["start"]]} for r in rows]
         if out is not None:
-            trajectory.write_kitti(out / f"{seq}_predicted.txt", trajectories["prediction"])
-            trajectory.write_kitti(out / f"{seq}_groundtruth.txt", trajectories["ground truth"])
-            report.write_png(out / f"{seq}_top_view.png", report.top_view({
-                "ground truth": trajectories["ground truth"][:, :3, 3],
-                "prediction (Sim(3) aligned)": trajectories["aligned"][:, :3, 3]}))
-    body = {"data": str(store), "sequences": results, "snippet_frames": options.snippet,
+            _write_sequence(out, plan.name, trajectories)
+    body = {"data": str(store), "split": options.split, "sequences": results, "snippet_frames": options.snippet,
             "predictions": predictor.describe() if predictor is not None else {"files": [str(p) for p in predictions]},
             "seconds": round(time.time() - started, 2)}
     if out is not None:
@@ -229,23 +307,52 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
     return body
 
 
-def score_sequence(seq: str, pred_steps: np.ndarray, gt_steps: np.ndarray, snippet: int, delta) -> tuple:
-    """One sequence's numbers, its per-snippet rows and its chained trajectories."""
+def _write_sequence(out: Path, name: str, trajectories: dict) -> None:
+    trajectory.write_kitti(out / f"{name}_predicted.txt", trajectories["prediction"])
+    trajectory.write_kitti(out / f"{name}_groundtruth.txt", trajectories["ground truth"])
+    report.write_png(out / f"{name}_top_view.png", report.top_view({
+        "ground truth": trajectories["ground truth"][:, :3, 3],
+        "prediction (Sim(3) aligned)": trajectories["aligned"][:, :3, 3]}))
+
+
+def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet: int, delta) -> tuple:
+    """One sequence's numbers, its per-snippet rows and its trajectories. `truth` holds the N camera-to-world
+    ground-truth poses (NaN where unknown: snippets touching one are left out, and the whole-trajectory errors
+    are over the frames with a pose)."""
+    known = np.isfinite(truth).all(axis=(1, 2))
+    gt_steps = trajectory.steps_from_poses(np.where(known[:, None, None], truth, np.eye(4)))
+    gt_steps[~(known[1:] & known[:-1])] = np.nan
     ates, scales = te.snippet_ates(pred_steps, gt_steps, snippet)
-    pred, gt = trajectory.chain_camera_to_world(pred_steps), trajectory.chain_camera_to_world(gt_steps)
-    whole = trajectory_errors(pred, gt, "sim3", delta)
+    keep = np.isfinite(ates)
+    if not keep.any():
+        raise UsageError(f"sequence {seq}: no {snippet}-frame snippet with ground truth at every frame")
+    pred = trajectory.chain_camera_to_world(pred_steps)
+    gt = np.linalg.inv(truth[np.argmax(known)]) @ truth  # the first known pose at the origin, as the prediction's
+    try:
+        whole = trajectory_errors(pred[known], gt[known], "sim3", delta)
+    except UsageError as exc:  # e.g. a prediction that never moves (the zero-motion baseline): no Sim(3) fits it,
+        whole = {"unaligned": str(exc), "_aligned": pred[known]}  # while its snippet ATE still scores it
     rows = [{"sequence": seq, "start": i, "frames": min(snippet, len(gt_steps) - i + 1), "ate": float(a),
-             "scale": float(s)} for i, (a, s) in enumerate(zip(ates, scales))]
-    body = {"snippet_ate": {"mean": float(np.mean(ates)), "std": float(np.std(ates)), "count": len(ates)},
+             "scale": float(s)} for i, (a, s) in enumerate(zip(ates, scales)) if np.isfinite(a)]
+    body = {"snippet_ate": {"mean": float(np.mean(ates[keep])), "std": float(np.std(ates[keep])),
+                            "count": int(keep.sum())},
             "trajectory": _public(whole)}
     return body, rows, {"prediction": pred, "ground truth": gt, "aligned": whole["_aligned"]}
 
 
 def format_pose(body: dict) -> str:
     rows = {seq: {"ate": r["snippet_ate"]["mean"], "std": r["snippet_ate"]["std"],
-                  "ape_rmse": r["trajectory"]["ape"]["rmse"], "rpe_rmse": r["trajectory"]["rpe"]["rmse"]}
+                  "ape_rmse": r["trajectory"].get("ape", {}).get("rmse", float("nan")),
+                  "rpe_rmse": r["trajectory"].get("rpe", {}).get("rmse", float("nan"))}
             for seq, r in body["sequences"].items()}
     labels = {"ate": f"ATE ({body['snippet_frames']}-frame)", "std": "std", "ape_rmse": "APE rmse (Sim3)",
               "rpe_rmse": "RPE rmse"}
-    steps = "; ".join(f"{s}: {r['steps']['evaluated']} of {r['steps']['listed']} steps" for s, r in body["sequences"].items())
-    return report.table(rows, list(labels), labels, first="sequence") + f"\n{steps}"
+    return report.table(rows, list(labels), labels, first="sequence") + "\n" + "; ".join(
+        f"{s}: {_steps_line(r['steps'])}" for s, r in body["sequences"].items())
+
+
+def _steps_line(steps: dict) -> str:
+    if "listed" in steps:
+        return f"{steps['evaluated']} of {steps['listed']} steps"
+    return (f"{steps['frames']} frames (every {steps['frames_step']}), {steps['with_pose']} with a pose, "
+            f"{steps['split']} split")
