@@ -2,7 +2,8 @@
 
 `<date>/calib_cam_to_cam.txt` (`key: numbers` lines; `calib_time:` is a date whose value holds colons),
 `<date>/calib_velo_to_cam.txt` (R, T: velodyne -> unrectified camera 0), and per drive
-`<date>_drive_XXXX_sync/image_0X/timestamps.txt` (`YYYY-MM-DD HH:MM:SS.nnnnnnnnn`, one line per frame) with
+`<date>_drive_XXXX_sync/image_0X/timestamps.txt` (`YYYY-MM-DD HH:MM:SS.nnnnnnnnn`, one line per frame; stored as
+seconds since midnight of the drive's day, which keeps every nanosecond) with
 `image_0X/data/%010d.png`, and `velodyne_points/data/%010d.bin` (float32 x y z reflectance). The images are
 rectified already: the camera of image_0X is `P_rect_0X` (K = its left 3x3) at size `S_rect_0X`.
 
@@ -101,20 +102,29 @@ def velo_to_image(date_dir: Path, P_rect: np.ndarray) -> np.ndarray:
 
 
 def read_timestamps(path: Path) -> np.ndarray:
-    """timestamps.txt as seconds since the Unix epoch (float64), strictly increasing."""
-    lines, stamps = [], []
+    """timestamps.txt as seconds since midnight of the first line's day (float64), strictly increasing.
+
+    The lines are nanosecond clock readings; since the Unix epoch a float64 keeps only ~0.2 µs of them, since
+    midnight 7e-12 s, so every nanosecond and every frame interval is kept exactly (the sum is made in integer
+    nanoseconds, rounded once). Drives of one day keep one clock, which KITTI's timestamps are (taken as UTC).
+    """
+    lines, nanos, day0 = [], [], None
     for n, (day, clock) in number_rows(path, 2):
         match = TIME.match(f"{day} {clock}")
-        try:  # the clock is taken as UTC: only differences matter
-            whole = datetime(*map(int, match.groups()[:6]), tzinfo=timezone.utc).timestamp() if match else None
+        try:
+            whole = datetime(*map(int, match.groups()[:6]), tzinfo=timezone.utc) if match else None
         except ValueError:
             whole = None
         if whole is None:
             raise InputError(path, f"not a time of the form YYYY-MM-DD HH:MM:SS.fraction: {day} {clock}", line=n)
+        if day0 is None:
+            day0 = whole.replace(hour=0, minute=0, second=0)
+        fraction = (match.group(7) or ".")[1:]
         lines.append(n)
-        stamps.append(whole + float(match.group(7) or 0))
+        nanos.append(int((whole - day0).total_seconds()) * 10 ** 9 + int(fraction.ljust(9, "0")))
+    stamps = np.array(nanos, np.float64) / 1e9  # nanoseconds in a day < 2^53: exact before the one division
     check_increasing(path, lines, stamps)
-    return np.array(stamps, np.float64)
+    return stamps
 
 
 def read_velodyne(path: Path) -> np.ndarray:

@@ -78,8 +78,8 @@ def test_cli_ingest_writes_every_sequence(store, tree):
     lines = (tree / "2011_09_26" / ZHOU / "image_03" / "timestamps.txt").read_text().splitlines()
     day, clock = lines[4].split()
     whole, frac = clock.split(".")
-    expect = calendar.timegm((*map(int, day.split("-")), *map(int, whole.split(":")))) + int(frac) / 1e9
-    assert abs(g["timestamp"][4] - expect) < 1e-6
+    hours, minutes, seconds = map(int, whole.split(":"))  # seconds since midnight of the drive's day
+    assert g["timestamp"][4] == ((hours * 60 + minutes) * 60 + seconds) + int(frac.ljust(9, "0")) / 1e9
     trips = pq.read_table(store / "triplets.parquet").to_pandas()
     assert len(trips) > 0 and np.all(np.abs(trips.dt_prev - 0.1036) < 0.01) and set(trips.environment) == {"outdoor"}
 
@@ -178,11 +178,19 @@ def test_real_calibration(real_samples):
 
 
 def test_real_timestamps(real_samples):
-    t = kitti.read_timestamps(real_samples / "kitti_raw" / "2011_09_26" / f"{ZHOU}" / "image_02" / "timestamps.txt")
+    """The real file's nanosecond strings, every digit kept: seconds since midnight of the drive's day."""
+    path = real_samples / "kitti_raw" / "2011_09_26" / f"{ZHOU}" / "image_02" / "timestamps.txt"
+    t = kitti.read_timestamps(path)
     assert len(t) == 108
-    assert t[0] == pytest.approx(calendar.timegm((2011, 9, 26, 13, 2, 25)) + 0.961661696, abs=1e-6)
-    assert t[1] - t[0] == pytest.approx(0.103123456, abs=1e-6)  # 26.064785152 - 25.961661696
-    assert t[-1] - t[0] == pytest.approx(11.036830976, abs=1e-6)  # 36.998492672 - 25.961661696
+    assert t[0] == 13 * 3600 + 2 * 60 + 25.961661696  # 2011-09-26 13:02:25.961661696
+    assert t[1] - t[0] == pytest.approx(0.103123456, abs=1e-11)  # 26.064785152 - 25.961661696
+    # each interval to the nanosecond, worked out from the strings in integers (since the epoch, float64 kept
+    # only ~0.2 us of them)
+    clocks = [line.split()[1] for line in path.read_text().splitlines() if line.strip()]
+    nanos = [int(c[:2]) * 3600 * 10 ** 9 + int(c[3:5]) * 60 * 10 ** 9 + int(c[6:8]) * 10 ** 9 + int(c[9:18])
+             for c in clocks]
+    assert all(len(c) == 18 for c in clocks)  # HH:MM:SS.nnnnnnnnn
+    np.testing.assert_allclose(np.diff(t), np.diff(nanos) / 1e9, rtol=0, atol=1e-11)
 
 
 def test_real_drive_discovers_with_zhou_splits(real_samples):
