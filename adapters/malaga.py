@@ -32,7 +32,9 @@ OPTIONS = ()
 
 FPS = 20.0
 EXTRACT = re.compile(r"^malaga-urban-dataset-extract-\d\d$")
-IMAGES = re.compile(r"_rectified_(\d+)x(\d+)_Images$")
+# The zips unpack to `<extract>_rectified_1024x768_Images`; the extracts' README names them
+# `<extract>_rectified_a=0_1024x768_Images`, as the camera-params files are named: both are read.
+IMAGES = re.compile(r"_rectified_(?:a=0_)?(\d+)x(\d+)_Images$")
 LEFT = re.compile(r"^img_CAMERA1_(\d+(?:\.\d+)?)_left\.jpg$")
 SECTIONS = ("CAMERA_PARAMS_LEFT", "CAMERA_LEFT")  # MRPT's stereo name, and the one some releases use
 

@@ -7,8 +7,10 @@ depth byte counts (uint64) and the two blobs (JPEG colour, zlib-compressed uint1
 A scene is gigabytes, so `discover` only walks the frame headers, seeking past the blobs, and `read` pulls one
 frame with os.pread. Depth comes on the depth camera's own pixels (640x480) and is registered to colour here.
 
-The exporter's folders (`color/<i>.jpg`, `depth/<i>.png`, `pose/<i>.txt`, `intrinsic/*.txt`) are read too;
-they keep no timestamps, so frames are i / 30 s apart. Poses holding -inf (tracking lost) are unknown (NaN).
+The exporter's folders (`color/<i>.jpg`, `depth/<i>.png`, `pose/<i>.txt`, `intrinsic/*.txt`, matrices written
+with numpy's `%f`) are read too. They keep no timestamps: frame i is at i / 30 s, i being the .sens frame number
+the exporter names each file by, so an export made with `--frame_skip N` (files 0, N, 2N, ...) keeps its real
+spacing. Poses holding -inf (tracking lost, which `%f` writes as `-inf`) are unknown (NaN).
 """
 from __future__ import annotations
 
@@ -266,8 +268,8 @@ def load_export(folder: Path, depth: str = "registered") -> SequenceSource:
     color_size = image_header(colors[min(colors)])[:2]
     with_depth = depth == "registered"
     depth_to_color = np.linalg.inv(E_color) @ E_depth
-    frames = [FrameRef(k / FPS, str(colors[i]), _pose(read_matrix(poses[i], allow_inf=True)), key=str(depths[i]))
-              for k, i in enumerate(sorted(colors))]
+    frames = [FrameRef(i / FPS, str(colors[i]), _pose(read_matrix(poses[i], allow_inf=True)), key=str(depths[i]))
+              for i in sorted(colors)]
 
     def read(ref: FrameRef, s: int = 1) -> FrameData:
         data = read_bytes(ref.source_rgb, MAX_IMAGE_BYTES)
