@@ -502,8 +502,8 @@ def check_increasing(path: str | os.PathLike, lines, stamps) -> None:
     bad = np.flatnonzero(np.diff(stamps) <= 0)
     if len(bad):
         i = int(bad[0]) + 1
-        raise InputError(path, f"timestamps out of order ({stamps[i]:.6f} after {stamps[i - 1]:.6f})",
-                         line=int(lines[i]))
+        what = "repeats the previous timestamp" if stamps[i] == stamps[i - 1] else "timestamps out of order"
+        raise InputError(path, f"{what} ({stamps[i]:.6f} after {stamps[i - 1]:.6f})", line=int(lines[i]))
 
 
 def parse_intrinsics(text: str) -> tuple[float, float, float, float]:

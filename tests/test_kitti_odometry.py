@@ -235,6 +235,14 @@ def _times_short(root: Path) -> tuple[str, str]:
     return "00/times.txt", f"lists {len(lines) - 2} frames, but"
 
 
+def _times_repeat(root: Path) -> tuple[str, str]:
+    path = root / "sequences" / "00" / "times.txt"
+    lines = path.read_text().splitlines()
+    lines[4] = lines[3]
+    path.write_text("\n".join(lines) + "\n")
+    return "00/times.txt:5", "repeats the previous timestamp"  # not "out of order": it is not
+
+
 def _singular_projection(root: Path) -> tuple[str, str]:
     path = root / "sequences" / "00" / "calib.txt"
     path.write_text("".join(("P2: " + " ".join(["0"] * 12) + "\n") if l.startswith("P2:") else l + "\n"
@@ -243,7 +251,7 @@ def _singular_projection(root: Path) -> tuple[str, str]:
 
 
 @pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation, _times_short,
-                                    _singular_projection])
+                                    _times_repeat, _singular_projection])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)
     res = invoke("ingest", "kitti-odometry", broken, "--out", tmp_path / "out", "--size", "160x48",
