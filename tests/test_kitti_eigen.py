@@ -5,6 +5,7 @@ Every metric agrees to 1e-6 relative; with the ground truth stored as uint16 at 
 differed by ~1e-3: pixels at the threshold flip)."""
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -14,6 +15,8 @@ import pytest
 import zarr
 
 from conftest import cli
+from simvodis_data.adapters import kitti
+from simvodis_data.pipeline.ingest import IngestOptions, ingest
 from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from simvodis_data.pipeline.scenegen import kitti as gen
 from simvodis_data.pipeline.scenegen.render import outdoor_path
@@ -159,7 +162,8 @@ def test_stored_eigen_ground_truth_is_monodepth2s_float32(drive, data):
         assert (ref > 0).sum() > 10_000
 
 
-def test_every_eigen_metric_equals_monodepth2s(drive, data, tmp_path):
+def _scores(drive: Path, data: Path, tmp_path: Path) -> tuple[dict, dict]:
+    """(ours through evaluate_depth, monodepth2's by the port above) for the same random predictions."""
     rows = _rows()
     assert sorted(f for _, f in rows) == [0, 3, 6]
     rng = np.random.default_rng(7)
@@ -170,8 +174,26 @@ def test_every_eigen_metric_equals_monodepth2s(drive, data, tmp_path):
     body = evaluate_depth(DepthOptions(split="eigen", data=data, partial=True, progress=False),
                           predictions=tmp_path / "pred.npy")
     gts = [gt_depth_map(drive, drive / DRIVE / "velodyne_points" / "data" / f"{frame:010d}.bin") for _, frame in rows]
-    ref = evaluate_eigen(gts, preds[[row for row, _ in rows]])
     assert body["counts"]["evaluated"] == len(rows)
+    return body["metrics"], evaluate_eigen(gts, preds[[row for row, _ in rows]])
+
+
+def test_every_eigen_metric_equals_monodepth2s(drive, data, tmp_path):
+    ours, ref = _scores(drive, data, tmp_path)
     assert 0.1 < ref["a1"] < 0.5  # many pixels near each threshold
     for name, value in ref.items():
-        assert body["metrics"][name] == pytest.approx(value, rel=1e-6, abs=0), name
+        assert ours[name] == pytest.approx(value, rel=1e-6, abs=0), name
+
+
+def test_a_uint16_store_still_reads_but_is_not_exact(drive, tmp_path, monkeypatch):
+    """A store of kitti adapter version 3 (depth_eigen as uint16 at 1/256 m) still evaluates, within rounding of
+    monodepth2's numbers, but not to 1e-6: why the ground truth is stored as float32."""
+    load = kitti.load_sequence
+    monkeypatch.setattr(kitti, "load_sequence", lambda *a: dataclasses.replace(load(*a), exact_depth=frozenset()))
+    ingest("kitti", [drive], tmp_path / "old", IngestOptions(size=(160, 48), scheduler="threads",
+                                                             allow_no_triplets=True), progress=False)
+    group = zarr.open_group(str(tmp_path / "old" / "kitti" / "store.zarr"), mode="r")[f"{DRIVE}_image_02"]
+    assert group["depth_eigen"].dtype == np.uint16 and group["depth_eigen"].attrs["scale"] == 1 / 256
+    ours, ref = _scores(drive, tmp_path / "old", tmp_path)
+    assert all(ours[m] == pytest.approx(ref[m], rel=1e-3) for m in ref)
+    assert any(ours[m] != pytest.approx(ref[m], rel=1e-6, abs=0) for m in ref)
