@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from conftest import cli
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.evaluate import trajectory_error as te
-from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory
 from simvodis_data.pipeline.scenegen.render import indoor_path, outdoor_path
 from simvodis_data.pipeline.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
@@ -241,3 +241,187 @@ def test_mixed_formats_and_lengths_are_refused(tmp_path):
         evaluate_trajectory(tmp_path / "short.txt", tmp_path / "gt.txt", TrajectoryOptions())
     with pytest.raises(InputError, match="tum.txt: a TUM trajectory, but"):
         evaluate_trajectory(tmp_path / "tum.txt", tmp_path / "gt.txt", TrajectoryOptions())
+
+
+# --- evo's numbers for evo's options (evo itself, on evo's own test data in tests/data/real) ------------------
+
+
+def _evo():
+    pytest.importorskip("evo")  # a test extra
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+    return metrics, sync, file_interface
+
+
+RELATIONS = {"trans": "translation_part", "rot": "rotation_part", "full": "full_transformation",
+             "angle_deg": "rotation_angle_deg", "angle_rad": "rotation_angle_rad", "point_distance": "point_distance"}
+DELTA_UNITS = {"": "frames", "m": "meters", "deg": "degrees", "rad": "radians"}
+
+
+def _assert_stats(ours: dict, theirs: dict, rel: float = 1e-9) -> None:
+    for key, value in theirs.items():
+        assert ours[key] == pytest.approx(value, rel=rel, abs=1e-15), (key, ours[key], value)
+
+
+@pytest.fixture(scope="module")
+def kitti00(real_samples, tmp_path_factory):
+    """ORB-SLAM2 (stereo) on KITTI 00 and the ground truth as evo's tests have them (9-digit rotations), their
+    first 1,000 lines (evo's per-pose loops take seconds on all 4,541)."""
+    out = tmp_path_factory.mktemp("kitti00")
+    for name, path in (("est.txt", real_samples / "evo" / "KITTI_00_ORB.txt"),
+                       ("gt.txt", real_samples / "kitti_odometry" / "00.txt")):
+        (out / name).write_bytes(b"".join(path.read_bytes().splitlines(keepends=True)[:1000]))
+    return out / "est.txt", out / "gt.txt"
+
+
+@pytest.mark.parametrize("relation", list(RELATIONS))
+def test_every_pose_relation_equals_evos_on_kitti_00(kitti00, relation):
+    """APE and RPE (not aligned, as evo's default) for each relation, to 1e-9: with np.linalg.inv instead of
+    evo's transpose, RPE's min and median are 1e-4 apart on these not-quite-orthonormal rotations."""
+    metrics, _, file_interface = _evo()
+    est_file, gt_file = kitti00
+    ref, est = file_interface.read_kitti_poses_file(str(gt_file)), file_interface.read_kitti_poses_file(str(est_file))
+    pose_relation = metrics.PoseRelation[RELATIONS[relation]]
+    ape, rpe = metrics.APE(pose_relation), metrics.RPE(pose_relation, 1, metrics.Unit.frames)
+    ape.process_data((ref, est))
+    rpe.process_data((ref, est))
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(align="none", metrics=Metrics(relation=relation)))
+    _assert_stats(ours["ape"], ape.get_all_statistics())
+    _assert_stats(ours["rpe"], rpe.get_all_statistics())
+    assert ours["rpe"]["pairs"] == len(rpe.error) == 999
+
+
+def test_se3_inverse_is_evos_transpose(kitti00):
+    metrics, _, file_interface = _evo()
+    from evo.core import lie_algebra
+
+    poses = read_kitti(kitti00[1])[::500]
+    ours = te.se3_inverse(poses)
+    np.testing.assert_allclose(ours, [lie_algebra.se3_inverse(p) for p in poses], rtol=0, atol=1e-12)
+    assert np.abs(ours - np.linalg.inv(poses)).max() > 1e-6  # not the same thing here (5e-5 m)
+
+
+@pytest.mark.parametrize("delta,all_pairs,tol", [("1", False, 0.1), ("7", True, 0.1), ("0.5m", False, 0.1),
+                                                  ("0.5m", True, 0.1), ("0.5m", True, 0.02), ("10deg", False, 0.1),
+                                                  ("10deg", True, 0.3), ("0.2rad", False, 0.1), ("0.2rad", True, 0.1)])
+def test_rpe_deltas_and_all_pairs_equal_evos(tum_files, delta, all_pairs, tol):
+    metrics, sync, file_interface = _evo()
+    est_file, gt_file, _, _ = tum_files
+    ref, est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(gt_file)),
+                                           file_interface.read_tum_trajectory_file(str(est_file)), max_diff=0.01)
+    value, suffix = float(delta.rstrip("mdegrad")), delta.lstrip("0123456789.")
+    est.align(ref, correct_scale=True)
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, value, metrics.Unit[DELTA_UNITS[suffix]],
+                      rel_delta_tol=tol, all_pairs=all_pairs)
+    rpe.process_data((ref, est))
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(
+        rpe_delta=delta, association="evo", metrics=Metrics(all_pairs=all_pairs, delta_tol=tol)))
+    assert ours["rpe"]["pairs"] == len(rpe.error) and ours["rpe"]["unit"] == {"": "frames"}.get(suffix, suffix)
+    _assert_stats(ours["rpe"], rpe.get_all_statistics())
+
+
+@pytest.mark.parametrize("align,n,origin", [("se3", 40, False), ("sim3", 25, False), ("scale", None, True),
+                                            ("none", None, True), ("scale", 30, False)])
+def test_alignment_options_equal_evos(tum_files, align, n, origin):
+    """--n-to-align (evo's --n_to_align) and --align-origin (its --align_origin), through evo's own ape()."""
+    _, sync, file_interface = _evo()
+    from evo.core.metrics import PoseRelation
+    from evo.main_ape import ape
+    from evo.main_rpe import rpe
+
+    est_file, gt_file, _, _ = tum_files
+    flags = dict(align=align in ("se3", "sim3"), correct_scale=align in ("sim3", "scale"),
+                 n_to_align=-1 if n is None else n, align_origin=origin)
+    results = []
+    for run in (ape, rpe):
+        ref, est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(gt_file)),
+                                               file_interface.read_tum_trajectory_file(str(est_file)), max_diff=0.01)
+        extra = {"delta": 1, "delta_unit": __import__("evo.core.metrics").core.metrics.Unit.frames} if run is rpe else {}
+        results.append(run(ref, est, PoseRelation.translation_part, **flags, **extra).stats)
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(
+        align=align, association="evo", metrics=Metrics(n_to_align=n, align_origin=origin)))
+    _assert_stats(ours["ape"], results[0])
+    _assert_stats(ours["rpe"], results[1])
+
+
+def test_time_range_and_offset_equal_evos(tum_files):
+    """evo cuts the reference to [t_start, t_end] before associating; the offset moves the estimate's clock."""
+    metrics, sync, file_interface = _evo()
+    est_file, gt_file, _, _ = tum_files
+    t_start, t_end, offset = 1305031104.5, 1305031117.25, 0.004
+    ref = file_interface.read_tum_trajectory_file(str(gt_file))
+    ref.reduce_to_time_range(t_start, t_end)
+    ref, est = sync.associate_trajectories(ref, file_interface.read_tum_trajectory_file(str(est_file)),
+                                           max_diff=0.01, offset_2=offset)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(
+        align="none", association="evo", offset=offset, t_start=t_start, t_end=t_end))
+    assert ours["poses"]["matched"] == len(ape.error) < ours["poses"]["estimate"] - 40
+    _assert_stats(ours["ape"], ape.get_all_statistics())
+    with pytest.raises(InputError, match="gt.txt: no pose stamped between"):
+        evaluate_trajectory(est_file, gt_file, TrajectoryOptions(t_start=1305031110.001, t_end=1305031110.02))
+
+
+@pytest.mark.parametrize("names", [("evo/freiburg1_xyz-rgbdslam.txt", "tum/freiburg1_xyz-groundtruth.txt"),
+                                   ("evo/freiburg1_xyz-ORB_kf_mono.txt", "tum/freiburg1_xyz-groundtruth.txt"),
+                                   ("tum/freiburg1_xyz-groundtruth.txt", "evo/freiburg1_xyz-rgbdslam.txt")])
+@pytest.mark.parametrize("offset", [0.0, 0.0137])
+def test_evo_association_gives_evos_pairs(real_samples, names, offset):
+    """evo's nearest-stamp association from the shorter file (either one), with and without an offset."""
+    _, sync, file_interface = _evo()
+    est_file, gt_file = real_samples / names[0], real_samples / names[1]
+    ref, est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(gt_file)),
+                                           file_interface.read_tum_trajectory_file(str(est_file)), max_diff=0.01,
+                                           offset_2=offset)
+    t_gt, _ = read_tum(gt_file)
+    t_est, _ = read_tum(est_file)
+    pairs = te.associate_nearest(t_gt, t_est, 0.01, offset)
+    np.testing.assert_array_equal(t_gt[pairs[:, 0]], ref.timestamps)
+    np.testing.assert_array_equal(t_est[pairs[:, 1]], est.timestamps)
+
+
+def test_evos_default_command_line(real_samples, tmp_path):
+    """`evo_ape tum GT EST` and `evo_rpe tum GT EST` as a user types them, against --association evo --align none."""
+    _, _, file_interface = _evo()
+    import shutil
+    import subprocess
+
+    est_file, gt_file = real_samples / "evo" / "freiburg1_xyz-ORB_kf_mono.txt", real_samples / "tum" / "freiburg1_xyz-groundtruth.txt"
+    theirs = {}
+    for tool in ("evo_ape", "evo_rpe"):
+        exe = shutil.which(tool)
+        if exe is None:
+            pytest.skip(f"{tool} is not on PATH")
+        zip_path = tmp_path / f"{tool}.zip"
+        subprocess.run([exe, "tum", str(gt_file), str(est_file), "--save_results", str(zip_path), "--no_warnings",
+                        "--silent"], check=True, timeout=120, cwd=tmp_path, env={**__import__("os").environ,
+                                                                                  "HOME": str(tmp_path)})
+        theirs[tool] = file_interface.load_res_file(str(zip_path))
+    ours = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(association="evo", align="none"))
+    _assert_stats(ours["ape"], theirs["evo_ape"].stats)
+    _assert_stats(ours["rpe"], theirs["evo_rpe"].stats)
+    assert ours["poses"]["matched"] == len(theirs["evo_ape"].np_arrays["error_array"])
+    tum = evaluate_trajectory(est_file, gt_file, TrajectoryOptions(align="none"))
+    assert tum["options"]["max_dt"] == 0.02 and ours["options"]["max_dt"] == 0.01
+
+
+def test_help_says_the_defaults_and_where_evo_differs():
+    res = cli("eval", "trajectory", "--help")
+    text = " ".join(res.output.replace("│", " ").split())
+    for said in ("tum (default: the TUM benchmark's one-to-one association", "default 0.02 with --association tum",
+                 "0.01 with evo", "Default sim3", "where evo aligns nothing"):
+        assert said in text, said
+
+
+def test_bad_metric_options_are_one_line(tum_files, tmp_path):
+    est_file, gt_file, _, _ = tum_files
+    for args, what in ((["--pose-relation", "trans_part"], "--pose-relation must be one of"),
+                       (["--rpe-delta", "5parsecs"], "--rpe-delta wants"), (["--rpe-delta", "200deg"], "within [0, 180]"),
+                       (["--association", "nearest"], "--association must be"),
+                       (["--align", "sim3", "--align-origin"], "--align-origin replaces"),
+                       (["--n-to-align", "2"], "--n-to-align must be between 3"),
+                       (["--t-start", "5", "--t-end", "4"], "is after --t-end")):
+        res = cli("eval", "trajectory", est_file, gt_file, *args, "--out", tmp_path)
+        assert res.exit_code == 2 and what in res.stderr and len(res.stderr.strip().splitlines()) == 1, (args, res.output)
+        assert not (tmp_path / "metrics.json").exists()

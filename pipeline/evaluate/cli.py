@@ -118,21 +118,51 @@ def trajectory(
     groundtruth: Path = typer.Argument(..., help="The ground-truth trajectory file."),
     format: Optional[str] = typer.Option(None, "--format", help="tum (timestamp tx ty tz qx qy qz qw) or kitti "
                                                                 "(12 numbers, 3x4 camera-to-world); default: from the files."),
-    align: str = typer.Option("sim3", help="Umeyama alignment: se3, sim3 (monocular methods), scale or none."),
-    rpe_delta: str = typer.Option("1", help="RPE over N frames, or N metres as Nm."),
+    align: Optional[str] = typer.Option(None, help="Umeyama alignment: se3, sim3, scale or none. Default sim3 (for "
+                                                   "monocular methods; none with --align-origin), where evo aligns "
+                                                   "nothing unless asked (evo's -a = se3, -as = sim3, -s = scale)."),
+    align_origin: bool = typer.Option(False, "--align-origin", help="Move the estimate rigidly so that its first pose "
+                                                                    "is the ground truth's (evo's --align_origin; with "
+                                                                    "--align none or scale)."),
+    n_to_align: Optional[int] = typer.Option(None, help="Fit the alignment on the first N paired poses (evo's "
+                                                        "--n_to_align; default: all)."),
+    pose_relation: str = typer.Option("trans", help="Error of APE and RPE: trans (translation, m), rot (||R - I||), "
+                                                    "full (||E - I||), angle_deg, angle_rad, point_distance (m) "
+                                                    "(evo's --pose_relation; trans = evo's trans_part)."),
+    rpe_delta: str = typer.Option("1", help="RPE pairs over N frames, Nm metres of path, Ndeg degrees or Nrad "
+                                            "radians of rotation (evo's --delta and --delta_unit f|m|d|r)."),
+    all_pairs: bool = typer.Option(False, "--all-pairs", help="RPE from every pose, not consecutive pairs (evo's "
+                                                              "--all_pairs)."),
+    delta_tol: float = typer.Option(0.1, help="With --all-pairs and a delta in m, deg or rad: relative tolerance "
+                                              "of a pair's delta (evo's --delta_tol)."),
+    pairs_from_reference: bool = typer.Option(False, "--pairs-from-reference", help="RPE pairs chosen on the ground "
+                                                                                    "truth, not the aligned estimate."),
+    association: str = typer.Option("tum", help="TUM files: tum (default: the TUM benchmark's one-to-one "
+                                                "association, evaluate_ate.py) or evo (each pose of the shorter file "
+                                                "to its nearest, evo's default)."),
+    max_dt: Optional[float] = typer.Option(None, help="TUM: largest time difference of a pair in s (default 0.02 "
+                                                      "with --association tum, 0.01 with evo: evo's --t_max_diff)."),
+    offset: float = typer.Option(0.0, help="TUM: seconds added to the estimate's timestamps (evo's --t_offset)."),
+    t_start: Optional[float] = typer.Option(None, help="TUM: only ground-truth poses stamped at or after this time "
+                                                       "(s, as in the file; evo's --t_start)."),
+    t_end: Optional[float] = typer.Option(None, help="TUM: only ground-truth poses stamped at or before this time "
+                                                     "(evo's --t_end)."),
     snippet: Optional[int] = typer.Option(None, help="Also monodepth2's snippet ATE over N-frame snippets."),
-    max_dt: float = typer.Option(0.02, help="TUM: largest time difference of an associated pair (s)."),
-    offset: float = typer.Option(0.0, help="TUM: seconds added to the estimate's timestamps."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and a top view."),
 ) -> None:
-    """APE and RPE of a trajectory against ground truth, with evo's definitions."""
-    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+    """APE and RPE of a trajectory against ground truth, with evo's definitions (docs/EVAL.md maps every option
+    to evo's)."""
+    from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:
         if format is not None and format not in ("tum", "kitti"):
             raise UsageError(f"--format must be tum or kitti, got {format!r}")
-        body = evaluate_trajectory(estimate, groundtruth, TrajectoryOptions(format, align, rpe_delta, snippet, max_dt,
-                                                                            offset, out))
+        metrics = Metrics(relation=pose_relation, all_pairs=all_pairs, delta_tol=delta_tol,
+                          pairs_from_reference=pairs_from_reference, n_to_align=n_to_align, align_origin=align_origin)
+        options = TrajectoryOptions(format=format, align=align, rpe_delta=rpe_delta, snippet=snippet, max_dt=max_dt,
+                                    offset=offset, out=out, association=association, t_start=t_start, t_end=t_end,
+                                    metrics=metrics)
+        body = evaluate_trajectory(estimate, groundtruth, options)
     except USER_ERRORS as exc:
         _fail(exc)
     typer.echo(format_trajectory(body))

@@ -30,26 +30,50 @@ DATASET = "kitti-odometry"
 SNIPPET_COLUMNS = ["sequence", "start", "frames", "ate", "scale"]
 
 
-def parse_delta(text: str) -> tuple[float, bool]:
-    """`--rpe-delta`: `N` frames (an integer) or `Nm` metres -> (N, in metres?)."""
-    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*(m?)\s*", str(text))
-    if not match or float(match.group(1)) <= 0 or (not match.group(2) and not float(match.group(1)).is_integer()):
-        raise UsageError(f"--rpe-delta wants N frames (a positive integer) or N metres (e.g. 2m), got {text!r}")
-    return float(match.group(1)), bool(match.group(2))
+DELTA_SUFFIXES = {"": "frames", "f": "frames", "m": "m", "d": "deg", "deg": "deg", "r": "rad", "rad": "rad"}
 
 
-def trajectory_errors(estimate: np.ndarray, reference: np.ndarray, mode: str, delta: tuple[float, bool]) -> dict:
-    """APE after alignment and RPE of paired camera-to-world poses, with evo's statistics."""
+def parse_delta(text: str) -> tuple[float, str]:
+    """`--rpe-delta`: `N` (or `Nf`) frames, `Nm` metres, `Ndeg` (`Nd`) degrees, `Nrad` (`Nr`) radians
+    -> (N, unit) with unit frames | m | deg | rad."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([a-z]*)\s*", str(text))
+    unit = DELTA_SUFFIXES.get(match.group(2)) if match else None
+    if unit is None or float(match.group(1)) <= 0 or (unit == "frames" and not float(match.group(1)).is_integer()):
+        raise UsageError(f"--rpe-delta wants N frames (a positive integer), Nm metres, Ndeg degrees or Nrad "
+                         f"radians (e.g. 10, 2m, 5deg), got {text!r}")
+    return float(match.group(1)), unit
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """How APE and RPE are computed (evo's options: docs/EVAL.md)."""
+    relation: str = "trans"  # --pose-relation, for APE and RPE
+    all_pairs: bool = False
+    delta_tol: float = 0.1  # relative, for all pairs by path or angle
+    pairs_from_reference: bool = False
+    n_to_align: int | None = None
+    align_origin: bool = False
+
+
+def trajectory_errors(estimate: np.ndarray, reference: np.ndarray, mode: str, delta: tuple[float, str],
+                      metrics: Metrics = Metrics()) -> dict:
+    """APE after alignment and RPE of paired camera-to-world poses, with evo's definitions and statistics."""
     if len(estimate) < 3:
         raise UsageError(f"{len(estimate)} paired poses: alignment and APE need at least 3")
-    aligned, alignment = te.align(estimate, reference, mode)
-    ape = te.ape_translation(aligned, reference)
-    pairs = te.rpe_pairs(aligned, *delta)
+    if not metrics.delta_tol >= 0:
+        raise UsageError(f"--delta-tol must be 0 or more, got {metrics.delta_tol}")
+    aligned, alignment = te.align(estimate, reference, mode, metrics.n_to_align, metrics.align_origin)
+    ape = te.ape_errors(aligned, reference, metrics.relation)
+    pairs = te.rpe_pairs(reference if metrics.pairs_from_reference else aligned, *delta, metrics.all_pairs,
+                         metrics.delta_tol)
     if not len(pairs):
-        raise UsageError(f"--rpe-delta {delta[0]:g}{'m' if delta[1] else ''} gives no pose pairs on this trajectory")
-    rpe = te.rpe_translation(aligned, reference, pairs)
-    return {"alignment": alignment, "ape": te.statistics(ape),
-            "rpe": {"delta": delta[0], "unit": "m" if delta[1] else "frames", "pairs": len(pairs), **te.statistics(rpe)},
+        raise UsageError(f"--rpe-delta {delta[0]:g} {delta[1]} gives no pose pairs on this trajectory")
+    rpe = te.rpe_errors(aligned, reference, pairs, metrics.relation)
+    unit = te.RELATIONS[metrics.relation]
+    return {"alignment": alignment,
+            "ape": {"relation": metrics.relation, "error_unit": unit, **te.statistics(ape)},
+            "rpe": {"delta": delta[0], "unit": delta[1], "pairs": len(pairs), "all_pairs": metrics.all_pairs,
+                    "relation": metrics.relation, "error_unit": unit, **te.statistics(rpe)},
             "_aligned": aligned, "_ape": ape}
 
 
@@ -63,16 +87,22 @@ def _public(result: dict) -> dict:
 @dataclass
 class TrajectoryOptions:
     format: str | None = None  # tum | kitti (default: from the files)
-    align: str = "sim3"
+    align: str | None = None  # default sim3, or none with align_origin
     rpe_delta: str = "1"
     snippet: int | None = None
-    max_dt: float = 0.02
+    max_dt: float | None = None  # default: the association's own (te.ASSOCIATIONS)
     offset: float = 0.0
     out: str | Path | None = None
+    association: str = "tum"
+    t_start: float | None = None  # only ground-truth poses stamped in [t_start, t_end] (evo cuts the reference)
+    t_end: float | None = None
+    metrics: Metrics = Metrics()
 
 
-def read_pair(estimate: Path, groundtruth: Path, fmt: str | None, max_dt: float, offset: float):
-    """The two files' poses paired: by timestamp (TUM, one-to-one within max_dt) or by line (KITTI)."""
+def read_pair(estimate: Path, groundtruth: Path, options: TrajectoryOptions):
+    """The two files' poses paired: by timestamp (TUM: the TUM benchmark's one-to-one association, or evo's
+    nearest-stamp one) or by line (KITTI)."""
+    fmt = options.format
     formats = {p: trajectory.trajectory_format(p) for p in (estimate, groundtruth)}
     for path, found in formats.items():
         if fmt is not None and found != fmt:
@@ -81,32 +111,63 @@ def read_pair(estimate: Path, groundtruth: Path, fmt: str | None, max_dt: float,
         raise InputError(estimate, f"a {formats[estimate].upper()} trajectory, but {groundtruth} is "
                                    f"{formats[groundtruth].upper()}: give two files of one format")
     if formats[estimate] == "kitti":
+        if options.t_start is not None or options.t_end is not None:
+            raise UsageError("--t-start / --t-end select by timestamp: KITTI files have none")
         est, gt = trajectory.read_kitti(estimate), trajectory.read_kitti(groundtruth)
         if len(est) != len(gt):
             raise InputError(estimate, f"{len(est)} poses, {groundtruth} has {len(gt)}: KITTI files pair poses line by line")
         return "kitti", est, gt, {"estimate": len(est), "groundtruth": len(gt), "matched": len(est)}, np.arange(len(est))
     t_est, est = trajectory.read_tum(estimate)
     t_gt, gt = trajectory.read_tum(groundtruth)
-    if max_dt <= 0:
-        raise UsageError("--max-dt must be positive")
-    pairs = te.associate(t_gt, t_est, max_dt, offset)
+    counts = {"estimate": len(est), "groundtruth": len(gt)}
+    t_gt, gt = _time_range(groundtruth, t_gt, gt, options.t_start, options.t_end)
+    max_dt = _max_dt(options)
+    if options.association == "tum":
+        pairs = te.associate(t_gt, t_est, max_dt, options.offset)
+    else:
+        pairs = te.associate_nearest(t_gt, t_est, max_dt, options.offset)
     if not len(pairs):
-        raise InputError(estimate, f"no timestamp within {max_dt} s of one in {groundtruth} (offset {offset} s)")
-    counts = {"estimate": len(est), "groundtruth": len(gt), "matched": len(pairs)}
+        raise InputError(estimate, f"no timestamp within {max_dt} s of one in {groundtruth} (offset {options.offset} s)")
+    counts.update({"in_time_range": len(gt), "matched": len(pairs)})
     return "tum", est[pairs[:, 1]], gt[pairs[:, 0]], counts, t_est[pairs[:, 1]]
+
+
+def _max_dt(options: TrajectoryOptions) -> float:
+    if options.association not in te.ASSOCIATIONS:
+        raise UsageError(f"--association must be one of {', '.join(te.ASSOCIATIONS)}, got {options.association!r}")
+    max_dt = te.ASSOCIATIONS[options.association] if options.max_dt is None else options.max_dt
+    if not max_dt > 0:
+        raise UsageError("--max-dt must be positive")
+    return max_dt
+
+
+def _time_range(path: Path, stamps: np.ndarray, poses: np.ndarray, start: float | None, end: float | None):
+    """The ground truth's poses stamped in [start, end] (evo's --t_start / --t_end, inclusive)."""
+    if start is None and end is None:
+        return stamps, poses
+    lo = stamps[0] if start is None else start
+    hi = stamps[-1] if end is None else end
+    if lo > hi:
+        raise UsageError(f"--t-start {lo} is after --t-end {hi}")
+    keep = (stamps >= lo) & (stamps <= hi)
+    if not keep.any():
+        raise InputError(path, f"no pose stamped between {lo} and {hi} (--t-start / --t-end)")
+    return stamps[keep], poses[keep]
 
 
 def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: TrajectoryOptions) -> dict:
     estimate, groundtruth = Path(estimate).expanduser(), Path(groundtruth).expanduser()
     delta = parse_delta(options.rpe_delta)
-    if options.align not in te.ALIGNMENTS:
+    mode = options.align or ("none" if options.metrics.align_origin else "sim3")
+    if mode not in te.ALIGNMENTS:
         raise UsageError(f"--align must be one of {', '.join(te.ALIGNMENTS)}")
-    fmt, est, gt, counts, stamps = read_pair(estimate, groundtruth, options.format, options.max_dt, options.offset)
+    fmt, est, gt, counts, stamps = read_pair(estimate, groundtruth, options)
     out = report.prepare(options.out)
-    result = trajectory_errors(est, gt, options.align, delta)
+    result = trajectory_errors(est, gt, mode, delta, options.metrics)
+    association = {"association": options.association, "max_dt": _max_dt(options), "offset": options.offset,
+                   "t_start": options.t_start, "t_end": options.t_end}
     body = {"estimate": str(estimate), "groundtruth": str(groundtruth), "format": fmt, "poses": counts,
-            "options": {"max_dt": options.max_dt, "offset": options.offset} if fmt == "tum" else {},
-            **_public(result)}
+            "options": association if fmt == "tum" else {}, **_public(result)}
     if options.snippet:
         ates, _ = te.snippet_ates(trajectory.steps_from_poses(est), trajectory.steps_from_poses(gt), options.snippet)
         body["snippet"] = {"frames": options.snippet, "count": len(ates), "mean": float(np.mean(ates)),
@@ -120,16 +181,35 @@ def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: 
     return body
 
 
+def _error_label(part: dict, name: str) -> str:
+    unit = f", {part['error_unit']}" if part["error_unit"] else ""
+    return f"{name} ({part['relation']}{unit}"
+
+
 def format_trajectory(body: dict) -> str:
-    rows = {"APE (m)": body["ape"], f"RPE (m, {body['rpe']['delta']:g} {body['rpe']['unit']})": body["rpe"]}
-    lines = [report.table(rows, list(te.STATS), first=f"{body['alignment']['mode']}")]
+    ape, rpe = body["ape"], body["rpe"]
+    rows = {_error_label(ape, "APE") + ")": ape,
+            _error_label(rpe, "RPE") + f"; {rpe['delta']:g} {rpe['unit']}{', all pairs' if rpe['all_pairs'] else ''})": rpe}
+    lines = [report.table(rows, list(te.STATS), first=_alignment_line(body["alignment"]))]
     p = body["poses"]
-    lines.append(f"poses: {p['estimate']} estimated, {p['groundtruth']} ground truth, {p['matched']} paired"
+    paired = f"poses: {p['estimate']} estimated, {p['groundtruth']} ground truth"
+    if "in_time_range" in p and p["in_time_range"] != p["groundtruth"]:
+        paired += f" ({p['in_time_range']} in the time range)"
+    lines.append(paired + f", {p['matched']} paired"
+                 + (f" ({body['options']['association']} association, max-dt {body['options']['max_dt']:g} s)"
+                    if body["options"] else "")
                  + (f"; scale {body['alignment']['scale']:.4f}" if "scale" in body["alignment"] else ""))
     if "snippet" in body:
         s = body["snippet"]
         lines.append(f"snippet ATE ({s['frames']} frames, {s['count']} snippets): {s['mean']:.4f} +- {s['std']:.4f}")
     return "\n".join(lines)
+
+
+def _alignment_line(alignment: dict) -> str:
+    text = alignment["mode"]
+    if "poses_aligned" in alignment:
+        text += f" ({alignment['poses_aligned']} poses)"
+    return text + (" + origin" if "origin" in alignment else "")
 
 
 # --- eval pose ------------------------------------------------------------------------------------------------
