@@ -16,7 +16,7 @@ from typing import Callable
 
 import torch
 
-from simvodis_data.model.network import SimVODIS
+from simvodis_data.model.network import IN_CHECKPOINT, SimVODIS
 from simvodis_data.model.train import TrainConfig
 from simvodis_data.pipeline.errors import InputError, UsageError
 
@@ -33,6 +33,7 @@ class Trained:
     path: Path               # the checkpoint file
     step: int
     epoch: int
+    size: tuple[int, int] | None = None  # (W, H) the network was trained at, where the checkpoint says it (imports)
 
 
 def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None = None) -> Path:
@@ -90,17 +91,52 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)  # as the trainer did: random Mask R-CNN weights come from the seed
         model = SimVODIS(config.model_config())
-    missing, unexpected = model.load_state_dict(state["model"], strict=False)
-    if unexpected or any(not k.startswith("maskrcnn.") for k in missing):
-        shown = ", ".join((unexpected or [k for k in missing if not k.startswith("maskrcnn.")])[:3])
-        raise InputError(path, f"checkpoint of another model config: its weights do not fit its configuration ({shown})")
+    _load_weights(model, state["model"], path, config.maskrcnn_weights == IN_CHECKPOINT)
     model.to(device).eval()
-    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)))
+    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)), _size(state))
 
 
-def _read(path: Path) -> dict:
+def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> None:
+    """A checkpoint's weights into the network it names: every branch tensor, and the Mask R-CNN's too when
+    `whole` (its weights live only in the checkpoint: nothing else could rebuild them)."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+    except RuntimeError as exc:  # a shape that does not fit
+        first = str(exc).strip().splitlines()[-1].strip()[:200]
+        raise InputError(path, f"checkpoint of another model config: {first}") from None
+    wrong = unexpected or [k for k in missing if whole or not k.startswith("maskrcnn.")]
+    if wrong:
+        raise InputError(path, f"checkpoint of another model config: its weights do not fit its configuration "
+                               f"({', '.join(wrong[:3])})")
+
+
+def _size(state: dict) -> tuple[int, int] | None:
+    size = state.get("size")
+    if isinstance(size, (list, tuple)) and len(size) == 2 and all(type(v) is int and v > 0 for v in size):
+        return size[0], size[1]
+    return None
+
+
+def init_config(path: str | Path) -> dict:
+    """The network fields (MODEL_FIELDS) of the checkpoint `train --init` starts from."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise InputError(path, "no such checkpoint file")
+    config = _config(path, _read(path, mmap=True))
+    return {k: getattr(config, k) for k in MODEL_FIELDS}
+
+
+def load_init(model: SimVODIS, path: str | Path) -> None:
+    """A fine-tuning run's starting weights: those of the checkpoint `train --init` names (the run was built
+    with its network fields, `init_config`)."""
+    path = Path(path).expanduser()
+    state = _read(path)
+    _load_weights(model, state["model"], path, model.cfg.maskrcnn_weights == IN_CHECKPOINT)
+
+
+def _read(path: Path, mmap: bool = False) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as exc:  # torch reports unpickling, truncation and zip errors with many types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(path, f"not a loadable SimVODIS checkpoint ({first[:160]})") from None

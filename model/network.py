@@ -38,6 +38,7 @@ INPUT_NORMS = ("imagenet", "simvodis", "bgr255")
 # maskrcnn-benchmark's INPUT.PIXEL_MEAN (BGR order, 0..255 scale; PIXEL_STD is 1).
 CAFFE_BGR_MEAN = (102.9801, 115.9465, 122.7717)
 IN_CHECKPOINT = "checkpoint"  # maskrcnn_weights: the Mask R-CNN's weights travel inside the checkpoint
+ANCHOR_STRIDES, ANCHOR_SIZES = (4, 8, 16, 32, 64), (32, 64, 128, 256, 512)  # both libraries' FPN RPN
 
 
 @dataclass
@@ -95,7 +96,7 @@ def _benchmark_semantics(model: MaskRCNN) -> None:
         first = getattr(body, name)[0]
         first.conv1.stride, first.conv2.stride = first.conv2.stride, (1, 1)
     model.rpn.anchor_generator.cell_anchors = [
-        detectron_cell_anchors(stride, size) for stride, size in zip((4, 8, 16, 32, 64), (32, 64, 128, 256, 512))]
+        detectron_cell_anchors(stride, size) for stride, size in zip(ANCHOR_STRIDES, ANCHOR_SIZES)]
 
 
 def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
@@ -105,19 +106,21 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
     if encoder not in ENCODERS:
         raise UsageError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
     # maskrcnn-benchmark's FrozenBatchNorm divides by sqrt(running_var) with no eps.
+    state = None
+    if pretrained and weights != IN_CHECKPOINT:  # read first: a file that does not fit costs no network build
+        if weights == "coco":
+            if backbone != "resnet50":
+                raise UsageError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
+                                 "pass a state-dict path or pretrained=False")
+            weights = coco_weights_path()
+        state = _weights_for(_load_state_dict(weights), weights, encoder)
     norm = functools.partial(FrozenBatchNorm2d, eps=0.0) if encoder == "maskrcnn-benchmark" else FrozenBatchNorm2d
     fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm, trainable_layers=5)
     model = MaskRCNN(fpn, num_classes=91)
     if encoder == "maskrcnn-benchmark":
         _benchmark_semantics(model)
-    if not pretrained or weights == IN_CHECKPOINT:
-        return model
-    if weights == "coco":
-        if backbone != "resnet50":
-            raise UsageError("torchvision's COCO Mask R-CNN weights exist only for resnet50; "
-                             "pass a state-dict path or pretrained=False")
-        weights = coco_weights_path()
-    model.load_state_dict(_weights_for(_load_state_dict(weights), weights, encoder))
+    if state is not None:
+        model.load_state_dict(state)
     return model
 
 
@@ -136,7 +139,10 @@ def weights_encoder(path: str) -> str | None:
     """The semantics a weights file declares (None: a plain state dict, torchvision's)."""
     if path in ("coco", IN_CHECKPOINT) or not os.path.isfile(path):
         return None
-    state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:  # not loadable: building the network from it says why, as for any weights file
+        return None
     return state.get("encoder") if isinstance(state, dict) and "maskrcnn" in state else None
 
 

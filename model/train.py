@@ -95,6 +95,7 @@ class TrainConfig:
     encoder: str = "torchvision"
     input_norm: str = "imagenet"
     finetune_encoder: bool = False
+    init: Optional[str] = None          # start from this checkpoint's weights (train --init; its network fields)
     pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)
     pose_level: str = "p2"
     scales: int = 1
@@ -216,12 +217,15 @@ class _Run:
     def start(self) -> None:
         """Resume from the newest checkpoint that loads (if asked and there is one), cut the logs back to
         it, remove the temp files a killed write left, open the TensorBoard writer."""
-        if self.cfg.resume:
-            from simvodis_data.model.checkpoint import newest_loadable  # not at the top: model.checkpoint imports this module
+        from simvodis_data.model.checkpoint import load_init, newest_loadable  # not at the top: model.checkpoint imports this module
 
+        found = None
+        if self.cfg.resume:
             found = newest_loadable(self.cfg.run_dir, warn=None if self.rank == 0 else lambda line: None)
             if found is not None:
                 self.load(*found)
+        if self.cfg.init and found is None:  # a resumed run continues from its own weights
+            load_init(self.core, self.cfg.init)
         if self.rank == 0:
             for folder in (self.cfg.run_dir, self.ckpt_dir):
                 _remove_stale_temps(folder)
@@ -262,7 +266,7 @@ class _Run:
         # A frozen Mask R-CNN is rebuilt from its weights source (or the seed, for random
         # weights); leaving it out keeps checkpoints to the trained branches.
         state = self.core.state_dict()
-        if self.cfg.finetune_encoder:
+        if self.cfg.finetune_encoder or self.cfg.maskrcnn_weights == "checkpoint":  # imported: nothing else holds it
             return state
         return {k: v for k, v in state.items() if not k.startswith("maskrcnn.")}
 

@@ -195,7 +195,9 @@ def train(
 
     if resume is None and (not mix or not out):  # before torch is imported: the error comes at once
         fail(UsageError("give --mix MIX and --out RUN (or --resume RUN)"))
-    from simvodis_data.model.official import network_fields
+    import dataclasses
+
+    from simvodis_data.model.official import network_fields  # the network --init or the weights name
     from simvodis_data.model.train import Stopped, TrainConfig
     from simvodis_data.pipeline.training import load_run, train_from_mix
 
@@ -213,8 +215,9 @@ def train(
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level, scales=scales,
-                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet,
-                **network_fields(init, maskrcnn_weights, encoder, input_norm))
+                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
+            # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
+            config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
         result = train_from_mix(mix_path, config, val_path, workers=workers,
                                 storage_options=json.loads(storage_options) if storage_options else None)
     except USER_ERRORS as exc:

@@ -38,7 +38,7 @@ class Predictor:
         if where.type == "cuda" and not torch.cuda.is_available():
             raise UsageError(f"--device {device}: no CUDA device on this machine")
         trained = load_trained(find_checkpoint(run, checkpoint), where)
-        return cls(trained, where, batch_size, training_size(trained.path))
+        return cls(trained, where, batch_size, training_size(trained.path) or trained.size)  # size: imports
 
     def describe(self) -> dict:
         c = self.trained.config
