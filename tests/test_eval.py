@@ -15,6 +15,7 @@ from simvodis_data.adapters import kitti
 from simvodis_data.adapters.base import read_uint16
 from simvodis_data.adapters.tum import associate, read_list
 from conftest import cli
+from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose
 from simvodis_data.pipeline.scenegen import kitti as gen
@@ -307,6 +308,8 @@ def test_ground_truth_through_the_triplet_path_gives_ate_zero(data, tmp_path):
     assert seq["snippet_ate"]["mean"] < 1e-9 and seq["snippet_ate"]["count"] == 11
     assert seq["trajectory"]["ape"]["rmse"] < 1e-6
     assert (tmp_path / "09_top_view.png").is_file() and (tmp_path / "metrics.json").is_file()
+    assert seq["kitti_segments"]["segments"] == 0  # a 12-frame sequence has no 100 m segment
+    assert (tmp_path / "09_kitti_lengths.csv").read_text().startswith("length_m,segments,")
     shifted = TripletsOfTheTruth(np.concatenate([poses, poses[-1:] @ np.linalg.inv(poses[-2:-1]) @ poses[-1:]]), 1)
     wrong = evaluate_pose(PoseOptions(data=data, sequences=("09",), partial=True, progress=False), shifted)
     assert wrong["sequences"]["09"]["snippet_ate"]["mean"] > 1e-3  # pairing each step with the next frame's shows
@@ -397,13 +400,6 @@ def test_bad_predictions_are_refused(data, tmp_path):
     base = ("eval", "depth", "--split", "make3d", "--data", data, "--partial", "--predictions")
     np.save(tmp_path / "short.npy", np.ones((133, 55, 305), np.float32))
     _assert_refused((*base, tmp_path / "short.npy"), "short.npy", "holds 133 predictions", tmp_path / "o1")
-    bad = np.ones((134, 55, 305), np.float32)
-    bad[7, 3, 3] = np.nan
-    np.save(tmp_path / "nan.npy", bad)
-    _assert_refused((*base, tmp_path / "nan.npy"), "nan.npy", "prediction 7 holds NaN or negative", tmp_path / "o2")
-    bad[7, 3, 3] = -1
-    np.save(tmp_path / "neg.npy", bad)
-    _assert_refused((*base, tmp_path / "neg.npy"), "neg.npy", "NaN or negative", tmp_path / "o3")
     (tmp_path / "pickle.npy").write_bytes(b"\x93NUMPY not really")
     _assert_refused((*base, tmp_path / "pickle.npy"), "pickle.npy", "not a .npy array", tmp_path / "o4")
 
@@ -464,3 +460,54 @@ def test_end_to_end_heterogeneity_table(data, runs, tmp_path):
     res = cli("eval", "pose", "--split", "tum", "--run", runs["r"], "--data", data, "--quiet", "--out", tmp_path / "tum")
     assert res.exit_code == 0 and "10 frames (every 1), 10 with a pose, test split" in res.stdout, res.output
     assert json.loads((tmp_path / "tum" / "metrics.json").read_text())["predictions"]["step"] == 2
+
+
+# --- issue 24 item 5: useless evaluations are not successes ----------------------------------------------------
+
+
+def _tum_frames(raw) -> int:
+    t_rgb, _ = read_list(raw["tum"] / "rgb.txt")
+    t_depth, _ = read_list(raw["tum"] / "depth.txt")
+    return len(associate(t_rgb, t_depth))
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, 0.0, -1.0])
+def test_unusable_disparities_are_refused_by_frame_unless_partial(raw, data, tmp_path, value):
+    n = _tum_frames(raw)
+    bad = np.ones((n, 48, 64), np.float32)
+    bad[2, 3, 3] = value
+    np.save(tmp_path / "bad.npy", bad)
+    base = ("eval", "depth", "--split", "tum", "--data", data, "--quiet", "--predictions", tmp_path / "bad.npy")
+    _assert_refused(base, "bad.npy", "prediction 2 holds NaN, infinite, zero or negative disparities; pass --partial",
+                    tmp_path / "o")
+    res = cli(*base, "--partial", "--out", tmp_path / "p")
+    assert res.exit_code == 0, res.output
+    body = json.loads((tmp_path / "p" / "metrics.json").read_text())
+    assert body["counts"]["evaluated"] == n - 1
+    assert body["counts"]["skipped"] == {"prediction holds disparities that are not positive and finite": 1}
+
+
+def test_zero_evaluated_frames_is_exit_2_with_the_true_reason(data, tmp_path):
+    """Issue 24: zeros.npy exited 0 with `0 evaluated; skipped: ... no valid ground truth` (a false reason)."""
+    np.save(tmp_path / "zeros.npy", np.zeros((134, 55, 305), np.float32))
+    res = cli("eval", "depth", "--split", "make3d", "--data", data, "--partial", "--quiet", "--predictions",
+              tmp_path / "zeros.npy", "--out", tmp_path / "o")
+    assert res.exit_code == 2, res.output
+    assert res.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'zeros.npy'}: no frame of split make3d could be evaluated (skipped: 131 not in DATA, "
+        "3 prediction holds disparities that are not positive and finite)"], res.stderr
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_extreme_disparities_print_no_numpy_warning(raw, data, tmp_path):
+    import warnings
+
+    for split, shape in (("tum", (_tum_frames(raw), 48, 64)), ("make3d", (134, 55, 305)), ("eigen", (697, 75, 248))):
+        np.save(tmp_path / "huge.npy", np.full(shape, 1e38, np.float32))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a RuntimeWarning would raise here
+            try:
+                evaluate_depth(DepthOptions(split=split, data=data, partial=True, progress=False),
+                               predictions=tmp_path / "huge.npy")
+            except InputError as exc:  # nothing could be scored: said in one line, not warned
+                assert "\n" not in str(exc)

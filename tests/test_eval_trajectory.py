@@ -10,8 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from conftest import cli
 from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.evaluate import kitti_segments as ks
 from simvodis_data.pipeline.evaluate import trajectory_error as te
-from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory
+from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, score_sequence
 from simvodis_data.pipeline.scenegen.render import indoor_path, outdoor_path
 from simvodis_data.pipeline.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
@@ -425,3 +426,117 @@ def test_bad_metric_options_are_one_line(tum_files, tmp_path):
         res = cli("eval", "trajectory", est_file, gt_file, *args, "--out", tmp_path)
         assert res.exit_code == 2 and what in res.stderr and len(res.stderr.strip().splitlines()) == 1, (args, res.output)
         assert not (tmp_path / "metrics.json").exists()
+
+
+# --- the KITTI odometry benchmark's segment errors ------------------------------------------------------------
+
+
+def devkit_port(poses_gt: np.ndarray, poses_result: np.ndarray, real=np.float64) -> list[tuple]:
+    """evaluate_odometry.cpp's calcSequenceErrors, line by line; `real` = np.float32 keeps its `float`s as such
+    (trajectoryDistances' dist, the lengths, rotationError's a b c d, the errors struct)."""
+    lengths = [real(v) for v in (100, 200, 300, 400, 500, 600, 700, 800)]
+    dist = [real(0)]
+    for i in range(1, len(poses_gt)):
+        P1, P2 = poses_gt[i - 1], poses_gt[i]
+        dx, dy, dz = P1[0, 3] - P2[0, 3], P1[1, 3] - P2[1, 3], P1[2, 3] - P2[2, 3]
+        dist.append(real(float(dist[i - 1]) + np.sqrt(dx * dx + dy * dy + dz * dz)))
+
+    def last_frame_from_segment_length(first_frame, length):
+        for i in range(first_frame, len(dist)):
+            if dist[i] > real(dist[first_frame] + length):
+                return i
+        return -1
+
+    err = []
+    for first_frame in range(0, len(poses_gt), 10):
+        for length in lengths:
+            last_frame = last_frame_from_segment_length(first_frame, length)
+            if last_frame == -1:
+                continue
+            pose_delta_gt = np.linalg.inv(poses_gt[first_frame]) @ poses_gt[last_frame]
+            pose_delta_result = np.linalg.inv(poses_result[first_frame]) @ poses_result[last_frame]
+            pose_error = np.linalg.inv(pose_delta_result) @ pose_delta_gt
+            a, b, c = real(pose_error[0, 0]), real(pose_error[1, 1]), real(pose_error[2, 2])
+            d = real(0.5 * (float(a + b + c) - 1.0))
+            r_err = real(np.arccos(max(min(d, real(1.0)), real(-1.0))))
+            t_err = real(np.sqrt(pose_error[0, 3] ** 2 + pose_error[1, 3] ** 2 + pose_error[2, 3] ** 2))
+            num_frames = real(last_frame - first_frame + 1)
+            speed = real(length / (0.1 * num_frames))
+            err.append((first_frame, last_frame, float(length), float(r_err / length), float(t_err / length), float(speed)))
+    return err
+
+
+def test_segment_errors_equal_a_port_of_the_devkit(kitti00):
+    est, gt = read_kitti(kitti00[0]), read_kitti(kitti00[1])
+    seg = ks.segments(est, gt)
+    ours = list(zip(seg.first, seg.last, seg.length, seg.r_err, seg.t_err, seg.speed))
+    port = devkit_port(gt, est)
+    assert [o[:3] for o in ours] == [p[:3] for p in port] and len(port) == 319
+    np.testing.assert_allclose(np.array(ours)[:, 3:], np.array(port)[:, 3:], rtol=1e-12, atol=1e-15)
+    # The devkit's own 32-bit floats: the same segments; acos of a float near 1 resolves ~3e-4 rad, so single
+    # segments' rotation errors move by up to 0.6 %, their mean by 1e-4 relative (docs/EVAL.md)
+    single = np.array(devkit_port(gt, est, np.float32))
+    assert [o[:3] for o in ours] == [tuple(p[:3]) for p in single.tolist()]
+    np.testing.assert_allclose(np.array(ours)[:, 4:], single[:, 4:], rtol=1e-6)
+    assert seg.t_err.mean() == pytest.approx(single[:, 4].mean(), rel=1e-6)
+    assert seg.r_err.mean() == pytest.approx(single[:, 3].mean(), rel=3e-4)
+
+
+def _closed_form_pair(frames: int = 1001, eps: float = 0.01, omega: float = 1e-4):
+    """Ground truth 1 m a frame along y; the estimate's path (1 + eps) as long and its camera turning omega a frame
+    about y. A segment of length L ends L + 1 frames on (the devkit's 'more than L'), so its translation error is
+    eps (L + 1) / L and its rotation error omega (L + 1) / L, exactly."""
+    gt = np.tile(np.eye(4), (frames, 1, 1))
+    gt[:, 1, 3] = np.arange(frames)
+    est = np.array(gt)
+    est[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(frames) * omega, [0, 1, 0])).as_matrix()
+    est[:, :3, 3] *= 1 + eps
+    return est, gt, eps, omega
+
+
+def test_segment_errors_of_a_hand_made_trajectory_in_closed_form():
+    est, gt, eps, omega = _closed_form_pair()
+    body = ks.summary(ks.segments(est, gt), "none")
+    counts = {L: len(range(0, 1000 - L, 10)) for L in range(100, 801, 100)}  # starts f with f + L + 1 <= 1000
+    for row in body["lengths"]:
+        L = row["length_m"]
+        assert row["segments"] == counts[L]
+        assert row["t_err_percent"] == pytest.approx(100 * eps * (L + 1) / L, rel=1e-9)
+        assert row["r_err_deg_per_100m"] == pytest.approx(np.degrees(omega) * 100 * (L + 1) / L, rel=1e-7)
+    total = sum(counts.values())
+    assert body["segments"] == total
+    assert body["t_err_percent"] == pytest.approx(sum(n * 100 * eps * (L + 1) / L for L, n in counts.items()) / total)
+    speeds = {L: L / (0.1 * (L + 2)) for L in counts}  # m/s: frames L + 2 at 10 Hz
+    bin_10 = [r for r in body["speeds"] if r["speed_kmh"] == pytest.approx(36.0)][0]
+    assert bin_10["segments"] == sum(n for L, n in counts.items() if abs(speeds[L] - 10) < 2)
+
+
+def test_eval_pose_scores_segments_after_its_alignment():
+    """eval pose's path (score_sequence): the closed form unaligned; a monocular estimate at half scale is wrong
+    by 50 % unaligned and right after sim3."""
+    est, gt, eps, _ = _closed_form_pair(omega=0.0)
+    steps = lambda poses: np.linalg.inv(poses[1:]) @ poses[:-1]
+    body, _, _ = score_sequence("00", steps(est), gt, 5, (1.0, "frames"), "none", segments=True)
+    assert body["kitti_segments"]["lengths"][0]["t_err_percent"] == pytest.approx(100 * eps * 101 / 100, rel=1e-9)
+    gt[:, 0, 3] = 5 * np.sin(np.arange(len(gt)) / 50)  # a path in a plane: Sim(3) alignment needs one
+    half = np.array(gt)
+    half[:, :3, 3] *= 0.5
+    unaligned, _, _ = score_sequence("00", steps(half), gt, 5, (1.0, "frames"), "none", segments=True)
+    aligned, _, _ = score_sequence("00", steps(half), gt, 5, (1.0, "frames"), "sim3", segments=True)
+    assert 45 < unaligned["kitti_segments"]["t_err_percent"] < 55  # half of each displacement
+    assert aligned["kitti_segments"]["t_err_percent"] < 1e-9 and aligned["kitti_segments"]["alignment"] == "sim3"
+
+
+def test_orb_slam2_on_kitti_00_gives_the_published_figures(real_samples, tmp_path):
+    """KITTI's leaderboard: ORB-SLAM2 (stereo) 0.70 % and 0.25 deg/100 m on 00, here on evo's copy of its output."""
+    est, gt = real_samples / "evo" / "KITTI_00_ORB.txt", real_samples / "kitti_odometry" / "00.txt"
+    res = cli("eval", "trajectory", est, gt, "--align", "none", "--out", tmp_path)
+    assert res.exit_code == 0, res.output
+    assert "t_err 0.70 %, r_err 0.25 deg/100 m" in res.stdout
+    body = json.loads((tmp_path / "metrics.json").read_text())["kitti_segments"]
+    assert round(body["t_err_percent"], 2) == 0.70 and round(body["r_err_deg_per_100m"], 2) == 0.25
+    rows = (tmp_path / "kitti_lengths.csv").read_text().splitlines()
+    assert rows[0] == "length_m,segments,t_err_percent,r_err_deg_per_100m" and len(rows) == 9
+    assert (tmp_path / "error_vs_length.png").stat().st_size > 1000 and (tmp_path / "error_vs_speed.png").is_file()
+    res = cli("eval", "trajectory", est, gt)  # sim3 by default: said, with where the devkit's numbers are
+    assert "after sim3 alignment (the devkit aligns nothing: --align none for its numbers)" in res.stdout

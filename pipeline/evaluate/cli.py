@@ -85,7 +85,10 @@ def pose(
                                                      "poses.npy): N = the test list's lines (kitti) or the evaluated "
                                                      "frames - 1 (tum / 7scenes)."),
     snippet: int = typer.Option(5, help="Snippet length in frames (monodepth2: 5; SimVODIS's own script: 3)."),
-    rpe_delta: str = typer.Option("1", help="RPE over N frames, or N metres as Nm."),
+    rpe_delta: str = typer.Option("1", help="RPE over N frames, Nm metres, Ndeg degrees or Nrad radians."),
+    align: str = typer.Option("sim3", help="Alignment of each whole predicted trajectory before APE, RPE and (kitti) "
+                                           "the KITTI benchmark's segment errors: sim3 (monocular), scale, se3 or "
+                                           "none."),
     frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth stored frame (the network's triplets are "
                                             "consecutive evaluated frames)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv, trajectories, top views."),
@@ -105,7 +108,7 @@ def pose(
             names = [f"{int(n):02d}" if n.isdigit() else n for n in names]
         options = PoseOptions(data=data, sequences=tuple(names) or None, out=out, snippet=snippet,
                               rpe_delta=rpe_delta, partial=partial, progress=not quiet, split=split,
-                              frames_step=frames_step)
+                              frames_step=frames_step, align=align)
         body = evaluate_pose(options, predictor, predictions or None)
     except USER_ERRORS as exc:
         _fail(exc)

@@ -19,7 +19,7 @@ import zarr
 from simvodis_data import manifests
 from simvodis_data.pipeline import trajectory, verify
 from simvodis_data.pipeline.errors import InputError, UsageError
-from simvodis_data.pipeline.evaluate import report
+from simvodis_data.pipeline.evaluate import kitti_segments, report
 from simvodis_data.pipeline.evaluate import trajectory_error as te
 from simvodis_data.pipeline.evaluate.depth import read_npy
 
@@ -168,6 +168,8 @@ def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: 
                    "t_start": options.t_start, "t_end": options.t_end}
     body = {"estimate": str(estimate), "groundtruth": str(groundtruth), "format": fmt, "poses": counts,
             "options": association if fmt == "tum" else {}, **_public(result)}
+    if fmt == "kitti":
+        body["kitti_segments"] = kitti_segments.summary(kitti_segments.segments(result["_aligned"], gt), mode)
     if options.snippet:
         ates, _ = te.snippet_ates(trajectory.steps_from_poses(est), trajectory.steps_from_poses(gt), options.snippet)
         body["snippet"] = {"frames": options.snippet, "count": len(ates), "mean": float(np.mean(ates)),
@@ -177,6 +179,8 @@ def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: 
         report.write_csv(out / "per_frame.csv", rows, ["pose", "stamp", "ape"])
         report.write_png(out / "top_view.png", report.top_view({"ground truth": gt[:, :3, 3],
                                                                 "estimate (aligned)": result["_aligned"][:, :3, 3]}))
+        if "kitti_segments" in body:
+            write_segments(out, "", body["kitti_segments"])
         report.write_json(out / report.METRICS_FILE, body)
     return body
 
@@ -199,10 +203,20 @@ def format_trajectory(body: dict) -> str:
                  + (f" ({body['options']['association']} association, max-dt {body['options']['max_dt']:g} s)"
                     if body["options"] else "")
                  + (f"; scale {body['alignment']['scale']:.4f}" if "scale" in body["alignment"] else ""))
+    if "kitti_segments" in body:
+        lines.append(kitti_segments.describe(body["kitti_segments"]))
     if "snippet" in body:
         s = body["snippet"]
         lines.append(f"snippet ATE ({s['frames']} frames, {s['count']} snippets): {s['mean']:.4f} +- {s['std']:.4f}")
     return "\n".join(lines)
+
+
+def write_segments(out: Path, prefix: str, body: dict) -> None:
+    """The segment metric's per-length and per-speed CSVs and the devkit's two plots."""
+    report.write_csv(out / f"{prefix}kitti_lengths.csv", body["lengths"], kitti_segments.LENGTH_COLUMNS)
+    report.write_csv(out / f"{prefix}kitti_speeds.csv", body["speeds"], kitti_segments.SPEED_COLUMNS)
+    for name, image in kitti_segments.plots(body).items():
+        report.write_png(out / f"{prefix}{name}.png", image)
 
 
 def _alignment_line(alignment: dict) -> str:
@@ -229,6 +243,7 @@ class PoseOptions:
     progress: bool = True
     split: str = "kitti"
     frames_step: int = 1  # tum / 7scenes: every Nth stored frame
+    align: str = "sim3"  # of the whole predicted trajectory, before APE, RPE and (kitti) the segment errors
 
 
 @dataclass
@@ -356,6 +371,8 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
     if options.split != "kitti" and options.partial:
         raise UsageError("--partial is for the KITTI test lists; tum and 7scenes evaluate the frames stored")
     delta = parse_delta(options.rpe_delta)
+    if options.align not in te.ALIGNMENTS:
+        raise UsageError(f"--align must be one of {', '.join(te.ALIGNMENTS)}, got {options.align!r}")
     dataset = POSE_SPLITS[options.split]
     store = Path(options.data).expanduser() / dataset
     if not (store / "ingest.json").is_file():
@@ -373,12 +390,15 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
                                                 options.progress)
             pred_steps = trajectory.steps_from_triplets(prev, nxt)
         results[plan.name], rows, trajectories = score_sequence(plan.name, pred_steps, plan.truth, options.snippet,
-                                                                delta)
+                                                                delta, options.align, options.split == "kitti")
         results[plan.name]["steps"] = plan.counts
         snippets += [{**r, "start": plan.labels[r["start"]]} for r in rows]
         if out is not None:
             _write_sequence(out, plan.name, trajectories)
-    body = {"data": str(store), "split": options.split, "sequences": results, "snippet_frames": options.snippet,
+            if "kitti_segments" in results[plan.name]:
+                write_segments(out, f"{plan.name}_", results[plan.name]["kitti_segments"])
+    body = {"data": str(store), "split": options.split, "align": options.align, "sequences": results,
+            "snippet_frames": options.snippet,
             "predictions": predictor.describe() if predictor is not None else {"files": [str(p) for p in predictions]},
             "seconds": round(time.time() - started, 2)}
     if out is not None:
@@ -392,13 +412,14 @@ def _write_sequence(out: Path, name: str, trajectories: dict) -> None:
     trajectory.write_kitti(out / f"{name}_groundtruth.txt", trajectories["ground truth"])
     report.write_png(out / f"{name}_top_view.png", report.top_view({
         "ground truth": trajectories["ground truth"][:, :3, 3],
-        "prediction (Sim(3) aligned)": trajectories["aligned"][:, :3, 3]}))
+        "prediction (aligned)": trajectories["aligned"][:, :3, 3]}))
 
 
-def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet: int, delta) -> tuple:
+def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet: int, delta, align: str = "sim3",
+                   segments: bool = False) -> tuple:
     """One sequence's numbers, its per-snippet rows and its trajectories. `truth` holds the N camera-to-world
     ground-truth poses (NaN where unknown: snippets touching one are left out, and the whole-trajectory errors
-    are over the frames with a pose)."""
+    are over the frames with a pose). `segments`: also KITTI's segment errors of the aligned trajectory."""
     known = np.isfinite(truth).all(axis=(1, 2))
     gt_steps = trajectory.steps_from_poses(np.where(known[:, None, None], truth, np.eye(4)))
     gt_steps[~(known[1:] & known[:-1])] = np.nan
@@ -409,7 +430,7 @@ def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet:
     pred = trajectory.chain_camera_to_world(pred_steps)
     gt = np.linalg.inv(truth[np.argmax(known)]) @ truth  # the first known pose at the origin, as the prediction's
     try:
-        whole = trajectory_errors(pred[known], gt[known], "sim3", delta)
+        whole = trajectory_errors(pred[known], gt[known], align, delta)
     except UsageError as exc:  # e.g. a prediction that never moves (the zero-motion baseline): no Sim(3) fits it,
         whole = {"unaligned": str(exc), "_aligned": pred[known]}  # while its snippet ATE still scores it
     rows = [{"sequence": seq, "start": i, "frames": min(snippet, len(gt_steps) - i + 1), "ate": float(a),
@@ -417,6 +438,8 @@ def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet:
     body = {"snippet_ate": {"mean": float(np.mean(ates[keep])), "std": float(np.std(ates[keep])),
                             "count": int(keep.sum())},
             "trajectory": _public(whole)}
+    if segments and known.all():
+        body["kitti_segments"] = kitti_segments.summary(kitti_segments.segments(whole["_aligned"], gt), align)
     return body, rows, {"prediction": pred, "ground truth": gt, "aligned": whole["_aligned"]}
 
 
@@ -425,10 +448,13 @@ def format_pose(body: dict) -> str:
                   "ape_rmse": r["trajectory"].get("ape", {}).get("rmse", float("nan")),
                   "rpe_rmse": r["trajectory"].get("rpe", {}).get("rmse", float("nan"))}
             for seq, r in body["sequences"].items()}
-    labels = {"ate": f"ATE ({body['snippet_frames']}-frame)", "std": "std", "ape_rmse": "APE rmse (Sim3)",
-              "rpe_rmse": "RPE rmse"}
-    return report.table(rows, list(labels), labels, first="sequence") + "\n" + "; ".join(
-        f"{s}: {_steps_line(r['steps'])}" for s, r in body["sequences"].items())
+    labels = {"ate": f"ATE ({body['snippet_frames']}-frame)", "std": "std",
+              "ape_rmse": f"APE rmse ({body.get('align', 'sim3')})", "rpe_rmse": "RPE rmse"}
+    lines = [report.table(rows, list(labels), labels, first="sequence"),
+             "; ".join(f"{s}: {_steps_line(r['steps'])}" for s, r in body["sequences"].items())]
+    lines += [f"{s}: {kitti_segments.describe(r['kitti_segments'])}" for s, r in body["sequences"].items()
+              if "kitti_segments" in r]
+    return "\n".join(lines)
 
 
 def _steps_line(steps: dict) -> str:
