@@ -9,7 +9,7 @@ import typer
 from typer.core import TyperOption
 
 from simvodis_data.pipeline.errors import InputError, UsageError
-from simvodis_data.pipeline.ingest_cli import group as ingest_group
+from simvodis_data.pipeline.ingest_cli import at_least, group as ingest_group
 
 # Subcommands inherit the help option names from this context, so -h works on every command.
 HELP = {"help_option_names": ["-h", "--help"]}
@@ -111,7 +111,7 @@ def mix(
     seed: int = typer.Option(0, help="Shuffle seed: the order is a pure function of it."),
     split: str = typer.Option("train", help="train, or val for the validation mix."),
     size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to resize every source to (K follows)."),
-    workers: int = typer.Option(2, help="Workers of the local Dask cluster (or threads)."),
+    workers: int = typer.Option(2, help="Workers of the local Dask cluster (or threads).", callback=at_least(1)),
     scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: a local cluster of --workers processes when --workers is above 1, else threads in this process)."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
     shard_triplets: int = typer.Option(32, help="Triplets per shard file."),
@@ -172,7 +172,7 @@ def train(
     checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
     log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
     seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
-    workers: int = typer.Option(2, help="DataLoader worker processes per training process."),
+    workers: int = typer.Option(2, help="DataLoader worker processes per training process.", callback=at_least(0)),
     device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
     backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (only for fast tests: random weights, no COCO weights exist for it)."),
     maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path (also one of `import-weights maskrcnn-benchmark`)."),
