@@ -30,7 +30,7 @@ import zarr
 from simvodis_data import adapters
 from simvodis_data.adapters import base
 from simvodis_data.adapters.base import InputError, SequenceSource
-from simvodis_data.pipeline import location, lock, motion, store
+from simvodis_data.pipeline import contents, location, lock, motion, store
 from simvodis_data.pipeline.recipes import is_name
 from simvodis_data.pipeline.location import Folder
 from simvodis_data.pipeline.triplets import select_triplets, static_mask
@@ -106,6 +106,8 @@ def check_options(adapter, options: IngestOptions) -> None:
                          f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
     if options.split not in SPLITS:
         raise UsageError(f"--split must be one of {', '.join(SPLITS)}")
+    if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {options.workers!r}")
     if options.on_error not in ("fail", "skip"):
         raise UsageError("--on-error must be 'fail' or 'skip'")
     if options.triplet_dt is not None:
@@ -169,7 +171,8 @@ def _finished(root: zarr.Group, target: Folder, name: str, fingerprint: str) -> 
 
 def _read_report(target: Folder, name: str) -> dict:
     report = json.loads(target.read("partial", f"{name}.report.json"))
-    if not (isinstance(report.get("errors"), list) and isinstance(report.get("dropped"), dict)):
+    if not (isinstance(report.get("errors"), list) and isinstance(report.get("dropped"), dict)
+            and isinstance(report.get("files"), dict)):
         raise ValueError(f"partial/{name}.report.json: not a report")
     return report
 
@@ -188,9 +191,10 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
     _check_skipped(src, errors, options.max_skipped)
     group = root[src.name]
     digests = [r["digests"] for _, r in shard_results]
+    written = {k: v for _, r in shard_results for k, v in r["files"].items()}
     if len(kept) < len(src.frames):
         target.remove("partial", f"{src.name}.shards")  # the shards are rewritten in place: their marks no longer hold
-        digests = store.move_frames(group, kept)
+        digests = store.move_frames(group, kept, written)
     refs = [src.frames[i] for i in kept]
     timestamps = np.array([r.timestamp for r in refs], np.float64)
     poses = np.stack([r.pose if r.pose is not None else np.full((4, 4), np.nan) for r in refs]) if src.has_pose and refs else (
@@ -214,7 +218,7 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
         "fingerprint": fingerprint, "skipped_frames": len(errors), **src.extra_attrs, **motion_attrs,
         "test_scene": src.test_scene is not None, "test_scene_reason": src.test_scene, "derived_from": list(src.derived_from),
     }
-    store.finish_sequence(group, timestamps, poses, digests, attrs)
+    store.finish_sequence(group, timestamps, poses, digests, attrs, written)
     frames_table = _table({
         "dataset": [dataset] * len(refs), "sequence": [src.name] * len(refs),
         "frame": np.arange(len(refs), dtype=np.int64), "timestamp": timestamps,
@@ -233,7 +237,9 @@ def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptio
     target.remove("partial", f"{src.name}.report.json")  # a report is written last, only over new frames/triplets
     target.write(_parquet_bytes(frames_table), "partial", f"{src.name}.frames.parquet")
     target.write(_parquet_bytes(triplet_table), "partial", f"{src.name}.triplets.parquet")
-    target.write(json.dumps({"errors": errors, "dropped": dropped}).encode(), "partial", f"{src.name}.report.json")
+    files = {f"store.zarr/{src.name}/{k}": v for k, v in sorted(written.items())}
+    target.write(json.dumps({"errors": errors, "dropped": dropped, "files": files}).encode(), "partial",
+                 f"{src.name}.report.json")
 
 
 def _check_skipped(src: SequenceSource, errors: list[str], max_skipped: float) -> None:
@@ -316,9 +322,12 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
         raise InputError(target, "no sequences to ingest")
     frames = pa.concat_tables([_read_parquet(target, "partial", f"{n}.frames.parquet") for n in names])
     trips = pa.concat_tables([_read_parquet(target, "partial", f"{n}.triplets.parquet") for n in names])
-    target.write(_parquet_bytes(frames), "frames.parquet")
-    target.write(_parquet_bytes(trips), "triplets.parquet")
     reports = {n: _read_report(target, n) for n in names}
+    written = {k: v for r in reports.values() for k, v in r["files"].items()}
+    for name, table in (("frames.parquet", frames), ("triplets.parquet", trips)):
+        data = _parquet_bytes(table)
+        target.write(data, name)
+        written[name] = contents.entry(data)
     if not options.allow_no_triplets:
         _refuse_no_triplets(trips.num_rows, sources, reports, dt)
     summary = {
@@ -337,6 +346,7 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
                           **{k: root[n].attrs.get(k) for k in ("test_scene", "test_scene_reason", "derived_from")}}
                       for n in names},
         "seconds": round(seconds, 2),
+        "files": contents.record(target, contents.STORE, {n: sorted(root[n].array_keys()) for n in names}, written),
     }
     text = json.dumps(summary, indent=1, default=str)  # option values may be Paths (--labeled, --calib)
     sync_store_root(target)

@@ -14,6 +14,18 @@ import typer
 from typer.core import TyperGroup
 
 from simvodis_data import adapters
+def at_least(least: int) -> Callable:
+    """An option's callback (--workers of every command): a value under `least` is one line and exit code 2 as
+    the option is read, before any work (click's own range check prints a six-line box)."""
+
+    def check(param: typer.CallbackParam, value: Optional[int]) -> Optional[int]:
+        if value is not None and value < least:
+            _fail(f"--{param.name.replace('_', '-')} must be at least {least}, got {value}")
+        return value
+
+    return check
+
+
 def adapter_list() -> str:
     lines = []
     for name in adapters.names():
@@ -44,7 +56,7 @@ def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspe
             max_skipped: float = typer.Option(0.5, help="With --on-error skip: fail a sequence if more than this fraction of its frames are bad (0-1)."),
             allow_no_triplets: bool = typer.Option(False, help="Succeed even when no triplet is formed (a frames-only store, e.g. for depth evaluation)."),
             overwrite: bool = typer.Option(False, help="Replace a complete store at the target."),
-            workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers)."),
+            workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers).", callback=at_least(1)),
             scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: a local cluster of --workers processes when there are several sequences and --workers is above 1, else threads in this process)."),
             sequences: Optional[str] = typer.Option(None, help="Comma-separated sequence names to ingest (default: all)."),
             storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for a URL --out."),

@@ -147,12 +147,19 @@ def _read_marks(target: Folder, name: str, fingerprint: str) -> dict[int, dict]:
             if mark.pop("fingerprint") != fingerprint or start != int(entry[:9]) or start % shards.STORE_SHARD:
                 continue
             result = {"digests": dict(mark["digests"]), "kept": [int(k) for k in mark["kept"]],
-                      "errors": [str(e) for e in mark["errors"]],
+                      "errors": [str(e) for e in mark["errors"]], "files": _file_entries(mark["files"]),
                       **({"mad": np.array(mark["mad"], np.float64)} if "mad" in mark else {})}
         except (OSError, ValueError, KeyError, TypeError):
             continue
         marks[start] = result
     return marks
+
+
+def _file_entries(files) -> dict[str, dict]:
+    """A marker's record entries of its shard files (a marker from before they were kept has none: redone)."""
+    if not isinstance(files, dict):
+        raise TypeError("no record entries")
+    return {str(k): {"size": int(v["size"]), "sha256": str(v["sha256"])} for k, v in files.items()}
 
 
 def _whole(files: dict[str, store.ArrayFiles], start: int, count: int) -> bool:
@@ -202,7 +209,9 @@ def shard_task(task: ShardTask) -> dict:
         for name, arr in stored.items():
             slabs[name].append(arr)
     slabs = {name: np.stack(frames) for name, frames in slabs.items()}
-    result = {"digests": store.write_slab(files, start, slabs), "kept": kept, "errors": errors}
+    written: dict = {}
+    result = {"digests": store.write_slab(files, start, slabs, written), "kept": kept, "errors": errors,
+              "files": written}
     if thumbs_at is not None:
         thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
         buf = io.BytesIO()

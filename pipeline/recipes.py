@@ -10,6 +10,7 @@ A recipe is a TOML file (the shipped variants are manifests/recipes/<variant>.to
     dataset = "kitti"                  # a DATA/<dataset>/ folder
     sequences = ["2011_09_26_*"]       # optional: names or shell patterns (default: every sequence)
     repeat = 2                         # or: proportion = 0.3 (share of the mix) or choose = 5000 (a count)
+    replace = true                     # optional, with choose: more than the source has, triplets repeated
 
 A source with no weight takes every triplet of the split once, as the paper's mixes do.
 """
@@ -28,11 +29,13 @@ from simvodis_data.manifests import ROOT as MANIFESTS
 RECIPES = MANIFESTS / "recipes"
 WEIGHTS = ("repeat", "proportion", "choose")
 TOP_KEYS = {"name", "description", "drop_test_scenes", "source"}
-SOURCE_KEYS = {"dataset", "sequences", *WEIGHTS}
+SOURCE_KEYS = {"dataset", "sequences", "replace", *WEIGHTS}
 MAX_RECIPE_BYTES = 1 << 20
 NAME = re.compile(r"[A-Za-z0-9._-]+")  # a DATA/<dataset>/ folder or a sequence group: never a path
 PATTERN = re.compile(r"[A-Za-z0-9._*?\[\]!-]+")  # a name, or a shell pattern of names
-MAX_REPEAT, MAX_CHOOSE = 10**6, 10**12
+# A weight sizes the mix's plan (and its disk): repeat beyond a thousand copies of every triplet is a slip, and
+# a choose beyond what exists is refused against the triplets found (target_counts), unless `replace = true`.
+MAX_REPEAT, MAX_CHOOSE = 1000, 10**12
 TOML_WHERE = re.compile(r"\s*\(at line (\d+), column \d+\)")
 SOURCE_HEADER = re.compile(r"^\s*\[\[\s*source\s*\]\]")
 
@@ -43,6 +46,7 @@ class Source:
     sequences: tuple[str, ...] | None  # names or fnmatch patterns; None = all
     weight: str  # one of WEIGHTS
     value: float
+    replace: bool = False  # choose may exceed the triplets there are (they repeat)
 
     def matches(self, names: list[str]) -> list[str]:
         """The sequence names this source selects; a pattern that selects nothing is an error."""
@@ -161,7 +165,12 @@ def _source(path: Path, i: int, entry, line: int | None) -> Source:
         raise fail(f"repeat of {value!r} is more than {MAX_REPEAT}")
     if weight == "proportion" and not 0 < value <= 1:
         raise fail(f"proportion is a share of the mix in (0, 1], got {value!r}")
-    return Source(dataset, None if seqs is None else tuple(seqs), weight, float(value))
+    replace = entry.get("replace", False)
+    if not isinstance(replace, bool):
+        raise fail(f"replace must be true or false, got {replace!r}")
+    if replace and weight != "choose":
+        raise fail("replace goes with choose (repeat and proportion repeat triplets anyway)")
+    return Source(dataset, None if seqs is None else tuple(seqs), weight, float(value), replace)
 
 
 def _check_proportions(path: Path, recipe: Recipe) -> None:
@@ -192,4 +201,7 @@ def target_counts(sources: list[Source], available: list[int]) -> list[int]:
     for s, n, t in zip(sources, available, fixed):
         if t > 0 and n == 0:
             raise UsageError(f"recipe source {s.dataset!r} asks for {t} triplets but has none in this split")
+        if s.weight == "choose" and t > n and not s.replace:
+            raise UsageError(f"recipe source {s.dataset!r}: choose = {t} is more than the {n} triplets it has in "
+                             "this split; choose at most that many, or add replace = true to repeat triplets")
     return fixed

@@ -17,7 +17,7 @@ import numpy as np
 import zarr
 from zarr.storage import FsspecStore, LocalStore
 
-from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline import contents, location, shards
 from simvodis_data.pipeline.errors import MissingInput
 
 FORMAT_VERSION = 1
@@ -92,14 +92,20 @@ class ArrayFiles:
     def _fs(self):
         return location.fs_of(self.url, self.options)
 
-    def write(self, start: int, slab: np.ndarray) -> str:
-        """Write frames [start, start + len(slab)) as one whole shard file; the sha256 of their bytes."""
+    def write(self, start: int, slab: np.ndarray, files: dict | None = None) -> str:
+        """Write frames [start, start + len(slab)) as one whole shard file; the sha256 of their bytes. `files`
+        (key in the array's folder -> size and sha256 of the file) gets the file's record entry."""
         S = self.layout.chunks
         if start % S or len(slab) > S or start + len(slab) > self.length:
             raise ValueError(f"{self.url}: write of {len(slab)} frames at {start} is not one shard")
         slab = np.ascontiguousarray(slab)
         fs, root = self._fs()
-        shards.write_shard(fs, root, self.layout, start // S, slab)
+        key = self.layout.key(start // S)
+        # shards.write_shard's write, with the file's bytes hashed as they go out (contents.py's record)
+        parts = contents.Hashed(shards.encode_parts(self.layout, slab))
+        location.write_whole(fs, f"{root.rstrip('/')}/{key}", parts, sync=False)
+        if files is not None:
+            files[key] = parts.entry()
         return hashlib.sha256(slab).hexdigest()
 
     def reader(self) -> shards.ShardReader:
@@ -130,30 +136,46 @@ def array_files(group: zarr.Group, names: Iterable[str] | None = None) -> dict[s
     return out
 
 
-def write_slab(where: zarr.Group | dict[str, ArrayFiles], start: int, slabs: dict[str, np.ndarray]) -> dict[str, str]:
-    """Write whole shards of frames from position `start` (a multiple of the shard size); sha256 of each slab."""
+def write_slab(where: zarr.Group | dict[str, ArrayFiles], start: int, slabs: dict[str, np.ndarray],
+               written: dict | None = None) -> dict[str, str]:
+    """Write whole shards of frames from position `start` (a multiple of the shard size); sha256 of each slab.
+    `written` gets each file's record entry, keyed `<array>/<shard key>`."""
     files = array_files(where, slabs) if isinstance(where, zarr.Group) else where
-    return {name: files[name].write(start, slab) for name, slab in slabs.items()}
+    digests = {}
+    for name, slab in slabs.items():
+        mine: dict = {}
+        digests[name] = files[name].write(start, slab, mine)
+        if written is not None:
+            written.update({f"{name}/{k}": v for k, v in mine.items()})
+    return digests
 
 
-def move_frames(group: zarr.Group, keep: np.ndarray) -> list[dict[str, str]]:
+def move_frames(group: zarr.Group, keep: np.ndarray, written: dict | None = None) -> list[dict[str, str]]:
     """Compact the per-frame arrays to the frames at positions `keep` (increasing), one shard at a time; the
-    digests of the new shards. In place is safe: output shard j reads only frames at positions >= 32 j."""
+    digests of the new shards (`written`, as write_slab's, gets their files' record entries and loses those of
+    the shards now past the end). In place is safe: output shard j reads only frames at positions >= 32 j."""
     digests = [{} for _ in range(0, len(keep), shards.STORE_SHARD)]
     for name, files in array_files(group).items():
         reader = files.reader()
+        if written is not None:
+            for key in [k for k in written if k.startswith(f"{name}/")]:
+                del written[key]
         for j, out in enumerate(range(0, len(keep), shards.STORE_SHARD)):
             src = keep[out:out + shards.STORE_SHARD]
             slab = reader.read_many(src, np.empty((len(src),) + files.layout.chunk_shape, files.layout.dtype))
-            digests[j][name] = files.write(out, slab)
+            mine: dict = {}
+            digests[j][name] = files.write(out, slab, mine)
+            if written is not None:
+                written.update({f"{name}/{k}": v for k, v in mine.items()})
             reader.indexes.pop(out // shards.STORE_SHARD, None)  # rewritten
         group[name].resize((len(keep),) + group[name].shape[1:])
     return digests
 
 
 def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray | None,
-                    shard_digests: list[dict[str, str]], attrs: dict) -> dict[str, str]:
-    """Cut the arrays to the stored frames, write timestamp (and pose), the attributes and checksums.
+                    shard_digests: list[dict[str, str]], attrs: dict, written: dict | None = None) -> dict[str, str]:
+    """Cut the arrays to the stored frames, write timestamp (and pose), the attributes and checksums; `written`
+    (as write_slab's) gets the record entries of the timestamp and pose files.
 
     A per-frame array's checksum is sha256 over the concatenated sha256 digests of its shards, in order;
     timestamp's and pose's are sha256 of their bytes.
@@ -162,7 +184,7 @@ def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray
     for name in frame_arrays(group):
         if name in group and group[name].shape[0] != n:
             group[name].resize((n,) + group[name].shape[1:])
-    _write_frames(group, "timestamp", np.asarray(timestamps, np.float64), ())
+    _write_frames(group, "timestamp", np.asarray(timestamps, np.float64), (), written)
     checksums = {}
     for name in frame_arrays(group):
         if name in group:
@@ -170,19 +192,21 @@ def finish_sequence(group: zarr.Group, timestamps: np.ndarray, poses: np.ndarray
             checksums[name] = "sha256:" + hashlib.sha256(joined.encode()).hexdigest()
     checksums["timestamp"] = "sha256:" + hashlib.sha256(np.asarray(timestamps, np.float64).tobytes()).hexdigest()
     if poses is not None:
-        _write_frames(group, "pose", np.asarray(poses, np.float64), (4, 4))
+        _write_frames(group, "pose", np.asarray(poses, np.float64), (4, 4), written)
         checksums["pose"] = "sha256:" + hashlib.sha256(np.asarray(poses, np.float64).tobytes()).hexdigest()
+    # keys sorted: the array listing's order varies between runs, and zarr.json's bytes are recorded (contents.py)
+    checksums = dict(sorted(checksums.items()))
     group.update_attributes({**attrs, "frames": n, "checksums": checksums})  # one metadata write, not one per key
     return checksums
 
 
-def _write_frames(group: zarr.Group, name: str, values: np.ndarray, item: tuple) -> None:
+def _write_frames(group: zarr.Group, name: str, values: np.ndarray, item: tuple, written: dict | None) -> None:
     """A per-frame array holding `values`, written shard by shard (Zarr's own write: ~1 ms a frame)."""
     _create(group, name, (max(len(values), 1),) + item, "float64")
     group[name].resize((len(values),) + item)
     files = array_files(group, [name])[name]
     for start in range(0, len(values), shards.STORE_SHARD):
-        files.write(start, values[start:start + shards.STORE_SHARD])
+        write_slab({name: files}, start, {name: values[start:start + shards.STORE_SHARD]}, written)
 
 
 def open_store(dataset_dir: str | Path) -> zarr.Group:

@@ -22,7 +22,7 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from simvodis_data.pipeline import augment as augmentation
-from simvodis_data.pipeline import location, shards, verify
+from simvodis_data.pipeline import contents, location, shards, verify
 from simvodis_data.pipeline.mix.folder import mix_url, read_mix_json
 from simvodis_data.pipeline.errors import InputError, UsageError
 
@@ -92,6 +92,9 @@ class TripletStream(IterableDataset):
         self.path = mix_url(path)
         self.storage_options = storage_options or {}
         self.info = read_mix_json(self.path, self.storage_options)
+        # manifest.parquet and the zarr.json documents as the mix wrote them (a dtype edited in rgb/zarr.json
+        # would stream other values); the shards carry their own CRC32C, checked as they are read
+        contents.require(location.Folder(self.path, self.storage_options), contents.MIX, self.info)
         self.triplets = int(self.info["triplets"])
         self.shard_triplets = int(self.info["shard_triplets"])
         self.size = tuple(self.info["size"])  # W, H

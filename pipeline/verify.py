@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zarr
 
-from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline import contents, location, shards
 from simvodis_data.pipeline.errors import InputError
 
 WHOLE = ("timestamp", "pose")  # a store's arrays whose checksum is the sha256 of all their bytes, not per shard
@@ -108,13 +108,15 @@ def read(group: zarr.Group, name: str, index) -> np.ndarray:
 
 @dataclass
 class Report:
-    """What `verify` found: one line per damaged, missing or extra file, and what it read."""
+    """What `verify` found: one line per damaged, missing or extra file, and what it read. `notes` name files
+    beside the arrays that are not part of the store or mix (extra, not fatal)."""
     path: str
     kind: str  # "store" | "mix"
     problems: list[str] = field(default_factory=list)
     files: int = 0
     bytes: int = 0
     seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -128,36 +130,60 @@ class Report:
 
 
 def verify(path: str, storage_options: dict | None = None, progress: bool = True) -> Report:
-    """Check every file of a store (DATA/<dataset>) or a mix against its ingest.json / mix.json."""
+    """Check every file of a store (DATA/<dataset>) or a mix against its ingest.json / mix.json: each array's
+    chunks (present, CRC32C) and checksum, then every file against the `files` record (contents.py)."""
     t0 = time.time()
     folder = location.Folder(path, storage_options)
     if folder.exists("mix.json"):
-        report, zarr_name, arrays = _mix_arrays(folder)
+        report, info, arrays = _mix_arrays(folder)
+        kind = contents.MIX
     elif folder.exists("ingest.json"):
-        report, zarr_name, arrays = _store_arrays(folder)
+        report, info, arrays = _store_arrays(folder)
+        kind = contents.STORE
     else:
         raise InputError(folder.url, "holds neither ingest.json nor mix.json: not a complete store or mix")
-    root = folder.path_of(zarr_name)
-    sizes = {p[len(root) + 1:]: int(d.get("size") or 0)
-             for p, d in folder.fs.find(root, detail=True).items()} if folder.exists(zarr_name) else {}
-    expected = {"zarr.json"}
+    files = contents.recorded(info, folder.url_of(kind.record))
     from tqdm import tqdm
 
-    with tqdm(total=sum(sizes.values()), unit="B", unit_scale=True, desc=f"verify {folder.url}", disable=not progress,
+    total = 2 * sum(e["size"] for e in files.values()) if files else 0  # every shard is read twice: chunks, file
+    with tqdm(total=total, unit="B", unit_scale=True, desc=f"verify {folder.url}", disable=not progress,
               file=sys.stderr) as bar:
+        mismatched = []
         for rel, arr, want in arrays:
-            expected |= {f"{rel}/zarr.json", *(f"{rel}/{arr.key(s)}" for s in range(arr.shards))}
-            expected |= _parents(rel)
-            for s, n in _check_array(report, arr, rel, want, sizes):
-                report.files += 1
-                report.bytes += n
+            for n in _check_array(report, arr, rel, want, mismatched):
                 bar.update(n)
-        bar.update(bar.total - bar.n)  # the metadata documents, read along the way
-    report.problems += [f"{folder.url_of(zarr_name, rel)}: extra file (no array of the "
-                        f"{'mix.json' if report.kind == 'mix' else 'ingest.json'} holds it)"
-                        for rel in sorted(set(sizes) - expected)]
+        if files is None:
+            _unrecorded(folder, kind, report, arrays)
+        else:
+            found = contents.check(folder, kind, files, deep=True, named=[p.split(": ", 1)[0] for p in report.problems],
+                                   progress=bar.update)
+            report.problems += found.problems
+            report.notes += found.notes
+            report.files, report.bytes = found.files, found.bytes
+        named = [p.split(": ", 1)[0] for p in report.problems]
+        # an array whose items differ although every shard reads back whole: named by its file where the record
+        # tells which one changed, else by the array
+        report.problems += [line for url, line in mismatched if not any(n.startswith(url + "/") for n in named)]
+        bar.update(max(bar.total - bar.n, 0))
     report.seconds = time.time() - t0
     return report
+
+
+def _unrecorded(folder: location.Folder, kind: contents.Kind, report: Report, arrays: list) -> None:
+    """A store or mix written before `files` was recorded: its tables and metadata cannot be checked (said), and
+    the extra files are those no recorded array holds."""
+    report.problems.append(f"{folder.url_of(kind.record)}: records no `files` (written before they were "
+                           f"recorded), so its tables and zarr.json cannot be checked; rewrite it with this version")
+    root = folder.path_of(kind.arrays)
+    sizes = {p[len(root) + 1:]: int(d.get("size") or 0)
+             for p, d in folder.fs.find(root, detail=True).items()} if folder.exists(kind.arrays) else {}
+    expected = {"zarr.json"}
+    for rel, arr, _ in arrays:
+        expected |= {f"{rel}/zarr.json", *(f"{rel}/{arr.key(s)}" for s in range(arr.shards))} | _parents(rel)
+    report.files += sum(1 for rel in sizes if rel in expected)
+    report.bytes += sum(n for rel, n in sizes.items() if rel in expected)
+    report.problems += [f"{folder.url_of(kind.arrays, rel)}: extra file (no array of the {kind.record} holds it)"
+                        for rel in sorted(set(sizes) - expected)]
 
 
 def _parents(rel: str) -> set[str]:
@@ -165,8 +191,9 @@ def _parents(rel: str) -> set[str]:
     return {"/".join(parts[:k]) + "/zarr.json" for k in range(1, len(parts))}
 
 
-def _check_array(report: Report, arr: Array, rel: str, want: str, sizes: dict):
-    """Read every shard of `arr`, naming each that fails; then its checksum against `want`. Yields (shard, bytes)."""
+def _check_array(report: Report, arr: Array, rel: str, want: str, mismatched: list):
+    """Read every shard of `arr`, naming each that fails; then its checksum against `want` (a mismatch goes to
+    `mismatched` as (array url, line)). Yields the bytes of each shard's items."""
     digests, whole, failed = [], hashlib.sha256(), False
     as_whole = rel.rsplit("/", 1)[-1] in WHOLE and report.kind == "store"
     for s in range(arr.shards):
@@ -175,7 +202,7 @@ def _check_array(report: Report, arr: Array, rel: str, want: str, sizes: dict):
         except InputError as exc:
             report.problems.append(str(exc))
             failed, items = True, None
-        yield s, sizes.get(f"{rel}/{arr.key(s)}", 0)
+        yield 0 if items is None else items.nbytes
         if items is not None and as_whole:
             whole.update(items)
         elif items is not None:
@@ -185,8 +212,8 @@ def _check_array(report: Report, arr: Array, rel: str, want: str, sizes: dict):
     got = "sha256:" + (whole.hexdigest() if as_whole else hashlib.sha256("".join(digests).encode()).hexdigest())
     if got != want:
         record = "mix.json" if report.kind == "mix" else "ingest.json"
-        report.problems.append(f"{arr.url}: its items do not match the checksum {record} records ({want}, read "
-                               f"{got}); every shard reads back whole, so one was replaced")
+        mismatched.append((arr.url, f"{arr.url}: its items do not match the checksum {record} records ({want}, read "
+                                    f"{got}); every shard reads back whole, so one was replaced"))
 
 
 def _open(folder: location.Folder, *parts: str) -> zarr.Group:
@@ -194,8 +221,8 @@ def _open(folder: location.Folder, *parts: str) -> zarr.Group:
     return zarr.open_group(url, mode="r", **location.zarr_options(url, folder.options))
 
 
-def _store_arrays(folder: location.Folder) -> tuple[Report, str, list]:
-    """(report, "store.zarr", [(path in store.zarr, Array, recorded checksum)]) of a store; missing arrays noted."""
+def _store_arrays(folder: location.Folder) -> tuple[Report, dict, list]:
+    """(report, ingest.json, [(path in store.zarr, Array, recorded checksum)]) of a store; missing arrays noted."""
     info = location.json_object(folder.read("ingest.json"), folder.url_of("ingest.json"))
     report, arrays = Report(folder.url, "store"), []
     root = _open(folder, "store.zarr") if folder.exists("store.zarr", "zarr.json") else None
@@ -213,11 +240,11 @@ def _store_arrays(folder: location.Folder) -> tuple[Report, str, list]:
                 report.problems.append(f"{where}: holds {group[name].shape[0]} frames, ingest.json says {entry.get('frames')}")
                 continue
             arrays.append((f"{seq}/{name}", Array(group[name], where, folder.options), want))
-    return report, "store.zarr", arrays
+    return report, info, arrays
 
 
-def _mix_arrays(folder: location.Folder) -> tuple[Report, str, list]:
-    """(report, "triplets.zarr", [(name, Array, recorded checksum)]) of a mix; missing arrays noted."""
+def _mix_arrays(folder: location.Folder) -> tuple[Report, dict, list]:
+    """(report, mix.json, [(name, Array, recorded checksum)]) of a mix; missing arrays noted."""
     from simvodis_data.pipeline.mix.folder import read_mix_json  # bounded: mix.json sizes the manifest check
 
     info, report, arrays = read_mix_json(folder.url, folder.options), Report(folder.url, "mix"), []
@@ -231,7 +258,7 @@ def _mix_arrays(folder: location.Folder) -> tuple[Report, str, list]:
         else:
             arrays.append((name, Array(group[name], where, folder.options), want))
     _check_manifest(folder, info, report)
-    return report, "triplets.zarr", arrays
+    return report, info, arrays
 
 
 def _check_manifest(folder: location.Folder, info: dict, report: Report) -> None:

@@ -63,8 +63,25 @@ def write_sources(data: Path, seed: int = 0) -> Path:
                           "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
-        (folder / "ingest.json").write_text(json.dumps({"format_version": 1, "dataset": dataset, "sequences": seqs}))
+        (folder / "ingest.json").write_text(json.dumps({"format_version": 1, "dataset": dataset, "sequences": seqs,
+                                                        "files": record_files(folder)}))
     return data
+
+
+def record_files(folder: Path) -> dict:
+    """ingest.json's `files` as docs/FORMAT.md states it: size and sha256 of each table and of every file
+    under store.zarr/, by path in the folder (computed here from the files, not by the project's writer)."""
+    paths = [folder / "frames.parquet", folder / "triplets.parquet", *(p for p in (folder / "store.zarr").rglob("*")
+                                                                       if p.is_file())]
+    return {p.relative_to(folder).as_posix(): {"size": p.stat().st_size,
+                                               "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
+            for p in sorted(paths)}
+
+
+def rerecord(folder: Path) -> None:
+    """After a test edited a store's files as another ingest would have written them: record them anew."""
+    info = json.loads((folder / "ingest.json").read_text())
+    (folder / "ingest.json").write_text(json.dumps({**info, "files": record_files(folder)}))
 
 
 def sources_with_recipe(root: Path) -> tuple[Path, Path]:

@@ -19,6 +19,8 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
+import synthetic_sources as synth
+
 from simvodis_data.adapters.base import InputError
 from simvodis_data.pipeline import mix as mixmod
 from simvodis_data.pipeline.cli import app
@@ -60,6 +62,7 @@ def _copy_dataset(src: Path, dst: Path, rename: dict[str, str] | None = None) ->
             t["sequence"] = t["sequence"].replace(old, new)
             pq.write_table(pa.Table.from_pandas(t, preserve_index=False), dst / name)
     (dst / "ingest.json").write_text(json.dumps(info))
+    synth.rerecord(dst)  # renamed folders, rewritten tables: recorded as an ingest under these names would
     return dst
 
 
@@ -79,6 +82,7 @@ def _mark_test(folder: Path, sequence: str, first: int) -> None:
     t = pq.read_table(folder / "triplets.parquet").to_pandas()
     t = t[~((t.sequence == sequence) & (t.next >= first))]
     pq.write_table(pa.Table.from_pandas(t, preserve_index=False), folder / "triplets.parquet")
+    synth.rerecord(folder)
 
 
 @pytest.fixture(scope="session")
@@ -393,7 +397,8 @@ def test_recipes_shipped_and_checked(tmp_path):
 def test_target_counts():
     from simvodis_data.pipeline.recipes import Source
 
-    s = [Source("a", None, "repeat", 2.0), Source("b", None, "choose", 30.0), Source("c", None, "proportion", 0.5)]
+    s = [Source("a", None, "repeat", 2.0), Source("b", None, "choose", 30.0, replace=True),
+         Source("c", None, "proportion", 0.5)]
     assert target_counts(s, [10, 7, 4]) == [20, 30, 50]  # fixed 50 = the other half
     p = [Source("a", None, "proportion", 0.25), Source("b", None, "proportion", 0.75)]
     assert target_counts(p, [100, 60]) == [40, 120]  # as long as everything once, rebalanced
@@ -414,6 +419,7 @@ def test_bad_source_is_one_line_error(data, tmp_path):
     t = pq.read_table(bad / "tum" / "triplets.parquet").to_pandas()
     t.loc[0, "next"] = 10_000
     pq.write_table(pa.Table.from_pandas(t, preserve_index=False), bad / "tum" / "triplets.parquet")
+    synth.rerecord(bad / "tum")  # a table that its record vouches for, bad all the same
     with pytest.raises(InputError, match="triplets.parquet: triplet .* points past") as err:
         plan_mix("r", bad)
     assert "\n" not in str(err.value)

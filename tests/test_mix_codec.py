@@ -175,6 +175,7 @@ def test_a_source_layout_not_read_here_goes_through_zarr_and_is_checked(sources,
                              shards=(32,) + frames.shape[1:], compressors=[GzipCodec(level=1)], fill_value=0)
     arr[:] = frames
     group.update_attributes(attrs)
+    synth.rerecord(data / "tum")  # the store as an ingest writing this layout would record it
     with pytest.raises(shards.NotNative):
         shards.layout(arr)
     same_as_before(tmp_path / "mix", reference, run(recipe, data, tmp_path / "mix"))

@@ -77,3 +77,71 @@ def test_a_crash_left_temp_of_ingest_is_not_a_user_file(tum_sequence, tmp_path):
     durable.temp_name(target / "ingest.json").write_text("half")
     info = ingest("tum", [tum_sequence], tmp_path, IngestOptions(triplet_dt=0.1, overwrite=True), progress=False)
     assert info["counts"]["frames"] == 40 and (target / "ingest.json").is_file()
+
+
+# --- issue 24 item 4: numbers that size work are bounded by what exists ----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    import synthetic_sources as synth
+
+    return synth.write_sources(tmp_path_factory.mktemp("bounded") / "data")
+
+
+def _recipe(tmp_path, body: str):
+    path = tmp_path / "r.toml"
+    path.write_text('[[source]]\ndataset = "tum"\n' + body)
+    return path
+
+
+def test_a_choose_above_what_exists_says_how_many_exist(synth_data, tmp_path):
+    """Issue 24: choose = 10**12 passed validation and died in a 7.28 TiB MemoryError."""
+    from simvodis_data.pipeline.errors import UsageError
+    from simvodis_data.pipeline.mix import plan_mix
+
+    with pytest.raises(UsageError, match=r"choose = 1000000000000 is more than the 57 triplets it has in this "
+                                         r"split; .*replace = true"):
+        plan_mix(_recipe(tmp_path, "choose = 1000000000000\n"), synth_data)
+    res = cli("mix", "--recipe", _recipe(tmp_path, "choose = 58\n"), "--data", synth_data, "--out",
+              tmp_path / "mix", "--scheduler", "threads", "--quiet")
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1 and "57 triplets" in res.stderr
+    plan = plan_mix(_recipe(tmp_path, "choose = 114\nreplace = true\n"), synth_data)
+    assert len(plan.manifest) == 114  # with replace: every triplet twice
+
+
+def test_a_huge_repeat_is_refused_and_the_plan_is_capped(synth_data, tmp_path, monkeypatch):
+    """Issue 24: repeat = 1000000 planned 15 M triplets."""
+    from simvodis_data.pipeline.errors import InputError, UsageError
+    from simvodis_data.pipeline.mix import plan as plan_module
+    from simvodis_data.pipeline.mix import plan_mix
+
+    with pytest.raises(InputError, match=r"repeat of 1000000 is more than 1000"):
+        plan_mix(_recipe(tmp_path, "repeat = 1000000\n"), synth_data)
+    monkeypatch.setattr(plan_module, "MAX_TRIPLETS", 100)  # the cap a mix's stream accepts, made small
+    with pytest.raises(UsageError, match=r"asks for 114 triplets \(from 57 available\), more than a mix may hold "
+                                         r"\(100\)"):
+        plan_mix(_recipe(tmp_path, "repeat = 2\n"), synth_data)
+
+
+@pytest.mark.parametrize("command", [["ingest", "tum", "NOWHERE", "--out", "OUT", "--workers", "0"],
+                                     ["ingest", "video", "NOWHERE", "--out", "OUT", "--workers", "-3"],
+                                     ["mix", "--variant", "r", "--data", "OUT", "--out", "OUT/m", "--workers", "-1"],
+                                     ["mix", "--variant", "r", "--data", "OUT", "--out", "OUT/m", "--workers", "0"],
+                                     ["train", "--mix", "OUT/m", "--out", "OUT/run", "--workers", "-1"]])
+def test_workers_is_checked_at_the_option_for_every_command(tmp_path, command):
+    args = [str(tmp_path / a) if a in ("NOWHERE", "OUT") else a.replace("OUT", str(tmp_path)) for a in command]
+    res = cli(*args)
+    assert res.exit_code == 2 and res.stderr.strip().splitlines() == [
+        f"error: --workers must be at least {0 if command[0] == 'train' else 1}, got {command[-1]}"], res.output
+    assert not list(tmp_path.iterdir())
+
+
+def test_workers_is_checked_by_the_python_api_too(tum_sequence, tmp_path):
+    from simvodis_data.pipeline.errors import UsageError
+    from simvodis_data.pipeline.mix import mix
+
+    with pytest.raises(UsageError, match="--workers must be at least 1, got 0"):
+        ingest("tum", [tum_sequence], tmp_path, IngestOptions(workers=0), progress=False)
+    with pytest.raises(UsageError, match="--workers must be at least 1, got -1"):
+        mix("r", tmp_path, tmp_path / "m", workers=-1, progress=False)

@@ -94,8 +94,9 @@ def test_verify_names_extra_files_and_a_replaced_shard(tum_store, tmp_path):
     shards.write_shard(shards.location.fs_of(str(rgb_dir))[0], str(rgb_dir), lay, 0, frames[::-1].copy())  # whole, other order
     res, problems = verify_cli(store)
     assert res.exit_code == 2
-    assert sorted(problems) == sorted([f"{extra}: extra file (no array of the ingest.json holds it)",
-                                       next(p for p in problems if p.startswith(f"{rgb_dir}: its items do not match"))])
+    # the record names the replaced file itself (its bytes are not the ones ingest.json records)
+    assert sorted(problems) == sorted([f"{extra}: extra file (ingest.json does not record it)",
+                                       next(p for p in problems if p.startswith(f"{rgb_dir / lay.key(0)}: changed: "))])
 
 
 @pytest.mark.parametrize("array, how", [("rgb", "remove"), ("rgb", "flip"), ("K", "zero"), ("K", "flip")])
@@ -196,5 +197,82 @@ def test_the_stream_refuses_a_K_that_is_not_its_sequences(a_mix, tmp_path):
     K[8:16] = rows
     with pytest.raises(InputError, match=r"K/c/1/0/0: row 11 holds K \[\[.*-0.019.*not the K mix.json records for "):
         list(TripletStream(out, shuffle=False))
-    res, problems = verify_cli(out)  # verify sees it too: the K checksum of mix.json
-    assert res.exit_code == 2 and problems[0].startswith(f"{out / 'triplets.zarr' / 'K'}: its items do not match")
+    res, problems = verify_cli(out)  # verify sees it too, naming the rewritten chunk file (mix.json's `files`)
+    assert res.exit_code == 2 and problems == [next(p for p in problems if p.startswith(
+        f"{out / 'triplets.zarr' / 'K' / 'c' / '1' / '0' / '0'}: changed: "))]
+
+
+# --- issue 24 item 1: every file a store or mix consists of is recorded (size, sha256) and checked -------------
+
+
+def test_a_flipped_bit_in_a_store_table_is_named_by_verify_and_the_mix(tum_store, tmp_path):
+    """Issue 24: byte 234 of triplets.parquet flipped turned triplet (1, 11, 21) into (0, 11, 21), `store ok`."""
+    for table in ("triplets.parquet", "frames.parquet"):
+        data = tmp_path / table / "data"
+        shutil.copytree(tum_store, data / "tum")
+        flip(data / "tum" / table, 234)
+        res, problems = verify_cli(data / "tum")
+        assert res.exit_code == 2 and problems == [next(p for p in problems if p.startswith(
+            f"{data / 'tum' / table}: changed: "))], problems
+        res = cli("mix", "--variant", "r", "--data", data, "--out", tmp_path / table / "mix", *MIX_ARGS)
+        assert res.exit_code == 2 and res.stderr.startswith(f"error: {data / 'tum' / table}: changed: "), res.output
+        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / table / "mix").exists()
+
+
+def test_a_damaged_manifest_and_an_edited_zarr_json_of_a_mix_are_named(a_mix, tmp_path):
+    out = tmp_path / "mix"
+    shutil.copytree(a_mix, out)
+    flip(out / "manifest.parquet", 40)
+    zj = out / "triplets.zarr" / "rgb" / "zarr.json"
+    zj.write_text(zj.read_text().replace('"uint8"', '"int8"'))  # the issue's sed: int8 frames in -128..127
+    res, problems = verify_cli(out)
+    assert res.exit_code == 2, res.output
+    assert any(p.startswith(f"{out / 'manifest.parquet'}: ") for p in problems), problems
+    assert any(p.startswith(f"{zj}: changed: ") for p in problems), problems
+    with pytest.raises(InputError) as err:  # the stream checks the small files at open
+        TripletStream(out, shuffle=False)
+    assert str(err.value).startswith(f"{out / 'manifest.parquet'}: changed: ") and "\n" not in str(err.value)
+    shutil.copy(a_mix / "manifest.parquet", out / "manifest.parquet")
+    with pytest.raises(InputError, match=r"rgb/zarr.json: changed: .*`simvodis-data verify "):
+        TripletStream(out, shuffle=False)
+
+
+def test_extra_files_beside_the_arrays_are_named_not_fatal(tum_store, tmp_path):
+    store = tmp_path / "tum"
+    shutil.copytree(tum_store, store)
+    (store / "notes.txt").write_text("mine")
+    res, problems = verify_cli(store)
+    assert res.exit_code == 0 and problems == [f"{store / 'notes.txt'}: extra file (not part of the store; left as "
+                                               "it is)"], res.output
+    (store / "store.zarr" / "notes.txt").write_text("mine")  # inside the arrays: a reader may take it for data
+    res, problems = verify_cli(store)
+    assert res.exit_code == 2 and f"{store / 'store.zarr' / 'notes.txt'}: extra file (ingest.json does not " \
+                                  "record it)" in problems
+
+
+def test_an_edited_ingest_json_gives_no_spurious_extra_file(tum_store, tmp_path):
+    """Issue 24 item 6: a sequence's entry edited; verify names that, and no zarr.json as an extra file."""
+    store = tmp_path / "tum"
+    shutil.copytree(tum_store, store)
+    info = json.loads((store / "ingest.json").read_text())
+    name = sorted(info["sequences"])[0]
+    info["sequences"][name]["frames"] += 1
+    (store / "ingest.json").write_text(json.dumps(info))
+    res, problems = verify_cli(store)
+    assert res.exit_code == 2 and problems and not [p for p in problems if "extra file" in p], problems
+    assert all("ingest.json says" in p for p in problems), problems
+
+
+def test_every_file_of_a_store_and_a_mix_is_recorded(tum_store, a_mix):
+    """The record is the folder: every file under the arrays and every table, nothing else, sizes and hashes."""
+    import hashlib
+
+    for folder, record, tops in ((tum_store, "ingest.json", ("frames.parquet", "triplets.parquet", "store.zarr")),
+                                 (a_mix, "mix.json", ("manifest.parquet", "triplets.zarr"))):
+        files = json.loads((folder / record).read_text())["files"]
+        found = sorted(p.relative_to(folder).as_posix() for top in tops for p in
+                       ([folder / top] if (folder / top).is_file() else (folder / top).rglob("*")) if p.is_file())
+        assert sorted(files) == found
+        for rel, want in files.items():
+            data = (folder / rel).read_bytes()
+            assert want == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}, rel

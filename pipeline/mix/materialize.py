@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from simvodis_data.pipeline import durable, location, lock, shards, verify
+from simvodis_data.pipeline import contents, durable, location, lock, shards, verify
 from simvodis_data.pipeline.cluster import dask_client_soon, run_tasks
 from simvodis_data.pipeline.errors import ExistingOutput, UsageError
 from simvodis_data.pipeline.location import Folder
@@ -41,6 +41,8 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     folder = Folder(out, so)
     if not 1 <= shard_triplets <= 4096:
         raise UsageError("--shard-triplets must be within 1..4096")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {workers!r}")
     t0 = time.time()
     resolved = as_recipe(recipe)
     if verify_sources:  # `mix --verify`: every source file checked against its ingest.json before any is read
@@ -61,8 +63,12 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
                             desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
     buf = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
-    folder.write(buf.getvalue().to_pybytes(), "manifest.parquet")
+    manifest = buf.getvalue().to_pybytes()
+    folder.write(manifest, "manifest.parquet")
     summary = _summary(resolved, plan, seed, split, S, results, time.time() - t0, resumed)
+    written = {k: v for r in results for k, v in r["files"].items()}
+    summary["files"] = contents.record(folder, contents.MIX, {"": ["K", "rgb"]},
+                                       {**written, "manifest.parquet": contents.entry(manifest)})
     lock.confirm(folder, "partial", "plan.json")  # still this run's folder: else no mix.json
     folder.remove("partial")
     location.remove_temps(folder.fs, folder.path_of("triplets.zarr"))  # a killed earlier run's

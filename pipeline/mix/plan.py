@@ -12,6 +12,7 @@ import pandas as pd
 from simvodis_data.pipeline import location
 from simvodis_data.pipeline.errors import InputError, MissingInput, UsageError
 from simvodis_data.pipeline.mix import guard, order
+from simvodis_data.pipeline.mix.folder import MAX_TRIPLETS
 from simvodis_data.pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
 from simvodis_data.pipeline.normalize import make_plan, transform_K
 from simvodis_data.pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
@@ -101,6 +102,9 @@ def _weighted_order(recipe: Recipe, checked, per_seq: pd.Series, order_salt: np.
     """Every triplet as many times as its source's weight asks, in the seeded order."""
     available = [int(per_seq[per_seq.index.get_level_values(0) == i].sum()) for i in range(len(recipe.sources))]
     targets = target_counts(list(recipe.sources), available)
+    if sum(targets) > MAX_TRIPLETS:  # before a row of it is allocated (8 bytes a triplet and more)
+        raise UsageError(f"{recipe.kind} {recipe.name} asks for {sum(targets):,} triplets (from {sum(available):,} "
+                         f"available), more than a mix may hold ({MAX_TRIPLETS:,}); lower its weights")
     base = {i: (t // n if n else 0) for i, (t, n) in enumerate(zip(targets, available))}
     extra = {i: t - base[i] * n for i, (t, n) in enumerate(zip(targets, available)) if n and t - base[i] * n}
     threshold = order.thresholds(checked, extra)

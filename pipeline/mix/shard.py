@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
-from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline import contents, location, shards
 from simvodis_data.pipeline.location import Folder
 from simvodis_data.pipeline.mix.frames import source_frames
 from simvodis_data.pipeline.mix.sources import SourceArray, sha
@@ -44,17 +44,22 @@ def shard_task(task: ShardTask) -> dict:
         K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r", **location.zarr_options(task.out, task.so))
         reader = shards.ShardReader(folder.fs, rgb_root, task.lay, K_out.shape[0])
         if _verified(done, task.fingerprint, reader, K_out, task.start, stop):
-            return {"rgb": done["rgb"], "K": done["K"], "kept": True}
+            return {"rgb": done["rgb"], "K": done["K"], "files": done["files"], "kept": True}
     digest = hashlib.sha256()
-    shards.write_shard(folder.fs, rgb_root, task.lay, task.shard, _triplets(task, digest))
+    rgb_key, K_key = task.lay.key(task.shard), task.K_lay.key(task.shard)
+    # shards.write_shard's write, the file hashed as it goes out (its entry in mix.json's `files`)
+    parts = contents.Hashed(shards.encode_parts(task.lay, _triplets(task, digest)))
+    location.write_whole(folder.fs, f"{rgb_root.rstrip('/')}/{rgb_key}", parts, sync=False)
     K = np.ascontiguousarray(task.K, np.float32)
     # Written whole, as the shard (not through Zarr: ~5 ms a task of its event loop, and no merging with a
-    # left-over chunk of a killed run).
+    # left-over chunk of a killed run); a few hundred bytes, read back for its entry.
+    K_path = folder.path_of("triplets.zarr", "K", K_key)
     shards.write_chunk(folder.fs, folder.path_of("triplets.zarr", "K"), task.K_lay, task.shard, K)
-    result = {"fingerprint": task.fingerprint, "rgb": digest.hexdigest(), "K": sha(K.tobytes())}
+    files = {f"triplets.zarr/rgb/{rgb_key}": parts.entry(), f"triplets.zarr/K/{K_key}": contents.entry(folder.fs.cat_file(K_path))}
+    result = {"fingerprint": task.fingerprint, "rgb": digest.hexdigest(), "K": sha(K.tobytes()), "files": files}
     # Synced behind, as the shard: a marker lost or emptied by a power loss only means the shard is rebuilt.
     location.write_whole(folder.fs, folder.path_of(*marker), json.dumps(result).encode(), sync=False)
-    return {"rgb": result["rgb"], "K": result["K"], "kept": False}
+    return {"rgb": result["rgb"], "K": result["K"], "files": files, "kept": False}
 
 
 def _triplets(task: ShardTask, digest):
@@ -81,7 +86,7 @@ def _marker(folder: Folder, marker: tuple[str, ...]) -> dict:
 
 def _verified(done: dict, fp: str, rgb: shards.ShardReader, K: zarr.Array, start: int, stop: int) -> bool:
     """A finished shard is kept only if it reads back whole and hashes to what its marker says."""
-    if done.get("fingerprint") != fp:
+    if done.get("fingerprint") != fp or not isinstance(done.get("files"), dict):
         return False
     digest = hashlib.sha256()
     triplet = np.empty(rgb.lay.chunk_shape, np.uint8)

@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from zarr.core.metadata import ArrayV3Metadata
 
-from simvodis_data.pipeline import location, shards
+from simvodis_data.pipeline import contents, location, shards
 from simvodis_data.pipeline.errors import InputError, MissingInput
 
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
@@ -52,6 +52,7 @@ def open_source(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo
                                  f"--out {data}`")
     raw = fs.cat_file(location.join(path, "ingest.json"))
     ingest = location.json_object(raw, location.join(url, "ingest.json"))
+    contents.require(location.Folder(url, so), contents.STORE, ingest)  # its tables and metadata as ingest wrote them
     frames = _frames(fs, path, url)
     lengths = frames.groupby("sequence", sort=True).size()
     offsets = np.concatenate([[0], np.cumsum(lengths.to_numpy())[:-1]]).astype(np.int64)
