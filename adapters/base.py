@@ -151,6 +151,8 @@ class Adapter(Protocol):
     READS: str  # one line: what files it reads
     OPTIONS: tuple[Option, ...]  # extra options it accepts (beyond the common ones)
     DEPTH_COST: str  # one line for `ingest --list`: what reading its depth costs a frame
+    LICENCE: str  # the dataset's licence or terms, and CITATION its paper: the QA page's dataset card
+    CITATION: str
     def default_triplet_dt(self, options: dict) -> float: ...  # the step when --triplet-dt is not given
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...

@@ -36,6 +36,8 @@ VERSION = "1"
 ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # outdoor; indoor takes 1/3 s (default_triplet_dt)
 READS = "folders of images (.png .jpg .tif ...), sorted by name; times from the names or --fps"
+LICENCE = "the images' own: whoever made them holds it"  # shown on the QA page (inspect --html)
+CITATION = "none: the user's own images"
 DEPTH_COST = "none"
 OPTIONS = recording_options(
     Option("fps", "frame rate: frame k is at k / fps seconds (needed when names are not times)", float),

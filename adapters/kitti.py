@@ -36,6 +36,8 @@ DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz, as monodepth2 trains
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = ("<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_*_sync/image_0X/timestamps.txt + "
          "data/*.png, velodyne_points/data/*.bin, proj_depth/groundtruth/image_0X/*.png")
+LICENCE = "CC BY-NC-SA 3.0 (KITTI's licence: non-commercial)"  # shown on the QA page (inspect --html)
+CITATION = 'A. Geiger, P. Lenz, C. Stiller, R. Urtasun: Vision meets Robotics: The KITTI Dataset. IJRR 2013'
 DEPTH_COST = "none for training; velodyne projection (Eigen test frames) and annotated PNGs where unpacked"
 OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 

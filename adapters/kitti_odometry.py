@@ -29,6 +29,8 @@ ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 0.1  # neighbouring frames at 10 Hz
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "dataset/sequences/XX/{calib.txt,times.txt,image_2/*.png}, dataset/poses/XX.txt"
+LICENCE = "CC BY-NC-SA 3.0 (KITTI's licence: non-commercial)"  # shown on the QA page (inspect --html)
+CITATION = 'A. Geiger, P. Lenz, R. Urtasun: Are we ready for Autonomous Driving? The KITTI Vision Benchmark Suite. CVPR 2012'
 DEPTH_COST = "none"
 OPTIONS = (Option("cameras", "KITTI cameras to ingest, e.g. 2,3 (default 2)"),)
 

@@ -25,6 +25,8 @@ ENVIRONMENT = "outdoor"
 DEFAULT_TRIPLET_DT = 1.0  # never used: stills form no triplets
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "Test134/img-*.jpg + Gridlaserdata/depth_sph_corr-*.mat; Train400Img/ + Train400Depth/ likewise"
+LICENCE = 'the terms on the Make3D dataset page (Stanford)'  # shown on the QA page (inspect --html)
+CITATION = 'A. Saxena, M. Sun, A. Y. Ng: Make3D: Learning 3D Scene Structure from a Single Still Image. TPAMI 2009'
 DEPTH_COST = "the native 305x55 laser grid, read as stored (~1 ms)"
 OPTIONS = ()
 

@@ -27,6 +27,8 @@ DEFAULT_TRIPLET_DT = 0.1  # two frames at 20 Hz: the motion of KITTI's 0.1 s ste
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = ("malaga-urban-dataset-extract-XX/: *_rectified_<W>x<H>_Images/img_CAMERA1_<t>_left.jpg, "
          "camera_params_rectified_a=0_<W>x<H>.txt")
+LICENCE = "the terms on the Malaga Urban Dataset's page (MAPIR group, University of Malaga)"  # shown on the QA page (inspect --html)
+CITATION = 'J.-L. Blanco-Claraco, F.-A. Moreno-Duenas, J. Gonzalez-Jimenez: The Malaga Urban Dataset: High-rate Stereo and Lidars in a realistic urban scenario. IJRR 2014'
 DEPTH_COST = "none"
 OPTIONS = ()
 

@@ -33,6 +33,8 @@ ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "raw scene folders of r-*.ppm / d-*.pgm; --labeled nyu_depth_v2_labeled.mat for the official test frames"
+LICENCE = 'the terms on the NYU Depth Dataset V2 page'  # shown on the QA page (inspect --html)
+CITATION = 'N. Silberman, D. Hoiem, P. Kohli, R. Fergus: Indoor Segmentation and Support Inference from RGBD Images. ECCV 2012'
 DEPTH_COST = "raw: undistort + register with the 2.5 cm parallax (~11 ms a frame); labeled: read as stored"
 OPTIONS = (Option("labeled", "nyu_depth_v2_labeled.mat: store its 654 official test frames (split test)", Path),)
 

@@ -35,6 +35,8 @@ ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # 10 frames at 30 Hz, as for TUM
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "scans/scene*/scene*.sens (streamed), or exported color/ depth/ pose/ intrinsic/ folders"
+LICENCE = 'the ScanNet Terms of Use (non-commercial research; each user signs them to download)'  # shown on the QA page (inspect --html)
+CITATION = 'A. Dai, A. X. Chang, M. Savva, M. Halber, T. Funkhouser, M. Niessner: ScanNet: Richly-annotated 3D Reconstructions of Indoor Scenes. CVPR 2017'
 DEPTH_COST = "zlib inflate (~1 ms a frame), sampled once onto the stored grid (~0.1 ms); --depth none skips both"
 OPTIONS = (Option("depth", "registered (default): depth registered to the colour pixels; none: no depth "
                           "(training only, and faster)"),)

@@ -24,6 +24,8 @@ ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "<scene>/seq-XX/frame-*.color.png|jpg, .depth.png, .pose.txt; <scene>/TrainSplit.txt, TestSplit.txt"
+LICENCE = "Microsoft Research's 7-Scenes licence (non-commercial use)"  # shown on the QA page (inspect --html)
+CITATION = 'J. Shotton, B. Glocker, C. Zach, S. Izadi, A. Criminisi, A. Fitzgibbon: Scene Coordinate Regression Forests for Camera Relocalization in RGB-D Images. CVPR 2013'
 DEPTH_COST = "16-bit PNG decode (~5 ms a frame), stored as registered (no calibration ships)"
 OPTIONS = ()
 

@@ -22,6 +22,8 @@ ENVIRONMENT = "indoor"
 DEFAULT_TRIPLET_DT = 1 / 3  # the original's 10 frames at 30 Hz
 default_triplet_dt = fixed_triplet_dt(DEFAULT_TRIPLET_DT)
 READS = "rgbd_dataset_freiburg*/ folders: rgb.txt, depth.txt, groundtruth.txt, rgb/*.png, depth/*.png"
+LICENCE = "CC BY 4.0 (the TUM RGB-D benchmark's data licence)"  # shown on the QA page (inspect --html)
+CITATION = 'J. Sturm, N. Engelhard, F. Endres, W. Burgard, D. Cremers: A Benchmark for the Evaluation of RGB-D SLAM Systems. IROS 2012'
 DEPTH_COST = "16-bit PNG decode (~5 ms a frame), already registered by the sensor driver"
 OPTIONS = (Option("intrinsics", "fx,fy,cx,cy for a sequence whose folder name names no freiburg camera"),)
 

@@ -9,6 +9,10 @@ import cv2
 import numpy as np
 import torch
 
+from simvodis_data.pipeline import pictures
+
+PANELS_PER_ROW = 2
+
 
 def append_jsonl(path: str, record: dict) -> None:
     with open(path, "a") as f:
@@ -39,13 +43,19 @@ def tensorboard(run_dir: str, purge_step: int):
 
 
 def depth_panel(frame: torch.Tensor, disp: torch.Tensor) -> np.ndarray:
-    """RGB frame above its colour-mapped disparity (BGR uint8 for OpenCV)."""
+    """RGB frame above its colour-mapped disparity, each titled, the disparity with its colour bar (BGR uint8 for
+    OpenCV). The colours span the 1st to 99th percentile of the network's disparity (its 1/depth, before the
+    depth range is applied)."""
     rgb = frame.permute(1, 2, 0).cpu().numpy()[..., ::-1]
-    d = disp.cpu().numpy()
-    lo, hi = np.percentile(d, 1), np.percentile(d, 99)
+    d = disp.float().cpu().numpy()
+    lo, hi = float(np.percentile(d, 1)), float(np.percentile(d, 99))
     norm = np.clip((d - lo) / max(hi - lo, 1e-8), 0, 1)
     colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    return np.concatenate([np.ascontiguousarray(rgb), colour], 0)
+    blank = np.full((rgb.shape[0], pictures.BAR_WIDTH, 3), 255, np.uint8)
+    top = pictures.titled(pictures.with_bar(np.ascontiguousarray(rgb), blank), "validation frame")
+    bottom = pictures.titled(pictures.with_bar(colour, pictures.colour_bar(colour.shape[0], lo, hi, "1/depth")),
+                             "predicted disparity (1/depth)")
+    return np.concatenate([top, bottom], 0)
 
 
 def _plot(canvas: np.ndarray, xs, ys, x_range, y_range, colour) -> None:
@@ -77,12 +87,15 @@ def report_image(history: list, val_history: list, panels: list, width: int = 96
         cv2.putText(canvas, f"{yr[1]:.4f}", (44, 54), font, 0.4, (0, 0, 0), 1)
         cv2.putText(canvas, f"{yr[0]:.4f}", (44, 276), font, 0.4, (0, 0, 0), 1)
         cv2.putText(canvas, f"step {int(xr[1])}", (width - 110, 290), font, 0.4, (0, 0, 0), 1)
-    cv2.putText(canvas, "loss: train (blue), val (red)", (44, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                (0, 0, 0), 1)
+    cv2.putText(canvas, "loss (photometric + smoothness) against step: train (blue), val (red)", (44, 30),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     if not panels:
         return canvas
-    row = np.concatenate(panels, 1)
-    scale = width / row.shape[1]
-    row = cv2.resize(row, (width, max(1, int(round(row.shape[0] * scale)))),
-                     interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST)
-    return np.concatenate([canvas, row], 0)
+    rows = []
+    for k in range(0, len(panels), PANELS_PER_ROW):  # two a row: their text stays at a readable size
+        row = np.concatenate([pictures.pad_to(p, max(q.shape[1] for q in panels)) for p in panels[k:k + PANELS_PER_ROW]], 1)
+        scale = min(1.0, width / row.shape[1])
+        if scale < 1:
+            row = cv2.resize(row, (width, max(1, int(round(row.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
+        rows.append(pictures.pad_to(row, width))
+    return np.concatenate([canvas, *rows], 0)

@@ -89,15 +89,29 @@ app.add_typer(ingest_group(run_ingest), name="ingest")
 
 
 @app.command()
-def inspect(path: Path = typer.Argument(..., help="An ingested DATA/<dataset> folder, or a mix folder.")) -> None:
-    """Print a table of what a store holds and write a preview PNG beside it."""
-    from simvodis_data.pipeline.inspect import inspect_dataset, inspect_mix
+def inspect(path: str = typer.Argument(..., help="An ingested DATA/<dataset> folder, or a mix folder (an fsspec URL with --html)."),
+            html: bool = typer.Option(False, "--html", help="Write the QA page: one self-contained HTML file (PATH/qa.html unless --page)."),
+            page: Optional[str] = typer.Option(None, help="With --html: where to write the page (a file or fsspec URL)."),
+            storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL paths."),
+            quiet: bool = typer.Option(False, "--quiet", help="No progress bar.")) -> None:
+    """Print a table of what a store or mix holds and write a preview PNG beside it; --html writes the QA page."""
+    from simvodis_data.pipeline import location
 
     try:
-        if (path.expanduser() / "mix.json").is_file():
-            typer.echo(inspect_mix(path.expanduser()))
+        if html or page is not None:
+            from simvodis_data.pipeline.qa_page import write_page
+
+            typer.echo(f"QA page: {write_page(path, page, _storage_options(storage_options), progress=not quiet)}")
+            return
+        from simvodis_data.pipeline.inspect import inspect_dataset, inspect_mix
+
+        local = location.local_path(path)
+        if local is None:
+            raise UsageError(f"{path}: a URL; inspect reads URLs only with --html")
+        if (local / "mix.json").is_file():
+            typer.echo(inspect_mix(local))
         else:
-            typer.echo(inspect_dataset(path.expanduser()))
+            typer.echo(inspect_dataset(local))
     except USER_ERRORS as exc:
         fail(exc)
 

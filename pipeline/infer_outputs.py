@@ -22,6 +22,9 @@ from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
 
 from simvodis_data.pipeline import durable, shards, trajectory
 from simvodis_data.pipeline.infer_source import Source
+from simvodis_data.pipeline.pictures import (BAR_WIDTH, TEXT_HEIGHT, colour_bar, display_scale, put_text, text_width,
+                                             upscale, with_bar)
+from simvodis_data.pipeline.pictures import top_view as picture_top_view
 
 # torchvision's COCO label i is COCO category id i; "N/A" marks the ids COCO leaves unused.
 LABEL_NAMES = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.meta["categories"]
@@ -53,17 +56,45 @@ def disparity_colours(depth: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def draw_overlay(rgb: np.ndarray, dets: dict) -> np.ndarray:
-    """The frame with each detection's mask tinted in its colour, its box outlined and its class and score."""
-    out = rgb.copy()
+def depth_picture(depth: np.ndarray, scale: int = 1) -> np.ndarray:
+    """depth/NNNNNN.png: disparity_colours at `scale`, with a colour bar of 1/depth in the network's units."""
+    disp = 1.0 / np.maximum(depth, 1e-6)
+    lo, hi = float(disp.min()), float(np.percentile(disp, 95))
+    picture = upscale(disparity_colours(depth), scale)
+    return with_bar(picture, colour_bar(picture.shape[0], lo, hi, "1/depth")[..., ::-1])
+
+
+def draw_overlay(rgb: np.ndarray, dets: dict, scale: int = 1) -> np.ndarray:
+    """The frame at `scale` with each detection's mask tinted in its colour, its box outlined and its class and
+    score on a label in its colour; labels are drawn at one legible size and moved down until none overlaps
+    another (at a stored 320x96 the frame is drawn twice as large, so that they fit)."""
+    out = upscale(rgb, scale).copy()
     for i, mask in enumerate(dets["masks"]):
-        out[mask] = np.round((1 - MASK_ALPHA) * out[mask] + MASK_ALPHA * np.array(colour(i))).astype(np.uint8)
-    for i, (box, label, score) in enumerate(zip(dets["boxes"], dets["labels"], dets["scores"])):
-        x0, y0, x1, y1 = (int(round(v)) for v in box)
+        big = upscale(mask, scale)
+        out[big] = np.round((1 - MASK_ALPHA) * out[big] + MASK_ALPHA * np.array(colour(i))).astype(np.uint8)
+    boxes = [tuple(int(round(v * scale)) for v in box) for box in dets["boxes"]]
+    texts = [f"{LABEL_NAMES[label]} {score:.2f}" for label, score in zip(dets["labels"], dets["scores"])]
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
         cv2.rectangle(out, (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), colour(i), 1)
-        text = f"{LABEL_NAMES[label]} {score:.2f}"
-        cv2.putText(out, text, (x0 + 2, max(y0 + 10, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour(i), 1, cv2.LINE_AA)
+    for i, (text, (lx, ly, w, h)) in enumerate(zip(texts, place_labels(boxes, texts, out.shape[1], out.shape[0]))):
+        cv2.rectangle(out, (lx, ly), (lx + w - 1, ly + h - 1), colour(i), -1)
+        put_text(out, text, lx + 3, ly + h - 5, (0, 0, 0) if sum(colour(i)) > 380 else (255, 255, 255))
     return out
+
+
+def place_labels(boxes: list[tuple[int, int, int, int]], texts: list[str], W: int, H: int) -> list[tuple[int, int, int, int]]:
+    """(x, y, w, h) of each box's label: at its top left corner, inside the picture, moved down a line at a time
+    until it overlaps no label placed before it (where no free place is left below, back at the corner)."""
+    placed: list[tuple[int, int, int, int]] = []
+    for (x0, y0, _, _), text in zip(boxes, texts):
+        w, h = text_width(text) + 6, TEXT_HEIGHT - 2
+        lx, ly = min(max(x0, 0), max(W - w, 0)), min(max(y0, 0), max(H - h, 0))
+        while any(lx < px + pw and px < lx + w and ly < py + ph and py < ly + h for px, py, pw, ph in placed):
+            ly += h
+        if ly + h > H:
+            ly = min(max(y0, 0), max(H - h, 0))
+        placed.append((lx, ly, w, h))
+    return placed
 
 
 def coco_results(k: int, dets: dict, first_id: int) -> list[dict]:
@@ -97,8 +128,9 @@ class Outputs:
         group.update_attributes({"K": np.asarray(source.K).tolist(), "size": list(source.size), "unit": SCALE_NOTE,
                                  "source": str(source.path)})
         self.depth_block: list[np.ndarray] = []
+        self.scale = display_scale(H)  # of the pictures (depth/, overlay/, preview.mp4), so their text is legible
         self.preview = cv2.VideoWriter(str(folder / "preview.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), preview_fps,
-                                       (3 * W, H))
+                                       (3 * W * self.scale + BAR_WIDTH, H * self.scale))
         if not self.preview.isOpened():
             raise RuntimeError(f"{folder / 'preview.mp4'}: OpenCV cannot write MPEG-4 here")
         self.coco = open(folder / "detections.json", "w")
@@ -114,10 +146,11 @@ class Outputs:
 
     def _write_frame(self, k: int, rgb: np.ndarray, depth: np.ndarray, dets: dict) -> None:
         name = frame_name(k)
-        depth_rgb, overlay = disparity_colours(depth), draw_overlay(rgb, dets)
+        depth_rgb, overlay = depth_picture(depth, self.scale), draw_overlay(rgb, dets, self.scale)
         for sub, image in (("frames", rgb), ("depth", depth_rgb), ("overlay", overlay)):
             cv2.imwrite(str(self.folder / sub / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), PNG)
-        self.preview.write(cv2.cvtColor(np.concatenate([rgb, depth_rgb, overlay], 1), cv2.COLOR_RGB2BGR))
+        shown = np.concatenate([upscale(rgb, self.scale), depth_rgb, overlay], 1)
+        self.preview.write(cv2.cvtColor(shown, cv2.COLOR_RGB2BGR))
         results = coco_results(k, dets, self.detections + 1)
         for entry in results:
             self.coco.write((", " if self.detections else "") + json.dumps(entry))
@@ -205,21 +238,13 @@ class _Writer:
             raise self.error
 
 
-def top_view(poses: np.ndarray, size: int = 480, margin: int = 40) -> np.ndarray:
-    """RGB picture of the camera centres seen from above (x to the right, z up the picture), equal axes."""
+def top_view(poses: np.ndarray, size: int = 480) -> np.ndarray:
+    """RGB picture of the camera centres seen from above (x to the right, z up the picture), equal axes in the
+    network's units: a monocular trajectory has no metric scale."""
     xz = np.asarray(poses)[:, [0, 2], 3]
-    lo, hi = xz.min(0), xz.max(0)
-    span = max(float((hi - lo).max()), 1e-9)
-    px = (xz - (lo + hi) / 2) / span * (size - 2 * margin) + size / 2
-    pts = np.stack([px[:, 0], size - px[:, 1]], 1).round().astype(np.int32)
-    canvas = np.full((size, size, 3), 255, np.uint8)
-    cv2.polylines(canvas, [pts], False, (30, 90, 200), 2, cv2.LINE_AA)
-    cv2.circle(canvas, tuple(int(v) for v in pts[0]), 5, (0, 160, 0), -1)
-    cv2.circle(canvas, tuple(int(v) for v in pts[-1]), 5, (200, 0, 0), -1)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(canvas, "top view: x right, z forward (start green, end red)", (10, 20), font, 0.45, (0, 0, 0), 1)
-    cv2.putText(canvas, f"width {span:.3g} network units (monocular scale)", (10, size - 12), font, 0.45, (0, 0, 0), 1)
-    return canvas
+    bgr = picture_top_view([("camera (start: dot, end: ring)", xz, (200, 90, 30))], "network units",
+                           "top view of the camera, monocular scale", size)
+    return bgr[..., ::-1].copy()
 
 
 class RerunLog:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from simvodis_data.pipeline import location, motion, verify
+from simvodis_data.pipeline import location, motion, pictures, verify
 from simvodis_data.pipeline.store import open_store, read_depth, read_ingest_json
 
 
@@ -44,18 +44,24 @@ def format_table(rows: list[dict]) -> str:
 
 
 def depth_colour(depth: np.ndarray) -> np.ndarray:
-    """Inverse depth, colour-mapped (RGB); unknown depth is black."""
+    """Inverse depth, colour-mapped (RGB) from 0 to its 95th percentile; unknown depth is black."""
+    return _depth_colour(depth)[0]
+
+
+def _depth_colour(depth: np.ndarray) -> tuple[np.ndarray, float]:
+    """depth_colour and the 1/depth (1/m) its brightest colour stands for."""
     valid = depth > 0
     inv = np.zeros_like(depth)
     inv[valid] = 1.0 / depth[valid]
     top = np.percentile(inv[valid], 95) if valid.any() else 1.0
     img = cv2.applyColorMap(np.clip(inv / top * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
     img[~valid] = 0
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), float(top)
 
 
 def preview(path: str | Path, count: int = 3, out: str | Path | None = None) -> Path:
-    """A PNG of `count` triplets (prev | centre | next), with the centre's depth under each where stored."""
+    """A PNG of `count` triplets (columns prev | centre | next, each titled with its frame), with the centre's
+    depth under each where stored, its colour bar in metres."""
     path = Path(path).expanduser()
     root = open_store(path)
     trips = pq.read_table(path / "triplets.parquet").to_pandas()
@@ -63,20 +69,31 @@ def preview(path: str | Path, count: int = 3, out: str | Path | None = None) -> 
         trips = pq.read_table(path / "frames.parquet").to_pandas().assign(prev=lambda d: d.frame, center=lambda d: d.frame,
                                                                            next=lambda d: d.frame)
     picks = trips.iloc[np.linspace(0, len(trips) - 1, min(count, len(trips))).astype(int)]
-    rows = []
-    for r in picks.itertuples():
-        g = root[r.sequence]
-        strip = np.concatenate([verify.read(g, "rgb", i) for i in (r.prev, r.center, r.next)], axis=1)
-        if "depth" in g:
-            d = depth_colour(read_depth(g, int(r.center)))
-            pad = np.zeros_like(d)
-            strip = np.concatenate([strip, np.concatenate([pad, d, pad], axis=1)], axis=0)
-        rows.append(strip)
+    rows = [triplet_sheet(root[r.sequence], r.sequence, int(r.prev), int(r.center), int(r.next))
+            for r in picks.itertuples()]
     width = max(r.shape[1] for r in rows)
-    sheet = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+    sheet = np.concatenate([np.pad(pictures.pad_to(r, width), ((0, 6), (0, 0), (0, 0)), constant_values=255)
+                            for r in rows], axis=0)
     out = Path(out) if out else path / "preview.png"
-    cv2.imwrite(str(out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out), sheet)
     return out
+
+
+def triplet_sheet(g, sequence: str, prev: int, center: int, nxt: int) -> np.ndarray:
+    """One triplet as a titled BGR picture: its three frames in a row, the centre's depth under them."""
+    # titles and the bar sit beside the frames, not on them: the frames stay at their stored size
+    cells = [pictures.titled(verify.read(g, "rgb", i)[..., ::-1], f"{name} frame {i}")
+             for name, i in (("t-k", prev), ("t", center), ("t+k", nxt))]
+    sheet = np.concatenate(cells, axis=1)
+    if "depth" in g:
+        colours, top = _depth_colour(read_depth(g, center))
+        d = np.ascontiguousarray(colours[..., ::-1])
+        bar = pictures.colour_bar(d.shape[0], 1e-6, top, "depth m", inverse=True)
+        d = pictures.titled(pictures.with_bar(d, bar), "depth of t (black: unknown)")
+        row = np.concatenate([np.full((d.shape[0], cells[0].shape[1], 3), 255, np.uint8), d], 1)
+        width = max(sheet.shape[1], row.shape[1])
+        sheet = np.concatenate([pictures.pad_to(sheet, width), pictures.pad_to(row, width)], 0)
+    return pictures.titled(sheet, f"{sequence}: triplet ({prev}, {center}, {nxt})", background=(60, 60, 60))
 
 
 def motion_histogram(path: str | Path, out: str | Path | None = None) -> Path | None:

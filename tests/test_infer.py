@@ -28,6 +28,7 @@ from simvodis_data.model.checkpoint import find_checkpoint, load_trained
 from simvodis_data.model.train import train
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.infer import FeatureWindow, InferOptions, infer
+from simvodis_data.pipeline.pictures import BAR_WIDTH, TEXT_HEIGHT, display_scale, upscale
 from simvodis_data.pipeline.infer_source import open_source
 from simvodis_data.pipeline.ingest import IngestOptions, ingest
 from simvodis_data.pipeline.scenegen.video import make_clip, write_video
@@ -248,9 +249,9 @@ def test_every_output_has_a_row_per_sampled_frame(inferred, clip):
     for sub in ("frames", "depth", "overlay"):
         assert sorted(p.name for p in (out / sub).iterdir()) == [f"{k:06d}.png" for k in range(N)]
     cap = cv2.VideoCapture(str(out / "preview.mp4"))
-    shown = 0
+    shown, s = 0, display_scale(SIZE[1])  # pictures of small frames are drawn larger, for legible text
     while (got := cap.read())[0]:
-        assert got[1].shape == (SIZE[1], 3 * SIZE[0], 3)
+        assert got[1].shape == (s * SIZE[1], 3 * s * SIZE[0] + BAR_WIDTH, 3)
         shown += 1
     assert shown == N
     summary = json.loads((out / "summary.json").read_text())
@@ -276,11 +277,13 @@ def test_depth_previews_are_magma_of_the_disparity(inferred):
     out = inferred / "out"
     depth = zarr.open_group(str(out / "depth.zarr"), mode="r")["depth"][2]
     png = cv2.imread(str(out / "depth" / "000002.png"))
+    s = display_scale(SIZE[1])
+    assert png.shape == (s * SIZE[1], s * SIZE[0] + BAR_WIDTH, 3)  # the map, then its colour bar
     disp = 1 / depth
     lo, hi = disp.min(), np.percentile(disp, 95)
     levels = np.round(np.clip((disp - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
     lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], cv2.COLORMAP_MAGMA)[0]
-    np.testing.assert_array_equal(png, lut[levels])
+    np.testing.assert_array_equal(png[::s, :s * SIZE[0]:s], lut[levels])
     assert (levels == 255).mean() >= 0.05 - 1e-3  # the 95th percentile and above are the brightest
 
 
@@ -291,9 +294,10 @@ def test_detections_load_with_pycocotools_and_masks_are_the_overlays(inferred):
     assert len(results.anns) == len(coco.dataset["annotations"]) > 0
     assert {c["id"] for c in coco.dataset["categories"]} >= {a["category_id"] for a in results.anns.values()}
     for image in coco.dataset["images"]:
-        frame = cv2.imread(str(out / image["file_name"]))
+        s = display_scale(image["height"])  # the overlay is the frame drawn s times as large
+        frame = upscale(cv2.imread(str(out / image["file_name"])), s)
         overlay = cv2.imread(str(out / "overlay" / Path(image["file_name"]).name))
-        assert frame.shape == overlay.shape == (image["height"], image["width"], 3)
+        assert frame.shape == overlay.shape == (s * image["height"], s * image["width"], 3)
         anns = results.imgToAnns[image["id"]]
         changed = np.any(frame != overlay, axis=-1)
         union = np.zeros(changed.shape, bool)
@@ -301,11 +305,17 @@ def test_detections_load_with_pycocotools_and_masks_are_the_overlays(inferred):
         for ann in anns:
             mask = coco_mask.decode(ann["segmentation"]).astype(bool)
             assert mask.any() and coco.anns[ann["id"]]["area"] == mask.sum()
+            mask = upscale(mask, s)
             assert changed[mask].mean() > 0.95, "a mask the overlay does not show"
             union |= mask
-            x, y, w, h = ann["bbox"]
+            x, y, w, h = (s * v for v in ann["bbox"])
             near_boxes[max(0, int(y) - 2):int(np.ceil(y + h)) + 2, max(0, int(x) - 2):int(np.ceil(x + w)) + 2] = True
-            near_boxes[max(0, int(y) - 2):int(y) + 14, max(0, int(x) - 2):] = True  # the label runs to the right
+        # labels run to the right of their box and may be moved down, below each other, so that none overlaps
+        labels = np.zeros(changed.shape, bool)
+        for ann in anns:
+            x, y = int(s * ann["bbox"][0]), int(s * ann["bbox"][1])
+            labels[max(0, y - 2):y + len(anns) * (TEXT_HEIGHT - 2) + 2, max(0, min(x, changed.shape[1] - 200) - 2):] = True
+        near_boxes |= labels
         assert not changed[~union & ~near_boxes].any(), "the overlay changed pixels no detection covers"
 
 

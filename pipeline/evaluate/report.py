@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from simvodis_data.pipeline import durable
+from simvodis_data.pipeline import durable, pictures
 from simvodis_data.pipeline.errors import UsageError
 
 METRICS_FILE = "metrics.json"
@@ -98,37 +98,34 @@ def _fit(img: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
 
 
 def depth_panel(rgb: np.ndarray, gt: np.ndarray, pred: np.ndarray, mask: np.ndarray, title: str) -> np.ndarray:
-    """Image, ground truth, prediction and |error| / gt, stacked (BGR). Sparse ground truth is dilated for
-    display only; the prediction is shown where it was evaluated or could be."""
+    """Image, ground truth, prediction and |error| / gt, stacked (BGR), each row titled and the coloured ones
+    with their colour bar (depth in metres, coloured by 1/depth). Sparse ground truth is dilated for display only;
+    the prediction is shown where it was evaluated or could be."""
     lo, hi = (float(np.percentile(gt[mask], 2)), float(np.percentile(gt[mask], 98))) if mask.any() else (0.0, 1.0)
     grow = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 if m.mean() < 0.2 else m
     shown = cv2.dilate(np.where(mask, gt, 0).astype(np.float32), np.ones((3, 3), np.uint8)) if mask.mean() < 0.2 else gt
     err = np.where(mask, np.abs(gt - pred) / np.where(mask, gt, 1), 0)
-    rows = [cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
-            colour(1 / np.maximum(shown, 1e-3), grow(mask), 1 / max(hi, 1e-3), 1 / max(lo, 1e-3)),
-            colour(1 / np.maximum(pred, 1e-3), np.isfinite(pred), 1 / max(hi, 1e-3), 1 / max(lo, 1e-3)),
-            colour(err, grow(mask), 0.0, 0.5, cv2.COLORMAP_JET)]
-    stacked = np.concatenate([_fit(r) for r in rows], 0)
-    cv2.putText(stacked, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    return stacked
+    near, far = 1 / max(lo, 1e-3), 1 / max(hi, 1e-3)  # the colour range, in 1/depth
+    rows = [("image", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), None),
+            ("ground truth (black: none)", colour(1 / np.maximum(shown, 1e-3), grow(mask), far, near),
+             (far, near, "depth m", cv2.COLORMAP_MAGMA, True)),
+            ("prediction (scaled as evaluated)", colour(1 / np.maximum(pred, 1e-3), np.isfinite(pred), far, near),
+             (far, near, "depth m", cv2.COLORMAP_MAGMA, True)),
+            ("|error| / ground truth", colour(err, grow(mask), 0.0, 0.5, cv2.COLORMAP_JET),
+             (0.0, 0.5, "rel. err", cv2.COLORMAP_JET, False))]
+    out = []
+    for label, img, bar in rows:
+        img = _fit(img)
+        strip = (pictures.colour_bar(img.shape[0], bar[0], bar[1], bar[2], bar[3], inverse=bar[4]) if bar
+                 else np.full((img.shape[0], pictures.BAR_WIDTH, 3), 255, np.uint8))
+        out.append(pictures.titled(pictures.with_bar(img, strip), label))
+    return pictures.titled(np.concatenate(out, 0), title, background=(60, 60, 60))
 
 
-def top_view(trajectories: dict[str, np.ndarray], size: int = 640) -> np.ndarray:
-    """Camera positions seen from above (x right, z up the page: the camera's y points down), one colour each."""
+def top_view(trajectories: dict[str, np.ndarray], size: int = 640, unit: str = "m") -> np.ndarray:
+    """Camera positions seen from above (x right, z up the page: the camera's y points down), one colour each,
+    axes ticked in `unit` (metres for trajectories aligned to ground truth; "network units" where unscaled)."""
     colours = [(60, 60, 60), (40, 40, 220), (200, 120, 0), (0, 160, 0)]
-    canvas = np.full((size, size, 3), 255, np.uint8)
-    xz = {k: np.asarray(v)[:, [0, 2]] for k, v in trajectories.items() if len(v)}
-    if not xz:
-        return canvas
-    allp = np.concatenate(list(xz.values()))
-    lo, span = allp.min(0), max(float(np.ptp(allp, 0).max()), 1e-6)
-    m = 40
-    for n, (name, p) in enumerate(xz.items()):
-        px = m + (p[:, 0] - lo[0]) / span * (size - 2 * m)
-        pz = size - m - (p[:, 1] - lo[1]) / span * (size - 2 * m)
-        pts = np.stack([px, pz], 1).round().astype(np.int32)
-        cv2.polylines(canvas, [pts], False, colours[n % len(colours)], 2, cv2.LINE_AA)
-        cv2.putText(canvas, name, (m, 20 + 18 * n), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[n % len(colours)], 1,
-                    cv2.LINE_AA)
-    cv2.putText(canvas, f"{span:.2f} across", (size - 160, size - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    return canvas
+    paths = [(name, np.asarray(v)[:, [0, 2]] if len(v) else np.zeros((0, 2)), colours[n % len(colours)])
+             for n, (name, v) in enumerate(trajectories.items())]
+    return pictures.top_view(paths, unit, "top view: x right, z forward", size)
