@@ -105,7 +105,6 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
     encoder="maskrcnn-benchmark" it computes as maskrcnn-benchmark's model of the same weights."""
     if encoder not in ENCODERS:
         raise UsageError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
-    # maskrcnn-benchmark's FrozenBatchNorm divides by sqrt(running_var) with no eps.
     state = None
     if pretrained and weights != IN_CHECKPOINT:  # read first: a file that does not fit costs no network build
         if weights == "coco":
@@ -114,6 +113,7 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
                                  "pass a state-dict path or pretrained=False")
             weights = coco_weights_path()
         state = _weights_for(_load_state_dict(weights), weights, encoder)
+    # maskrcnn-benchmark's FrozenBatchNorm divides by sqrt(running_var) with no eps.
     norm = functools.partial(FrozenBatchNorm2d, eps=0.0) if encoder == "maskrcnn-benchmark" else FrozenBatchNorm2d
     fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm, trainable_layers=5)
     model = MaskRCNN(fpn, num_classes=91)

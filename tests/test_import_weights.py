@@ -319,6 +319,11 @@ def test_the_coco_checkpoint_imports_for_train_maskrcnn_weights(tmp_path):
     assert network_fields(None, str(tmp_path / "mrcnn.pth"), None, None) == {"encoder": "maskrcnn-benchmark",
                                                                              "input_norm": "simvodis"}
     assert network_fields(None, "coco", None, None) == {"encoder": "torchvision", "input_norm": "imagenet"}
+    assert network_fields(None, str(tmp_path / "mrcnn.pth"), None, "bgr255")["input_norm"] == "bgr255"
+    with pytest.raises(ValueError, match="holds maskrcnn-benchmark weights"):
+        network_fields(None, str(tmp_path / "mrcnn.pth"), "torchvision", None)
+    with pytest.raises(ValueError, match="--init takes the network"):
+        network_fields(tmp_path / "any.pt", "coco", "torchvision", None)
 
 
 # --- bad input is one line, exit 2 ------------------------------------------------------------------------------
