@@ -21,8 +21,9 @@ class Box:
     lo: np.ndarray
     hi: np.ndarray
     inside: bool  # True: the camera is inside it (a room); its inner faces are seen
-    freqs: np.ndarray = field(default=None)  # (2, 3, 3): two waves per colour channel
-    phases: np.ndarray = field(default=None)  # (2, 3)
+    freqs: np.ndarray = field(default=None)  # (n, 3, 3): n waves per colour channel
+    phases: np.ndarray = field(default=None)  # (n, 3)
+    amps: np.ndarray = field(default=None)  # (n,): each wave's amplitude about the grey 0.5
 
 
 @dataclass
@@ -31,12 +32,14 @@ class Scene:
     sky: bool = False  # rays that hit nothing get the sky colour and depth 0
 
 
-def _textured(lo, hi, inside: bool, rng: np.random.Generator) -> Box:
+def _textured(lo, hi, inside: bool, rng: np.random.Generator, waves=(0.25, 0.7), amps=(0.28, 0.18)) -> Box:
     # Wavelengths of 0.25 m and 0.7 m: fine enough to pin a pose to millimetres, smooth at a pixel.
-    dirs = rng.normal(size=(2, 3, 3))
+    n = len(waves)
+    dirs = rng.normal(size=(n, 3, 3))
     dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-    freqs = dirs * (2 * np.pi / np.array([0.25, 0.7]))[:, None, None]
-    return Box(np.asarray(lo, float), np.asarray(hi, float), inside, freqs, rng.uniform(0, 2 * np.pi, size=(2, 3)))
+    freqs = dirs * (2 * np.pi / np.array(waves))[:, None, None]
+    return Box(np.asarray(lo, float), np.asarray(hi, float), inside, freqs, rng.uniform(0, 2 * np.pi, size=(n, 3)),
+               np.asarray(amps, float))
 
 
 def room_scene(seed: int = 0) -> Scene:
@@ -45,6 +48,30 @@ def room_scene(seed: int = 0) -> Scene:
     boxes = [_textured([-3, -1.5, -2], [3, 1.5, 6], True, rng)]
     for lo, hi in ([-2.2, 0.3, 2.5], [-1.2, 1.5, 3.5]), ([0.8, -0.5, 3.8], [2.0, 1.5, 4.8]), ([-0.4, 0.6, 4.6], [0.4, 1.5, 5.4]):
         boxes.append(_textured(lo, hi, False, rng))
+    return Scene(boxes)
+
+
+def cluttered_room(seed: int = 0) -> Scene:
+    """A deep room of random size (5-8 m wide, 2.8 m high, 10-14 m long) with 6-9 blocks at random places
+    (indoor). Seen from `handheld_path(seed)`, surfaces lie 1-14 m away, so no single depth fits a frame: the
+    learning benchmark's scenes (the fixed `room_scene`'s depth varies too little to tell a network from a constant).
+    Its texture is five waves per channel, 0.4 m to 3 m long: no wave under 4 pixels at 10 m at 128x40 (room_scene's
+    0.25 m averages to grey there), and a sum of many lengths is far less periodic than two, so that a photometric
+    loss has one clear minimum rather than one every wavelength."""
+    rng = np.random.default_rng([seed, 0x524F4F4D])
+    half, length = rng.uniform(2.5, 4.0), rng.uniform(10.0, 14.0)
+    waves, amps = (0.4, 0.65, 1.1, 1.8, 3.0), (0.16, 0.15, 0.14, 0.13, 0.12)
+    boxes = [_textured([-half, -1.4, -1.5], [half, 1.4, length], True, rng, waves, amps)]
+    for _ in range(int(rng.integers(6, 10))):
+        w, d, h = rng.uniform(0.5, 1.6), rng.uniform(0.5, 1.6), rng.uniform(0.6, 2.6)
+        z = rng.uniform(2.0, length - 1.0)
+        # the first 6 m of the middle lane is where the camera walks: blocks there stand beside it
+        lane = 1.1 if z < 6.5 else 0.0
+        side = rng.choice([-1.0, 1.0])
+        x = side * rng.uniform(lane + w / 2, max(lane + w / 2, half - w / 2 - 0.1))
+        # most stand on the floor (y = 1.4, y points down), some hang from the ceiling
+        y0, y1 = (1.4 - h, 1.4) if rng.random() < 0.8 else (-1.4, -1.4 + 0.4 * h)
+        boxes.append(_textured([x - w / 2, y0, z - d / 2], [x + w / 2, y1, z + d / 2], False, rng, waves, amps))
     return Scene(boxes)
 
 
@@ -61,22 +88,24 @@ def street_scene(seed: int = 0, length: float = 200.0) -> Scene:
     return Scene(boxes, sky=True)
 
 
-def _hit(box: Box, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Ray parameter of the first visible hit with `box` (inf where none), for rays o + t d."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
+def _hit(box: Box, o: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """Ray parameter of the first visible hit with `box` (inf where none), for rays o + t d from one origin `o`
+    (3,), given inv = 1 / d (N, 3)."""
+    with np.errstate(invalid="ignore"):
         t1 = (box.lo - o) * inv
         t2 = (box.hi - o) * inv
-    tmin = np.nanmax(np.minimum(t1, t2), axis=-1)
-    tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
+    near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+    # fmax / fmin skip the NaN of a ray parallel to a face through the origin (0 * inf), as nanmax would
+    tmin = np.fmax(np.fmax(near[:, 0], near[:, 1]), near[:, 2])
+    tmax = np.fmin(np.fmin(far[:, 0], far[:, 1]), far[:, 2])
     if box.inside:
         return np.where(tmax > 1e-6, tmax, np.inf)
     return np.where((tmax >= tmin) & (tmin > 1e-6), tmin, np.inf)
 
 
 def _shade(box: Box, p: np.ndarray) -> np.ndarray:
-    waves = np.sin(np.einsum("nij,kj->kni", box.freqs, p) + box.phases[None])  # (k, 2, 3)
-    return np.clip(0.5 + 0.28 * waves[:, 0] + 0.18 * waves[:, 1], 0.0, 1.0)
+    waves = np.sin(np.einsum("nij,kj->kni", box.freqs, p) + box.phases[None])  # (k, n, 3)
+    return np.clip(0.5 + np.einsum("kni,n->ki", waves, box.amps), 0.0, 1.0)
 
 
 def render(scene: Scene, K: np.ndarray, size: tuple[int, int], c2w: np.ndarray,
@@ -96,7 +125,9 @@ def render(scene: Scene, K: np.ndarray, size: tuple[int, int], c2w: np.ndarray,
     rays_cam = np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1)  # z = 1: t is z-depth
     d = rays_cam @ c2w[:3, :3].T
     o = np.broadcast_to(c2w[:3, 3], d.shape)
-    ts = np.stack([_hit(b, o, d) for b in scene.boxes])
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / d
+    ts = np.stack([_hit(b, c2w[:3, 3], inv) for b in scene.boxes])
     nearest = np.argmin(ts, axis=0)
     t = ts[nearest, np.arange(ts.shape[1])]
     colour = np.tile(SKY, (t.shape[0], 1))
@@ -123,6 +154,19 @@ def indoor_path(t: np.ndarray) -> np.ndarray:
     for s in np.atleast_1d(t):
         p = [0.6 * np.sin(0.35 * s), 0.15 * np.sin(0.9 * s + 1.0), -0.5 + 0.25 * s]
         out.append(pose(p, yaw=0.25 * np.sin(0.4 * s), pitch=0.06 * np.sin(0.7 * s), roll=0.03 * np.sin(1.1 * s)))
+    return np.stack(out)
+
+
+def handheld_path(t: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A walk down the middle of `cluttered_room(seed)` at ~0.4 m/s, swaying 0.5 m, looking around (yaw +-0.4 rad,
+    pitch +-0.1, roll +-0.05): translation and rotation in every step. (N, 4, 4) camera-to-world."""
+    rng = np.random.default_rng([seed, 0x57414C4B])
+    ph = rng.uniform(0, 2 * np.pi, 6)
+    out = []
+    for s in np.atleast_1d(t):
+        p = [0.5 * np.sin(0.45 * s + ph[0]), 0.2 * np.sin(0.8 * s + ph[1]), 0.4 * s]
+        out.append(pose(p, yaw=0.4 * np.sin(0.5 * s + ph[2]), pitch=0.1 * np.sin(0.6 * s + ph[3]),
+                        roll=0.05 * np.sin(0.9 * s + ph[4])))
     return np.stack(out)
 
 
