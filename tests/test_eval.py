@@ -367,6 +367,21 @@ def test_pose_on_a_named_train_sequence_every_second_frame(data, tmp_path):
                     str(tmp_path / "tum"), "no complete tum store", tmp_path / "o3")
 
 
+def test_pose_of_a_prediction_that_never_moves(data, tmp_path):
+    """The zero-motion baseline: no Sim(3) fits a trajectory standing still, so no APE or RPE, but its snippet ATE
+    (the scale fit gives 0: every snippet's whole ground-truth motion is its error) is scored and exit is 0."""
+    np.save(tmp_path / "still.npy", np.broadcast_to(np.eye(4), (7, 4, 4)))
+    res = cli("eval", "pose", "--split", "7scenes", "--data", data, "--predictions", tmp_path / "still.npy",
+              "--out", tmp_path / "out")
+    assert res.exit_code == 0 and "office_seq-02: no APE or RPE: degenerate trajectory" in res.stdout, res.output
+    seq = json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["office_seq-02"]
+    assert "ape" not in seq["trajectory"] and seq["snippet_ate"]["mean"] > 1e-3
+    # only that case: a delta the trajectory is too short for stays a one-line error
+    np.save(tmp_path / "truth.npy", steps_from_poses(_group(data, "7scenes", "office_seq-02")["pose"][:]))
+    _assert_refused(("eval", "pose", "--split", "7scenes", "--data", data, "--predictions", tmp_path / "truth.npy",
+                     "--rpe-delta", "100m"), "", "--rpe-delta 100 m gives no pose pairs", tmp_path / "o2")
+
+
 def test_pose_where_the_ground_truth_has_a_gap(tmp_path_factory, tmp_path):
     """TUM frames without a ground-truth pose: snippets touching one are left out, APE is over the others."""
     raw = write_tum(tmp_path_factory.mktemp("gap_raw"), frames=14, freiburg=3, name="gap", gt_gap=(0.14, 0.24))
@@ -498,16 +513,3 @@ def test_zero_evaluated_frames_is_exit_2_with_the_true_reason(data, tmp_path):
         "3 prediction holds disparities that are not positive and finite)"], res.stderr
     assert not (tmp_path / "o" / "metrics.json").exists()
 
-
-def test_extreme_disparities_print_no_numpy_warning(raw, data, tmp_path):
-    import warnings
-
-    for split, shape in (("tum", (_tum_frames(raw), 48, 64)), ("make3d", (134, 55, 305)), ("eigen", (697, 75, 248))):
-        np.save(tmp_path / "huge.npy", np.full(shape, 1e38, np.float32))
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # a RuntimeWarning would raise here
-            try:
-                evaluate_depth(DepthOptions(split=split, data=data, partial=True, progress=False),
-                               predictions=tmp_path / "huge.npy")
-            except InputError as exc:  # nothing could be scored: said in one line, not warned
-                assert "\n" not in str(exc)

@@ -431,14 +431,14 @@ def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet:
     gt = np.linalg.inv(truth[np.argmax(known)]) @ truth  # the first known pose at the origin, as the prediction's
     try:
         whole = trajectory_errors(pred[known], gt[known], align, delta)
-    except UsageError as exc:  # e.g. a prediction that never moves (the zero-motion baseline): no Sim(3) fits it,
+    except te.DegenerateTrajectory as exc:  # a prediction that never moves (the zero-motion baseline): no Sim(3) fits it,
         whole = {"unaligned": str(exc), "_aligned": pred[known]}  # while its snippet ATE still scores it
     rows = [{"sequence": seq, "start": i, "frames": min(snippet, len(gt_steps) - i + 1), "ate": float(a),
              "scale": float(s)} for i, (a, s) in enumerate(zip(ates, scales)) if np.isfinite(a)]
     body = {"snippet_ate": {"mean": float(np.mean(ates[keep])), "std": float(np.std(ates[keep])),
                             "count": int(keep.sum())},
             "trajectory": _public(whole)}
-    if segments and known.all():
+    if segments and known.all() and "unaligned" not in whole:
         body["kitti_segments"] = kitti_segments.summary(kitti_segments.segments(whole["_aligned"], gt), align)
     return body, rows, {"prediction": pred, "ground truth": gt, "aligned": whole["_aligned"]}
 
@@ -454,6 +454,8 @@ def format_pose(body: dict) -> str:
              "; ".join(f"{s}: {_steps_line(r['steps'])}" for s, r in body["sequences"].items())]
     lines += [f"{s}: {kitti_segments.describe(r['kitti_segments'])}" for s, r in body["sequences"].items()
               if "kitti_segments" in r]
+    lines += [f"{s}: no APE or RPE: {r['trajectory']['unaligned']}" for s, r in body["sequences"].items()
+              if "unaligned" in r["trajectory"]]
     return "\n".join(lines)
 
 

@@ -18,6 +18,10 @@ RELATIONS = {"trans": "m", "rot": "", "full": "", "angle_deg": "deg", "angle_rad
 DELTA_UNITS = ("frames", "m", "deg", "rad")
 
 
+class DegenerateTrajectory(UsageError):
+    """Positions that span no plane: no alignment exists (evo refuses them too)."""
+
+
 def associate(first: np.ndarray, second: np.ndarray, max_dt: float = 0.02, offset: float = 0.0) -> np.ndarray:
     """One-to-one pairs (i, j) of timestamps first[i] and second[j] + offset, as the TUM benchmark's
     evaluate_ate.py makes them: every pair closer than max_dt, taken greedily from the closest, each stamp used
@@ -70,7 +74,7 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray,
     var_x = np.sum((x - mx) ** 2) / len(x)
     U, D, Vt = np.linalg.svd((y - my).T @ (x - mx) / len(x))
     if np.count_nonzero(D > np.finfo(D.dtype).eps) < 2:
-        raise UsageError("degenerate trajectory: its positions do not span a plane, so no alignment exists")
+        raise DegenerateTrajectory("degenerate trajectory: its positions do not span a plane, so no alignment exists")
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1
