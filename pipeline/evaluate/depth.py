@@ -74,8 +74,7 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
     check_found(selection, options.partial)
     given = read_npy(predictions, len(selection.frames), f"frames in split {chosen.split}'s list", 3) \
         if predictions is not None else None
-    if given is not None:
-        check_values(predictions, given, predictions_are)
+    unusable = check_values(predictions, given, predictions_are, options.partial) if given is not None else set()
     store = splits.Store(selection)
     for sequence in sorted({f.sequence for f in selection.found}):
         store.group(sequence)  # every sequence's ground truth checked before any work
@@ -92,6 +91,10 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
         preds = predictor.disparities([store.rgb(f) for f in batch]) if predictor is not None \
             else [np.asarray(given[f.row], np.float32) for f in batch]
         for frame, pred in zip(batch, preds):
+            if frame.row in unusable:  # --partial: skipped, saying why
+                rows.append({"row": frame.row, "entry": frame.entry, "sequence": frame.sequence, "frame": frame.index,
+                             "valid_pixels": 0, "outside_view": 0, "status": UNUSABLE.format(kinds=PLURAL[predictions_are])})
+                continue
             scored = score_frame(store, frame, pred, predictor is None, predictions_are, options)
             rows.append(scored.row)
             if scored.panel is not None:
@@ -99,6 +102,10 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
         bar.update(len(batch))
     bar.close()
     body = _summary(selection, rows, options, predictor, predictions, predictions_are, time.time() - started)
+    if not body["counts"]["evaluated"]:  # nothing measured is not a result
+        skipped = ", ".join(f"{v} {k}" for k, v in body["counts"]["skipped"].items())
+        raise InputError(predictions if predictions is not None else selection.store,
+                         f"no frame of split {chosen.split} could be evaluated (skipped: {skipped})")
     if out is not None:
         _write(out, selection, rows, panels, store, body, predictions_are)
     return body
@@ -137,14 +144,24 @@ def read_npy(path: str | Path, expected: int, what: str, ndim: int, tail: tuple 
     return arr
 
 
-def check_values(path: str | Path, arr: np.ndarray, kind: str) -> None:
-    """No NaN and nothing negative (a zero disparity is an infinite depth, clamped like any other)."""
+PLURAL = {"disparity": "disparities", "depth": "depths"}
+UNUSABLE = "prediction holds {kinds} that are not positive and finite"
+
+
+def check_values(path: str | Path, arr: np.ndarray, kind: str, partial: bool = False) -> set[int]:
+    """Every value positive and finite (a zero disparity is no depth at all; NaN and inf are none either): the
+    first frame that is not is refused by its index, or, with `partial`, the set of such frames is returned."""
+    unusable: set[int] = set()
     for start in range(0, len(arr), 64):
         chunk = np.asarray(arr[start:start + 64])
-        bad = ~(chunk >= 0)  # NaN compares false
-        if bad.any():
-            k = start + int(np.argmax(bad.reshape(len(chunk), -1).any(1)))
-            raise InputError(path, f"prediction {k} holds NaN or negative {kind}s")
+        with np.errstate(invalid="ignore"):
+            bad = ~((chunk > 0) & np.isfinite(chunk)).reshape(len(chunk), -1).all(1)
+        if bad.any() and not partial:
+            k = start + int(np.argmax(bad))
+            raise InputError(path, f"prediction {k} holds NaN, infinite, zero or negative {PLURAL[kind]}; pass --partial "
+                                   "to evaluate the other frames")
+        unusable |= {start + int(k) for k in np.flatnonzero(bad)}
+    return unusable
 
 
 def _check_serves_half(store: splits.Store, selection: splits.Selection) -> None:
@@ -212,18 +229,22 @@ def _make3d(grid_truth: np.ndarray, pred: np.ndarray, view: resample.View, their
 def score_frame(store: splits.Store, frame: splits.Frame, pred: np.ndarray, theirs: bool, kind: str,
                 options: DepthOptions) -> Scored:
     p = store.protocol
-    gt, grid, mask = on_grid(store, frame, pred, theirs)
-    values = grid[mask]  # only the protocol's pixels are inverted and scored: sparse ground truth stays cheap
-    with np.errstate(divide="ignore"):
+    with np.errstate(all="ignore"):  # extreme values (1e38) overflow in resampling: judged below, never printed
+        gt, grid, mask = on_grid(store, frame, pred, theirs)
+        values = grid[mask]  # only the protocol's pixels are inverted and scored: sparse ground truth stays cheap
         depth = 1.0 / values if kind == "disparity" else values
-    seen = np.isfinite(depth)
+    seen = np.isfinite(depth) & (depth > 0)
     row = {"row": frame.row, "entry": frame.entry, "sequence": frame.sequence, "frame": frame.index,
            "valid_pixels": int(len(values)), "outside_view": int(len(values) - seen.sum())}
     if not seen.any():
         row["status"] = "no valid ground truth" if not len(values) else "no valid ground truth inside the view"
         return Scored(row)
-    scores, ratio = metrics.score_image(gt[mask][seen], depth[seen], options.median_scaling, options.scale_factor,
-                                        p.cap, p.log10, p.deltas)
+    with np.errstate(all="ignore"):
+        scores, ratio = metrics.score_image(gt[mask][seen], depth[seen], options.median_scaling, options.scale_factor,
+                                            p.cap, p.log10, p.deltas)
+    if not all(np.isfinite(v) for v in scores.values()) or (ratio is not None and not np.isfinite(ratio)):
+        row["status"] = f"{PLURAL[kind]} out of range (its scores are not finite)"
+        return Scored(row)
     row.update(status="evaluated", ratio=ratio, **scores)
     factor = options.scale_factor * (ratio or 1.0)
     return Scored(row, (scores["abs_rel"], gt, grid, mask, factor) if options.panels else None)
@@ -267,9 +288,9 @@ def _write(out: Path, selection: splits.Selection, rows: list[dict], panels: _Pa
     for tag, bucket in (("best", panels.best), ("worst", panels.worst)):
         for n, (_, _, (frame, abs_rel, gt, grid, mask, factor)) in enumerate(bucket):
             name = f"panel_{tag}_{n}.png"
-            with np.errstate(divide="ignore", invalid="ignore"):
+            with np.errstate(all="ignore"):
                 depth = 1.0 / grid if kind == "disparity" else grid
-            shown = np.clip(depth * factor, metrics.MIN_DEPTH, store.protocol.cap)
+                shown = np.clip(depth * factor, metrics.MIN_DEPTH, store.protocol.cap)
             mask = mask & np.isfinite(depth)
             panel = report.depth_panel(store.rgb(frame), gt, shown, mask, f"{tag}: {frame.entry}  abs_rel {abs_rel:.3f}")
             report.write_png(out / name, panel)
