@@ -49,9 +49,14 @@ def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
         return [lo] if math.isfinite(lo) else []
     raw = (hi - lo) / max(count - 1, 1)
     power = 10 ** math.floor(math.log10(raw))
-    step = max(m * power for m in (1, 2, 5) if m * power <= raw)
-    first = math.ceil(lo / step) * step
-    return [round(first + i * step, 10) for i in range(int((hi - first) / step + 1e-9) + 1)]
+    steps = [m * power for m in (0.5, 1, 2, 5, 10)]
+    k = next(i for i, step in enumerate(steps) if step >= raw)
+    for step in (steps[k], steps[k - 1]):  # the finer step where the coarser leaves fewer than two ticks
+        first = math.ceil(lo / step - 1e-9) * step
+        ticks = [round(first + i * step, 10) for i in range(int((hi - first) / step + 1e-9) + 1)]
+        if len(ticks) >= 2:
+            break
+    return ticks
 
 
 def colour_bar(height: int, lo: float, hi: float, unit: str, cmap: int = cv2.COLORMAP_MAGMA,

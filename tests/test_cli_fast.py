@@ -123,3 +123,12 @@ def test_infer_takes_the_runs_size_step_and_environment(video, tmp_path):
     got = plan(video, tmp_path / "out", options, warn=warnings.append)
     assert got.source.size == (640, 192) and got.dt == 0.1 and got.source.environment == "outdoor"
     assert len(warnings) == 1 and "320x96" in warnings[0] and "640x192" in warnings[0]
+
+
+def test_mix_planning_shows_progress_unless_quiet(tum_store, tmp_path):
+    args = ["mix", "--variant", "r", "--data", tum_store.parent, "--scheduler", "threads"]
+    res = cli(*args, "--out", tmp_path / "a")
+    assert res.exit_code == 0, res.output
+    assert "plan r" in res.stderr and "task" in res.stderr  # the planning's bar, beside the shards' one
+    res = cli(*args, "--out", tmp_path / "b", "--quiet")
+    assert res.exit_code == 0 and "plan r" not in res.stderr

@@ -33,7 +33,7 @@ def test_inverse_colour_bars_are_ticked_in_metres():
     ticks = pictures.bar_ticks(1 / 80, 1 / 0.5, inverse=True, count=4)
     assert len(ticks) >= 3 and all(abs(place - 1 / value) < 1e-12 for place, value in ticks)
     assert [v for _, v in ticks] == sorted(v for _, v in ticks) and ticks[0][1] == 0.5
-    assert pictures.bar_ticks(0, 0.5, inverse=False, count=5) == [(v, v) for v in (0, 0.1, 0.2, 0.3, 0.4, 0.5)]
+    assert pictures.bar_ticks(0, 0.5, inverse=False, count=5) == [(v, v) for v in (0, 0.2, 0.4)]
 
 
 def test_a_colour_bar_runs_from_the_brightest_colour_at_the_top(drawn):
@@ -41,7 +41,7 @@ def test_a_colour_bar_runs_from_the_brightest_colour_at_the_top(drawn):
     lut = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_MAGMA)[0]
     np.testing.assert_array_equal(bar[pictures.TEXT_HEIGHT, 8], lut[1])
     np.testing.assert_array_equal(bar[200 - 7, 8], lut[0])
-    assert drawn[0] == "depth m" and "0.4" in drawn
+    assert drawn[0] == "depth m" and "0.4" in drawn and "0.2" in drawn
 
 
 def test_eval_depth_panel_titles_its_rows_and_bars_them_in_metres(drawn):

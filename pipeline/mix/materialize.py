@@ -2,6 +2,7 @@
 shard (shard.py) run where the scheduler says, then manifest.parquet and, last, mix.json."""
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -15,6 +16,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
+from tqdm import tqdm
 
 from simvodis_data.pipeline import contents, durable, location, lock, shards, verify
 from simvodis_data.pipeline.cluster import dask_client_soon, run_tasks
@@ -52,7 +54,8 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     # default client (0.3 s); and a function, unlike an executor, pickles into the config workers are given.
     with dask_client_soon(scheduler, workers, many=True, preload=[shard_task.__module__]) as client, \
             dask.config.set(scheduler=dask.threaded.get, num_workers=workers):
-        plan = plan_mix(resolved, data, seed, split, size, so)
+        with planning_bar(f"plan {resolved.name}", progress):
+            plan = plan_mix(resolved, data, seed, split, size, so)
         S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
@@ -85,6 +88,25 @@ def _tasks(folder: Folder, plan: MixPlan, S: int, lays: tuple[shards.Layout, sha
         tasks.append(ShardTask(folder.url, folder.options, s, s * S, r, plan.K[s * S:(s + 1) * S],
                                {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, *lays, fp))
     return tasks
+
+
+@contextlib.contextmanager
+def planning_bar(desc: str, enabled: bool):
+    """One progress bar over the tasks of every Dask computation the planning runs (it runs on the threaded
+    scheduler, whose callbacks see each task): reading and checking big sources' tables takes a while."""
+    from dask.callbacks import Callback
+
+    with tqdm(total=0, desc=desc, unit="task", disable=not enabled, dynamic_ncols=True) as bar:
+        class Tasks(Callback):
+            def _start(self, dsk):
+                bar.total += len(dsk)
+                bar.refresh()
+
+            def _posttask(self, key, result, dsk, state, worker_id):
+                bar.update()
+
+        with Tasks():
+            yield
 
 
 def _fingerprint(plan: MixPlan, S: int) -> str:
