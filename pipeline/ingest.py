@@ -91,9 +91,22 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         if not _finished(root, target, src.name, fingerprint):
             todo.append(Pending(src, fingerprint))
     t0 = time.time()
-    write_sequences(root, target, todo, options, dataset, progress,
-                     lambda job: _finish(root, target, job, options, dataset, dt, adapter))
-    return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
+    try:
+        write_sequences(root, target, todo, options, dataset, progress,
+                        lambda job: _finish(root, target, job, options, dataset, dt, adapter))
+        return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
+    except OSError as exc:
+        raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None
+
+
+def _needs(sources: list[SequenceSource], todo: list[Pending]) -> int | None:
+    """The bytes the whole store will take, from the shards landed so far (None before any landed)."""
+    landed = [r for job in todo for r in job.results.values()]
+    frames = sum(len(r["kept"]) + len(r["errors"]) for r in landed)
+    if not frames:
+        return None
+    written = sum(e["size"] for r in landed for e in r["files"].values())
+    return int(written / frames * sum(len(s.frames) for s in sources))
 
 
 def check_options(adapter, options: IngestOptions) -> None:

@@ -55,9 +55,74 @@ def local_path(url: str | os.PathLike) -> Path | None:
 
 
 def fs_of(url: str | os.PathLike, options: dict | None = None):
-    """(file system, path on it) of a local path or URL."""
+    """(file system, path on it) of a local path or URL; an unknown protocol is a MachineFault naming it."""
     text = str(url) if is_url(url) else os.path.expanduser(str(url))
-    return fsspec.core.url_to_fs(text, **(options or {}))
+    try:
+        return fsspec.core.url_to_fs(text, **(options or {}))
+    except ValueError as exc:
+        raise fault_of(exc, text) or exc from None
+    except ImportError as exc:  # a known protocol whose package is not installed (gcsfs, adlfs...)
+        raise MachineFault(text, f"storage protocol {text.split('://')[0]!r} needs a package that is not installed "
+                                 f"({' '.join(str(exc).split())[:160]})") from None
+
+
+FULL = "no space left on the device"
+
+
+class MachineFault(InputError):
+    """A fault of the machine or the storage, not of the input: no space left, a read-only folder, an unknown
+    storage protocol, no credentials. One line, exit code 2, as bad input is."""
+
+
+def fault_of(exc: BaseException, where: str, needs: int | None = None) -> MachineFault | None:
+    """The MachineFault an exception of the file system stands for (None: not one of those, keep it as it is).
+    `needs`: the bytes the work was expected to write, said with a full disk."""
+    import errno
+
+    text = " ".join(str(exc).split())
+    if isinstance(exc, OSError) and exc.filename:
+        exc.filename = _real_name(str(exc.filename))
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = _free_bytes(exc.filename or where)
+        need = f"needs about {needs / 1e6:.0f} MB, " if needs else ""
+        shown = f"{free / 1e6:.1f} MB free" if free is not None else "free space unknown"
+        return MachineFault(exc.filename or where, f"{FULL} ({need}{shown}); free some space and run the same "
+                                                   "command again")
+    if isinstance(exc, OSError) and exc.errno == errno.EROFS:
+        return MachineFault(exc.filename or where, "is on a read-only file system: give an --out that can be written")
+    if isinstance(exc, PermissionError):
+        return MachineFault(exc.filename or where, "permission denied: give an --out this user may write")
+    if isinstance(exc, ValueError) and text.startswith("Protocol not known: "):
+        return MachineFault(where, f"unknown storage protocol {text.split(': ', 1)[1]!r} (fsspec knows file, s3, gcs, "
+                                   "az, http and others; a local path needs none)")
+    if type(exc).__name__ == "NoCredentialsError" or "Unable to locate credentials" in text:
+        return MachineFault(where, "no credentials for this object store: set them (environment, config file) or "
+                                   "pass --storage-options")
+    return None
+
+
+def _real_name(path: str) -> str:
+    """The file a temp name (durable.temp_name, maybe of a temp) stands for: what the user knows."""
+    folder, name = os.path.split(path)
+    while durable.temp_of(name) is not None:
+        name = durable.temp_of(name)
+    return os.path.join(folder, name)
+
+
+def _free_bytes(path: str) -> int | None:
+    import shutil
+
+    for candidate in (Path(path), *Path(path).parents):
+        try:
+            return shutil.disk_usage(candidate).free
+        except OSError:
+            continue
+    return None
+
+
+def free_bytes(folder: "Folder") -> int | None:
+    """Free bytes on a local folder's file system (the nearest existing parent's); None on an object store."""
+    return _free_bytes(folder.path) if folder.local else None
 
 
 def is_local(fs) -> bool:

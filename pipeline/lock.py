@@ -23,7 +23,7 @@ import uuid
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
-from simvodis_data.pipeline import durable
+from simvodis_data.pipeline import durable, location
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.location import Folder
 
@@ -83,6 +83,8 @@ def _read(folder: Folder, path: str) -> dict | None:
         raw = folder.fs.cat_file(path)
     except FileNotFoundError:
         return None
+    except IsADirectoryError:
+        raise Locked(path, "is a folder where the lock file goes: move it away") from None
     try:
         record = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError):
@@ -250,7 +252,9 @@ def _sigterm_as_exit():
 
 
 def exclusive(what: str, target: Callable[[dict], Folder]) -> Callable:
-    """Decorator: run the function holding the lock of the folder `target(arguments by name)` names."""
+    """Decorator: run the function holding the lock of the folder `target(arguments by name)` names. A fault of
+    the machine (a full disk, a read-only folder, no credentials) is one line naming it; after a full disk a
+    folder this run created is removed, so nothing of it fills the disk (a rerun starts clean)."""
 
     def wrap(fn: Callable) -> Callable:
         sig = inspect.signature(fn)
@@ -259,8 +263,24 @@ def exclusive(what: str, target: Callable[[dict], Folder]) -> Callable:
         def locked(*args, **kwargs):
             bound = sig.bind(*args, **kwargs)
             bound.apply_defaults()
-            with hold(target(bound.arguments), what):
-                return fn(*args, **kwargs)
+            folder = target(bound.arguments)
+            existed = parent_existed = True  # until known: nothing is removed that may hold another's files
+            try:
+                existed = folder.exists()
+                parent_existed = not folder.local or os.path.isdir(os.path.dirname(folder.path.rstrip("/")) or ".")
+                with hold(folder, what):
+                    return fn(*args, **kwargs)
+            except Exception as exc:  # OSError, or an object store's own (botocore's NoCredentialsError)
+                fault = exc if isinstance(exc, location.MachineFault) else \
+                    None if isinstance(exc, InputError) else location.fault_of(exc, folder.url)
+                if fault is None:
+                    raise
+                if location.FULL in fault.message and folder.local and not existed:
+                    location.remove(folder.fs, folder.path)
+                    parent = os.path.dirname(folder.path.rstrip("/"))
+                    if parent and os.path.isdir(parent) and not os.listdir(parent) and not parent_existed:
+                        os.rmdir(parent)  # the DATA folder this run made for its store
+                raise fault from None
 
         return locked
 

@@ -59,11 +59,16 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
+        needs = _room(folder, plan, so)
         resumed, lays = _prepare_out(folder, plan, S, fp, overwrite)
         lock.stamp(folder, "partial", "plan.json")  # this run's id: checked before mix.json
         tasks = _tasks(folder, plan, S, lays, fp)
-        results = run_tasks(client(), shard_task, [(t,) for t in tasks], weights=[1] * len(tasks), total=len(tasks),
-                            desc=f"mix {resolved.name}", progress=progress, workers=workers, unit="shard")
+        try:
+            results = run_tasks(client(), shard_task, [(t,) for t in tasks], weights=[1] * len(tasks),
+                                total=len(tasks), desc=f"mix {resolved.name}", progress=progress, workers=workers,
+                                unit="shard")
+        except OSError as exc:
+            raise location.fault_of(exc, folder.url, needs) or exc from None
     buf = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(plan.manifest[MANIFEST_COLUMNS], preserve_index=False), buf)
     manifest = buf.getvalue().to_pybytes()
@@ -78,6 +83,25 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     location.sync_tree(folder.fs, folder.path_of("triplets.zarr"))  # every shard durable before mix.json says so
     folder.write(json.dumps(summary, indent=1).encode(), "mix.json")
     return summary
+
+
+def _room(folder: Folder, plan: MixPlan, so: dict) -> int:
+    """The bytes the mix will write (each source frame's stored size scaled to the mix's pixels, three a row:
+    the codecs differ by a few %), refused at once where the disk has less free (a local --out)."""
+    per_frame = []
+    for arr in plan.arrays:
+        fs, root = location.fs_of(arr.url, so)
+        W, H = arr.size
+        per_frame.append(fs.du(root) / max(arr.frames, 1) * plan.size[0] * plan.size[1] / (W * H))
+    counts = np.bincount(plan.seq_id, minlength=len(plan.arrays))
+    needs = int(3 * float(np.dot(counts, per_frame)))
+    free = location.free_bytes(folder)
+    if free is not None:
+        have = folder.fs.du(folder.path_of("triplets.zarr")) if folder.exists("triplets.zarr") else 0
+        if needs - have > free:
+            raise location.MachineFault(folder.url, f"{location.FULL} for this mix: it needs about "
+                                                    f"{needs / 1e6:.0f} MB, {free / 1e6:.1f} MB are free")
+    return needs
 
 
 def _tasks(folder: Folder, plan: MixPlan, S: int, lays: tuple[shards.Layout, shards.Layout], fp: str) -> list[ShardTask]:
