@@ -11,6 +11,7 @@ metres; K in pixels with pixel centres at integer coordinates; depth is z-depth 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import functools
 import hashlib
 import io
@@ -23,7 +24,7 @@ import warnings
 from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Protocol
+from typing import Callable, Iterable, Iterator, Protocol
 
 import cv2
 import numpy as np
@@ -191,9 +192,37 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
     return found
 
 
-def read_bytes(path: str, limit: int) -> bytes:
-    """The whole file, refused before reading when it is larger than `limit` bytes."""
+_CONFINED: contextvars.ContextVar[tuple[str, ...] | None] = contextvars.ContextVar("confined", default=None)
+
+
+@contextlib.contextmanager
+def confined(roots: Iterable[str | os.PathLike]) -> Iterator[None]:
+    """Within the block, every dataset file read through `confine` must resolve (symlinks followed) inside one
+    of `roots`, themselves resolved: a symlinked dataset folder given on the command line is fine, a link inside
+    it to a file elsewhere is not (ingest sets this around discovery and around each shard task)."""
+    token = _CONFINED.set(tuple(os.path.realpath(r) for r in roots))
     try:
+        yield
+    finally:
+        _CONFINED.reset(token)
+
+
+def confine(path: str | os.PathLike) -> str:
+    """`path`, refused (InputError) where it resolves outside the `confined` roots."""
+    roots = _CONFINED.get()
+    if roots is not None:
+        real = os.path.realpath(path)
+        if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in roots):
+            raise InputError(path, f"resolves to {real}, outside the dataset folders given ({', '.join(roots)}): "
+                                   "a link out of the dataset is refused")
+    return str(path)
+
+
+def read_bytes(path: str, limit: int) -> bytes:
+    """The whole file, refused before reading when it is larger than `limit` bytes (or lies outside the
+    `confined` folders)."""
+    try:
+        confine(path)
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size > limit:

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from simvodis_data.adapters import base
 from simvodis_data.adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
                            read_image)
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
@@ -64,7 +65,7 @@ def name_times(stems: list[str]) -> np.ndarray | None:
 def image_size(path: Path) -> tuple[int, int]:
     """(W, H) as decoded, from the header only."""
     try:
-        with Image.open(path) as img:
+        with Image.open(base.confine(path)) as img:
             W, H = img.size
             turned = img.getexif().get(EXIF_ORIENTATION, 1) in (5, 6, 7, 8)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from simvodis_data import manifests
+from simvodis_data.adapters import base
 from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
                            check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
                            read_split_list, read_uint16, text_lines, fixed_triplet_dt)
@@ -139,7 +140,7 @@ def read_velodyne(path: Path) -> np.ndarray:
         raise InputError(path, f"size {size} bytes is not a whole number of points (16 bytes each)")
     if size > MAX_VELO_BYTES:
         raise InputError(path, f"size {size} bytes is larger than any velodyne scan")
-    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    return np.fromfile(base.confine(path), dtype="<f4").reshape(-1, 4)
 
 
 def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> np.ndarray:

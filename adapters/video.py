@@ -31,6 +31,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from simvodis_data.adapters import base
 from simvodis_data.adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
 from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from simvodis_data.adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
@@ -59,7 +60,7 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
 def _open(path: str, raw: bool = False) -> cv2.VideoCapture:
     params = [cv2.CAP_PROP_FORMAT, -1] if raw else []
-    return cv2.VideoCapture(path, cv2.CAP_FFMPEG, params)
+    return cv2.VideoCapture(base.confine(path), cv2.CAP_FFMPEG, params)
 
 
 def _seconds(cap: cv2.VideoCapture) -> float:
@@ -87,7 +88,7 @@ def top_level_boxes(path: Path, limit: int = 64) -> tuple[list[str], str | None]
     """Types of the first top-level boxes of an MP4/MOV file (each box: 32-bit size, 4-letter type), and the
     type of a box that runs past the end of the file, if one does."""
     types = []
-    with open(path, "rb") as f:
+    with open(base.confine(path), "rb") as f:
         size, pos = os.fstat(f.fileno()).st_size, 0
         while pos + 8 <= size and len(types) < limit:
             f.seek(pos)

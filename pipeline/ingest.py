@@ -76,7 +76,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
     prepare_target(target, options.overwrite, inputs)
-    with base.recording_texts() as texts:
+    with base.recording_texts() as texts, base.confined(inputs):  # no file read through a link out of them
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     _check_sources(sources)
@@ -93,7 +93,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     t0 = time.time()
     try:
         write_sequences(root, target, todo, options, dataset, progress,
-                        lambda job: _finish(root, target, job, options, dataset, dt, adapter))
+                        lambda job: _finish(root, target, job, options, dataset, dt, adapter), inputs)
         return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
     except OSError as exc:
         raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None

@@ -3,6 +3,7 @@ each array), run on Dask across and within sequences; each landed shard leaves a
 the marked shards whose files read back whole."""
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import re
@@ -14,7 +15,7 @@ import cv2
 import numpy as np
 import zarr
 
-from simvodis_data.adapters.base import FrameData, FrameRef, InputError, SequenceSource
+from simvodis_data.adapters.base import FrameData, FrameRef, InputError, SequenceSource, confined
 from simvodis_data.pipeline import location, motion, shards, store
 from simvodis_data.pipeline.cluster import dask_client, run_tasks
 from simvodis_data.pipeline.location import Folder
@@ -44,15 +45,16 @@ class ShardTask:
     scale: float
     on_error: str
     thumbs: tuple[str, dict] | None  # where the motion filter's thumbnails go (sources without poses)
+    roots: tuple[str, ...] = ()  # the input folders every file read must resolve inside (base.confined)
 
 
 def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], options: IngestOptions, dataset: str,
-                     progress: bool, finish) -> None:
+                     progress: bool, finish, inputs: list[Path] = ()) -> None:
     """Write the shards each sequence still lacks; `finish(job)` runs for a sequence once its last shard landed
     (at once for one whose shards all survived a kill)."""
     tasks, owners = [], []
     for job in todo:
-        mine = _plan_sequence(root, target, job, options)
+        mine = [replace(t, roots=tuple(str(p) for p in inputs)) for t in _plan_sequence(root, target, job, options)]
         tasks += mine
         owners += [job] * len(mine)
     for job in todo:
@@ -189,9 +191,14 @@ def thumbs_dir(target: Folder, src: SequenceSource) -> tuple[str, dict] | None:
 def shard_task(task: ShardTask) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
     `task.thumbs`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
+    shapes = _frame_shapes(task.src, task.norm)
+    with confined(task.roots) if task.roots else contextlib.nullcontext():
+        return _shard(task, shapes)
+
+
+def _shard(task: ShardTask, shapes: dict) -> dict:
     files, src, norm, start, refs, scale = task.files, task.src, task.norm, task.start, task.refs, task.scale
     on_error, thumbs_at = task.on_error, task.thumbs
-    shapes = _frame_shapes(src, norm)
     slabs = {name: [] for name in shapes}
     kept, errors = [], []
     frames = src.read_iter(refs) if src.sequential else (_read_or_error(src, r, norm.reduce) for r in refs)
