@@ -91,7 +91,8 @@ def pose(
                                            "none."),
     frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth stored frame (the network's triplets are "
                                             "consecutive evaluated frames)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv, trajectories, top views."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv, trajectories, top "
+                                                           "views (kitti: also the segment errors' CSVs and plots)."),
     partial: bool = typer.Option(False, "--partial", help="kitti: evaluate the steps found when the store lacks some."),
     batch_size: int = typer.Option(8, help="Triplets per network call."),
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
@@ -151,10 +152,11 @@ def trajectory(
     t_end: Optional[float] = typer.Option(None, help="TUM: only ground-truth poses stamped at or before this time "
                                                      "(evo's --t_end)."),
     snippet: Optional[int] = typer.Option(None, help="Also monodepth2's snippet ATE over N-frame snippets."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and a top view."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, per_frame.csv and a top view "
+                                                           "(KITTI files: also the segment errors' CSVs and plots)."),
 ) -> None:
     """APE and RPE of a trajectory against ground truth, with evo's definitions (docs/EVAL.md maps every option
-    to evo's)."""
+    to evo's); for KITTI files also the KITTI odometry benchmark's segment errors."""
     from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:

@@ -1,4 +1,5 @@
-"""Trajectory errors with evo's definitions, the TUM benchmark's association and monodepth2's snippet ATE.
+"""Trajectory errors with evo's definitions and options, the TUM benchmark's and evo's associations, and
+monodepth2's snippet ATE.
 
 Poses are camera-to-world 4x4 matrices; positions are their translations. Written here rather than imported:
 evo is a large tool with plotting and ROS dependencies, and these are a few lines each (tests check them against
