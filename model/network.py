@@ -50,6 +50,7 @@ class ModelConfig:
     encoder: str = "torchvision"            # or "maskrcnn-benchmark": that code's ResNet/anchor semantics
     input_norm: str = "imagenet"            # "simvodis": the official trainer's input; "bgr255": maskrcnn-benchmark's own
     finetune_encoder: bool = False
+    encoder_norm: str = "frozen"            # "batch": BatchNorm2d in the backbone, for an encoder trained from random weights
     pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)  # released code; paper table: (7, 5, 3, 7)
     pose_level: str = "p2"                  # "p3": 4x fewer pose-branch MACs
     scales: int = 1                         # 4 adds disparity heads at 1/2, 1/4, 1/8
@@ -100,11 +101,19 @@ def _benchmark_semantics(model: MaskRCNN) -> None:
 
 
 def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
-                   weights: str = "coco", encoder: str = "torchvision") -> MaskRCNN:
+                   weights: str = "coco", encoder: str = "torchvision", encoder_norm: str = "frozen") -> MaskRCNN:
     """Mask R-CNN with FrozenBatchNorm (the layout of torchvision's COCO checkpoint); with
-    encoder="maskrcnn-benchmark" it computes as maskrcnn-benchmark's model of the same weights."""
+    encoder="maskrcnn-benchmark" it computes as maskrcnn-benchmark's model of the same weights.
+    encoder_norm="batch" puts trainable BatchNorm2d in the backbone instead: random FrozenBatchNorm is the identity,
+    and a ResNet trained from scratch without normalisation diverges at learning rates that train it in minutes
+    (benchmarks/RESULTS.md, Learning)."""
     if encoder not in ENCODERS:
         raise UsageError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
+    if encoder_norm not in ("frozen", "batch"):
+        raise UsageError(f"encoder_norm must be frozen or batch, got {encoder_norm!r}")
+    if encoder_norm == "batch" and (pretrained or encoder != "torchvision"):
+        raise UsageError("encoder_norm 'batch' is for a backbone trained from random weights (pretrained=False): "
+                         "pretrained Mask R-CNN weights carry frozen statistics")
     state = None
     if pretrained and weights != IN_CHECKPOINT:  # read first: a file that does not fit costs no network build
         if weights == "coco":
@@ -115,6 +124,7 @@ def build_maskrcnn(backbone: str = "resnet50", pretrained: bool = True,
         state = _weights_for(_load_state_dict(weights), weights, encoder)
     # maskrcnn-benchmark's FrozenBatchNorm divides by sqrt(running_var) with no eps.
     norm = functools.partial(FrozenBatchNorm2d, eps=0.0) if encoder == "maskrcnn-benchmark" else FrozenBatchNorm2d
+    norm = nn.BatchNorm2d if encoder_norm == "batch" else norm
     fpn = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm, trainable_layers=5)
     model = MaskRCNN(fpn, num_classes=91)
     if encoder == "maskrcnn-benchmark":
@@ -243,7 +253,10 @@ class SimVODIS(nn.Module):
         if cfg.input_norm not in INPUT_NORMS:
             raise UsageError(f"input_norm must be one of {', '.join(INPUT_NORMS)}, got {cfg.input_norm!r}")
         self.cfg = cfg
-        self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights, cfg.encoder)
+        if cfg.encoder_norm == "batch" and not cfg.finetune_encoder:
+            raise UsageError("encoder_norm 'batch' trains the backbone's normalisation: it needs finetune_encoder")
+        self.maskrcnn = build_maskrcnn(cfg.backbone, cfg.pretrained, cfg.maskrcnn_weights, cfg.encoder,
+                                       cfg.encoder_norm)
         self.maskrcnn.requires_grad_(False)
         if cfg.finetune_encoder:
             self.maskrcnn.backbone.requires_grad_(True)

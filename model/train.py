@@ -95,6 +95,7 @@ class TrainConfig:
     encoder: str = "torchvision"
     input_norm: str = "imagenet"
     finetune_encoder: bool = False
+    encoder_norm: str = "frozen"        # "batch": BatchNorm2d in a backbone trained from random weights
     init: Optional[str] = None          # start from this checkpoint's weights (train --init; its network fields)
     pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)
     pose_level: str = "p2"
@@ -111,7 +112,7 @@ class TrainConfig:
         return ModelConfig(backbone=self.backbone, pretrained=self.pretrained,
                            maskrcnn_weights=self.maskrcnn_weights, encoder=self.encoder,
                            input_norm=self.input_norm, finetune_encoder=self.finetune_encoder,
-                           pose_kernels=tuple(self.pose_kernels), pose_level=self.pose_level,
+                           encoder_norm=self.encoder_norm, pose_kernels=tuple(self.pose_kernels), pose_level=self.pose_level,
                            scales=self.scales, min_depth=self.min_depth, max_depth=self.max_depth)
 
     def loss_config(self) -> LossConfig:
@@ -473,6 +474,9 @@ def _stop_on_signals(run: _Run) -> Iterator[None]:
 
 def _epochs(run: _Run, factory: BatchesFactory, val_factory) -> None:
     cfg = run.cfg
+    if run.reached_max_steps():  # max_steps 0: the initialised network, saved (the untrained baseline of a run)
+        run.save()
+        return
     while run.epoch < cfg.epochs and not run.reached_max_steps():
         if not run.run_epoch(factory):
             if not run.stop_signal:  # a stop saves at once: a scheduler's grace period is short

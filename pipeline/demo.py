@@ -84,7 +84,8 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
     from simvodis_data.model.train import TrainConfig
     from simvodis_data.pipeline.training import train_from_mix
 
-    echo(f"[5/7] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3)")
+    echo(f"[5/7] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3): they show "
+         "the run's layout, not a result (what a CPU run learns: benchmarks/learn.py, README)")
     config = TrainConfig(run_dir=str(root / "runs" / "demo"), epochs=1, batch_size=2, max_steps=steps,
                          backbone="resnet18", pretrained=False, pose_level="p3", log_every=1)
     result = train_from_mix(str(mix_dir), config, workers=0)

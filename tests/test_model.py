@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from simvodis_data.model.network import ModelConfig, SimVODIS, build_maskrcnn
+from simvodis_data.pipeline.errors import UsageError
 
 H, W, B = 64, 128, 2
 
@@ -108,6 +109,21 @@ def test_finetune_encoder_trains_backbone_only():
     out = m(torch.zeros(1, 3, 3, H, W, dtype=torch.uint8), detect=False)
     out["depth"].mean().backward()
     assert m.maskrcnn.backbone.fpn.layer_blocks[0][0].weight.grad is not None
+
+
+def test_batch_norm_encoder_trains_its_statistics_from_random_weights():
+    """encoder_norm="batch": trainable BatchNorm2d in the backbone (random FrozenBatchNorm is the identity), its
+    statistics updated by training steps; refused where it cannot mean that (pretrained weights, a frozen backbone)."""
+    m = _model(finetune_encoder=True, encoder_norm="batch", pose_kernels=(3, 3, 3, 3))
+    bn = m.maskrcnn.backbone.body.bn1
+    assert isinstance(bn, torch.nn.BatchNorm2d) and bn.weight.requires_grad
+    m(torch.randint(0, 255, (2, 3, 3, H, W), dtype=torch.uint8), detect=False)
+    assert int(bn.num_batches_tracked) == 1 and float(bn.running_mean.abs().sum()) > 0
+    with pytest.raises(UsageError, match="finetune_encoder"):
+        _model(encoder_norm="batch")
+    with pytest.raises(UsageError, match="random weights"):
+        SimVODIS(ModelConfig(backbone="resnet18", pretrained=True, maskrcnn_weights="x.pth", encoder_norm="batch",
+                             finetune_encoder=True))
 
 
 @pytest.mark.parametrize("kw, n_disp", [({"pose_level": "p3", "pose_kernels": (3, 3, 3, 3)}, 1),

@@ -82,6 +82,20 @@ class _Stream:
             yield self.batches[i]
 
 
+def test_max_steps_zero_saves_the_initialised_network(tmp_path):
+    """--max-steps 0 is a run's untrained baseline: its checkpoint holds the seed's initial weights, step 0, and a
+    resume from it trains on as a run that never stopped."""
+    result = train(_config(tmp_path, epochs=1, max_steps=0), lambda epoch, state: _batches(2))
+    weights, state = _trainable(tmp_path)
+    torch.manual_seed(0)
+    from simvodis_data.model.network import SimVODIS
+
+    fresh = SimVODIS(_config(tmp_path).model_config()).state_dict()
+    assert state["step"] == 0 and result["step"] == 0
+    assert all(torch.equal(v, fresh[k]) for k, v in weights.items())
+    assert train(_config(tmp_path, epochs=1, max_steps=2), lambda epoch, state: _batches(2))["step"] == 2
+
+
 def _factory(stream):
     def make(epoch, state):
         stream.set_epoch(epoch)
