@@ -195,6 +195,9 @@ def train(
     input_norm: Optional[str] = typer.Option(None, help="Encoder input: imagenet (torchvision's weights), simvodis (the official trainer's; default for maskrcnn-benchmark's) or bgr255 (maskrcnn-benchmark's own)."),
     no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
     finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
+    encoder_norm: str = typer.Option("frozen", help="frozen (Mask R-CNN's FrozenBatchNorm) or batch (trainable BatchNorm: "
+                                                    "for a backbone trained from random weights, with --no-pretrained "
+                                                    "--finetune-encoder)."),
     pose_level: str = typer.Option("p2", help="FPN level of the pose branch: p2 (the paper) or p3 (cheaper)."),
     pose_kernels: str = typer.Option("7,5,5,3", help="Pose branch kernel sizes. The default is what SimVODIS's released code uses; the paper's architecture table lists 7,5,3,7."),
     scales: int = typer.Option(1, help="Loss scales: 1 (the paper) or 4 (ablation)."),
@@ -228,7 +231,7 @@ def train(
                 run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
-                finetune_encoder=finetune_encoder, pose_kernels=kernels, pose_level=pose_level, scales=scales,
+                finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
                 no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
             # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
             config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
