@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from simvodis_data import manifests
 from simvodis_data.pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
 
 # Untrusted headers size allocations: everything below is checked before anything is allocated from it.
@@ -192,6 +193,7 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
     return found
 
 
+_MANIFESTS = os.path.realpath(manifests.ROOT)
 _CONFINED: contextvars.ContextVar[tuple[str, ...] | None] = contextvars.ContextVar("confined", default=None)
 
 
@@ -212,7 +214,8 @@ def confine(path: str | os.PathLike) -> str:
     roots = _CONFINED.get()
     if roots is not None:
         real = os.path.realpath(path)
-        if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in roots):
+        # the project's own split lists (manifests/) are read inside the block too, and are no dataset file
+        if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in (*roots, _MANIFESTS)):
             raise InputError(path, f"resolves to {real}, outside the dataset folders given ({', '.join(roots)}): "
                                    "a link out of the dataset is refused")
     return str(path)
