@@ -22,8 +22,8 @@ from simvodis_data.pipeline.errors import InputError, UsageError
 
 RUN_FILE = "run.json"
 LAST = Path("checkpoints") / "last.pt"
-MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "finetune_encoder",
-                "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
+MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
+                "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
 
 @dataclass
