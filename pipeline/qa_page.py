@@ -103,23 +103,25 @@ def _card(info: dict, attrs: dict[str, dict], frames, trips) -> str:
 
 def _sequence(name: str, g, trips, record: dict) -> str:
     a = dict(g.attrs)
+    arrays = set(g.array_keys())  # once: each membership test is a store request
     n = int(a.get("frames", g["timestamp"].shape[0]))
     K = np.asarray(a["K"], float)
     t = np.asarray(verify.read(g, "timestamp", slice(None)), float)
-    pose = np.asarray(verify.read(g, "pose", slice(None)), float) if "pose" in g else None
+    pose = np.asarray(verify.read(g, "pose", slice(None)), float) if "pose" in arrays else None
+    has_depth = "depth" in arrays
     facts = [("frames", n), ("triplets", len(trips)), ("stored size", "x".join(map(str, a.get("size", [])))),
              ("K (fx fy cx cy)", f"{K[0, 0]:.2f} {K[1, 1]:.2f} {K[0, 2]:.2f} {K[1, 2]:.2f}"),
              ("frame rate", f"{a.get('fps')} fps"), ("triplet step", f"{a.get('triplet_dt')} s"),
-             ("environment", a.get("environment")), ("depth", "yes" if "depth" in g else "no"),
+             ("environment", a.get("environment")), ("depth", "yes" if has_depth else "no"),
              ("pose", "yes" if pose is not None else "no")]
-    parts = [f"<section><h2>{_e(name)}</h2>{_facts(facts)}", _thumbnails(g, n)]
-    if "depth" in g:
+    parts = [f"<section><h2>{_e(name)}</h2>{_facts(facts)}", _thumbnails(g, n, has_depth)]
+    if has_depth:
         parts.append(_depth_stats(g, n))
     parts.append(_timestamps(t))
     if pose is not None:
         parts.append(_pose_jumps(t, pose))
     parts.append(_motion(trips, pose))
-    if "depth" in g and pose is not None and len(trips):
+    if has_depth and pose is not None and len(trips):
         parts.append(_self_check(g, trips, pose, K))
     skipped = record.get("skipped") or []
     parts.append(f"<h3>Frames skipped: {len(skipped)}</h3>"
@@ -127,10 +129,10 @@ def _sequence(name: str, g, trips, record: dict) -> str:
     return "\n".join(parts)
 
 
-def _thumbnails(g, n: int) -> str:
+def _thumbnails(g, n: int, has_depth: bool) -> str:
     picks = np.unique(np.linspace(0, n - 1, min(THUMBNAILS, n)).round().astype(int))
     rgb = verify.read(g, "rgb", picks)
-    depth = read_depth(g, picks) if "depth" in g else None
+    depth = read_depth(g, picks) if has_depth else None
     cells = []
     for k, frame in enumerate(rgb):
         cell = pictures.titled(_fit(frame[..., ::-1]), f"frame {picks[k]}")
