@@ -27,7 +27,7 @@ from tqdm import tqdm
 from simvodis_data.model.checkpoint import MODEL_FIELDS, find_checkpoint, load_trained
 from simvodis_data.model.network import SimVODIS
 from simvodis_data.model.train import pick_device
-from simvodis_data.pipeline import durable
+from simvodis_data.pipeline import durable, location
 from simvodis_data.pipeline.infer_outputs import COCO_IDS, SCALE_NOTE, Outputs
 from simvodis_data.pipeline.infer_plan import TOOL, InferOptions, Plan, plan
 from simvodis_data.pipeline.infer_source import Source
@@ -127,10 +127,13 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
     try:
         outputs = Outputs(partial, src, rows, _sampled_rate(src, rows), rerun)
         summary = _run(trained, src, rows, dt, outputs, options, pose_head, planned.trained_on)
-    except BaseException:
+    except BaseException as exc:
         if outputs is not None:
             outputs.abort()
         shutil.rmtree(partial, ignore_errors=True)
+        fault = location.fault_of(exc, str(partial)) if isinstance(exc, Exception) else None
+        if fault is not None:  # a full or read-only disk: one line, not a traceback
+            raise fault from None
         raise
     _publish(partial, out)
     return summary
@@ -214,14 +217,19 @@ def _fresh_partial(partial: Path) -> None:
 
 
 def _publish(partial: Path, out: Path) -> None:
-    """OUT.partial becomes OUT; a replaced OUT is moved aside first and removed after."""
-    (partial / MARKER).unlink()
+    """OUT.partial becomes OUT; a replaced OUT is moved aside first and removed after. The marker goes only
+    after the rename: killed at any point, OUT.partial still carries it and the rerun removes it."""
     os.sync()  # every file on disk before the rename is: a power loss must not leave an OUT of empty files
+    for stale in out.parent.glob(f".{out.name}.replaced.*"):  # moved aside by a run killed before its rename
+        if stale.name.rsplit(".", 1)[-1].isdigit() and not durable.pid_alive(int(stale.name.rsplit(".", 1)[-1])):
+            shutil.rmtree(stale, ignore_errors=True)
     old = None
     if out.exists():
         old = out.with_name(f".{out.name}.replaced.{os.getpid()}")
         os.replace(out, old)
     os.replace(partial, out)
+    (out / MARKER).unlink()
+    durable.fsync_dir(out)
     durable.fsync_dir(out.parent)
     if old is not None:
         shutil.rmtree(old)

@@ -8,6 +8,7 @@ than piling frames up in memory.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import threading
@@ -148,7 +149,7 @@ class Outputs:
         name = frame_name(k)
         depth_rgb, overlay = depth_picture(depth, self.scale), draw_overlay(rgb, dets, self.scale)
         for sub, image in (("frames", rgb), ("depth", depth_rgb), ("overlay", overlay)):
-            cv2.imwrite(str(self.folder / sub / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), PNG)
+            write_png(self.folder / sub / name, image)
         shown = np.concatenate([upscale(rgb, self.scale), depth_rgb, overlay], 1)
         self.preview.write(cv2.cvtColor(shown, cv2.COLOR_RGB2BGR))
         results = coco_results(k, dets, self.detections + 1)
@@ -173,7 +174,7 @@ class Outputs:
                    f"x right, y down, z forward\n{SCALE_NOTE}\ntimestamp tx ty tz qx qy qz qw")
         trajectory.write_tum(self.folder / "trajectory.tum", t, poses, comment=comment)
         trajectory.write_kitti(self.folder / "trajectory.kitti", poses)
-        cv2.imwrite(str(self.folder / "trajectory.png"), cv2.cvtColor(top_view(poses), cv2.COLOR_RGB2BGR))
+        write_png(self.folder / "trajectory.png", top_view(poses))
         if self.rerun is not None:
             self.rerun.finish(t, poses)
 
@@ -193,12 +194,22 @@ class Outputs:
         self.coco.close()
 
     def abort(self) -> None:
-        """Stop writing (after an error or an interruption); OUT.partial is left for the caller to remove."""
-        self.writer.close(raise_error=False)
-        self.preview.release()
-        self.coco.close()
-        if self.rerun is not None:
-            self.rerun.abort()
+        """Stop writing (after an error or an interruption); OUT.partial is left for the caller to remove. Never
+        raises: the error being handled is the one to report (closing a file on a full disk fails again)."""
+        steps = [lambda: self.writer.close(raise_error=False), self.preview.release, self.coco.close]
+        for step in steps + ([self.rerun.abort] if self.rerun is not None else []):
+            with contextlib.suppress(Exception):
+                step()
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """An RGB image as a PNG file. Encoded in memory and written by Python, so a failed write (a full disk) is
+    an OSError naming the file: cv2.imwrite only returns False, after libpng printed its own line."""
+    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), PNG)
+    if not ok:
+        raise RuntimeError(f"{path}: OpenCV cannot encode a {rgb.shape} image as PNG")
+    with open(path, "wb") as f:
+        f.write(data)
 
 
 class _Writer:

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from simvodis_data.pipeline import durable, location
-from simvodis_data.pipeline.errors import UsageError
+from simvodis_data.pipeline.errors import InputError, UsageError
 from simvodis_data.pipeline.location import Folder
 
 
@@ -32,6 +32,7 @@ def prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None:
         raise StoreExistsError(f"{target}: already holds a complete store; pass --overwrite to replace it")
     if overwrite and target.exists():
         if target.exists("ingest.json"):
+            _refuse_foreign_inside(target)
             target.remove("ingest.json")  # first, so an interrupted overwrite never looks complete
         for name in target.names():
             if _owned(name):
@@ -68,6 +69,27 @@ def _refuse_foreign(target: Folder) -> None:
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise UsageError(f"{target}: holds {shown}, which ingest did not write; move it away or give another --out")
+
+
+def _refuse_foreign_inside(target: Folder) -> None:
+    """At every depth: a file under store.zarr/ that the complete store's record (ingest.json `files`) does not
+    name, and that is no temp of a killed writer, is not ingest's to delete."""
+    from simvodis_data.pipeline import contents
+
+    try:
+        files = contents.recorded(location.json_object(target.read("ingest.json"), target.url_of("ingest.json")),
+                                  target.url_of("ingest.json"))
+    except InputError:
+        files = None
+    if files is None or not target.exists("store.zarr"):
+        return  # a store from before the record: store.zarr as a whole is ingest's
+    root = target.fs._strip_protocol(target.path_of("store.zarr")).rstrip("/")
+    foreign = [p[len(root) + 1:] for p in sorted(target.fs.find(root))
+               if f"store.zarr/{p[len(root) + 1:]}" not in files and durable.temp_of(p.rsplit("/", 1)[-1]) is None
+               and not location.is_zarr_temp(p)]
+    if foreign:
+        shown = ", ".join(f"store.zarr/{f}" for f in foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise UsageError(f"{target}: holds {shown}, which ingest did not write; move it away before --overwrite")
 
 
 def _remove_partial(target: Folder) -> None:

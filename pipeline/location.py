@@ -237,6 +237,11 @@ def remove(fs, path: str) -> None:
 _ZARR_TEMP = re.compile(r"\.[0-9a-f]{32}\.partial$")  # zarr.storage.LocalStore's temp names (name.<uuid>.partial)
 
 
+def is_zarr_temp(name: str) -> bool:
+    """A temp name of zarr.storage.LocalStore's writes (a killed write's leftover)."""
+    return bool(_ZARR_TEMP.search(name))
+
+
 def remove_temps(fs, path: str) -> int:
     """Remove temp files a killed writer left under a local folder (ours from durable.temp_name, and Zarr's);
     object stores have none. How many were removed."""

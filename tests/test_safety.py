@@ -145,3 +145,194 @@ def test_workers_is_checked_by_the_python_api_too(tum_sequence, tmp_path):
         ingest("tum", [tum_sequence], tmp_path, IngestOptions(workers=0), progress=False)
     with pytest.raises(UsageError, match="--workers must be at least 1, got -1"):
         mix("r", tmp_path, tmp_path / "m", workers=-1, progress=False)
+
+
+# --- issue 24 item 3: faults of the machine are one line -------------------------------------------------------
+
+
+import contextlib  # noqa: E402
+import os  # noqa: E402
+import subprocess  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+@contextlib.contextmanager
+def small_disk(where: Path, size: str = "8m", options: str = ""):
+    """A tmpfs of `size` at `where` (root only; the test is skipped where mounting is not permitted)."""
+    where.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}{options}", "tmpfs", str(where)],
+                          capture_output=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def fill(disk: Path, leave: int) -> None:
+    """Fill a small disk, leaving `leave` bytes free."""
+    free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
+    (disk / "ballast").write_bytes(b"\0" * max(free - leave, 0))
+
+
+def one_line(res) -> str:
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), res.output
+    return lines[0]
+
+
+def test_ingest_and_mix_on_a_full_disk_are_one_line_and_leave_nothing(tum_sequence, tum_store, tmp_path):
+    with small_disk(tmp_path / "disk", "2m") as disk:
+        line = one_line(_ingest_cli(tum_sequence, disk / "data"))
+        assert line.startswith(f"error: {disk / 'data' / 'tum'}") and "no space left on the device" in line, line
+        assert sorted(p.name for p in disk.iterdir()) == []  # what it wrote is gone: the disk is as it was
+        res = cli("mix", "--variant", "r", "--data", tum_store.parent, "--out", disk / "mix", "--scheduler",
+                  "threads", "--quiet")
+        line = one_line(res)  # refused before any work: the mix knows its size
+        assert line.startswith(f"error: {disk / 'mix'}: no space left on the device for this mix: it needs about ")
+        assert sorted(p.name for p in disk.iterdir()) == []
+
+
+def test_a_mix_that_fills_the_disk_midway_leaves_nothing(tum_store, tmp_path, monkeypatch):
+    from simvodis_data.pipeline.mix import materialize
+
+    monkeypatch.setattr(materialize, "_room", lambda *a: 10**9)  # an estimate the disk passed, then wrong
+    with small_disk(tmp_path / "disk", "4m") as disk:
+        res = cli("mix", "--variant", "r", "--data", tum_store.parent, "--out", disk / "mix", "--scheduler",
+                  "threads", "--quiet")
+        assert "no space left on the device (needs about 1000 MB" in one_line(res)
+        assert sorted(p.name for p in disk.iterdir()) == []
+
+
+def test_a_read_only_folder_an_unknown_protocol_and_a_lock_folder_are_one_line(tum_sequence, tum_store, tmp_path):
+    with small_disk(tmp_path / "ro", "1m", ",ro") as ro:
+        assert "is on a read-only file system" in one_line(_ingest_cli(tum_sequence, ro / "data"))
+        line = one_line(cli("mix", "--variant", "r", "--data", tum_store.parent, "--out", ro / "mix", "--quiet"))
+        assert line == f"error: {ro / 'mix.lock'}: is on a read-only file system: give an --out that can be written"
+    for args in (("ingest", "tum", tum_sequence, "--out", "bogus://bucket/data", "--quiet"),
+                 ("mix", "--variant", "r", "--data", tum_store.parent, "--out", "bogus://bucket/mix", "--quiet"),
+                 ("mix", "--variant", "r", "--data", "bogus://bucket/data", "--out", tmp_path / "m", "--quiet"),
+                 ("train", "--mix", "bogus://bucket/mix", "--out", tmp_path / "run", "--quiet")):
+        assert "unknown storage protocol 'bogus'" in one_line(cli(*args)), args
+    (tmp_path / "locked" / "tum.lock").mkdir(parents=True)
+    assert one_line(_ingest_cli(tum_sequence, tmp_path / "locked")) == (
+        f"error: {tmp_path / 'locked' / 'tum.lock'}: is a folder where the lock file goes: move it away")
+
+
+def test_s3_without_credentials_is_one_line(tum_store, tmp_path, monkeypatch):
+    pytest.importorskip("s3fs")
+    for name in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")  # no wait on the instance metadata service
+    options = '{"client_kwargs": {"endpoint_url": "http://127.0.0.1:9"}}'  # nothing listens: no request may be needed
+    res = cli("mix", "--variant", "r", "--data", tum_store.parent, "--out", "s3://bucket/mix", "--quiet",
+              "--storage-options", options)
+    assert one_line(res) == ("error: s3://bucket/mix: no credentials for this object store: set them (environment, "
+                             "config file) or pass --storage-options")
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """A tiny trained run and a 3 s clip to infer on (as tests/test_infer.py makes them)."""
+    from simvodis_data.model.train import train
+    from simvodis_data.pipeline.scenegen.video import make_clip, write_video
+    from simvodis_data.pipeline.training import save_run
+    from test_train import _batches, _config
+
+    folder = tmp_path_factory.mktemp("run")
+    config = _config(folder, epochs=1, max_steps=1)
+    save_run(folder, "MIX", None, 0, config)
+    train(config, lambda epoch, state: _batches(1))
+    clip = make_clip([("move", 3.0)], fps=10.0, size=(256, 192), environment="indoor")
+    path = write_video(tmp_path_factory.mktemp("clip") / "walk.mp4", clip)
+    K = clip.K
+    return folder, path, ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+
+def _infer_args(small_run, out):
+    run, clip, intrinsics = small_run
+    return ["infer", clip, "--run", run, "--out", out, "--intrinsics", intrinsics, "--size", "128x64",
+            "--environment", "indoor", "--max-detections", "1", "--batch-size", "1", "--quiet"]
+
+
+def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_path, monkeypatch):
+    """Issue 24: 23 x `libpng error: Write Error`, the failure only after all the compute, OUT.partial left."""
+    from simvodis_data.pipeline import infer as infer_module
+
+    pushed = []
+    real = infer_module.FeatureWindow.push
+    monkeypatch.setattr(infer_module.FeatureWindow, "push", lambda self, *a: pushed.append(1) or real(self, *a))
+    with small_disk(tmp_path / "disk", "8m") as disk:
+        fill(disk, 160_000)  # room for OUT.partial's first files, not for the ten frames'
+        res = cli(*_infer_args(small_run, disk / "out"))
+        line = one_line(res)
+        assert "no space left on the device" in line and "libpng" not in res.output, res.output
+        assert sorted(p.name for p in disk.iterdir()) == ["ballast"]  # no OUT, no OUT.partial
+    assert len(pushed) < 10  # stopped at the writer's first failure, not after every frame's compute
+
+
+def test_infer_killed_just_before_its_rename_is_finished_by_a_rerun(small_run, tmp_path, monkeypatch):
+    """The marker stays in OUT.partial until after the rename: a run killed in between is redone, not refused."""
+    from simvodis_data.pipeline import infer as infer_module
+
+    def killed():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(infer_module.os, "sync", killed)  # the step right before the rename
+    res = cli(*_infer_args(small_run, tmp_path / "out"))
+    assert res.exit_code != 0, res.output  # killed: no OUT
+    assert (tmp_path / "out.partial").is_dir() and not (tmp_path / "out").exists()
+    monkeypatch.undo()
+    res = cli(*_infer_args(small_run, tmp_path / "out"))
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "out" / "summary.json").is_file() and not (tmp_path / "out.partial").exists()
+    assert not (tmp_path / "out" / infer_module.MARKER).exists()
+
+
+# --- issue 24 item 2: confinement by resolved path --------------------------------------------------------------
+
+
+def _listed(seq: Path, listing: str, line: int) -> Path:
+    entry = (seq / listing).read_text().splitlines()[line - 1].split()[1]
+    return seq / entry
+
+
+def test_a_symlink_out_of_the_dataset_is_refused(tum_sequence, tmp_path):
+    """Issue 24: `ln -sf OUTSIDE/secret.png rgb/<name on line 6 of rgb.txt>` was ingested, exit 0."""
+    secret = tmp_path / "outside" / "secret.png"
+    secret.parent.mkdir()
+    for listing in ("rgb.txt", "depth.txt"):
+        seq = shutil.copytree(tum_sequence, tmp_path / listing / tum_sequence.name)
+        frame = _listed(seq, listing, 6)
+        shutil.copy(frame, secret)
+        frame.unlink()
+        frame.symlink_to(secret)
+        line = one_line(_ingest_cli(seq, tmp_path / listing / "data"))
+        assert line.startswith(f"error: {frame}: resolves to {secret}, outside the dataset folders given"), line
+        assert not (tmp_path / listing / "data" / "tum" / "ingest.json").exists()
+    seq = shutil.copytree(tum_sequence, tmp_path / "listing" / tum_sequence.name)
+    shutil.move(seq / "rgb.txt", tmp_path / "outside" / "rgb.txt")  # a listing file out of the dataset, linked in
+    (seq / "rgb.txt").symlink_to(tmp_path / "outside" / "rgb.txt")
+    assert "outside the dataset folders given" in one_line(_ingest_cli(seq, tmp_path / "listing" / "data"))
+
+
+def test_a_symlinked_dataset_folder_on_the_command_line_is_fine(tum_sequence, tmp_path):
+    link = tmp_path / "links" / tum_sequence.name
+    link.parent.mkdir()
+    link.symlink_to(tum_sequence, target_is_directory=True)
+    res = _ingest_cli(link, tmp_path / "data", "--workers", "2")  # the local cluster: checked in worker processes
+    assert res.exit_code == 0, res.output
+
+
+def test_overwrite_refuses_a_foreign_file_deep_inside_the_store(tum_sequence, tmp_path):
+    """Issue 24 item 6: a file placed inside store.zarr/ was deleted by --overwrite (the check stopped at the top)."""
+    ingest("tum", [tum_sequence], tmp_path, IngestOptions(triplet_dt=0.1), progress=False)
+    mine = tmp_path / "tum" / "store.zarr" / "notes" / "mine.txt"
+    mine.parent.mkdir()
+    mine.write_text("mine")
+    res = _ingest_cli(tum_sequence, tmp_path, "--overwrite")
+    assert "store.zarr/notes/mine.txt, which ingest did not write" in one_line(res)
+    assert mine.read_text() == "mine" and (tmp_path / "tum" / "ingest.json").is_file()
