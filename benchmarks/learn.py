@@ -104,7 +104,7 @@ class Commands:
         print(f"  {time.perf_counter() - started:6.1f} s  simvodis-data {' '.join(argv[:2])} ...", flush=True)
 
 
-def _render_room(root: str, i: int, frames: int, seed: int, freiburg: int, name: str) -> str:
+def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str) -> str:
     from simvodis_data.pipeline.scenegen.tum import write_tum
 
     return str(write_tum(root, frames=frames, freiburg=freiburg, name=name, seed=seed, layout="cluttered", fps=10.0))
@@ -121,9 +121,9 @@ def render(args: argparse.Namespace, raw: Path) -> tuple[list[str], str, str | N
     """Training rooms, the held-out room and the street, rendered in two processes."""
     s = args.scene_seed * 1000
     with ProcessPoolExecutor(2) as pool:
-        rooms = [pool.submit(_render_room, str(raw / "train"), i, args.frames, s + i + 1, 1 + i % 3, f"room{i}")
+        rooms = [pool.submit(_render_room, str(raw / "train"), args.frames, s + i + 1, 1 + i % 3, f"room{i}")
                  for i in range(args.rooms)]
-        held = pool.submit(_render_room, str(raw / "test"), 0, args.held_out_frames, s + 500, 3, "heldout")
+        held = pool.submit(_render_room, str(raw / "test"), args.held_out_frames, s + 500, 3, "heldout")
         # KITTI odometry sequences 01, 02, 03, 06, 08 are no test scene (00, 04, 05, 07 are Eigen test drives)
         streets = [pool.submit(_render_street, str(raw / f"street{j}"), ("01", "02", "03", "06", "08")[j],
                                args.frames, s + 700 + j) for j in range(args.streets)]
