@@ -11,7 +11,7 @@ import importlib
 import pkgutil
 from types import ModuleType
 
-from simvodis_data.pipeline.errors import UnknownName
+from ..pipeline.errors import UnknownName
 
 _SHARED = {"base", "recording"}  # helpers the adapters share, not adapters
 

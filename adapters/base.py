@@ -30,8 +30,8 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from simvodis_data import manifests
-from simvodis_data.pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
+from .. import manifests
+from ..pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
 
 # Untrusted headers size allocations: everything below is checked before anything is allocated from it.
 MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)
@@ -125,7 +125,7 @@ class SequenceSource:
     # `splits` still make it one), and the "adapter/scene" ids of other datasets' recordings it was cut from.
     test_scene: str | None = None
     derived_from: tuple[str, ...] = ()
-    min_flow: float | None = None  # set: drop triplets whose image motion (stored pixels) is less (pipeline/motion.py)
+    min_flow: float | None = None  # set: drop triplets whose image motion (stored pixels) is less (pipeline/ingest/motion.py)
 
 
 @dataclass(frozen=True)

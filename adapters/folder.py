@@ -12,7 +12,7 @@ Every image must have the first one's size: the first one that differs is named 
 from the file headers before any decoding, so a mixed folder fails before the ingest starts).
 
 The camera comes from --intrinsics, --calib or --fov (adapters.recording.user_camera); static and frozen
-stretches are found from the images (pipeline/motion.py, --min-flow), as there are no poses.
+stretches are found from the images (pipeline/ingest/motion.py, --min-flow), as there are no poses.
 """
 from __future__ import annotations
 
@@ -24,13 +24,11 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from simvodis_data.adapters import base
-from simvodis_data.adapters.base import (MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders,
-                           read_image)
-from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
-from simvodis_data.adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                natural_key, recording_options, safe_name, sequence_names, user_camera)
-from simvodis_data.pipeline.errors import UsageError
+from . import base
+from .base import MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders, read_image
+from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
+from ..pipeline.errors import UsageError
 
 NAME = "folder"
 VERSION = "1"

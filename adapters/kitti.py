@@ -23,12 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from simvodis_data import manifests
-from simvodis_data.adapters import base
-from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
-                           check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
-                           read_split_list, read_uint16, text_lines, fixed_triplet_dt)
-from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from .. import manifests
+from . import base
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_uint16, text_lines, fixed_triplet_dt
+from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "kitti"
 VERSION = "4"  # 2: depth_eigen; 3: scene facts (test_scene); 4: depth_eigen float32 (lossless)

@@ -17,11 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from simvodis_data import manifests
-from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count,
-                           check_increasing, check_rotations, input_folders, number_rows, parse_cameras, parse_float, read_rgb,
-                           read_split_list, read_table, fixed_triplet_dt)
-from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from .. import manifests
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, check_rotations, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_table, fixed_triplet_dt
+from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "kitti-odometry"
 VERSION = "2"  # 2: scene facts (test_scene, derived_from)

@@ -16,8 +16,8 @@ from xml.etree import ElementTree
 import numpy as np
 import yaml
 
-from simvodis_data.adapters.base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
-from simvodis_data.pipeline.errors import UsageError
+from .base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
+from ..pipeline.errors import UsageError
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
 DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)

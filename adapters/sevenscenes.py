@@ -14,9 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from simvodis_data.adapters.base import (Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix,
-                           parse_float, read_number_rows, read_rgb, read_uint16, fixed_triplet_dt)
-from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, parse_float, read_number_rows, read_rgb, read_uint16, fixed_triplet_dt
+from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "7scenes"
 VERSION = "1"

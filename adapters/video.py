@@ -16,7 +16,7 @@ start (correct, and slow, but only for files whose index misleads the seek), and
 never produces is an InputError for that frame (`--on-error skip` skips it).
 
 The camera comes from --intrinsics, --calib or --fov (adapters.recording.user_camera). There are no poses, so
-static and frozen stretches are found from the images (pipeline/motion.py, --min-flow).
+static and frozen stretches are found from the images (pipeline/ingest/motion.py, --min-flow).
 """
 from __future__ import annotations
 
@@ -31,11 +31,10 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from simvodis_data.adapters import base
-from simvodis_data.adapters.base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
-from simvodis_data.adapters.base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
-from simvodis_data.adapters.recording import (DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of,  # noqa: F401
-                                natural_key, recording_options, safe_name, sequence_names, user_camera)
+from . import base
+from .base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
+from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
+from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
 
 NAME = "video"
 VERSION = "1"

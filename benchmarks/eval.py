@@ -142,8 +142,8 @@ def bench_metrics() -> None:
 def bench_trajectory(poses: int = 4500) -> None:
     from simvodis_data.pipeline.evaluate import trajectory_error as te
     from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
-    from simvodis_data.pipeline.scenegen.render import outdoor_path
-    from simvodis_data.pipeline.trajectory import write_kitti
+    from simvodis_data.pipeline.fixtures.render import outdoor_path
+    from simvodis_data.pipeline.evaluate.trajectory import write_kitti
 
     folder = Path(tempfile.mkdtemp(prefix="bench-traj-"))
     gt = outdoor_path(np.arange(poses) * 0.1)

@@ -35,10 +35,10 @@ sys.path.insert(0, str(ROOT))
 from simvodis_data.model.checkpoint import load_trained  # noqa: E402
 from simvodis_data.model.synthetic import plane_batch  # noqa: E402
 from simvodis_data.model.train import TrainConfig, train  # noqa: E402
-from simvodis_data.pipeline.infer import FeatureWindow, InferOptions, infer  # noqa: E402
-from simvodis_data.pipeline.infer_source import open_source  # noqa: E402
-from simvodis_data.pipeline.scenegen.video import make_clip, write_video  # noqa: E402
-from simvodis_data.pipeline.training import save_run  # noqa: E402
+from simvodis_data.pipeline.infer.run import FeatureWindow, InferOptions, infer  # noqa: E402
+from simvodis_data.pipeline.infer.source import open_source  # noqa: E402
+from simvodis_data.pipeline.fixtures.video import make_clip, write_video  # noqa: E402
+from simvodis_data.pipeline.cli.training import save_run  # noqa: E402
 
 PARTS = ("backbone", "depth", "pose", "detection", "read", "waiting_for_writer", "other")
 
@@ -99,7 +99,7 @@ def window_and_baseline(work: Path, frames: int, device: str, score: float) -> d
 # the fork, since Linux carries the larger of the two across exec.
 CHILD = ("import atexit, sys; from pathlib import Path; status = Path(sys.argv.pop(1)); "
          "atexit.register(lambda: status.write_text(Path('/proc/self/status').read_text())); "
-         "from simvodis_data.pipeline.cli import main; main()")
+         "from simvodis_data.pipeline.cli.main import main; main()")
 
 
 def peak_rss(work: Path, seconds: float, run: Path, tag: str) -> tuple[int, float, int]:

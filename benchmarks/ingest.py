@@ -27,9 +27,9 @@ from zarr.codecs import BloscCodec, ZstdCodec
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simvodis_data.adapters import tum  # noqa: E402
 from simvodis_data.adapters.base import read_rgb, read_uint16  # noqa: E402
-from simvodis_data.pipeline.ingest import IngestOptions, ingest  # noqa: E402
-from simvodis_data.pipeline.normalize import Normalizer  # noqa: E402
-from simvodis_data.pipeline.scenegen.tum import write_tum  # noqa: E402
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest  # noqa: E402
+from simvodis_data.pipeline.ingest.normalize import Normalizer  # noqa: E402
+from simvodis_data.pipeline.fixtures.tum import write_tum  # noqa: E402
 
 REAL_COLOUR = Path(__file__).resolve().parents[1] / "tests" / "data" / "real" / "tum" / "TUM_color.png"
 
@@ -87,7 +87,7 @@ def ours_fps(seq: Path, out: Path, workers: int) -> float:
 
 def peak_rss_mb(seq: Path, out: Path) -> float:
     """Peak RSS of a fresh process that ingests `seq`."""
-    code = ("import sys, resource; sys.path.insert(0, %r); from simvodis_data.pipeline.ingest import ingest, IngestOptions; "
+    code = ("import sys, resource; sys.path.insert(0, %r); from simvodis_data.pipeline.ingest.run import ingest, IngestOptions; "
             "ingest('tum', [%r], %r, IngestOptions(overwrite=True), progress=False); "
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)") % (str(Path(__file__).resolve().parents[1]), str(seq), str(out))
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -22,8 +22,8 @@ import numpy as np
 
 from simvodis_data.adapters import kitti
 from simvodis_data.pipeline.cluster import dask_client
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.scenegen.kitti import write_kitti_raw
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.fixtures.kitti import write_kitti_raw
 
 
 def drive_names(count: int) -> list[str]:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from simvodis_data.pipeline.scenegen.tum import write_tum  # noqa: E402
+from simvodis_data.pipeline.fixtures.tum import write_tum  # noqa: E402
 
 ARGS = ["--triplet-dt", "0.1", "--scheduler", "threads", "--workers", "2", "--quiet"]
 

@@ -6,7 +6,7 @@ scenes for a longer run. In the same run:
 
 - floor: the work no ingest can avoid, with the same number of threads and no framework: read each frame's
   blobs, decode the JPEG colour, inflate the zlib depth, and encode the stored frame (640x192 rgb and depth) with
-  the store's own shard encoder (pipeline/shards.py: Blosc LZ4 bitshuffle + CRC32C). `--depth none`'s floor
+  the store's own shard encoder (pipeline/storage/shards.py: Blosc LZ4 bitshuffle + CRC32C). `--depth none`'s floor
   leaves out the depth. Two floors: the issue's, which decodes the JPEG at full size, and the strict one, which
   decodes it at the reduced scale ingest itself uses for a 640x192 store (1/2: libjpeg's DCT scaling).
 - ours: `simvodis-data ingest scannet ... --workers W --scheduler threads --quiet` in a fresh process, its own
@@ -38,12 +38,11 @@ import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simvodis_data.adapters import base, scannet  # noqa: E402
-from simvodis_data.pipeline import shards, store  # noqa: E402
-from simvodis_data.pipeline.normalize import Normalizer  # noqa: E402
-from simvodis_data.pipeline.scenegen.hostile import measure_ingest  # noqa: E402
-from simvodis_data.pipeline.scenegen.render import indoor_path  # noqa: E402
-from simvodis_data.pipeline.scenegen.scannet import (COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, encode_frame,  # noqa: E402
-                                       render_frames, sens_frame, sens_header, write_sens)
+from simvodis_data.pipeline.storage import shards, store  # noqa: E402
+from simvodis_data.pipeline.ingest.normalize import Normalizer  # noqa: E402
+from simvodis_data.pipeline.fixtures.hostile import measure_ingest  # noqa: E402
+from simvodis_data.pipeline.fixtures.render import indoor_path  # noqa: E402
+from simvodis_data.pipeline.fixtures.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, encode_frame, render_frames, sens_frame, sens_header, write_sens  # noqa: E402
 
 STORED = (640, 192)
 

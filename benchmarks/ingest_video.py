@@ -22,11 +22,11 @@ import cv2
 import numpy as np
 
 import simvodis_data.adapters.video as video
-import simvodis_data.pipeline.motion as motion
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.normalize import parse_size
-from simvodis_data.pipeline.scenegen.video import make_clip, write_video
-from simvodis_data.pipeline.triplets import select_triplets
+import simvodis_data.pipeline.ingest.motion as motion
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.ingest.normalize import parse_size
+from simvodis_data.pipeline.fixtures.video import make_clip, write_video
+from simvodis_data.pipeline.ingest.triplets import select_triplets
 
 
 
@@ -138,9 +138,9 @@ def breakdown(path: Path, K: np.ndarray, store_dir: Path) -> dict[str, float]:
 
     import zarr
 
-    from simvodis_data.pipeline import store
-    from simvodis_data.pipeline.ingest_shards import stored_frame
-    from simvodis_data.pipeline.normalize import Normalizer
+    from simvodis_data.pipeline.storage import store
+    from simvodis_data.pipeline.ingest.write import stored_frame
+    from simvodis_data.pipeline.ingest.normalize import Normalizer
 
     src = video.discover([path], {"intrinsics": ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))})[0]
     refs = src.frames[:96]

@@ -6,7 +6,7 @@
     python benchmarks/learn.py --out /tmp/learn-gpu --device cuda    # the paper's R50 network at 640x192
 
 One process tree: render cluttered rooms (TUM RGB-D's layout) and a street (KITTI odometry's layout) with
-pipeline/scenegen, ingest them with `simvodis-data ingest`, mix them with `simvodis-data mix --recipe`, train with
+pipeline/fixtures, ingest them with `simvodis-data ingest`, mix them with `simvodis-data mix --recipe`, train with
 `simvodis-data train` (started with --max-steps 0, which saves the initialised network, then resumed segment by
 segment with --resume --max-steps N, so every checkpoint of the learning curve is kept), and score every checkpoint
 on the held-out room with `simvodis-data eval depth --split tum` and `eval pose --split tum`. Baselines, in the same
@@ -105,13 +105,13 @@ class Commands:
 
 
 def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str) -> str:
-    from simvodis_data.pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.fixtures.tum import write_tum
 
     return str(write_tum(root, frames=frames, freiburg=freiburg, name=name, seed=seed, layout="cluttered", fps=10.0))
 
 
 def _render_street(root: str, sequence: str, frames: int, seed: int) -> str:
-    from simvodis_data.pipeline.scenegen.kitti import write_kitti_odometry
+    from simvodis_data.pipeline.fixtures.kitti import write_kitti_odometry
 
     # half KITTI's resolution: the rig (K, baselines) is scaled exactly, and rendering costs a quarter
     return str(write_kitti_odometry(root, sequences=(sequence,), frames=frames, size=(620, 188), seed=seed))
@@ -259,14 +259,14 @@ def depth_panel(path: Path, out: Path, checkpoint: Path, device: str, rows: int 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from simvodis_data.pipeline import verify
+    from simvodis_data.pipeline.storage import checked
     from simvodis_data.pipeline.evaluate.predict import Predictor
-    from simvodis_data.pipeline.store import open_store, read_depth
+    from simvodis_data.pipeline.storage.store import open_store, read_depth
 
     group = open_store(out / "test_data" / "tum")[HELD_OUT]
     n = group["rgb"].shape[0]
     picks = np.linspace(0, n - 1, rows).round().astype(int)
-    rgb = [np.asarray(verify.read(group, "rgb", int(i))) for i in picks]
+    rgb = [np.asarray(checked.read(group, "rgb", int(i))) for i in picks]
     truth = [read_depth(group, int(i)) for i in picks]
     disp = Predictor.load(checkpoint=checkpoint, device=device).disparities(rgb)
     fig, axes = plt.subplots(rows, 3, figsize=(12, 1.3 * rows + 0.6), squeeze=False)

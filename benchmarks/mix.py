@@ -12,7 +12,7 @@ The floor is the work no mix can avoid, on the same planned triplets with the sa
 framework: per output shard, decode each distinct source frame chunk it needs (Blosc LZ4), then encode each
 triplet (Blosc zstd 1 bitshuffle) and CRC32C it; the source chunks' bytes are read into memory first. The
 Zarr path (read through Zarr's orthogonal selection, write through Zarr's sharding codec: what `mix` did
-before pipeline/shards.py) stays as a reference row, on the small mix only (it is ~25 times slower).
+before pipeline/storage/shards.py) stays as a reference row, on the small mix only (it is ~25 times slower).
 Planning: generated triplets/frames parquet of five datasets (~230,000 triplets, no pixels), `plan_mix` of
 variant a in a fresh process (wall time, peak RSS). Codecs: bytes/triplet, write and read triplets/s through
 Zarr for rendered and for real (TUM/NYU sample) frames.
@@ -46,9 +46,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from simvodis_data.adapters import kitti  # noqa: E402
 from simvodis_data.pipeline import mix as mixmod  # noqa: E402
-from simvodis_data.pipeline import shards  # noqa: E402
-from simvodis_data.pipeline.ingest import IngestOptions, ingest  # noqa: E402
-from simvodis_data.pipeline.scenegen.tum import write_tum  # noqa: E402
+from simvodis_data.pipeline.storage import shards  # noqa: E402
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest  # noqa: E402
+from simvodis_data.pipeline.fixtures.tum import write_tum  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 SIZE = (640, 192)

@@ -20,10 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.qa_page import write_page
-from simvodis_data.pipeline.scenegen.tum import write_tum
-from simvodis_data.pipeline.scenegen.video import make_clip, write_video
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.cli.qa_page import write_page
+from simvodis_data.pipeline.fixtures.tum import write_tum
+from simvodis_data.pipeline.fixtures.video import make_clip, write_video
 
 
 def page_against_ingest(root: Path, frames: int, repeat: int) -> dict:

@@ -1,6 +1,6 @@
 """Hostile files tried against the real CLI: exit code, wall time and the ingest process's own peak RSS.
 
-Crafts every file of pipeline/scenegen/hostile.py (the same ones tests/test_hostile.py refuses), runs
+Crafts every file of pipeline/fixtures/hostile.py (the same ones tests/test_hostile.py refuses), runs
 `simvodis-data ingest` on each in a fresh process (address space capped at 4 GiB), and prints a Markdown table.
 The first row is the floor of any refusal: the CLI refusing a folder that does not exist (interpreter start and
 imports).
@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from simvodis_data.pipeline.scenegen.hostile import craft_all, measure_ingest  # noqa: E402
+from simvodis_data.pipeline.fixtures.hostile import craft_all, measure_ingest  # noqa: E402
 
 
 def main() -> None:

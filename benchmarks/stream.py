@@ -10,7 +10,7 @@ Same triplets at 640x192 (rendered indoor and street frames), same worker count 
   limit     reading and decoding the same triplets from the mix store (whole shards through Zarr, the
             cheapest access through the library), no augmentation, no framework: a process pool of the same size.
   floor     the same, without Zarr: each shard file in one read, every chunk CRC-checked and decoded
-            (pipeline/shards.py): what reading the triplets cannot go below.
+            (pipeline/storage/shards.py): what reading the triplets cannot go below.
   ours      TripletStream(augment=True) through a DataLoader.
 Throughput is counted from the first batch on (worker start-up excluded); CPU seconds are those of the main
 process and its workers over the same span; peak memory is the sum over main + workers of the proportional
@@ -49,7 +49,7 @@ K = np.array([[0.58 * 640, 0, 319.5], [0, 1.92 * 192, 95.5], [0, 0, 1]])  # KITT
 
 
 def render_scenes(unique: int) -> dict[str, np.ndarray]:
-    from simvodis_data.pipeline.scenegen.render import indoor_path, outdoor_path, render, room_scene, street_scene
+    from simvodis_data.pipeline.fixtures.render import indoor_path, outdoor_path, render, room_scene, street_scene
 
     t = np.arange(unique) * 0.1
     out = {}
@@ -142,7 +142,7 @@ def _limit_read(shard: int) -> int:
 
 def _floor_read(shard: int) -> int:
     """The decoding floor: the shard file in one read, each chunk CRC-checked and decoded, no Zarr."""
-    from simvodis_data.pipeline import shards
+    from simvodis_data.pipeline.storage import shards
 
     lay = shards.layout(_LIMIT_RGB)
     data = (Path(_LIMIT_RGB.store.root) / _LIMIT_RGB.path / shards.shard_key(_LIMIT_RGB, shard)).read_bytes()
@@ -160,7 +160,7 @@ def jitter_chain(frames: np.ndarray, p, timings: dict | None = None) -> np.ndarr
     """The jitter augment.jitter replaced: one uint8 OpenCV op per step, clamping after each, hue through HSV."""
     import cv2
 
-    from simvodis_data.pipeline.augment import GREY
+    from simvodis_data.pipeline.stream.augment import GREY
 
     n, H, W, _ = frames.shape
     img = np.ascontiguousarray(frames).reshape(n * H, W, 3)
@@ -190,7 +190,7 @@ def jitter_affine_hsv(frames: np.ndarray, p) -> np.ndarray:
     as torchvision's HSV shift (8-bit HSV round trip, as the chain)."""
     import dataclasses
 
-    from simvodis_data.pipeline import augment
+    from simvodis_data.pipeline.stream import augment
 
     j = p.order.index(3)
     img = np.ascontiguousarray(frames)
@@ -221,7 +221,7 @@ def micro_jitter(frames: dict, draws: int = 16, repeats: int = 7) -> dict:
     import cv2
     import torch
 
-    from simvodis_data.pipeline import augment
+    from simvodis_data.pipeline.stream import augment
 
     cv2.setNumThreads(1)  # as in a stream worker
     torch.set_num_threads(1)
@@ -381,7 +381,7 @@ def main() -> None:
         return
     import torch
 
-    from simvodis_data.pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream.loader import TripletStream
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="stream_bench_"))
@@ -390,7 +390,7 @@ def main() -> None:
         triplets = triplet_list(frames, args.triplets)
         jpegs = dump_jpegs(tmp / "jpeg", frames)
         rows = []
-        from simvodis_data.pipeline.shards import MIX_CODEC as CODEC
+        from simvodis_data.pipeline.storage.shards import MIX_CODEC as CODEC
 
         for codec_name, codec in (("Blosc zstd 1 bitshuffle + crc32c (the mix's)", CODEC), ("none", None)):
             mix = write_mix(tmp / f"mix_{len(rows)}", frames, triplets, args.shard_triplets, codec)

@@ -61,9 +61,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    from simvodis_data.pipeline.ingest import IngestOptions, ingest
-    from simvodis_data.pipeline.scenegen.tum import write_tum
-    from simvodis_data.pipeline.verify import verify
+    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+    from simvodis_data.pipeline.fixtures.tum import write_tum
+    from simvodis_data.pipeline.storage.verify import verify
 
     with tempfile.TemporaryDirectory() as tmp:
         raw = write_tum(Path(tmp) / "raw", frames=args.frames, freiburg=1, name="bench")

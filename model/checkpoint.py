@@ -16,9 +16,9 @@ from typing import Callable
 
 import torch
 
-from simvodis_data.model.network import IN_CHECKPOINT, SimVODIS
-from simvodis_data.model.train import TrainConfig
-from simvodis_data.pipeline.errors import InputError, UsageError
+from .network import IN_CHECKPOINT, SimVODIS
+from .config import TrainConfig
+from ..pipeline.errors import InputError, UsageError
 
 RUN_FILE = "run.json"
 LAST = Path("checkpoints") / "last.pt"

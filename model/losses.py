@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from simvodis_data.model.geometry import disp_to_depth, warp
+from .geometry import disp_to_depth, warp
 
 
 @dataclass

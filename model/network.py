@@ -28,8 +28,8 @@ from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 from torchvision.models.detection.image_list import ImageList
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-from simvodis_data.model.geometry import disp_to_depth, transformation_from_parameters
-from simvodis_data.pipeline.errors import MissingInput, UsageError
+from .geometry import disp_to_depth, transformation_from_parameters
+from ..pipeline.errors import MissingInput, UsageError
 
 FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
 COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import torch
 
-from simvodis_data.model.network import (ANCHOR_SIZES, ANCHOR_STRIDES, ENCODERS, IN_CHECKPOINT, ModelConfig, SimVODIS,
-                                         build_maskrcnn, detectron_cell_anchors, weights_encoder)
-from simvodis_data.pipeline import durable
-from simvodis_data.pipeline.errors import InputError, UsageError
+from .checkpoint import init_config
+from .config import TrainConfig
+from .network import ANCHOR_SIZES, ANCHOR_STRIDES, ENCODERS, IN_CHECKPOINT, ModelConfig, SimVODIS, build_maskrcnn, detectron_cell_anchors, weights_encoder
+from ..pipeline import durable
+from ..pipeline.errors import InputError, UsageError
 
 ENCODER = "maskrcnn-benchmark"
 INPUT_NORM = "simvodis"   # the official trainer's input (model/network.py, preprocess)
@@ -278,7 +279,6 @@ def _save(out: Path, body: dict) -> None:
 
 def import_simvodis(folder: str | Path, out: str | Path) -> dict:
     """Write an official release folder as a checkpoint of this project; returns a summary."""
-    from simvodis_data.model.train import TrainConfig  # model.train imports the network; keep this module light
 
     folder, out = Path(folder).expanduser(), Path(out).expanduser()
     config, state, scalars = read_release(folder)
@@ -299,7 +299,6 @@ def network_fields(init: str | Path | None, maskrcnn_weights: str, encoder: str 
     """The TrainConfig network fields `train` takes from --init, or else from --encoder / --input-norm, whose
     defaults follow the weights: a file from `import-weights maskrcnn-benchmark` says it is maskrcnn-benchmark's
     and is then fed the official trainer's input (as SimVODIS trained on it); torchvision's gets ImageNet's."""
-    from simvodis_data.model.checkpoint import init_config  # model.checkpoint imports the trainer
 
     if init is not None:
         if encoder or input_norm:

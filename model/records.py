@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from simvodis_data.pipeline import pictures
+from ..pipeline import pictures
 
 PANELS_PER_ROW = 2
 

@@ -56,70 +56,19 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from simvodis_data.model import records
-from simvodis_data.model.losses import LossConfig, compute_losses
-from simvodis_data.model.network import ModelConfig, SimVODIS
-from simvodis_data.pipeline import durable
-from simvodis_data.pipeline.errors import InputError
+from . import records
+from .checkpoint import load_init, newest_loadable
+from .config import TrainConfig  # noqa: F401 (documented here: model.train.TrainConfig)
+from .losses import LossConfig, compute_losses
+from .network import ModelConfig, SimVODIS
+from ..pipeline import durable
+from ..pipeline.errors import InputError
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 LAST = "last.pt"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 RESUME_KEYS = ("model", "optimizer", "scheduler", "generator", "step", "epoch", "batches_in_epoch",
                "samples_in_epoch", "stream", "history", "val_history")
-
-
-@dataclass
-class TrainConfig:
-    run_dir: str
-    epochs: int = 25
-    batch_size: int = 4                 # per process; the caller's loader must use it
-    lr: float = 2e-5
-    lr_step: int = 15                   # StepLR step size (epochs)
-    lr_gamma: float = 0.1
-    max_steps: Optional[int] = None     # stop (and checkpoint) after this many optimiser steps
-    checkpoint_every: Optional[int] = None  # also save last.pt every this many steps
-    seed: int = 0
-    device: str = "auto"                # auto (cuda if available) | cpu | cuda | cuda:N
-    amp: bool = True                    # bf16 autocast, CUDA only
-    log_every: int = 10
-    resume: bool = True                 # continue from the newest loadable checkpoint if present
-    keep_epoch_checkpoints: bool = True
-    val_batches: int = 8                # validation batches per epoch (at most)
-    val_images: int = 4                 # depth maps in each epoch's PNG
-    progress: bool = True
-    # network
-    backbone: str = "resnet50"
-    pretrained: bool = True
-    maskrcnn_weights: str = "coco"
-    encoder: str = "torchvision"
-    input_norm: str = "imagenet"
-    finetune_encoder: bool = False
-    encoder_norm: str = "frozen"        # "batch": BatchNorm2d in a backbone trained from random weights
-    init: Optional[str] = None          # start from this checkpoint's weights (train --init; its network fields)
-    pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)
-    pose_level: str = "p2"
-    scales: int = 1
-    min_depth: float = 0.1
-    max_depth: float = 100.0
-    # loss switches (ablations)
-    no_automask: bool = False
-    no_min_reprojection: bool = False
-    no_ssim: bool = False
-    smoothness_weight: float = 1e-3
-
-    def model_config(self) -> ModelConfig:
-        return ModelConfig(backbone=self.backbone, pretrained=self.pretrained,
-                           maskrcnn_weights=self.maskrcnn_weights, encoder=self.encoder,
-                           input_norm=self.input_norm, finetune_encoder=self.finetune_encoder,
-                           encoder_norm=self.encoder_norm, pose_kernels=tuple(self.pose_kernels), pose_level=self.pose_level,
-                           scales=self.scales, min_depth=self.min_depth, max_depth=self.max_depth)
-
-    def loss_config(self) -> LossConfig:
-        return LossConfig(scales=self.scales, automask=not self.no_automask,
-                          min_reprojection=not self.no_min_reprojection, ssim=not self.no_ssim,
-                          smoothness_weight=self.smoothness_weight,
-                          min_depth=self.min_depth, max_depth=self.max_depth)
 
 
 class Stopped(KeyboardInterrupt):
@@ -218,7 +167,6 @@ class _Run:
     def start(self) -> None:
         """Resume from the newest checkpoint that loads (if asked and there is one), cut the logs back to
         it, remove the temp files a killed write left, open the TensorBoard writer."""
-        from simvodis_data.model.checkpoint import load_init, newest_loadable  # not at the top: model.checkpoint imports this module
 
         found = None
         if self.cfg.resume:

@@ -18,7 +18,7 @@ def real_samples() -> Path:
 @pytest.fixture(scope="session")
 def tum_sequence(tmp_path_factory) -> Path:
     """A 40-frame generated freiburg1 sequence (distorted lens) in TUM's on-disk layout."""
-    from simvodis_data.pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.fixtures.tum import write_tum
 
     return write_tum(tmp_path_factory.mktemp("tum_raw"), frames=40, freiburg=1, name="gen")
 
@@ -26,7 +26,7 @@ def tum_sequence(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tum_store(tum_sequence, tmp_path_factory) -> Path:
     """tum_sequence ingested at 640x192 with a 0.1 s triplet step: DATA/tum/."""
-    from simvodis_data.pipeline.ingest import IngestOptions, ingest
+    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 
     out = tmp_path_factory.mktemp("data")
     ingest("tum", [tum_sequence], out, IngestOptions(triplet_dt=0.1), progress=False)
@@ -59,7 +59,7 @@ def cli(*args):
     """The CLI in-process (typer's runner), arguments as strings."""
     from typer.testing import CliRunner
 
-    from simvodis_data.pipeline.cli import app
+    from simvodis_data.pipeline.cli.main import app
 
     return CliRunner().invoke(app, [str(a) for a in args])
 

@@ -19,7 +19,8 @@ import signal
 import sys
 import time
 
-from simvodis_data.pipeline import durable, location
+from simvodis_data.pipeline import durable
+from simvodis_data.pipeline.storage import location
 
 KINDS = {
     "shard": lambda path: "/c/" in path and "/K/c/" not in path,  # a shard file of a store or a mix
@@ -77,7 +78,7 @@ def parse(spec: str) -> tuple[int, str, str | None]:
 
 def main() -> None:
     install(*parse(sys.argv[1]))
-    from simvodis_data.pipeline.cli import app
+    from simvodis_data.pipeline.cli.main import app
 
     app(sys.argv[2:], prog_name="simvodis-data")
 

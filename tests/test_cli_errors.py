@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-import simvodis_data.pipeline.ingest
+import simvodis_data.pipeline.ingest.run
 
 from simvodis_data import pipeline
 import simvodis_data.pipeline.mix.materialize  # noqa: F401 (binds pipeline.mix.materialize)

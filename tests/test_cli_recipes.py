@@ -7,7 +7,7 @@ from pathlib import Path
 
 from conftest import cli
 from simvodis_data.manifests import ROOT as MANIFESTS
-from simvodis_data.pipeline.recipes import WEIGHTS, load_recipe, target_counts
+from simvodis_data.pipeline.mix.recipes import WEIGHTS, load_recipe, target_counts
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 EXAMPLE = MANIFESTS / "recipes" / "examples" / "indoor-outdoor.toml"

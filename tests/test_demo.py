@@ -38,7 +38,7 @@ def _fake_stages(seen: list, fail: bool = False):
 def test_the_temporary_demo_folder_is_removed_unless_kept(tmp_path, monkeypatch):
     import tempfile
 
-    from simvodis_data.pipeline import demo
+    from simvodis_data.pipeline.cli import demo
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     seen, lines = [], []
@@ -54,7 +54,7 @@ def test_the_temporary_demo_folder_is_removed_unless_kept(tmp_path, monkeypatch)
 
 
 def test_a_given_demo_folder_is_kept(tmp_path, monkeypatch):
-    from simvodis_data.pipeline import demo
+    from simvodis_data.pipeline.cli import demo
 
     seen = []
     monkeypatch.setattr(demo, "_stages", _fake_stages(seen))

@@ -18,13 +18,13 @@ from conftest import cli
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose
-from simvodis_data.pipeline.scenegen import kitti as gen
-from simvodis_data.pipeline.scenegen.make3d import write_make3d
-from simvodis_data.pipeline.scenegen.nyu import labeled_frames, write_nyu_labeled
-from simvodis_data.pipeline.scenegen.render import outdoor_path
-from simvodis_data.pipeline.scenegen.sevenscenes import write_7scenes
-from simvodis_data.pipeline.scenegen.tum import write_tum
-from simvodis_data.pipeline.trajectory import steps_from_poses
+from simvodis_data.pipeline.fixtures import kitti as gen
+from simvodis_data.pipeline.fixtures.make3d import write_make3d
+from simvodis_data.pipeline.fixtures.nyu import labeled_frames, write_nyu_labeled
+from simvodis_data.pipeline.fixtures.render import outdoor_path
+from simvodis_data.pipeline.fixtures.sevenscenes import write_7scenes
+from simvodis_data.pipeline.fixtures.tum import write_tum
+from simvodis_data.pipeline.evaluate.trajectory import steps_from_poses
 
 ZHOU, TEST = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"  # an Eigen-Zhou drive, an Eigen test drive
 KITTI_SIZE, KITTI_FRAMES = (248, 75), 16

@@ -18,7 +18,9 @@ from hypothesis import strategies as st
 
 from simvodis_data.adapters import base, kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, tum
 from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.recipes import RECIPES, load_recipe
+from simvodis_data.pipeline.mix.recipes import RECIPES, load_recipe
+
+pytestmark = pytest.mark.slow  # fuzzing (the two-minute tier is `-m "not slow"`)
 
 REAL = Path(__file__).resolve().parent / "data" / "real"
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))

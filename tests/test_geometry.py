@@ -2,8 +2,7 @@ import math
 
 import torch
 
-from simvodis_data.model.geometry import (axis_angle_to_matrix, backproject, disp_to_depth, matrix_to_axis_angle,
-                            pixel_grid, project, transformation_from_parameters, warp)
+from simvodis_data.model.geometry import axis_angle_to_matrix, backproject, disp_to_depth, matrix_to_axis_angle, pixel_grid, project, transformation_from_parameters, warp
 from simvodis_data.model.synthetic import intrinsics, plane_triplet
 
 

@@ -9,7 +9,7 @@ import zlib
 import cv2
 import pytest
 
-from simvodis_data.pipeline.scenegen.hostile import craft_all, measure_ingest, write_png_bomb, zlib_zeros
+from simvodis_data.pipeline.fixtures.hostile import craft_all, measure_ingest, write_png_bomb, zlib_zeros
 
 MAX_RSS = 1 << 30
 MAX_SECONDS = 20  # the interpreter's start included; refusals take ~1-2 s here, the files themselves minutes

@@ -396,9 +396,9 @@ def test_a_key_missing_or_left_over_is_named(release, tmp_path):
 
 @pytest.mark.slow
 def test_import_then_eval_infer_and_fine_tune(tmp_path):
-    from simvodis_data.pipeline.demo import DEMO_SIZE, mix_demo
-    from simvodis_data.pipeline.ingest import IngestOptions, ingest
-    from simvodis_data.pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.cli.demo import DEMO_SIZE, mix_demo
+    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+    from simvodis_data.pipeline.fixtures.tum import write_tum
 
     fake_release(tmp_path / "release", height=DEMO_SIZE[1], width=DEMO_SIZE[0], winner=True)
     ckpt = tmp_path / "simvodis.pt"

@@ -27,13 +27,13 @@ from conftest import cli
 from simvodis_data.model.checkpoint import find_checkpoint, load_trained
 from simvodis_data.model.train import train
 from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.infer import FeatureWindow, InferOptions, infer
+from simvodis_data.pipeline.infer.run import FeatureWindow, InferOptions, infer
 from simvodis_data.pipeline.pictures import BAR_WIDTH, TEXT_HEIGHT, display_scale, upscale
-from simvodis_data.pipeline.infer_source import open_source
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.scenegen.video import make_clip, write_video
-from simvodis_data.pipeline.training import save_run
-from simvodis_data.pipeline.triplets import sample_frames
+from simvodis_data.pipeline.infer.source import open_source
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.fixtures.video import make_clip, write_video
+from simvodis_data.pipeline.cli.training import save_run
+from simvodis_data.pipeline.ingest.triplets import sample_frames
 from test_train import _batches, _config
 
 SIZE = (128, 64)  # stored W, H: the 256x192 clip cropped to 256x128, halved
@@ -53,7 +53,7 @@ def _fewer_proposals(model):
 @pytest.fixture(autouse=True, scope="module")
 def fewer_proposals():
     """Every network infer loads in this process keeps fewer RPN proposals (the suite must stay fast)."""
-    import simvodis_data.pipeline.infer
+    import simvodis_data.pipeline.infer.run
     from simvodis_data import pipeline
     real = pipeline.infer.load_trained
 
@@ -421,7 +421,7 @@ def test_rerun_without_the_extra_names_it(clip, run_dir, tmp_path, monkeypatch):
 
 
 def test_an_error_while_writing_leaves_nothing(clip, run_dir, tmp_path, monkeypatch):
-    from simvodis_data.pipeline import infer_outputs
+    from simvodis_data.pipeline.infer import outputs as infer_outputs
 
     real = infer_outputs.Outputs._write_frame
 

@@ -15,9 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from simvodis_data.pipeline import ingest as ingest_mod
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.ingest import run as ingest_mod
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from test_ingest_resume import count_shard_tasks, same_as
+
+pytestmark = pytest.mark.slow  # a kill harness (the two-minute tier is `-m "not slow"`)
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, DT = (64, 32), 0.1

@@ -16,10 +16,10 @@ import zarr
 import simvodis_data.adapters.tum as tum
 from simvodis_data.adapters import base
 from conftest import cli
-from simvodis_data.pipeline import ingest as ingest_mod
-from simvodis_data.pipeline import ingest_shards
+from simvodis_data.pipeline.ingest import run as ingest_mod
+from simvodis_data.pipeline.ingest import write as ingest_shards
 from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 
 OPTIONS = dict(size=(64, 32), triplet_dt=0.1, scheduler="threads", workers=1)
 NAMES = ("rgbd_dataset_freiburg1_a", "rgbd_dataset_freiburg1_b")

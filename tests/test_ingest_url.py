@@ -12,8 +12,10 @@ import pytest
 import zarr
 
 from conftest import cli
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.mix import mix
+
+pytestmark = pytest.mark.slow  # a moto S3 server and ingests through it (the two-minute tier is `-m "not slow"`)
 
 ROOT = Path(__file__).resolve().parents[1]
 OPTIONS = dict(size=(64, 32), triplet_dt=0.1, scheduler="threads")

@@ -14,8 +14,8 @@ import pytest
 
 from conftest import cli
 from simvodis_data.pipeline.mix import mix
-from simvodis_data.pipeline.qa_page import warp_error, write_page
-from simvodis_data.pipeline.recipes import variant
+from simvodis_data.pipeline.cli.qa_page import warp_error, write_page
+from simvodis_data.pipeline.mix.recipes import variant
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # Appended to a copy of the page (the page itself has no script): once everything has loaded, the body says how

@@ -10,7 +10,9 @@ import pytest
 import torch
 
 from simvodis_data.model import records
-from simvodis_data.pipeline import infer_outputs, inspect, pictures
+from simvodis_data.pipeline.infer import outputs as infer_outputs
+from simvodis_data.pipeline.cli import inspect
+from simvodis_data.pipeline import pictures
 from simvodis_data.pipeline.evaluate import report
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # builds and installs the wheel (the two-minute tier is `-m "not slow"`)
+
 REPO = Path(__file__).resolve().parents[1]
 PROBE = """
 import importlib, importlib.util, json

@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 
 from simvodis_data.adapters import kitti
 from simvodis_data.adapters.base import InputError, read_uint16
-from simvodis_data.pipeline.cli import app
-from simvodis_data.pipeline.normalize import make_plan, transform_K
-from simvodis_data.pipeline.scenegen import kitti as gen
-from simvodis_data.pipeline.scenegen.render import outdoor_path, render
+from simvodis_data.pipeline.cli.main import app
+from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
+from simvodis_data.pipeline.fixtures import kitti as gen
+from simvodis_data.pipeline.fixtures.render import outdoor_path, render
 
 ZHOU, TEST = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"  # an Eigen-Zhou drive, an Eigen test drive
 SIZE, FRAMES = (248, 75), 12  # a fifth of KITTI's 1242x375

@@ -16,10 +16,10 @@ import zarr
 
 from conftest import cli
 from simvodis_data.adapters import kitti
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
-from simvodis_data.pipeline.scenegen import kitti as gen
-from simvodis_data.pipeline.scenegen.render import outdoor_path
+from simvodis_data.pipeline.fixtures import kitti as gen
+from simvodis_data.pipeline.fixtures.render import outdoor_path
 
 DRIVE = "2011_09_26_drive_0002_sync"  # an Eigen test drive: frames 0, 3, 6 are in the test list
 FRAMES = 7

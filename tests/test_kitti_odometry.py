@@ -17,11 +17,11 @@ from typer.testing import CliRunner
 
 from simvodis_data.adapters import kitti_odometry as odo
 from simvodis_data.adapters.base import InputError
-from simvodis_data.pipeline.cli import app
-from simvodis_data.pipeline.normalize import make_plan, transform_K
-from simvodis_data.pipeline.scenegen import kitti as gen
-from simvodis_data.pipeline.scenegen.render import outdoor_path, render
-from simvodis_data.pipeline.warp import warp_into
+from simvodis_data.pipeline.cli.main import app
+from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
+from simvodis_data.pipeline.fixtures import kitti as gen
+from simvodis_data.pipeline.fixtures.render import outdoor_path, render
+from simvodis_data.pipeline.cli.warp import warp_into
 
 SIZE, FRAMES = (640, 194), 8  # about half of odometry 00's 1241x376
 STORED = (640, 192)  # a 1-row crop, no resampling

@@ -18,9 +18,9 @@ import pytest
 import torch
 
 from simvodis_data.model import losses
-from simvodis_data.pipeline import augment
-from simvodis_data.pipeline.scenegen.render import cluttered_room, handheld_path, render
-from simvodis_data.pipeline.scenegen.video import Clip, write_folder
+from simvodis_data.pipeline.stream import augment
+from simvodis_data.pipeline.fixtures.render import cluttered_room, handheld_path, render
+from simvodis_data.pipeline.fixtures.video import Clip, write_folder
 
 SIZE = (64, 20)  # W, H: native and stored, so the stored frames are the rendered ones
 FPS = 10.0
@@ -38,9 +38,9 @@ def walk(path_seed: int, frames: int) -> Clip:
 
 
 def _mix(tmp: Path) -> Path:
-    from simvodis_data.pipeline.ingest import IngestOptions, ingest
+    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
     from simvodis_data.pipeline.mix import mix
-    from simvodis_data.pipeline.recipes import load_recipe
+    from simvodis_data.pipeline.mix.recipes import load_recipe
 
     folder = write_folder(tmp / "walk", walk(path_seed=11, frames=90))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -94,7 +94,7 @@ def score(model, truth: dict) -> dict:
 def train_and_score(mix_dir: Path, run_dir: Path, steps: int = TRAIN["steps"], **recipe) -> tuple[dict, dict]:
     """(held-out scores of the initialised network, of the trained one): the resnet18 recipe of benchmarks/learn.py."""
     from simvodis_data.model.train import TrainConfig, train
-    from simvodis_data.pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream.loader import TripletStream
 
     stream = TripletStream(mix_dir, shuffle=True, seed=TRAIN["seed"], augment=True, batch_size=TRAIN["batch"])
 

@@ -1,6 +1,6 @@
 """One writer per output (issue 13 item 2): two REAL processes into one --out, both orders; stale locks; a run
 that loses its lock writes no mix.json. Reproduced without the lock first: two mixes into one --out both exited
-0 and 8 of 121 rows did not hold the frames their manifest names (commit message of pipeline/lock.py)."""
+0 and 8 of 121 rows did not hold the frames their manifest names (commit message of pipeline/storage/lock.py)."""
 from __future__ import annotations
 
 import json
@@ -18,8 +18,8 @@ import pytest
 import zarr
 
 import synthetic_sources as synth
-from simvodis_data.pipeline import lock
-from simvodis_data.pipeline.location import Folder
+from simvodis_data.pipeline.storage import lock
+from simvodis_data.pipeline.storage.location import Folder
 
 ROOT = Path(__file__).resolve().parents[1]
 MIX_ARGS = ["--scheduler", "threads", "--workers", "1", "--shard-triplets", "4", "--size", "32x16", "--quiet"]

@@ -1,8 +1,7 @@
 import pytest
 import torch
 
-from simvodis_data.model.losses import (LossConfig, combine_reprojection, compute_losses, photometric_error,
-                          smoothness, ssim)
+from simvodis_data.model.losses import LossConfig, combine_reprojection, compute_losses, photometric_error, smoothness, ssim
 from simvodis_data.model.synthetic import plane_batch
 
 

@@ -12,7 +12,7 @@ import zarr
 from conftest import assert_cli_fails, cli
 
 from simvodis_data.adapters import make3d
-from simvodis_data.pipeline.scenegen.make3d import write_make3d
+from simvodis_data.pipeline.fixtures.make3d import write_make3d
 
 IMAGE = (96, 128)  # W, H: a small portrait still (the real ones are 1704x2272)
 

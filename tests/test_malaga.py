@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 
 from simvodis_data.adapters import malaga
 from simvodis_data.adapters.base import InputError
-from simvodis_data.pipeline.cli import app
-from simvodis_data.pipeline.normalize import make_plan, transform_K
-from simvodis_data.pipeline.scenegen import malaga as gen
+from simvodis_data.pipeline.cli.main import app
+from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
+from simvodis_data.pipeline.fixtures import malaga as gen
 
 SIZE, FRAMES = (256, 192), 8  # a quarter of the 1024x768 rectified images
 EXTRACT = "malaga-urban-dataset-extract-02"  # SimVODIS lists its frame 1 as val, 2-11 as train, 0 nowhere

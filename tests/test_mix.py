@@ -23,12 +23,12 @@ import synthetic_sources as synth
 
 from simvodis_data.adapters.base import InputError
 from simvodis_data.pipeline import mix as mixmod
-from simvodis_data.pipeline.cli import app
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.inspect import inspect_mix
+from simvodis_data.pipeline.cli.main import app
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.cli.inspect import inspect_mix
 from simvodis_data.pipeline.mix import LeakageError, materialize, mix, plan_mix
-from simvodis_data.pipeline.normalize import make_plan, transform_K
-from simvodis_data.pipeline.recipes import load_recipe, target_counts, variant, variants
+from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
+from simvodis_data.pipeline.mix.recipes import load_recipe, target_counts, variant, variants
 
 SIZE = (64, 32)
 EIGEN_DRIVE = "2011_09_26_drive_0002_sync_image_02"
@@ -395,7 +395,7 @@ def test_recipes_shipped_and_checked(tmp_path):
 
 
 def test_target_counts():
-    from simvodis_data.pipeline.recipes import Source
+    from simvodis_data.pipeline.mix.recipes import Source
 
     s = [Source("a", None, "repeat", 2.0), Source("b", None, "choose", 30.0, replace=True),
          Source("c", None, "proportion", 0.5)]

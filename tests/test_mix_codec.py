@@ -20,10 +20,10 @@ import zarr
 import kill_at
 import synthetic_sources as synth
 from conftest import cli
-from simvodis_data.pipeline import shards
+from simvodis_data.pipeline.storage import shards
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.mix import mix
-from simvodis_data.pipeline.normalize import make_plan, transform_K
+from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -130,6 +130,7 @@ def test_a_damaged_source_chunk_fails_the_mix_naming_it(sources, recipe, tmp_pat
     assert not (tmp_path / "mix" / "mix.json").exists()
 
 
+@pytest.mark.slow
 def test_a_mix_killed_mid_shard_reruns_to_the_same_mix(sources, recipe, reference, tmp_path):
     out = tmp_path / "mix"
     args = [sys.executable, str(ROOT / "tests" / "kill_at.py"), "3", "mix", "--recipe", recipe, "--data", sources,
@@ -143,6 +144,7 @@ def test_a_mix_killed_mid_shard_reruns_to_the_same_mix(sources, recipe, referenc
     same_as_before(out, reference, summary)
 
 
+@pytest.mark.slow
 def test_a_killed_cluster_worker_changes_nothing(sources, recipe, reference, tmp_path):
     """A Dask worker process killed in the middle of a shard write: its task runs again on the worker the
     nanny starts, and the mix is the same."""
@@ -161,6 +163,7 @@ def test_a_killed_cluster_worker_changes_nothing(sources, recipe, reference, tmp
     same_as_before(tmp_path / "mix", reference, summary)
 
 
+@pytest.mark.slow
 def test_a_source_layout_not_read_here_goes_through_zarr_and_is_checked(sources, recipe, reference, tmp_path):
     """A source array with another codec chain (gzip) is read through Zarr; its mix is the same, and a missing
     shard file there is refused (Zarr would read zeros)."""
@@ -180,5 +183,5 @@ def test_a_source_layout_not_read_here_goes_through_zarr_and_is_checked(sources,
         shards.layout(arr)
     same_as_before(tmp_path / "mix", reference, run(recipe, data, tmp_path / "mix"))
     (data / "tum" / "store.zarr" / "tum_seq0" / "rgb" / "c" / "0" / "0" / "0" / "0").unlink()
-    with pytest.raises(InputError, match=r"array tum_seq0/rgb: the file holding frame \d+ is missing"):
+    with pytest.raises(InputError, match=r"array tum_seq0/rgb, shard \d+ \(frames \d+-\d+\): frame \d+ cannot be read: the file is missing"):
         run(recipe, data, tmp_path / "mix2")

@@ -14,7 +14,9 @@ import pytest
 
 import synthetic_sources as synth
 from conftest import cli
-from simvodis_data.pipeline.verify import verify
+from simvodis_data.pipeline.storage.verify import verify
+
+pytestmark = pytest.mark.slow  # a kill harness (the two-minute tier is `-m "not slow"`)
 
 ROOT = Path(__file__).resolve().parents[1]
 # (kill_at.py spec, what is being written when the process dies, (rerun resumed, shards it kept))

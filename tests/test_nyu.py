@@ -14,8 +14,8 @@ from conftest import assert_cli_fails, cli
 from simvodis_data.adapters import nyu
 from simvodis_data.adapters.base import InputError, read_rgb
 from simvodis_data.manifests import split_file
-from simvodis_data.pipeline.scenegen.nyu import labeled_frames, write_nyu_labeled, write_nyu_raw, write_pgm16_le
-from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.fixtures.nyu import labeled_frames, write_nyu_labeled, write_nyu_raw, write_pgm16_le
+from simvodis_data.pipeline.fixtures.render import indoor_path, render, room_scene
 
 SCENE = "bedroom_0001"
 LABELED_SIZE = (64, 48)  # the .mat format takes any size; the real file is 640x480

@@ -16,10 +16,10 @@ from conftest import cli
 from simvodis_data.adapters import malaga, sevenscenes, tum
 from simvodis_data.adapters.kitti_odometry import read_poses
 from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.scenegen.malaga import write_malaga
-from simvodis_data.pipeline.scenegen.render import indoor_path
-from simvodis_data.pipeline.scenegen.scannet import write_scannet
-from simvodis_data.pipeline.trajectory import read_kitti, read_tum
+from simvodis_data.pipeline.fixtures.malaga import write_malaga
+from simvodis_data.pipeline.fixtures.render import indoor_path
+from simvodis_data.pipeline.fixtures.scannet import write_scannet
+from simvodis_data.pipeline.evaluate.trajectory import read_kitti, read_tum
 
 
 def _with_repeat(real: Path, out: Path) -> tuple[Path, int, str]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.recipes import load_recipe, variant, variants
+from simvodis_data.pipeline.mix.recipes import load_recipe, variant, variants
 
 
 def write(tmp_path, text: str):

@@ -14,12 +14,12 @@ from conftest import assert_cli_fails, cli
 
 from simvodis_data.adapters import scannet
 from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
-from simvodis_data.pipeline import store
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.normalize import Normalizer, Plan, transform_K
-from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
-from simvodis_data.pipeline.scenegen.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
-from simvodis_data.pipeline.warp import triplet_error
+from simvodis_data.pipeline.storage import store
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.ingest.normalize import Normalizer, Plan, transform_K
+from simvodis_data.pipeline.fixtures.render import indoor_path, render, room_scene
+from simvodis_data.pipeline.fixtures.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
+from simvodis_data.pipeline.cli.warp import triplet_error
 
 COLOR, DEPTH = (324, 242), (160, 120)  # a quarter of ScanNet's sizes: the format takes any
 SCENE = "scene0000_00"
@@ -259,7 +259,7 @@ def test_stored_depth_samples_the_depth_camera_once():
 
 def test_sens_index_is_arrays_not_objects(tmp_path):
     """The frame index costs its 96-byte headers and an offset a frame, whatever the frame count."""
-    from simvodis_data.pipeline.scenegen.scannet import sens_frame, sens_header
+    from simvodis_data.pipeline.fixtures.scannet import sens_frame, sens_header
 
     jpeg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))[1].tobytes()
     depth = zlib.compress(bytes(16 * 12 * 2))

@@ -12,8 +12,8 @@ import zarr
 from conftest import assert_cli_fails, cli
 
 from simvodis_data.adapters import sevenscenes
-from simvodis_data.pipeline.scenegen.sevenscenes import format_number, write_7scenes
-from simvodis_data.pipeline.warp import triplet_error
+from simvodis_data.pipeline.fixtures.sevenscenes import format_number, write_7scenes
+from simvodis_data.pipeline.cli.warp import triplet_error
 
 
 

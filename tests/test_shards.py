@@ -1,4 +1,4 @@
-"""pipeline/shards.py: the bytes are Zarr's own (so a change of Zarr's shard format fails here), and checked
+"""pipeline/storage/shards.py: the bytes are Zarr's own (so a change of Zarr's shard format fails here), and checked
 reads refuse every kind of damage instead of returning fill values."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import zarr
 from fsspec.implementations.local import LocalFileSystem
 
-from simvodis_data.pipeline import shards
+from simvodis_data.pipeline.storage import shards
 
 
 def _array(path, n: int, item: tuple, dtype: str, codecs, per_shard: int) -> zarr.Array:

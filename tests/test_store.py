@@ -7,7 +7,7 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simvodis_data.pipeline import shards, store
+from simvodis_data.pipeline.storage import shards, store
 
 
 def test_shards_written_here_read_back_through_zarr(tmp_path):
@@ -51,6 +51,7 @@ def test_writes_that_are_not_one_shard_are_refused(tmp_path):
         store.write_slab(group, 32, {"rgb": np.zeros((16, 8, 16, 3), np.uint8)})  # past the 40 frames
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(1, 70), seed=st.integers(0, 2**16), zero=st.sets(st.integers(0, 69), max_size=5))
 def test_any_sequence_length_and_content_reads_back(n, seed, zero):

@@ -19,8 +19,8 @@ import zarr
 from hypothesis import given, settings, strategies as st
 from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
 
-from simvodis_data.pipeline import augment
-from simvodis_data.pipeline.stream import (ShardError, TripletStream, epoch_order, rank_count, worker_positions)
+from simvodis_data.pipeline.stream import augment
+from simvodis_data.pipeline.stream.loader import ShardError, TripletStream, epoch_order, rank_count, worker_positions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -245,7 +245,7 @@ def cv2_smooth(rng, shape):
 @pytest.fixture(scope="session")
 def scene_mix(tmp_path_factory):
     """One rendered triplet (known poses and depth) stored 8 times, K off-centre so a wrong cx shows."""
-    from simvodis_data.pipeline.scenegen.render import indoor_path, render, room_scene
+    from simvodis_data.pipeline.fixtures.render import indoor_path, render, room_scene
 
     W, H = 256, 96  # the smallest size at which the scene's texture is not aliased
     K = np.array([[140.0, 0, 80.0], [0, 140.0, 40.0], [0, 0, 1]])
@@ -258,7 +258,7 @@ def scene_mix(tmp_path_factory):
 
 
 def test_flip_keeps_geometry(scene_mix):
-    from simvodis_data.pipeline.warp import photometric_error, warp_into
+    from simvodis_data.pipeline.cli.warp import photometric_error, warp_into
 
     path, poses, depth, K0 = scene_mix
 
@@ -290,7 +290,7 @@ def test_flip_keeps_geometry(scene_mix):
 
 RESUME = textwrap.dedent("""
     import hashlib, json, sys
-    from simvodis_data.pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream.loader import TripletStream
     path, state = sys.argv[1], json.loads(sys.argv[2])
     out = {}
     for world in (2, 3):
@@ -306,6 +306,7 @@ RESUME = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_resume_in_new_process_same_and_other_world(mix):
     path, frames, _ = mix
     import hashlib
@@ -334,6 +335,7 @@ def test_resume_in_new_process_same_and_other_world(mix):
         assert all(digest[i] == d for i, _, d in got)  # augmented exactly as an uninterrupted run
 
 
+@pytest.mark.slow
 def test_dataloader_spawn_workers_and_consumed(mix):
     path, frames, _ = mix
     ds = TripletStream(path, seed=4, augment=True, batch_size=3)
@@ -386,6 +388,7 @@ def _ddp_rank(rank: int, world: int, path: str, init: str, out: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_processes(mix, tmp_path):
     path, frames, _ = mix
     out = tmp_path / "ranks.json"
@@ -402,7 +405,7 @@ def test_ddp_two_processes(mix, tmp_path):
 @pytest.mark.parametrize("codecs, native", [
     ([BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"), Crc32cCodec()], True),  # pipeline/mix/'s
     ([], True),  # uncompressed, no checksum
-    ([GzipCodec(level=1), Crc32cCodec()], False),  # not a chain pipeline/shards.py decodes: read through Zarr
+    ([GzipCodec(level=1), Crc32cCodec()], False),  # not a chain pipeline/storage/shards.py decodes: read through Zarr
 ])
 def test_every_codec_chain_streams_the_stored_frames(tmp_path, codecs, native):
     rng = np.random.default_rng(3)
@@ -436,7 +439,7 @@ def test_corrupt_shard_names_shard_and_row(mix, tmp_path, damage):
             f.write(bytes(200))
     else:
         shard.unlink()
-    with pytest.raises(ShardError, match=r"rgb/c/2/0/0/0/0: shard 2 \(rows 8-11\) .* reading row (8|9|10|11)"):
+    with pytest.raises(ShardError, match=r"rgb/c/2/0/0/0/0: shard 2 \(rows 8-11\): row (8|9|10|11) cannot be read: the file"):
         list(TripletStream(bad, shuffle=False))
 
 
@@ -447,6 +450,7 @@ def test_missing_K_chunk_is_an_error(mix, tmp_path):
         list(TripletStream(bad, shuffle=False))
 
 
+@pytest.mark.slow
 def test_corrupt_shard_in_worker_raises(mix, tmp_path):
     bad = copy_of(mix, tmp_path)
     os.truncate(bad / "triplets.zarr" / "rgb" / "c" / "0" / "0" / "0" / "0" / "0", 100)
@@ -469,8 +473,8 @@ def tum_mix(tum_store, tmp_path_factory):
 
 
 def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
-    from simvodis_data.pipeline.store import read_depth
-    from simvodis_data.pipeline.warp import photometric_error, warp_into
+    from simvodis_data.pipeline.storage.store import read_depth
+    from simvodis_data.pipeline.cli.warp import photometric_error, warp_into
 
     manifest = pq.read_table(tum_mix / "manifest.parquet").to_pandas()
     store = zarr.open_group(str(tum_store / "store.zarr"), mode="r")
@@ -508,6 +512,7 @@ def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
     assert sorted(rows) == manifest["index"].tolist()
 
 
+@pytest.mark.slow
 def test_stream_from_s3(mix, s3):
     path, frames, K = mix
     fs, options = s3
@@ -520,7 +525,7 @@ def test_stream_from_s3(mix, s3):
             rows += [] if s["pad"] else [i]
     assert sorted(rows) == list(range(len(frames)))
     fs.rm("stream/mix/triplets.zarr/rgb/c/3/0/0/0/0")
-    with pytest.raises(ShardError, match=r"shard 3 \(rows 12-15\) is missing"):
+    with pytest.raises(ShardError, match=r"shard 3 \(rows 12-15\): row \d+ cannot be read: the file is missing"):
         list(TripletStream("s3://stream/mix", shuffle=False, storage_options=options))
 
 
@@ -552,7 +557,7 @@ def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, 
 HUGE = textwrap.dedent("""
     import json, sys, time
     from simvodis_data.pipeline.errors import InputError
-    from simvodis_data.pipeline.stream import TripletStream
+    from simvodis_data.pipeline.stream.loader import TripletStream
 
     def peak():  # this process's own high-water mark (ru_maxrss would carry the parent's over exec)
         line = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))

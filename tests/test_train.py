@@ -38,6 +38,7 @@ def _trainable(run_dir):
     return {k: v for k, v in state["model"].items() if k.startswith(("pose.", "depth."))}, state
 
 
+@pytest.mark.slow
 def test_short_run_lowers_photometric_loss_and_writes_outputs(tmp_path):
     batch = _batches(1, batch_size=2)
     result = train(_config(tmp_path, epochs=1), lambda epoch, state: batch * 8,
@@ -113,6 +114,7 @@ def uninterrupted(tmp_path_factory):
     return _trainable(run)[0]
 
 
+@pytest.mark.slow
 def test_resume_after_max_steps_matches_uninterrupted(tmp_path, uninterrupted):
     cfg = dict(epochs=2, lr_step=1)
     train(_config(tmp_path, max_steps=2, **cfg), lambda e, s: _batches(3))
@@ -125,6 +127,7 @@ def test_resume_after_max_steps_matches_uninterrupted(tmp_path, uninterrupted):
         assert torch.equal(v, params[k]), k
 
 
+@pytest.mark.slow
 def test_resume_after_keyboard_interrupt_uses_stream_state(tmp_path, uninterrupted):
     cfg = dict(epochs=2, lr_step=1)
     stream = _Stream(_batches(3), interrupt_at=1)
@@ -157,6 +160,7 @@ def _ddp_worker(rank, world, port, run_dir, out_dir):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_keep_params_identical(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

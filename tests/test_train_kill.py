@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+pytestmark = pytest.mark.slow  # a kill harness (the two-minute tier is `-m "not slow"`)
 import torch
 
 from test_stream import random_mix
@@ -103,7 +105,7 @@ elif point != "none":  # "step": killed before step `count`; "sigterm": its proc
         return train_step(self, batch)
     T._Run.train_step = patched
 
-from simvodis_data.pipeline.cli import main
+from simvodis_data.pipeline.cli.main import main
 sys.argv = ["simvodis-data"] + sys.argv[3:]
 main()
 '''

@@ -23,6 +23,8 @@ from simvodis_data.pipeline.errors import InputError
 from test_stream import random_mix
 from test_train import H, W, _batches, _config, _metrics, _trainable
 
+pytestmark = pytest.mark.slow  # trains and resumes runs (the two-minute tier is `-m "not slow"`)
+
 
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
@@ -293,7 +295,7 @@ def test_a_damaged_shard_during_train_is_one_line(mix32, tmp_path, workers):
     shard = bad / "triplets.zarr" / "rgb" / "c" / "1" / "0" / "0" / "0" / "0"
     os.truncate(shard, 100)
     res = cli("train", "--mix", bad, "--out", tmp_path / "run", "--workers", workers, *TRAIN)
-    _one_error_line(res, f"{shard}: shard 1 (rows 4-7)", "reading row")
+    _one_error_line(res, f"{shard}: shard 1 (rows 4-7): row", "cannot be read")
 
 
 @pytest.mark.parametrize("damage", ["{not json", '{"mix": "m"}', "[1, 2]", None])

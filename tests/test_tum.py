@@ -15,8 +15,8 @@ import zarr
 
 from simvodis_data.adapters import tum
 from simvodis_data.adapters.base import InputError
-from simvodis_data.pipeline.ingest import IngestOptions, StoreExistsError, ingest
-from simvodis_data.pipeline.warp import triplet_error
+from simvodis_data.pipeline.ingest.run import IngestOptions, StoreExistsError, ingest
+from simvodis_data.pipeline.cli.warp import triplet_error
 
 SEQ = "rgbd_dataset_freiburg1_gen"
 
@@ -88,7 +88,7 @@ def test_manifests_and_attributes(tum_store, tum_sequence):
 
 def test_static_triplets_dropped(tmp_path):
     """A camera that does not move gives no triplets: not a success (issue 16), and the error says why."""
-    from simvodis_data.pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.fixtures.tum import write_tum
 
     seq = write_tum(tmp_path / "raw", frames=12, freiburg=3, name="still")
     gt = seq / "groundtruth.txt"
@@ -344,7 +344,7 @@ def test_cli_ingest_and_inspect(tum_sequence, tmp_path):
 
 def test_ingest_tables_without_pandas(tum_sequence, tmp_path):
     """Importing pandas (which pa.array and pq.read_table do) cost every ingest 0.3 s of its serial end."""
-    code = ("import sys; from simvodis_data.pipeline.ingest import IngestOptions, ingest; "
+    code = ("import sys; from simvodis_data.pipeline.ingest.run import IngestOptions, ingest; "
             f"ingest('tum', [{str(tum_sequence)!r}], {str(tmp_path)!r}, IngestOptions(size=(416, 128), triplet_dt=0.1), "
             "progress=False); print('pandas' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -356,7 +356,7 @@ def test_ingest_tables_without_pandas(tum_sequence, tmp_path):
 
 
 def test_ingest_table_columns_round_trip():
-    from simvodis_data.pipeline.ingest import _table
+    from simvodis_data.pipeline.ingest.run import _table
 
     t = _table({"s": ["a", "", "é/ü"], "i": np.array([1, -2, 3]), "f": np.arange(6.0)[::2]})
     assert t.column("s").to_pylist() == ["a", "", "é/ü"] and t.column("i").to_pylist() == [1, -2, 3]

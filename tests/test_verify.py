@@ -14,10 +14,10 @@ from zarr.codecs import Crc32cCodec, ShardingCodec
 
 import synthetic_sources as synth
 from conftest import cli
-from simvodis_data.pipeline import shards, verify
+from simvodis_data.pipeline.storage import checked, shards, verify
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.mix import mix
-from simvodis_data.pipeline.stream import TripletStream
+from simvodis_data.pipeline.stream.loader import TripletStream
 
 MIX_ARGS = ["--scheduler", "threads", "--workers", "1", "--shard-triplets", "8", "--size", "32x16", "--quiet"]
 
@@ -90,7 +90,7 @@ def test_verify_names_extra_files_and_a_replaced_shard(tum_store, tmp_path):
     extra.write_bytes(b"x")
     arr = zarr.open_array(str(rgb_dir), mode="r")
     lay = shards.layout(arr)
-    frames = verify.Array(arr, str(rgb_dir)).shard(0)
+    frames = checked.Reader(str(rgb_dir), arr=arr).shard(0)
     shards.write_shard(shards.location.fs_of(str(rgb_dir))[0], str(rgb_dir), lay, 0, frames[::-1].copy())  # whole, other order
     res, problems = verify_cli(store)
     assert res.exit_code == 2
@@ -139,9 +139,9 @@ def test_mix_verify_and_plain_mix_refuse_a_damaged_source(sources, tmp_path, how
 
 
 def test_store_read_paths_never_return_zeros_for_a_missing_shard(tum_store, tmp_path):
-    from simvodis_data.pipeline.infer_source import open_source
-    from simvodis_data.pipeline.inspect import preview
-    from simvodis_data.pipeline.store import read_depth
+    from simvodis_data.pipeline.infer.source import open_source
+    from simvodis_data.pipeline.cli.inspect import preview
+    from simvodis_data.pipeline.storage.store import read_depth
 
     store = tmp_path / "tum"
     shutil.copytree(tum_store, store)

@@ -20,12 +20,12 @@ from simvodis_data.adapters import folder as folder_adapter
 from simvodis_data.adapters import video as video_adapter
 from simvodis_data.adapters.base import InputError
 from simvodis_data.adapters.recording import read_calibration, user_camera
-from simvodis_data.pipeline import motion
-from simvodis_data.pipeline.cli import app
-from simvodis_data.pipeline.ingest import IngestOptions, ingest
-from simvodis_data.pipeline.scenegen.render import render
-from simvodis_data.pipeline.scenegen.video import T0, make_clip, write_folder, write_video
-from simvodis_data.pipeline.triplets import select_triplets
+from simvodis_data.pipeline.ingest import motion
+from simvodis_data.pipeline.cli.main import app
+from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+from simvodis_data.pipeline.fixtures.render import render
+from simvodis_data.pipeline.fixtures.video import T0, make_clip, write_folder, write_video
+from simvodis_data.pipeline.ingest.triplets import select_triplets
 
 SEGMENTS = [("move", 1.2), ("stop", 2.0), ("move", 1.2), ("freeze", 1.5), ("move", 1.2)]
 SIZE = (192, 96)  # stored: the 256x192 frames are centre-cropped to 256x128, then resized by 0.75
@@ -466,7 +466,7 @@ def test_several_videos_are_several_sequences(clip_files, tmp_path):
 @pytest.mark.parametrize("cut", ["empty", "no_moov", "moov_cut"])
 def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut):
     """In a real process (FFmpeg writes to the C-level stderr): exactly our line, saying why."""
-    from simvodis_data.pipeline.scenegen.hostile import measure_ingest
+    from simvodis_data.pipeline.fixtures.hostile import measure_ingest
 
     data = clip_files["video"].read_bytes()
     boxes, _ = video_adapter.top_level_boxes(clip_files["video"])

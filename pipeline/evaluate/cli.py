@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from simvodis_data.pipeline.errors import InputError, UsageError
+from ..errors import InputError, UsageError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
@@ -23,7 +23,7 @@ def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, dev
     given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
     if given != 1:
         raise UsageError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
-    from simvodis_data.pipeline.evaluate.predict import Predictor  # after the check: it imports torch
+    from .predict import Predictor  # after the check: it imports torch
 
     return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
 
@@ -55,7 +55,7 @@ def depth(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
-    from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth, format_result
+    from .depth import DepthOptions, evaluate_depth, format_result
 
     try:
         predictor = _predictor(run, checkpoint, predictions, device, batch_size)
@@ -100,7 +100,7 @@ def pose(
 ) -> None:
     """Snippet ATE (monodepth2's protocol) with APE/RPE of the whole predicted trajectories: KITTI odometry, TUM
     RGB-D or 7-Scenes."""
-    from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose, format_pose
+    from .pose import PoseOptions, evaluate_pose, format_pose
 
     try:
         predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
@@ -157,7 +157,7 @@ def trajectory(
 ) -> None:
     """APE and RPE of a trajectory against ground truth, with evo's definitions (docs/EVAL.md maps every option
     to evo's); for KITTI files also the KITTI odometry benchmark's segment errors."""
-    from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from .pose import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:
         if format is not None and format not in ("tum", "kitti"):
@@ -186,8 +186,8 @@ def table(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
-    from simvodis_data.pipeline.evaluate.depth import DepthOptions
-    from simvodis_data.pipeline.evaluate.table import heterogeneity_table, markdown, parse_runs
+    from .depth import DepthOptions
+    from .table import heterogeneity_table, markdown, parse_runs
 
     try:
         runs = parse_runs(run)

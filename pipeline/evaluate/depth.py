@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from simvodis_data.pipeline.errors import InputError, UsageError
-from simvodis_data.pipeline.evaluate import metrics, report, resample, splits
+from ..errors import InputError, UsageError
+from . import metrics, report, resample, splits
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
-    from simvodis_data.pipeline.evaluate.predict import Predictor
+    from .predict import Predictor
 
 COLUMNS = ["row", "entry", "sequence", "frame", "status", "valid_pixels", "outside_view", *metrics.METRICS, "ratio"]
 MAX_NPY_BYTES = 64 << 30

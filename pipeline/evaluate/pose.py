@@ -1,7 +1,7 @@
 """`simvodis-data eval pose` (KITTI odometry, monodepth2's snippet ATE, plus APE/RPE of whole sequences) and
 `simvodis-data eval trajectory` (evo's APE and RPE between two trajectory files).
 
-Steps are T_{k+1<-k} (pipeline/trajectory.py): the network's centre->next pose of the triplet centred at k, and
+Steps are T_{k+1<-k} (pipeline/evaluate/trajectory.py): the network's centre->next pose of the triplet centred at k, and
 monodepth2's "local pose" inv(inv(G_k) G_{k+1}) of ground-truth camera-to-world poses G.
 """
 from __future__ import annotations
@@ -16,15 +16,16 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
-from simvodis_data import manifests
-from simvodis_data.pipeline import trajectory, verify
-from simvodis_data.pipeline.errors import InputError, UsageError
-from simvodis_data.pipeline.evaluate import kitti_segments, report
-from simvodis_data.pipeline.evaluate import trajectory_error as te
-from simvodis_data.pipeline.evaluate.depth import read_npy
+from ... import manifests
+from . import trajectory
+from ..storage import checked
+from ..errors import InputError, UsageError
+from . import kitti_segments, report
+from . import trajectory_error as te
+from .depth import read_npy
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
-    from simvodis_data.pipeline.evaluate.predict import Predictor
+    from .predict import Predictor
 
 DATASET = "kitti-odometry"
 SNIPPET_COLUMNS = ["sequence", "start", "frames", "ate", "scale"]
@@ -288,7 +289,7 @@ def _steps_found(store: Path, seq: str, listed: list[int], where: dict[int, int]
 def _ground_truth(store: Path, group, name: str, frames: list[int]) -> np.ndarray:
     if "pose" not in group:
         raise InputError(store / "store.zarr" / name, "no ground-truth poses in this sequence")
-    return verify.read(group, "pose", np.asarray(frames))
+    return checked.read(group, "pose", np.asarray(frames))
 
 
 def _kitti_plan(store: Path, root, seq: str, partial: bool) -> tuple[_Plan, int]:
@@ -386,7 +387,7 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
         if plan.given is not None:
             pred_steps = plan.given
         else:
-            prev, nxt = predictor.triplet_poses(lambda i: verify.read(group, "rgb", plan.frames[i]), len(plan.frames),
+            prev, nxt = predictor.triplet_poses(lambda i: checked.read(group, "rgb", plan.frames[i]), len(plan.frames),
                                                 options.progress)
             pred_steps = trajectory.steps_from_triplets(prev, nxt)
         results[plan.name], rows, trajectories = score_sequence(plan.name, pred_steps, plan.truth, options.snippet,

@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from simvodis_data.model.checkpoint import Trained, find_checkpoint, load_trained
-from simvodis_data.model.train import pick_device
-from simvodis_data.pipeline.errors import UsageError
+from ...model.checkpoint import Trained, find_checkpoint, load_trained
+from ...model.train import pick_device
+from ..errors import UsageError
 
 
 class Predictor:

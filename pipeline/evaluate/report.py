@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from simvodis_data.pipeline import durable, pictures
-from simvodis_data.pipeline.errors import UsageError
+from .. import durable, pictures
+from ..errors import UsageError
 
 METRICS_FILE = "metrics.json"
 PANEL_WIDTH = 640

@@ -60,7 +60,7 @@ def theirs_to_native(pred: np.ndarray, view: View) -> np.ndarray:
 
 @lru_cache(maxsize=8)
 def _undistort_maps(K: tuple, dist: tuple, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    # The store's own undistortion (pipeline/normalize.py): onto the same K
+    # The store's own undistortion (pipeline/ingest/normalize.py): onto the same K
     K = np.array(K, np.float64)
     return cv2.initUndistortRectifyMap(K, np.array(dist, np.float64), None, K, size, cv2.CV_32FC1)
 

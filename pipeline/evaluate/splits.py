@@ -13,10 +13,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
-from simvodis_data import manifests
-from simvodis_data.pipeline import verify
-from simvodis_data.pipeline.errors import InputError, UsageError
-from simvodis_data.pipeline.store import read_depth
+from ... import manifests
+from ..storage import checked
+from ..errors import InputError, UsageError
+from ..storage.store import read_depth
 
 SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")
 MAKE3D_TEST = 134  # Test134
@@ -197,7 +197,7 @@ class Store:
         return self._groups[sequence]
 
     def rgb(self, frame: Frame) -> np.ndarray:
-        return verify.read(self.group(frame.sequence), "rgb", frame.index)
+        return checked.read(self.group(frame.sequence), "rgb", frame.index)
 
     def truth(self, frame: Frame) -> np.ndarray:
         """Ground truth of the frame in metres (0 = unknown), on its own grid."""

@@ -7,11 +7,11 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from simvodis_data.pipeline import durable
-from simvodis_data.pipeline.evaluate import report
-from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
-from simvodis_data.pipeline.evaluate.predict import Predictor
-from simvodis_data.pipeline.errors import UsageError
+from .. import durable
+from . import report
+from .depth import DepthOptions, evaluate_depth
+from .predict import Predictor
+from ..errors import UsageError
 
 COLUMNS = (("KITTI", "eigen", "outdoor"), ("Make3D", "make3d", "outdoor"), ("RGB-D", "tum", "indoor"),
            ("7-Scenes", "7scenes", "indoor"))

@@ -7,21 +7,19 @@ The rooms, in the order a mix runs through them:
 - plan.py: selecting, checking, weighting and ordering the triplets (a Dask dataframe job);
 - frames.py: reading a shard's source frames; shard.py: the task that builds one output shard;
 - materialize.py: the output folder, one task per output shard, then mix.json;
-- folder.py: the mix folder's names and its mix.json, shared with the stream and `inspect`.
+- recipes.py: the shipped variants and recipe files, with their weights.
+The mix folder's names and mix.json are storage's (pipeline/storage/mix_folder.py), shared with the stream.
 
 Paths may be fsspec URLs (s3://...), opened with `storage_options`.
 """
-import importlib
+from .. import lazy
 
-# Loaded on first use: the stream reads mix.json through folder.py and needs none of planning's pandas and Dask.
-_WHERE = {"FORMAT_VERSION": "folder", "MANIFEST_COLUMNS": "folder", "read_mix_json": "folder",
+# Loaded on first use: importing one room needs none of planning's pandas and Dask.
+_WHERE = {"FORMAT_VERSION": ".storage.mix_folder", "MANIFEST_COLUMNS": ".storage.mix_folder",
+          "read_mix_json": ".storage.mix_folder",
           "LeakageError": "guard", "ShardTask": "shard", "mix": "materialize", "SPLITS": "plan",
           "MixPlan": "plan", "plan_mix": "plan", "SourceArray": "sources", "SourceInfo": "sources",
           "open_source": "sources"}
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+__getattr__ = lazy.names_from(__name__, _WHERE)

@@ -6,9 +6,9 @@ pipeline/mix/sources.py reads both. The guard knows no dataset's names.
 """
 from __future__ import annotations
 
-from simvodis_data.pipeline.errors import InputError
-from simvodis_data.pipeline.mix.sources import SourceInfo
-from simvodis_data.pipeline.recipes import Recipe
+from ..errors import InputError
+from .sources import SourceInfo
+from .recipes import Recipe
 
 
 class LeakageError(InputError, ValueError):

@@ -18,15 +18,16 @@ import pyarrow.parquet as pq
 import zarr
 from tqdm import tqdm
 
-from simvodis_data.pipeline import contents, durable, location, lock, shards, verify
-from simvodis_data.pipeline.cluster import dask_client_soon, run_tasks
-from simvodis_data.pipeline.errors import ExistingOutput, UsageError
-from simvodis_data.pipeline.location import Folder
-from simvodis_data.pipeline.mix.folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
-from simvodis_data.pipeline.mix.plan import MixPlan, as_recipe, plan_mix
-from simvodis_data.pipeline.mix.shard import ShardTask, shard_task
-from simvodis_data.pipeline.mix.sources import sha
-from simvodis_data.pipeline.recipes import Recipe
+from ..storage import contents, location, lock, shards, verify
+from .. import durable
+from ..cluster import dask_client_soon, run_tasks
+from ..errors import ExistingOutput, UsageError
+from ..storage.location import Folder
+from ..storage.mix_folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
+from .plan import MixPlan, as_recipe, plan_mix
+from .shard import ShardTask, shard_task
+from .sources import sha
+from .recipes import Recipe
 
 
 @lock.exclusive("mix", lambda a: Folder(a["out"], a["storage_options"]))

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from simvodis_data.pipeline import location
-from simvodis_data.pipeline.errors import InputError, MissingInput, UsageError
-from simvodis_data.pipeline.mix import guard, order
-from simvodis_data.pipeline.mix.folder import MAX_TRIPLETS
-from simvodis_data.pipeline.mix.sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
-from simvodis_data.pipeline.normalize import make_plan, transform_K
-from simvodis_data.pipeline.recipes import RECIPES, Recipe, load_recipe, target_counts, variant
+from ..storage import location
+from ..errors import InputError, MissingInput, UsageError
+from . import guard, order
+from ..storage.mix_folder import MAX_TRIPLETS
+from .sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
+from ..ingest.normalize import make_plan, transform_K
+from .recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
 SPLITS = ("train", "val")
 VAL_HINT = ("; val frames are those a split list in manifests/splits/ names val (KITTI's eigen_zhou, SimVODIS's TUM "

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
-from simvodis_data.pipeline import contents, location, shards
-from simvodis_data.pipeline.location import Folder
-from simvodis_data.pipeline.mix.frames import source_frames
-from simvodis_data.pipeline.mix.sources import SourceArray, sha
+from ..storage import contents, location, shards
+from ..storage.location import Folder
+from .frames import source_frames
+from .sources import SourceArray, sha
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from zarr.core.metadata import ArrayV3Metadata
 
-from simvodis_data.pipeline import contents, location, shards
-from simvodis_data.pipeline.errors import InputError, MissingInput
+from ..storage import contents, location, shards
+from ..errors import InputError, MissingInput
 
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 SCENE_KEYS = ("test_scene", "test_scene_reason", "derived_from")  # ingest.json, per sequence (docs/FORMAT.md)
@@ -100,11 +100,11 @@ class SourceArray:
     name: str
     frames: int
     size: tuple[int, int]  # (W, H)
-    layout: shards.Layout | None  # None: not a layout pipeline/shards.py reads (read through Zarr)
+    layout: shards.Layout | None  # None: not a layout pipeline/storage/shards.py reads (read through Zarr)
 
 
 def layout_of(rgb: dict, group_url: str) -> shards.Layout | None:
-    """The shard layout of a source rgb array from its zarr.json; None for one pipeline/shards.py does not read."""
+    """The shard layout of a source rgb array from its zarr.json; None for one pipeline/storage/shards.py does not read."""
     try:
         return shards.layout(ArrayV3Metadata.from_dict(rgb), location.join(group_url, "rgb"))
     except shards.NotNative:

@@ -1,0 +1,11 @@
+"""The command line and its glue: `simvodis-data` and `python -m simvodis_data.pipeline.cli`.
+
+main.py      the commands (typer); each imports its stage only when it runs, so --help stays fast
+ingest.py    `ingest DATASET`, one command per adapter with the adapter's own options
+training.py  `train`: a mix streamed into the trainer, the run folder's run.json
+inspect.py   `inspect`: the table and preview.png; qa_page.py and warp.py: `inspect --html`
+demo.py      `demo`: the whole pipeline on a generated sequence
+"""
+from .main import main
+
+__all__ = ["main"]
