@@ -72,3 +72,12 @@ def assert_cli_fails(args, where: str, what: str, store: Path) -> None:
     assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
     assert where in lines[0] and what in lines[0], lines[0]
     assert not (store / "ingest.json").exists()
+
+
+def shifted(dx: float):
+    """A camera-to-world pose moved dx metres along x (the adapters' ground-truth tests)."""
+    import numpy as np
+
+    T = np.eye(4)
+    T[0, 3] = dx
+    return T

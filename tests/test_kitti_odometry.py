@@ -22,6 +22,7 @@ from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 from simvodis_data.pipeline.fixtures import kitti as gen
 from simvodis_data.pipeline.fixtures.render import outdoor_path, render
 from simvodis_data.pipeline.cli.warp import warp_into
+from conftest import shifted
 
 SIZE, FRAMES = (640, 194), 8  # about half of odometry 00's 1241x376
 STORED = (640, 192)  # a 1-row crop, no resampling
@@ -40,12 +41,6 @@ def median_error(centre: np.ndarray, warped: np.ndarray, valid: np.ndarray) -> f
     """Median absolute grey-level difference over the pixels with a valid projection."""
     assert valid.mean() > 0.6
     return float(np.median(np.abs(centre.astype(np.float32) - warped).mean(axis=-1)[valid]))
-
-
-def shifted(dx: float) -> np.ndarray:
-    T = np.eye(4)
-    T[0, 3] = dx
-    return T
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli
+from conftest import assert_cli_fails, cli, shifted
 
 from simvodis_data.adapters import scannet
 from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
@@ -42,12 +42,6 @@ def scannet_store(scannet_root, tmp_path_factory):
     assert res.exit_code == 0, res.stderr
     assert "12 frames" in res.stdout
     return out / "scannet"
-
-
-def shifted(dx: float) -> np.ndarray:
-    T = np.eye(4)
-    T[0, 3] = dx
-    return T
 
 
 def test_cli_store_layout(scannet_store):

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli
+from conftest import assert_cli_fails, cli, shifted
 
 from simvodis_data.adapters import sevenscenes
 from simvodis_data.pipeline.fixtures.sevenscenes import format_number, write_7scenes
@@ -32,12 +32,6 @@ def sevenscenes_store(sevenscenes_root, tmp_path_factory):
               "--quiet")
     assert res.exit_code == 0, res.stderr
     return out / "7scenes"
-
-
-def shifted(dx: float) -> np.ndarray:
-    T = np.eye(4)
-    T[0, 3] = dx
-    return T
 
 
 def test_cli_splits_by_sequence(sevenscenes_store):

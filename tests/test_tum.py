@@ -17,14 +17,9 @@ from simvodis_data.adapters import tum
 from simvodis_data.adapters.base import InputError
 from simvodis_data.pipeline.ingest.run import IngestOptions, StoreExistsError, ingest
 from simvodis_data.pipeline.cli.warp import triplet_error
+from conftest import shifted
 
 SEQ = "rgbd_dataset_freiburg1_gen"
-
-
-def shifted(dx: float) -> np.ndarray:
-    T = np.eye(4)
-    T[0, 3] = dx
-    return T
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
