@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -135,14 +136,27 @@ def load_init(model: SimVODIS, path: str | Path) -> None:
 
 
 def _read(path: Path, mmap: bool = False) -> dict:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-    except Exception as exc:  # torch reports unpickling, truncation and zip errors with many types
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(path, f"not a loadable SimVODIS checkpoint ({first[:160]})") from None
+    # torch warns (4 lines) about a raw pickle's protocol before refusing it: held back, so a refusal is our one
+    # line; a file that loads gets its warnings back
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+        except Exception as exc:  # torch reports unpickling, truncation and zip errors with many types
+            raise InputError(path, f"not a loadable SimVODIS checkpoint ({_why(exc)})") from None
+    for w in seen:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise InputError(path, "not a SimVODIS checkpoint (no model weights and config)")
     return state
+
+
+def _why(exc: Exception) -> str:
+    """torch's reason in a few words: its weights-only refusal is a paragraph about torch versions."""
+    text = str(exc).strip()
+    if "Weights only load failed" in text:
+        return "it holds pickled objects, not only tensors: refused, loading them could run code"
+    return (text.splitlines()[0] if text else type(exc).__name__)[:160]
 
 
 def _config(path: Path, state: dict) -> TrainConfig:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import pickle
 import shutil
+import warnings
 
 import pytest
 import torch
@@ -48,6 +49,17 @@ def test_refusals_name_the_file(run, tmp_path):
     torch.save(state, tmp_path / "other.pt")
     with pytest.raises(InputError, match="another model config"):
         load_trained(tmp_path / "other.pt")
+
+
+def test_a_raw_pickle_is_refused_in_one_line_without_torchs_warning(tmp_path):
+    raw = tmp_path / "raw.pt"
+    raw.write_bytes(pickle.dumps({"model": {}, "config": {}}, protocol=4))  # not torch's format: torch warns
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(InputError, match="raw.pt: not a loadable SimVODIS checkpoint") as refused:
+            load_trained(raw)
+    assert [str(w.message) for w in seen] == []
+    assert "\n" not in str(refused.value) and "PyTorch 2.6" not in str(refused.value)
 
 
 def test_a_checkpoint_must_be_of_its_runs_model(run, tmp_path):
