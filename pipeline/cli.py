@@ -204,6 +204,12 @@ def train(
     no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
     no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
     no_ssim: bool = typer.Option(False, "--no-ssim", help="Ablation: L1 only."),
+    mask_out_of_view: bool = typer.Option(False, "--mask-out-of-view", help="Leave pixels that project outside a source "
+                                          "out of the photometric loss (not in the paper; helps a network trained from "
+                                          "random weights: RESULTS.md \"Learning\")."),
+    min_depth: float = typer.Option(0.1, min=1e-3, help="Nearest depth the network can predict (metres, up to scale)."),
+    max_depth: float = typer.Option(100.0, min=1e-2, help="Farthest depth the network can predict (metres, up to scale)."),
+    smoothness_weight: float = typer.Option(1e-3, min=0.0, help="Weight of the edge-aware disparity smoothness."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL mixes."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -227,12 +233,16 @@ def train(
             kernels = tuple(int(k) for k in pose_kernels.split(","))
             if len(kernels) != 4:
                 raise UsageError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
+            if min_depth >= max_depth:
+                raise UsageError(f"--min-depth {min_depth:g} must be below --max-depth {max_depth:g}")
             mix_path, val_path, config = mix, val_mix, TrainConfig(
                 run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
-                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
+                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim,
+                mask_out_of_view=mask_out_of_view, min_depth=min_depth, max_depth=max_depth,
+                smoothness_weight=smoothness_weight, progress=not quiet)
             # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
             config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
         result = train_from_mix(mix_path, config, val_path, workers=workers,

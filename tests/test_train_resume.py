@@ -20,6 +20,7 @@ from simvodis_data.model.checkpoint import find_checkpoint
 from simvodis_data.model.network import SimVODIS
 from simvodis_data.model.train import Stopped, drop_padding, loss_for_batch, train
 from simvodis_data.pipeline.errors import InputError
+from simvodis_data.pipeline.training import load_run
 from test_stream import random_mix
 from test_train import H, W, _batches, _config, _metrics, _trainable
 
@@ -302,3 +303,19 @@ def test_resume_with_a_damaged_or_missing_run_file_is_one_line(tmp_path, damage)
         (tmp_path / "run.json").write_text(damage)
     res = cli("train", "--resume", tmp_path)
     _one_error_line(res, str(tmp_path / "run.json"), "no such run" if damage is None else "unreadable run file")
+
+
+def test_loss_options_reach_the_run_and_survive_resume(mix32, tmp_path):
+    res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--workers", "0", "--max-steps", "1",
+              "--mask-out-of-view", "--max-depth", "10", "--smoothness-weight", "0.01", *TRAIN)
+    assert res.exit_code == 0, res.output
+    config = json.loads((tmp_path / "run" / "run.json").read_text())["config"]
+    assert (config["mask_out_of_view"], config["max_depth"], config["smoothness_weight"]) == (True, 10.0, 0.01)
+    _, _, _, resumed = load_run(tmp_path / "run")
+    assert resumed.loss_config().mask_out_of_view and resumed.model_config().max_depth == 10.0
+
+
+def test_min_depth_above_max_depth_is_one_line(mix32, tmp_path):
+    res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--min-depth", "20", "--max-depth", "10", *TRAIN)
+    _one_error_line(res, "--min-depth 20 must be below --max-depth 10")
+    assert not (tmp_path / "run").exists()
