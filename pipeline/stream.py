@@ -23,6 +23,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from simvodis_data.pipeline import augment as augmentation
 from simvodis_data.pipeline import contents, location, shards, verify
+from simvodis_data.pipeline import stream_workers
 from simvodis_data.pipeline.mix.folder import mix_url, read_mix_json
 from simvodis_data.pipeline.errors import InputError, UsageError
 
@@ -105,10 +106,13 @@ class TripletStream(IterableDataset):
         self.start = 0  # global position this epoch resumes from
         self._yielded = 0  # samples yielded by the in-process iterator (num_workers=0)
         self._reader = None
+        # persistent workers read (epoch, start) from here at each iteration (pipeline/stream_workers.py)
+        self._handshake = stream_workers.EpochHandshake()
+        self._loader, self._loader_key = None, None
 
     def __getstate__(self) -> dict:
         # Worker processes open the store themselves: zarr's event loop and thread pools do not cross processes.
-        return {**self.__dict__, "_reader": None}
+        return {**self.__dict__, "_reader": None, "_loader": None}
 
     def __len__(self) -> int:
         return rank_count(self.triplets, self.start, self.world_size, self.drop_last)
@@ -117,6 +121,7 @@ class TripletStream(IterableDataset):
         """Start `epoch` from its beginning, unless it is the epoch a loaded state resumes."""
         if epoch != self.epoch:
             self.epoch, self.start, self._yielded = epoch, 0, 0
+            self._handshake.publish(self.epoch, self.start)
 
     def state_dict(self, consumed: int | None = None) -> dict:
         """Where this epoch stands after each rank consumed `consumed` samples (default: what this process's
@@ -138,12 +143,27 @@ class TripletStream(IterableDataset):
         if not 0 <= state["position"] <= self.triplets:
             raise UsageError(f"state position {state['position']} outside 0..{self.triplets}")
         self.epoch, self.start, self._yielded = int(state["epoch"]), int(state["position"]), 0
+        self._handshake.publish(self.epoch, self.start)
 
     def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
-        """A DataLoader with this stream's batch size (which resuming relies on) and spawned workers."""
+        """A DataLoader with this stream's batch size (which resuming relies on) and spawned workers that live
+        across epochs. Called again with the same arguments it returns the same DataLoader, so a trainer that
+        asks for a loader every epoch reuses the running workers; `close()` stops them."""
         if num_workers:
             kwargs.setdefault("multiprocessing_context", "spawn")
-        return torch.utils.data.DataLoader(self, batch_size=self.batch_size, num_workers=num_workers, **kwargs)
+            kwargs.setdefault("persistent_workers", True)
+        key = stream_workers.loader_key(num_workers, kwargs)
+        if self._loader is None or key != self._loader_key:
+            self.close()
+            self._loader = torch.utils.data.DataLoader(self, batch_size=self.batch_size, num_workers=num_workers,
+                                                       **kwargs)
+            self._loader_key = key
+        return self._loader
+
+    def close(self) -> None:
+        """Stop the workers of the DataLoader `loader()` made (they also stop with this process)."""
+        stream_workers.shutdown(self._loader)
+        self._loader, self._loader_key = None, None
 
     def _positions(self, worker: int, num_workers: int) -> tuple[np.ndarray, np.ndarray]:
         """(rows, pad) for one worker, in yield order."""
@@ -164,6 +184,8 @@ class TripletStream(IterableDataset):
             import cv2
 
             cv2.setNumThreads(1)  # the workers are the parallelism
+            # A persistent worker's copy still holds the epoch it was started with: take the trainer's.
+            self.epoch, self.start = self._handshake.read()
             yield from self._iter_worker(info.id, info.num_workers)
 
     def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:

@@ -1,0 +1,97 @@
+"""TripletStream's DataLoader workers that live across epochs: they take each epoch's order and each resume
+point from the trainer through the handshake, exactly as fresh workers would, and stay the same processes."""
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+
+from simvodis_data.pipeline.stream import TripletStream
+from test_stream import loader_order, random_mix
+
+
+@pytest.fixture(scope="module")
+def mix(tmp_path_factory):
+    return random_mix(tmp_path_factory.mktemp("mix") / "p", 23, 4)
+
+
+def expected(ds: TripletStream, epoch: int, start: int = 0, workers: int = 2) -> list[int]:
+    """The rows a DataLoader of fresh workers hands out for this epoch (and resume point), in order."""
+    from simvodis_data.pipeline.stream import epoch_order
+
+    order = epoch_order(ds.triplets, ds.shard_triplets, ds.seed, epoch)
+    pos, _ = loader_order(ds.triplets, start, ds.rank, ds.world_size, False, workers, ds.batch_size)
+    return [int(order[p % ds.triplets]) for p in pos]
+
+
+def run(loader, stop: int | None = None) -> tuple[list[int], list[str]]:
+    rows, digests = [], []
+    for k, batch in enumerate(loader):
+        rows += batch["index"].tolist()
+        digests += [hashlib.sha256(f.numpy().tobytes()).hexdigest() for f in batch["frames"]]
+        if stop is not None and k + 1 == stop:
+            break
+    return rows, digests
+
+
+def worker_pids(loader) -> list[int]:
+    return [w.pid for w in loader._iterator._workers]
+
+
+@pytest.mark.slow  # spawned workers import torch: ~10 s on the 2-core machine
+def test_persistent_workers_take_each_epochs_order(mix):
+    path, frames, _ = mix
+    ds = TripletStream(path, seed=3, augment=True, batch_size=3, rank=1, world_size=2)
+    loader = ds.loader(num_workers=2)
+    try:
+        pids = None
+        for epoch in range(3):
+            ds.set_epoch(epoch)
+            assert ds.loader(num_workers=2) is loader  # the trainer's per-epoch call reuses the workers
+            rows, _ = run(loader)
+            assert rows == expected(ds, epoch), epoch
+            pids = pids or worker_pids(loader)
+            assert worker_pids(loader) == pids  # the same processes: no restart
+    finally:
+        ds.close()
+
+
+@pytest.mark.slow
+def test_resume_mid_epoch_with_persistent_workers_is_exact(mix):
+    path, frames, _ = mix
+    fresh = TripletStream(path, seed=8, augment=True, batch_size=3)
+    fresh.set_epoch(1)
+    whole_rows, whole_digests = run(fresh.loader(num_workers=2, persistent_workers=False))
+    digest = dict(zip(whole_rows, whole_digests))
+
+    ds = TripletStream(path, seed=8, augment=True, batch_size=3)
+    loader = ds.loader(num_workers=2)
+    try:
+        run(loader)  # epoch 0 whole: the workers are up and have iterated once
+        ds.set_epoch(1)
+        first, _ = run(loader, stop=2)  # interrupted after 2 batches
+        state = ds.state_dict(consumed=6)
+        ds.set_epoch(5)  # the trainer's loop moves on, then a checkpoint is loaded
+        ds.load_state_dict(state)
+        ds.set_epoch(1)
+        rest, rest_digests = run(loader)
+        assert first + rest == whole_rows  # the same order as an uninterrupted epoch, every row once
+        assert all(digest[r] == d for r, d in zip(rest, rest_digests))  # augmented as uninterrupted
+        ds.set_epoch(2)
+        assert run(loader)[0] == expected(ds, 2)  # and the next epoch starts from its beginning
+    finally:
+        ds.close()
+
+
+@pytest.mark.slow
+def test_workers_after_the_parent_opened_the_store(mix):
+    path, frames, _ = mix
+    ds = TripletStream(path, seed=1, batch_size=4)
+    in_process = [int(s["index"]) for s in ds]  # opens the store (zarr's loop, fsspec) in this process
+    try:
+        rows, _ = run(ds.loader(num_workers=2))
+        assert rows == in_process
+        ds.close()
+        assert ds._loader is None
+    finally:
+        ds.close()
