@@ -100,18 +100,6 @@ def _reprojection(source: torch.Tensor, target: torch.Tensor, depth: torch.Tenso
     return torch.where(valid, error, torch.full_like(error, OUT_OF_VIEW_ERROR))
 
 
-def _identity_in_view(identity: torch.Tensor | None, reproj: torch.Tensor, cfg: LossConfig) -> torch.Tensor | None:
-    """The auto-mask's unwarped errors, kept from winning where no source sees the pixel.
-
-    Otherwise a depth that throws a pixel out of both sources would trade its reprojection error for
-    the (lower) identity error: the network learns to push the borders to the near limit.
-    """
-    if identity is None or not cfg.mask_out_of_view:
-        return identity
-    seen = (reproj < OUT_OF_VIEW_ERROR).any(1, keepdim=True)
-    return torch.where(seen, identity, torch.full_like(identity, OUT_OF_VIEW_ERROR))
-
-
 def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: torch.Tensor,
                    cfg: LossConfig, generator: torch.Generator | None = None
                    ) -> dict[str, torch.Tensor]:
@@ -138,8 +126,8 @@ def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: 
         _, depth = disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)
         reproj = torch.cat([_reprojection(s, target, depth, outputs["T"][:, i], K, inv_K, cfg)
                             for i, s in enumerate(sources)], 1)
-        per_pixel, _ = combine_reprojection(reproj, _identity_in_view(identity, reproj, cfg),
-                                            cfg.min_reprojection, generator)
+        per_pixel, _ = combine_reprojection(reproj, identity, cfg.min_reprojection,
+                                            generator)
         photometric = per_pixel.mean()
         color = F.interpolate(target, disp.shape[-2:], mode="area") if disp.shape[-2:] != (h, w) else target
         smooth = smoothness(disp, color)

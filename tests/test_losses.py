@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from simvodis_data.model.losses import (OUT_OF_VIEW_ERROR, LossConfig, combine_reprojection, compute_losses, photometric_error,
+from simvodis_data.model.losses import (LossConfig, combine_reprojection, compute_losses, photometric_error,
                           smoothness, ssim)
 from simvodis_data.model.geometry import disp_to_depth, warp
 from simvodis_data.model.synthetic import plane_batch
@@ -146,18 +146,3 @@ def test_out_of_view_pixels_pull_neither_depth_nor_pose():
     assert both_out.any()
     assert (disp.grad[both_out] == 0).all()
     assert disp.grad[~both_out].abs().sum() > 0
-
-
-def test_a_pixel_no_source_sees_cannot_escape_to_the_identity_error():
-    # Else the auto-mask rewards a depth that throws the borders out of view (seen in training).
-    batch = plane_batch(1, 24, 48, motion=(0.3, 0.0, 0.0))
-    images = batch["frames"].float() / 255
-    out = _true_outputs(batch, LossConfig())
-    images[:, 2], out["T"][:, 1] = images[:, 0], out["T"][:, 0]
-    _, depth = disp_to_depth(out["disp"][0])
-    _, valid = warp(images[:, 0], depth, out["T"][:, 0], batch["K"], batch["inv_K"], with_valid=True)
-    unseen = (~valid).float().mean()
-    assert unseen > 0
-    cfg = LossConfig(mask_out_of_view=True, smoothness_weight=0.0)
-    masked = compute_losses(images, out, batch["K"], batch["inv_K"], cfg)["photometric"]
-    assert masked >= OUT_OF_VIEW_ERROR * unseen
