@@ -99,12 +99,10 @@ def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor | None = None
 
 
 def warp(source: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
-         inv_K: torch.Tensor, with_valid: bool = False):
+         inv_K: torch.Tensor) -> torch.Tensor:
     """Inverse-warp ``source`` into the target view given the target's depth and T_src_tgt.
 
     Bilinear sampling with border padding; all tensors share the target resolution.
-    ``with_valid`` also returns a (B, 1, H, W) bool mask of target pixels that land inside the
-    source image (in front of it and within the outer pixel centres).
     """
     b, _, h, w = depth.shape
     pix = project(backproject(depth, inv_K), K, T).reshape(b, 2, h, w)
@@ -112,9 +110,5 @@ def warp(source: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Te
     gx = pix[:, 0] / (w - 1) * 2.0 - 1.0
     gy = pix[:, 1] / (h - 1) * 2.0 - 1.0
     grid = torch.stack([gx, gy], dim=-1)
-    warped = F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="border",
-                           align_corners=True)
-    if not with_valid:
-        return warped
-    valid = (gx.abs() <= 1) & (gy.abs() <= 1)
-    return warped, valid[:, None]
+    return F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="border",
+                         align_corners=True)

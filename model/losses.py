@@ -21,9 +21,6 @@ class LossConfig:
     ssim: bool = True
     ssim_weight: float = 0.85
     smoothness_weight: float = 1e-3
-    # Border padding gives pixels that leave the source a copy of its edge, which a far or near
-    # depth can match as well as the true one; masking them stops that pull at the image borders.
-    mask_out_of_view: bool = False
     min_depth: float = 0.1
     max_depth: float = 100.0
 
@@ -86,20 +83,6 @@ def combine_reprojection(reprojection: torch.Tensor, identity: torch.Tensor | No
     return best, idx >= identity.shape[1]
 
 
-OUT_OF_VIEW_ERROR = 10.0  # above any photometric error (at most 1): the other source or the identity wins
-
-
-def _reprojection(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, T: torch.Tensor,
-                  K: torch.Tensor, inv_K: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
-    """Per-pixel error (B, 1, H, W) of ``source`` warped into ``target``."""
-    if not cfg.mask_out_of_view:
-        return photometric_error(warp(source, depth, T, K, inv_K), target, cfg.ssim, cfg.ssim_weight)
-    warped, valid = warp(source, depth, T, K, inv_K, with_valid=True)
-    error = photometric_error(warped, target, cfg.ssim, cfg.ssim_weight)
-    # A constant carries no gradient, so an out-of-view pixel neither pulls its depth nor the pose.
-    return torch.where(valid, error, torch.full_like(error, OUT_OF_VIEW_ERROR))
-
-
 def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: torch.Tensor,
                    cfg: LossConfig, generator: torch.Generator | None = None
                    ) -> dict[str, torch.Tensor]:
@@ -124,8 +107,9 @@ def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: 
         # Low-resolution disparities are upsampled so every scale is judged at full resolution.
         disp_full = F.interpolate(disp, (h, w), mode="bilinear", align_corners=False)
         _, depth = disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)
-        reproj = torch.cat([_reprojection(s, target, depth, outputs["T"][:, i], K, inv_K, cfg)
-                            for i, s in enumerate(sources)], 1)
+        reproj = torch.cat(
+            [photometric_error(warp(s, depth, outputs["T"][:, i], K, inv_K), target,
+                               cfg.ssim, cfg.ssim_weight) for i, s in enumerate(sources)], 1)
         per_pixel, _ = combine_reprojection(reproj, identity, cfg.min_reprojection,
                                             generator)
         photometric = per_pixel.mean()

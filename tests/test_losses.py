@@ -3,7 +3,6 @@ import torch
 
 from simvodis_data.model.losses import (LossConfig, combine_reprojection, compute_losses, photometric_error,
                           smoothness, ssim)
-from simvodis_data.model.geometry import disp_to_depth, warp
 from simvodis_data.model.synthetic import plane_batch
 
 
@@ -87,10 +86,10 @@ def _true_outputs(batch, cfg, scales=1, shift=0.0):
     return {"disp": disps, "T": T}
 
 
-@pytest.mark.parametrize("cfg", [LossConfig(), LossConfig(automask=False), LossConfig(mask_out_of_view=True),
+@pytest.mark.parametrize("cfg", [LossConfig(), LossConfig(automask=False),
                                  LossConfig(min_reprojection=False, automask=False),
                                  LossConfig(ssim=False), LossConfig(scales=4)],
-                         ids=["default", "no_automask", "mask_out_of_view", "no_min", "no_ssim", "scales4"])
+                         ids=["default", "no_automask", "no_min", "no_ssim", "scales4"])
 def test_true_pose_gives_near_zero_loss_perturbed_clearly_larger(cfg):
     batch = plane_batch(2, 48, 96, motion=(0.15, 0.0, 0.4))
     images = batch["frames"].float() / 255
@@ -111,38 +110,3 @@ def test_scales_mismatch_is_an_error():
     with pytest.raises(ValueError):
         compute_losses(batch["frames"].float() / 255, out, batch["K"], batch["inv_K"],
                        LossConfig(scales=4))
-
-
-def test_warp_valid_mask_marks_the_pixels_that_leave_the_source():
-    h, w = 8, 16
-    K = torch.tensor([[[10.0, 0, (w - 1) / 2], [0, 10.0, (h - 1) / 2], [0, 0, 1]]])
-    depth = torch.full((1, 1, h, w), 2.0)
-    T = torch.eye(4)[None].clone()
-    T[0, 0, 3] = 0.6  # 0.6 m at 2 m depth with f = 10 px: every pixel moves 3 px to the right
-    source = torch.rand(1, 3, h, w)
-    warped, valid = warp(source, depth, T, K, torch.linalg.inv(K), with_valid=True)
-    assert valid.shape == (1, 1, h, w)
-    assert not valid[..., -3:].any() and valid[..., :-3].all()
-    assert torch.allclose(warped[..., :-3], source[..., 3:], atol=1e-5)
-
-
-def test_out_of_view_pixels_pull_neither_depth_nor_pose():
-    batch = plane_batch(1, 24, 48, motion=(0.3, 0.0, 0.0))
-    images = batch["frames"].float() / 255
-    out = _true_outputs(batch, LossConfig())
-    # Both sources are the previous frame, so the pixels it does not see are seen by neither.
-    images[:, 2], out["T"][:, 1] = images[:, 0], out["T"][:, 0]
-    disp = out["disp"][0].clone().requires_grad_(True)
-    out["disp"] = [disp]
-    # L1 only: SSIM's 3x3 window lets an out-of-view sample reach its in-view neighbours' error.
-    losses = compute_losses(images, out, batch["K"], batch["inv_K"],
-                            LossConfig(mask_out_of_view=True, automask=False, ssim=False, smoothness_weight=0.0))
-    losses["loss"].backward()
-    _, depth = disp_to_depth(disp.detach())
-    both_out = torch.ones_like(depth, dtype=torch.bool)
-    for i in range(2):
-        _, valid = warp(images[:, 2 * i], depth, out["T"][:, i], batch["K"], batch["inv_K"], with_valid=True)
-        both_out &= ~valid
-    assert both_out.any()
-    assert (disp.grad[both_out] == 0).all()
-    assert disp.grad[~both_out].abs().sum() > 0
