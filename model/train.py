@@ -107,7 +107,6 @@ class TrainConfig:
     no_min_reprojection: bool = False
     no_ssim: bool = False
     smoothness_weight: float = 1e-3
-    mask_out_of_view: bool = False      # not in the paper: see LossConfig
 
     def model_config(self) -> ModelConfig:
         return ModelConfig(backbone=self.backbone, pretrained=self.pretrained,
@@ -119,7 +118,7 @@ class TrainConfig:
     def loss_config(self) -> LossConfig:
         return LossConfig(scales=self.scales, automask=not self.no_automask,
                           min_reprojection=not self.no_min_reprojection, ssim=not self.no_ssim,
-                          smoothness_weight=self.smoothness_weight, mask_out_of_view=self.mask_out_of_view,
+                          smoothness_weight=self.smoothness_weight,
                           min_depth=self.min_depth, max_depth=self.max_depth)
 
 

@@ -204,9 +204,6 @@ def train(
     no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
     no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
     no_ssim: bool = typer.Option(False, "--no-ssim", help="Ablation: L1 only."),
-    mask_out_of_view: bool = typer.Option(False, "--mask-out-of-view", help="Leave pixels that project outside a source "
-                                          "out of the photometric loss (not in the paper; helps a network trained from "
-                                          "random weights: RESULTS.md \"Learning\")."),
     min_depth: float = typer.Option(0.1, min=1e-3, help="Nearest depth the network can predict (metres, up to scale)."),
     max_depth: float = typer.Option(100.0, min=1e-2, help="Farthest depth the network can predict (metres, up to scale)."),
     smoothness_weight: float = typer.Option(1e-3, min=0.0, help="Weight of the edge-aware disparity smoothness."),
@@ -241,7 +238,7 @@ def train(
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
                 no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim,
-                mask_out_of_view=mask_out_of_view, min_depth=min_depth, max_depth=max_depth,
+                min_depth=min_depth, max_depth=max_depth,
                 smoothness_weight=smoothness_weight, progress=not quiet)
             # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
             config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
