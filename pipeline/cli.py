@@ -181,7 +181,9 @@ def train(
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this folder from its last checkpoint."),
     epochs: int = typer.Option(25, help="Epochs (the paper's 25)."),
     batch_size: int = typer.Option(4, help="Triplets per step and process."),
-    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: x0.1 every 15 epochs)."),
+    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: times --lr-gamma every --lr-step epochs)."),
+    lr_step: int = typer.Option(15, min=1, help="Epochs between learning-rate steps (the paper: 15)."),
+    lr_gamma: float = typer.Option(0.1, min=0.0, max=1.0, help="Factor of each learning-rate step."),
     max_steps: Optional[int] = typer.Option(None, min=0, help="Stop after this many steps (short runs); 0 saves the initialised network (an untrained baseline with the run's seed)."),
     checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
     log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
@@ -233,7 +235,8 @@ def train(
             if min_depth >= max_depth:
                 raise UsageError(f"--min-depth {min_depth:g} must be below --max-depth {max_depth:g}")
             mix_path, val_path, config = mix, val_mix, TrainConfig(
-                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
+                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step,
+                lr_gamma=lr_gamma, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,

@@ -307,10 +307,11 @@ def test_resume_with_a_damaged_or_missing_run_file_is_one_line(tmp_path, damage)
 
 def test_loss_options_reach_the_run_and_survive_resume(mix32, tmp_path):
     res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--workers", "0", "--max-steps", "1",
-              "--max-depth", "10", "--smoothness-weight", "0.01", *TRAIN)
+              "--max-depth", "10", "--smoothness-weight", "0.01",
+              "--lr-step", "3", "--lr-gamma", "0.5", *TRAIN)
     assert res.exit_code == 0, res.output
     config = json.loads((tmp_path / "run" / "run.json").read_text())["config"]
-    assert (config["max_depth"], config["smoothness_weight"]) == (10.0, 0.01)
+    assert (config["max_depth"], config["smoothness_weight"], config["lr_step"], config["lr_gamma"]) == (10.0, 0.01, 3, 0.5)
     _, _, _, resumed = load_run(tmp_path / "run")
     assert resumed.loss_config().smoothness_weight == 0.01 and resumed.model_config().max_depth == 10.0
 
