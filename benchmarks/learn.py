@@ -61,7 +61,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=900, help="training steps")
     p.add_argument("--curve", type=int, default=6, help="checkpoints scored along the way (besides step 0)")
     p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr", type=float, default=3e-4, help="Adam's rate until the first --lr-step")
+    p.add_argument("--lr-step", type=int, default=3,
+                   help="epochs at each rate (3 epochs of the default mix: ~350 steps, where the pose has been found)")
+    p.add_argument("--lr-gamma", type=float, default=0.1, help="rate factor at each --lr-step")
+    p.add_argument("--max-depth", type=float, default=10.0, help="the network's farthest depth, up to scale (100:1 over --min-depth 0.1, "
+                                                                     "the rooms' 1-14 m fit it; 100 let far regions run away)")
     p.add_argument("--workers", type=int, default=1, help="DataLoader workers of the training")
     p.add_argument("--train-args", default="", help="extra `simvodis-data train` options, one string")
     p.add_argument("--data-from", type=Path, default=None,
@@ -79,8 +84,9 @@ def network_args(args: argparse.Namespace) -> list[str]:
         weights = [] if os.path.isfile(coco_weights_path()) else ["--no-pretrained"]
         return ["--backbone", "resnet50", *weights, "--device", args.device]
     # resnet18 has no COCO weights: fine-tuning its random encoder is what learns (a frozen random one cannot)
-    return ["--backbone", "resnet18", "--no-pretrained", "--finetune-encoder", "--pose-level", "p3",
-            "--pose-kernels", "3,3,3,3", "--device", args.device]
+    # trainable BatchNorm: without it the random encoder's pose stays near zero motion for hundreds of steps
+    return ["--backbone", "resnet18", "--no-pretrained", "--finetune-encoder", "--encoder-norm", "batch",
+            "--pose-level", "p3", "--pose-kernels", "3,3,3,3", "--device", args.device]
 
 
 class Commands:
@@ -191,7 +197,8 @@ def schedule(steps: int, points: int) -> list[int]:
 def train_and_score(args, run: Commands, out: Path) -> tuple[list[dict], Path]:
     run_dir, kept = out / "run", out / "run" / "curve"
     run("train", "--mix", out / "mix", "--out", run_dir, *network_args(args), "--batch-size", args.batch_size,
-        "--lr", args.lr, "--epochs", 100000, "--max-steps", 0, "--seed", args.seed, "--workers", args.workers,
+        "--lr", args.lr, "--lr-step", args.lr_step, "--lr-gamma", args.lr_gamma, "--max-depth", args.max_depth,
+        "--epochs", 100000, "--max-steps", 0, "--seed", args.seed, "--workers", args.workers,
         "--log-every", 10, "--quiet", *args.train_args.split())
     kept.mkdir(parents=True, exist_ok=True)
     curve = []
@@ -316,6 +323,7 @@ def main(argv=None) -> int:
     depth_panel(out / "depth_panel.png", out, checkpoint, args.device)
     body = {"size": args.size, "seed": args.seed, "data_from": str(args.data_from) if args.data_from else None, "scene_seed": args.scene_seed, "device": args.device,
             "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
+            "lr_step": args.lr_step, "lr_gamma": args.lr_gamma, "max_depth": args.max_depth,
             "trained": trained, "baselines": {"untrained": untrained, **base}, "goals": g, "met": met(g),
             "curve": curve, "checkpoint": str(checkpoint), "commands": run.ran,
             "figures": {"learning_curve": str(out / "learning_curve.png"), "depth_panel": str(out / "depth_panel.png")},
