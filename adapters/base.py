@@ -126,6 +126,13 @@ class SequenceSource:
     test_scene: str | None = None
     derived_from: tuple[str, ...] = ()
     min_flow: float | None = None  # set: drop triplets whose image motion (stored pixels) is less (pipeline/motion.py)
+    # Where its frames' files lie (a frame file must resolve inside one, `confined`): empty, `source` (a folder or
+    # a file); an adapter whose frames lie in several folders names them all
+    folders: tuple[str, ...] = ()
+
+    @property
+    def confinement(self) -> tuple[str, ...]:
+        return self.folders or (self.source,)
 
 
 @dataclass(frozen=True)
@@ -194,15 +201,18 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
 
 
 _MANIFESTS = os.path.realpath(manifests.ROOT)
-_CONFINED: contextvars.ContextVar[tuple[str, ...] | None] = contextvars.ContextVar("confined", default=None)
+_CONFINED: contextvars.ContextVar[tuple[tuple[str, ...], str] | None] = contextvars.ContextVar("confined", default=None)
+INPUTS, SEQUENCE = "the dataset folders given", "its sequence's folder"  # what `confined` roots are, for messages
 
 
 @contextlib.contextmanager
-def confined(roots: Iterable[str | os.PathLike]) -> Iterator[None]:
+def confined(roots: Iterable[str | os.PathLike], what: str = INPUTS) -> Iterator[None]:
     """Within the block, every dataset file read through `confine` must resolve (symlinks followed) inside one
     of `roots`, themselves resolved: a symlinked dataset folder given on the command line is fine, a link inside
-    it to a file elsewhere is not (ingest sets this around discovery and around each shard task)."""
-    token = _CONFINED.set(tuple(os.path.realpath(r) for r in roots))
+    it to a file elsewhere is not. Ingest sets the input folders around discovery (listings, calibration and
+    poses may lie above a sequence), and each sequence's own folders (`SequenceSource.confinement`) around its
+    shard tasks, so a frame linked to a sibling sequence's file is refused too."""
+    token = _CONFINED.set((tuple(os.path.realpath(r) for r in roots), what))
     try:
         yield
     finally:
@@ -211,13 +221,14 @@ def confined(roots: Iterable[str | os.PathLike]) -> Iterator[None]:
 
 def confine(path: str | os.PathLike) -> str:
     """`path`, refused (InputError) where it resolves outside the `confined` roots."""
-    roots = _CONFINED.get()
-    if roots is not None:
+    held = _CONFINED.get()
+    if held is not None:
+        roots, what = held
         real = os.path.realpath(path)
         # the project's own split lists (manifests/) are read inside the block too, and are no dataset file
         if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in (*roots, _MANIFESTS)):
-            raise InputError(path, f"resolves to {real}, outside the dataset folders given ({', '.join(roots)}): "
-                                   "a link out of the dataset is refused")
+            raise InputError(path, f"resolves to {real}, outside {what} ({', '.join(roots)}): a link out of it is "
+                                   "refused")
     return str(path)
 
 

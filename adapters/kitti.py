@@ -282,7 +282,8 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         extra_depth_sizes={**({"depth_eigen": size} if velo_P is not None else {}),
                            **({"depth_annotated": size} if has_annotated else {})},
         exact_depth=frozenset({"depth_eigen"}),
-        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=test_scene(drive.name))
+        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=test_scene(drive.name),
+        folders=(str(drive),))  # images, velodyne and annotated depth: all the drive's
 
 
 def find_drives(paths: list[Path]) -> list[Path]:

@@ -117,7 +117,7 @@ def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> Sequence
 
     return SequenceSource(name=name, source=str(img_dir), camera=camera, environment=ENVIRONMENT, fps=0.0,
                           frames=frames, read=read, default_split=split, depth_full_size=GRID_SHAPE[1::-1],
-                          stills=True)
+                          stills=True, folders=(str(img_dir), str(depth_dir)))
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -15,7 +16,7 @@ import cv2
 import numpy as np
 import zarr
 
-from simvodis_data.adapters.base import FrameData, FrameRef, InputError, SequenceSource, confined
+from simvodis_data.adapters.base import SEQUENCE, FrameData, FrameRef, InputError, SequenceSource, confined
 from simvodis_data.pipeline import location, motion, shards, store
 from simvodis_data.pipeline.cluster import dask_client, run_tasks
 from simvodis_data.pipeline.location import Folder
@@ -45,7 +46,7 @@ class ShardTask:
     scale: float
     on_error: str
     thumbs: tuple[str, dict] | None  # where the motion filter's thumbnails go (sources without poses)
-    roots: tuple[str, ...] = ()  # the input folders every file read must resolve inside (base.confined)
+    roots: tuple[str, ...] = ()  # the sequence's folders every frame file read must resolve inside (base.confined)
 
 
 def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], options: IngestOptions, dataset: str,
@@ -54,7 +55,10 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
     (at once for one whose shards all survived a kill)."""
     tasks, owners = [], []
     for job in todo:
-        mine = [replace(t, roots=tuple(str(p) for p in inputs)) for t in _plan_sequence(root, target, job, options)]
+        # a frame file must lie in its own sequence's folders, not merely in the inputs: a link from one sequence
+        # to a sibling's frame is refused too
+        roots = job.src.confinement if inputs else ()
+        mine = [replace(t, roots=roots) for t in _plan_sequence(root, target, job, options)]
         tasks += mine
         owners += [job] * len(mine)
     for job in todo:
@@ -71,12 +75,66 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
 
     if not tasks:
         return
+    check_room(target, tasks)
     many = len({id(job) for job in owners}) > 1
     readers = {getattr(getattr(job.src.read, "func", job.src.read), "__module__", None) for job in todo} - {None}
     with dask_client(options.scheduler, options.workers, many=many, preload=[__name__, *sorted(readers)]) as client:
         run_tasks(client, shard_task, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
                   total=sum(len(t.refs) for t in tasks), desc=f"ingest {dataset}", progress=progress,
                   workers=options.workers, done=landed)
+
+
+SAMPLES = 12  # frames read ahead to size an ingest: a sequence's frames compress alike, so a few suffice
+
+
+def check_room(target: Folder, tasks: list[ShardTask]) -> None:
+    """Refuse at once, before any work, an ingest whose files the local disk has no room for (one line naming
+    the folder, what it needs and what is free); an object store is not checked."""
+    free = location.free_bytes(target)
+    if free is None:
+        return
+    needs = needed_bytes(tasks)
+    if needs is not None and needs > free:
+        raise location.MachineFault(target.url, f"{location.FULL} (needs about {needs / 1e6:.0f} MB, "
+                                                f"{free / 1e6:.1f} MB free); free some space and run the same "
+                                                "command again")
+
+
+def needed_bytes(tasks: list[ShardTask]) -> int | None:
+    """The bytes the shard files of `tasks` will take: every frame's arrays at the compression each array shows
+    on a few frames read and encoded ahead (one a shard, at most SAMPLES, spread evenly over the frames; of a
+    source read in order only its first), plus each shard's index. None when no sample frame could be read."""
+    raw: dict[str, int] = {}
+    packed: dict[str, int] = {}
+    for task, ref in _samples(tasks):
+        with confined(task.roots, SEQUENCE) if task.roots else contextlib.nullcontext():
+            item = (next(iter(task.src.read_iter([ref])), None) if task.src.sequential
+                    else _read_or_error(task.src, ref, task.norm.reduce))
+        if not isinstance(item, FrameData):
+            continue  # a bad frame: the work itself reports it
+        for name, arr in stored_frame(item, task.src, task.norm, task.scale).items():
+            lay = task.files[name].layout
+            item_bytes = np.ascontiguousarray(arr.astype(lay.dtype.newbyteorder("<"), copy=False))
+            raw[name] = raw.get(name, 0) + item_bytes.nbytes
+            packed[name] = packed.get(name, 0) + 4 * lay.crc + len(
+                lay.compressor.encode(item_bytes) if lay.compressor else item_bytes.tobytes())
+    if not raw:
+        return None
+    total = 0.0
+    for task in tasks:
+        for name, files in task.files.items():
+            ratio = packed[name] / raw[name] if raw.get(name) else 1.0
+            total += len(task.refs) * files.layout.item_nbytes * ratio + files.layout.index_bytes
+    return int(total)
+
+
+def _samples(tasks: list[ShardTask]) -> list[tuple[ShardTask, FrameRef]]:
+    """needed_bytes' sample frames: evenly spread over the frames of tasks that can read any frame, and the
+    first frame of a sequence read in order (reaching a later one would decode all before it)."""
+    first = [(t, t.refs[0]) for t in tasks if t.src.sequential and t.start == 0 and t.refs]
+    anywhere = [(t, r) for t in tasks if not t.src.sequential for r in t.refs]
+    n = min(SAMPLES, math.ceil(len(anywhere) / shards.STORE_SHARD))
+    return first[:SAMPLES] + [anywhere[int((k + 0.5) * len(anywhere) / n)] for k in range(n)]
 
 
 def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[ShardTask]:
@@ -192,7 +250,7 @@ def shard_task(task: ShardTask) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
     `task.thumbs`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
     shapes = _frame_shapes(task.src, task.norm)
-    with confined(task.roots) if task.roots else contextlib.nullcontext():
+    with confined(task.roots, SEQUENCE) if task.roots else contextlib.nullcontext():
         return _shard(task, shapes)
 
 

@@ -194,6 +194,25 @@ def test_ingest_and_mix_on_a_full_disk_are_one_line_and_leave_nothing(tum_sequen
         assert sorted(p.name for p in disk.iterdir()) == []
 
 
+def test_ingest_refuses_up_front_where_its_estimate_does_not_fit(tum_sequence, tmp_path, monkeypatch):
+    """Issue 24 item 3: ingest knows its size before the work; the disk's free space is faked in-process."""
+    from simvodis_data.pipeline import ingest_shards, location
+
+    sized = []
+    real = ingest_shards.needed_bytes
+    monkeypatch.setattr(ingest_shards, "needed_bytes", lambda *a: sized.append(real(*a)) or sized[-1])
+    monkeypatch.setattr(location, "free_bytes", lambda folder: 10**6)
+    line = one_line(_ingest_cli(tum_sequence, tmp_path / "data"))
+    assert line == (f"error: {tmp_path / 'data' / 'tum'}: no space left on the device (needs about "
+                    f"{sized[0] / 1e6:.0f} MB, 1.0 MB free); free some space and run the same command again")
+    assert not (tmp_path / "data").exists()  # nothing left behind, not even the DATA folder it made
+    monkeypatch.setattr(location, "free_bytes", lambda folder: None)  # an object store: not checked, not sized
+    assert _ingest_cli(tum_sequence, tmp_path / "data").exit_code == 0 and len(sized) == 1
+    written = sum(p.stat().st_size for p in (tmp_path / "data" / "tum" / "store.zarr").rglob("*")
+                  if p.is_file() and p.name != "zarr.json")
+    assert abs(sized[0] / written - 1) < 0.03, (sized[0], written)  # within a few %
+
+
 def test_a_mix_that_fills_the_disk_midway_leaves_nothing(tum_store, tmp_path, monkeypatch):
     from simvodis_data.pipeline.mix import materialize
 
@@ -311,12 +330,28 @@ def test_a_symlink_out_of_the_dataset_is_refused(tum_sequence, tmp_path):
         frame.unlink()
         frame.symlink_to(secret)
         line = one_line(_ingest_cli(seq, tmp_path / listing / "data"))
-        assert line.startswith(f"error: {frame}: resolves to {secret}, outside the dataset folders given"), line
+        assert line.startswith(f"error: {frame}: resolves to {secret}, outside its sequence's folder"), line
         assert not (tmp_path / listing / "data" / "tum" / "ingest.json").exists()
     seq = shutil.copytree(tum_sequence, tmp_path / "listing" / tum_sequence.name)
     shutil.move(seq / "rgb.txt", tmp_path / "outside" / "rgb.txt")  # a listing file out of the dataset, linked in
     (seq / "rgb.txt").symlink_to(tmp_path / "outside" / "rgb.txt")
     assert "outside the dataset folders given" in one_line(_ingest_cli(seq, tmp_path / "listing" / "data"))
+
+
+def test_a_frame_linked_to_a_sibling_sequence_is_refused(tmp_path):
+    """Issue 24 item 2: the resolved file must lie inside the resolved sequence folder, not merely the input."""
+    from simvodis_data.pipeline.scenegen.tum import write_tum
+
+    a, b = (write_tum(tmp_path / "tum", frames=8, freiburg=1, name=n) for n in ("a", "b"))
+    frame, sibling = _listed(a, "rgb.txt", 6), _listed(b, "rgb.txt", 6)  # line 6: the third frame
+    frame.unlink()
+    frame.symlink_to(sibling)
+    line = one_line(_ingest_cli(tmp_path / "tum", tmp_path / "data", "--allow-no-triplets"))
+    assert line.startswith(f"error: {frame}: resolves to {sibling}, outside its sequence's folder ({a}"), line
+    frame.unlink()
+    frame.symlink_to(os.path.relpath(a / "rgb" / "kept.png", frame.parent))  # a link within the sequence is fine
+    shutil.copy(sibling, a / "rgb" / "kept.png")
+    assert _ingest_cli(tmp_path / "tum", tmp_path / "data", "--allow-no-triplets").exit_code == 0
 
 
 def test_a_symlinked_dataset_folder_on_the_command_line_is_fine(tum_sequence, tmp_path):
