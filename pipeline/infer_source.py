@@ -9,17 +9,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import cv2
 import numpy as np
-import zarr
 
 from simvodis_data import adapters
-from simvodis_data.pipeline import shards, store, verify
 from simvodis_data.pipeline.errors import InputError, UsageError
 from simvodis_data.pipeline.normalize import Normalizer
 from simvodis_data.pipeline.triplets import sample_frames
+
+if TYPE_CHECKING:  # zarr (and store, verify) are imported where a store is read: a usage error never waits on them
+    import zarr
 
 MIN_FRAMES = 3  # a triplet
 DECODE_AHEAD_BYTES = 64 << 20  # native frames a video read holds at once (the adapter decodes a call ahead)
@@ -128,6 +129,8 @@ def _normalized(norm: Normalizer, item) -> np.ndarray:
 def _store_source(path: Path, sequence: str | None) -> Source:
     if not (path / "ingest.json").is_file():
         raise InputError(path, "an unfinished ingest (no ingest.json): rerun the ingest that wrote it")
+    from simvodis_data.pipeline import store, verify
+
     root = store.open_store(path)
     names = sorted(root.group_keys())
     if sequence is None:
@@ -154,6 +157,8 @@ def _store_source(path: Path, sequence: str | None) -> Source:
 
 def _read_store(group: zarr.Group, rows: np.ndarray) -> Iterator[np.ndarray]:
     """Stored frames at `rows`, one shard's worth of reads at a time, every chunk checked (never fill values)."""
+    from simvodis_data.pipeline import shards, verify
+
     for start in range(0, len(rows), shards.STORE_SHARD):
         block = verify.read(group, "rgb", np.asarray(rows[start:start + shards.STORE_SHARD]))
         yield from block

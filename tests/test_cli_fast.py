@@ -18,20 +18,36 @@ from simvodis_data.pipeline.scenegen.video import make_clip, write_video
 BOUND_S = 5.0  # wall clock: generous for a loaded 2-core machine; the goal (benchmarks) is 2 s
 CPU_BOUND_S = 2.0  # the child's own CPU time, which other processes' load does not inflate
 
+
+def wall_bound(reference: float) -> float:
+    """BOUND_S, or more where a reference child (the imports every command makes, run just before) took long: a
+    high-priority job beside the test starves a niced child for many seconds without its own work growing (which
+    CPU_BOUND_S bounds); a CLI that waits on something (a network, a sleep, a lock) still exceeds it."""
+    return max(BOUND_S, 4 * reference)
+
+
+REFERENCE = [sys.executable, "-c", "import typer, numpy, cv2"]
+
+
 # Runs the CLI in a fresh interpreter and says whether torch got imported before it exited.
 PROBE = ("import sys, runpy\nsys.argv = ['simvodis-data'] + sys.argv[1:]\ntry:\n"
          "    runpy.run_module('simvodis_data.pipeline.cli', run_name='__main__')\nexcept SystemExit as e:\n"
-         "    print('exit', e.code, 'torch' in sys.modules)\n")
+         "    print('exit', e.code, 'torch' in sys.modules)\n"
+         "    print('zarr' in sys.modules, file=sys.stderr)\n")
 
 
-def _timed(*args) -> tuple[float, subprocess.CompletedProcess]:
-    """Wall seconds of the CLI in a fresh interpreter (asserted here: its CPU seconds are under CPU_BOUND_S)."""
+def _timed(*args) -> tuple[float, subprocess.CompletedProcess, float]:
+    """Wall seconds of the CLI in a fresh interpreter (asserted here: its CPU seconds are under CPU_BOUND_S),
+    and the wall-clock bound it must meet now (`wall_bound`)."""
+    start = time.perf_counter()
+    subprocess.run(REFERENCE, capture_output=True, timeout=120)
+    reference = time.perf_counter() - start
     start, before = time.perf_counter(), os.times()
     res = subprocess.run([sys.executable, "-c", PROBE, *map(str, args)], capture_output=True, text=True, timeout=120)
     wall, after = time.perf_counter() - start, os.times()
     cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     assert cpu < CPU_BOUND_S, f"{' '.join(map(str, args))}: {cpu:.2f} s of CPU"
-    return wall, res
+    return wall, res, wall_bound(reference)
 
 
 @pytest.fixture(scope="module")
@@ -65,17 +81,20 @@ def test_infer_usage_errors_come_before_torch(case, video, tmp_path):
         args = args[:-2]
     else:
         args[3] = tmp_path / "no-such-run"
-    seconds, res = _timed(*args)
+    seconds, res, bound = _timed(*args)
     assert res.stdout.split() == ["exit", "2", "False"], res.stdout + res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("error: ")
-    assert seconds < BOUND_S
+    error, zarr_imported = res.stderr.strip().splitlines()
+    assert error.startswith("error: ")
+    if case != "no_intrinsics":  # refused before the source is opened: not even the store's libraries are loaded
+        assert zarr_imported == "False", res.stderr
+    assert seconds < bound
 
 
 def test_train_and_eval_usage_errors_come_before_torch(tmp_path):
     for args in (["train", "--out", tmp_path / "run"], ["eval", "depth", "--split", "tum", "--data", tmp_path]):
-        seconds, res = _timed(*args)
+        seconds, res, bound = _timed(*args)
         assert res.stdout.split() == ["exit", "2", "False"], res.stdout + res.stderr
-        assert seconds < BOUND_S
+        assert seconds < bound
 
 
 COMMANDS = [[], ["ingest"], ["ingest", "tum"], ["inspect"], ["mix"], ["verify"], ["train"], ["infer"], ["demo"],
@@ -91,8 +110,8 @@ def test_h_is_help_on_every_command_without_bool_labels(command):
 
 def test_help_is_quick_in_a_subprocess():
     for command in (["--help"], ["infer", "--help"], ["eval", "depth", "--help"]):
-        seconds, res = _timed(*command)
-        assert res.stdout.strip().endswith("exit 0 False") and seconds < BOUND_S
+        seconds, res, bound = _timed(*command)
+        assert res.stdout.strip().endswith("exit 0 False") and seconds < bound
 
 
 def test_help_texts_say_what_they_mean():
