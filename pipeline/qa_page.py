@@ -239,20 +239,25 @@ def warp_error(centre: np.ndarray, other: np.ndarray, depth: np.ndarray, K: np.n
     """Mean absolute grey-level difference (0-255) between `centre` and `other` sampled where the centre's pixels
     land in it, with the centre's depth and the relative pose (centre camera -> other camera); NaN when no pixel
     lands inside."""
+    grey = lambda img: cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if np.array_equal(T_other_centre, np.eye(4)):  # no motion: every pixel with depth lands on itself
+        ok = depth > 0
+        return float(np.abs(grey(other) - grey(centre))[ok].mean()) if ok.any() else float("nan")
     H, W = depth.shape
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    pts = T_other_centre[:3, :3] @ (rays * depth.ravel()) + T_other_centre[:3, 3:4]
-    z = pts[2]
-    proj = K @ pts
+    # pixel (u, v) at depth d lands at K R K^-1 (u d, v d, d) + K t: one 3x3 map of the image planes, in float32
+    # (a page's self-check is 4 warps of a whole frame: the 3xN float64 products were half the page's time)
+    A = (K @ T_other_centre[:3, :3] @ np.linalg.inv(K)).astype(np.float32)
+    b = (K @ T_other_centre[:3, 3]).astype(np.float32)
+    d = depth.astype(np.float32, copy=False)
+    u, v = np.arange(W, dtype=np.float32)[None, :] * d, np.arange(H, dtype=np.float32)[:, None] * d
+    z = A[2, 0] * u + A[2, 1] * v + A[2, 2] * d + b[2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        mx, my = (proj[0] / z).reshape(H, W), (proj[1] / z).reshape(H, W)
-    ok = (depth > 0) & (z.reshape(H, W) > 1e-6) & (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+        mx = (A[0, 0] * u + A[0, 1] * v + A[0, 2] * d + b[0]) / z
+        my = (A[1, 0] * u + A[1, 1] * v + A[1, 2] * d + b[1]) / z
+    ok = (depth > 0) & (z > 1e-6) & (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
     if not ok.any():
         return float("nan")
-    grey = lambda img: cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    warped = cv2.remap(grey(other), np.nan_to_num(mx).astype(np.float32), np.nan_to_num(my).astype(np.float32),
-                       cv2.INTER_LINEAR)
+    warped = cv2.remap(grey(other), np.nan_to_num(mx), np.nan_to_num(my), cv2.INTER_LINEAR)
     return float(np.abs(warped - grey(centre))[ok].mean())
 
 
