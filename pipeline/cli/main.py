@@ -181,7 +181,9 @@ def train(
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this folder from its last checkpoint."),
     epochs: int = typer.Option(25, help="Epochs (the paper's 25)."),
     batch_size: int = typer.Option(4, help="Triplets per step and process."),
-    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: x0.1 every 15 epochs)."),
+    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: times --lr-gamma every --lr-step epochs)."),
+    lr_step: int = typer.Option(15, min=1, help="Epochs between learning-rate steps (the paper: 15)."),
+    lr_gamma: float = typer.Option(0.1, min=0.0, max=1.0, help="Factor of each learning-rate step."),
     max_steps: Optional[int] = typer.Option(None, min=0, help="Stop after this many steps (short runs); 0 saves the initialised network (an untrained baseline with the run's seed)."),
     checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
     log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
@@ -204,6 +206,9 @@ def train(
     no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
     no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
     no_ssim: bool = typer.Option(False, "--no-ssim", help="Ablation: L1 only."),
+    min_depth: float = typer.Option(0.1, min=1e-3, help="Nearest depth the network can predict (metres, up to scale)."),
+    max_depth: float = typer.Option(100.0, min=1e-2, help="Farthest depth the network can predict (metres, up to scale)."),
+    smoothness_weight: float = typer.Option(1e-3, min=0.0, help="Weight of the edge-aware disparity smoothness."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL mixes."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -227,12 +232,17 @@ def train(
             kernels = tuple(int(k) for k in pose_kernels.split(","))
             if len(kernels) != 4:
                 raise UsageError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
+            if min_depth >= max_depth:
+                raise UsageError(f"--min-depth {min_depth:g} must be below --max-depth {max_depth:g}")
             mix_path, val_path, config = mix, val_mix, TrainConfig(
-                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, max_steps=max_steps,
+                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step,
+                lr_gamma=lr_gamma, max_steps=max_steps,
                 checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
                 backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
                 finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
-                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim, progress=not quiet)
+                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim,
+                min_depth=min_depth, max_depth=max_depth,
+                smoothness_weight=smoothness_weight, progress=not quiet)
             # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
             config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
         result = train_from_mix(mix_path, config, val_path, workers=workers,

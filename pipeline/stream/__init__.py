@@ -2,6 +2,7 @@
 
 loader.py   TripletStream: the epoch's order, ranks and workers, resume, the checked shard reads
 augment.py  the seeded augmentation (colour, flip with K)
+workers.py  DataLoader workers that live across epochs: the (epoch, start) handshake
 """
 from .. import lazy
 
