@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from conftest import cli
-from simvodis_data.pipeline.infer.run.plan import InferOptions, plan, trained_on
+from simvodis_data.pipeline.infer.plan import InferOptions, plan, trained_on
 from simvodis_data.pipeline.fixtures.video import make_clip, write_video
 
 BOUND_S = 5.0  # wall clock: generous for a loaded 2-core machine; the goal (benchmarks) is 2 s

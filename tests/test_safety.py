@@ -259,7 +259,7 @@ def small_run(tmp_path_factory):
     """A tiny trained run and a 3 s clip to infer on (as tests/test_infer.py makes them)."""
     from simvodis_data.model.train import train
     from simvodis_data.pipeline.fixtures.video import make_clip, write_video
-    from simvodis_data.pipeline.cli.main.training import save_run
+    from simvodis_data.pipeline.cli.training import save_run
     from test_train import _batches, _config
 
     folder = tmp_path_factory.mktemp("run")
@@ -280,7 +280,7 @@ def _infer_args(small_run, out):
 
 def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_path, monkeypatch):
     """Issue 24: 23 x `libpng error: Write Error`, the failure only after all the compute, OUT.partial left."""
-    from simvodis_data.pipeline.infer.run import run as infer_module
+    from simvodis_data.pipeline.infer import run as infer_module
 
     pushed = []
     real = infer_module.FeatureWindow.push
@@ -296,7 +296,7 @@ def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_pat
 
 def test_infer_killed_just_before_its_rename_is_finished_by_a_rerun(small_run, tmp_path, monkeypatch):
     """The marker stays in OUT.partial until after the rename: a run killed in between is redone, not refused."""
-    from simvodis_data.pipeline.infer.run import run as infer_module
+    from simvodis_data.pipeline.infer import run as infer_module
 
     def killed():
         raise KeyboardInterrupt
