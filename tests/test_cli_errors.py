@@ -21,7 +21,7 @@ def _raiser(exc: BaseException):
 @pytest.mark.parametrize("bug", [ZeroDivisionError("division by zero"), ValueError("an internal invariant"),
                                  KeyError("a missing dict key"), FileNotFoundError("a file the code forgot")])
 def test_a_bug_keeps_its_traceback_and_exit_1(bug, tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline.ingest, "ingest", _raiser(bug))
+    monkeypatch.setattr(pipeline.ingest.run, "ingest", _raiser(bug))
     res = cli("ingest", "tum", tmp_path, "--out", tmp_path / "data", "--quiet")
     assert res.exit_code == 1 and res.exception is bug and res.exc_info[2] is not None
     assert "error:" not in res.output

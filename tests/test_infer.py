@@ -53,9 +53,8 @@ def _fewer_proposals(model):
 @pytest.fixture(autouse=True, scope="module")
 def fewer_proposals():
     """Every network infer loads in this process keeps fewer RPN proposals (the suite must stay fast)."""
-    import simvodis_data.pipeline.infer.run
-    from simvodis_data import pipeline
-    real = pipeline.infer.load_trained
+    from simvodis_data.pipeline.infer import run as infer_run
+    real = infer_run.load_trained
 
     def load(*args, **kw):
         trained = real(*args, **kw)
@@ -63,7 +62,7 @@ def fewer_proposals():
         return trained
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(pipeline.infer, "load_trained", load)
+        patch.setattr(infer_run, "load_trained", load)
         yield
 
 
