@@ -5,15 +5,25 @@ Crafts every file of pipeline/scenegen/hostile.py (the same ones tests/test_host
 The first row is the floor of any refusal: the CLI refusing a folder that does not exist (interpreter start and
 imports).
 
-    python benchmarks/reliability.py [--workdir /tmp]
+With --faults, faults of the machine instead (`fault_groups`): ingest, mix and verify of a generated 40-frame TUM
+sequence (64x32) through the real CLI, each a fresh process, under an unknown storage protocol, a read-only
+folder and a full disk (small tmpfs mounts: root only, else that group is skipped saying why), and SIGTERM and
+SIGKILL at fixed times into an ingest and a mix, each followed by a rerun of the same command whose `files` record
+(size and sha256 of every file, pipeline/contents.py) must equal a clean run's.
+
+    python benchmarks/reliability.py [--workdir /tmp] [--faults]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
+import signal
+import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -23,7 +33,10 @@ from simvodis_data.pipeline.scenegen.hostile import craft_all, measure_ingest  #
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()))
+    ap.add_argument("--faults", action="store_true", help="faults of the machine instead of hostile files")
     args = ap.parse_args()
+    if args.faults:
+        return fault_groups(args.workdir)
     work = Path(tempfile.mkdtemp(prefix="hostile_", dir=args.workdir))
     try:
         cases = craft_all(work / "files")
@@ -51,6 +64,104 @@ def _size(path: Path) -> int:
     if path.is_file():
         return path.stat().st_size
     return max((p.stat().st_size for p in path.rglob("*") if p.is_file()), default=0)
+
+
+# --- faults of the machine ------------------------------------------------------------------------------------
+
+
+def _cli(*args, wait: float | None = None, sig: int | None = None) -> tuple[int, list[str]]:
+    """The CLI in a fresh process (its own process group); with `sig`, sent to the group `wait` s after start."""
+    proc = subprocess.Popen([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    if sig is not None:
+        time.sleep(wait)
+        if proc.poll() is None:
+            os.killpg(proc.pid, sig)
+    _, err = proc.communicate()
+    return proc.returncode, err.strip().splitlines()
+
+
+def _ended(code: int, lines: list[str], again: int, said: list[str], same: bool) -> str:
+    """How a killed run and its rerun ended, in a table cell."""
+    first = "finished before the signal" if code == 0 else f"exit {code}, {len(lines)} line(s)"
+    rerun = "" if code == 0 else f"; rerun exit {again}" + (f" `{said[0][:80]}`" if said else "")
+    return f"{'clean' if same else 'NOT CLEAN'}: {first}{rerun}; files {'equal to' if same else 'differ from'} a clean run's"
+
+
+def _record(folder: Path, name: str) -> dict:
+    return json.loads((folder / name).read_text())["files"]
+
+
+def _mount(where: Path, options: str) -> str | None:
+    """A tmpfs at `where`; the reason it could not be mounted, or None."""
+    where.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True, text=True)
+    return done.stderr.strip() or f"mount exit {done.returncode}" if done.returncode else None
+
+
+def fault_groups(workdir: Path) -> None:
+    from simvodis_data.pipeline.scenegen.tum import write_tum
+
+    work = Path(tempfile.mkdtemp(prefix="faults_", dir=workdir))
+    rows: list[tuple[str, str, str]] = []
+    size = ("--size", "64x32", "--triplet-dt", "0.1")
+    try:
+        seq = write_tum(work / "raw", frames=40, freiburg=1, name="gen")
+        ingest = lambda out, **kw: _cli("ingest", "tum", seq, "--out", out, *size, **kw)
+        clean = work / "clean"
+        code, _ = ingest(clean)
+        mix = lambda data, out, **kw: _cli("mix", "--variant", "r", "--data", data, "--out", out, "--scheduler",
+                                           "threads", **kw)
+        code2, _ = mix(clean, work / "clean_mix")
+        assert code == code2 == 0, "the clean runs failed"
+        want, want_mix = _record(clean / "tum", "ingest.json"), _record(work / "clean_mix", "mix.json")
+
+        def one_line(group: str, what: str, result: tuple[int, list[str]], expect: str) -> None:
+            code, lines = result
+            ok = code == 2 and len(lines) == 1 and expect in lines[0]
+            rows.append((group, what, f"{'clean' if ok else 'NOT CLEAN'}: exit {code}, "
+                                      f"{len(lines)} line(s): `{(lines or [''])[0][:90]}`"))
+
+        for what, args in (("ingest --out", ("ingest", "tum", seq, "--out", "bogus://b/d", *size)),
+                           ("mix --out", ("mix", "--variant", "r", "--data", clean, "--out", "bogus://b/m")),
+                           ("mix --data", ("mix", "--variant", "r", "--data", "bogus://b/d", "--out", work / "m0")),
+                           ("verify", ("verify", "bogus://b/d/tum"))):
+            one_line("unknown protocol", what, _cli(*args), "unknown storage protocol 'bogus'")
+        for group, options, expect in (("read-only folder", "size=1m,ro", "read-only file system"),
+                                       ("full disk", "size=256k", "no space left on the device")):
+            disk = work / group.replace(" ", "_")
+            why = _mount(disk, options)
+            if why:
+                rows.append((group, "(all)", f"skipped: cannot mount a tmpfs ({why})"))
+                continue
+            try:
+                one_line(group, "ingest", ingest(disk / "data"), expect)
+                one_line(group, "mix", mix(clean, disk / "mix"), expect)
+                left = sorted(p.name for p in disk.iterdir())
+                rows.append((group, "left on the disk", "clean: nothing" if not left else f"NOT CLEAN: {left}"))
+            finally:
+                subprocess.run(["umount", "-l", str(disk)], check=False)
+        for sig, name in ((signal.SIGTERM, "SIGTERM"), (signal.SIGKILL, "SIGKILL")):
+            for wait in (1.5, 3.0):
+                out = work / f"{name}_{wait}"
+                code, lines = ingest(out, wait=wait, sig=sig)
+                again, said = ingest(out) if code else (0, [])  # a finished run: a rerun is refused, by design
+                same = again == 0 and _record(out / "tum", "ingest.json") == want
+                rows.append((name, f"ingest, {wait:g} s in", _ended(code, lines, again, said, same)))
+                mix_out = work / f"{name}_{wait}_mix"
+                code, lines = mix(clean, mix_out, wait=wait, sig=sig)
+                again, said = mix(clean, mix_out) if code else (0, [])
+                same = again == 0 and _record(mix_out, "mix.json") == want_mix
+                rows.append((name, f"mix, {wait:g} s in", _ended(code, lines, again, said, same)))
+        code, lines = _cli("verify", clean / "tum")
+        rows.append(("verify", "the clean store", f"{'clean' if code == 0 else 'NOT CLEAN'}: exit {code}"))
+        print(f"load average {os.getloadavg()[0]:.1f}\n\n| group | case | how it ended |\n| --- | --- | --- |")
+        for row in rows:
+            print("| " + " | ".join(row) + " |")
+        print(f"\n{sum(r[2].startswith('clean') for r in rows)} of {len(rows)} clean; load average "
+              f"{os.getloadavg()[0]:.1f}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
