@@ -3,7 +3,7 @@
     python benchmarks/peers.py [--triplets 320 --unique 12] [--rounds 3] [--epochs 3] [--workers 2] [--batch 8]
                                [--work DIR] [--keep] [--json FILE]
 
-From one mix (frames rendered by pipeline/scenegen, written to the mix contract with the mix's codec), the
+From one mix (frames rendered by pipeline/fixtures, written to the mix contract with the mix's codec), the
 same triplets are converted into Mosaic Streaming MDS (MDSWriter), LitData (litdata.optimize) and WebDataset
 tars, each once as three JPEG q95 files and once as the raw uint8 triplet compressed with zstd level 1 (our
 mix's own codec). Each is read with its own recommended loader (StreamingDataset + StreamingDataLoader;
@@ -50,7 +50,7 @@ PER_SHARD = 32  # samples per peer shard / chunk, as our mix's shard_triplets
 
 def make_mix(work: Path, triplets: int, unique: int) -> Path:
     """A mix folder written from the contract (docs/FORMAT.md, "Mix folder"), as the tests write theirs, with
-    the mix's own codec: rendered indoor and street frames at 640x192 (pipeline/scenegen), `unique` a scene,
+    the mix's own codec: rendered indoor and street frames at 640x192 (pipeline/fixtures), `unique` a scene,
     repeated up to `triplets` (rendering whole TUM rooms and ingesting them takes minutes on the 2-core machine)."""
     import pyarrow as pa
     import pyarrow.parquet as pq

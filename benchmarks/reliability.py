@@ -100,7 +100,7 @@ def _mount(where: Path, options: str) -> str | None:
 
 
 def fault_groups(workdir: Path) -> None:
-    from simvodis_data.pipeline.scenegen.tum import write_tum
+    from simvodis_data.pipeline.fixtures.tum import write_tum
 
     work = Path(tempfile.mkdtemp(prefix="faults_", dir=workdir))
     rows: list[tuple[str, str, str]] = []
