@@ -16,6 +16,7 @@ SIGKILL at fixed times into an ingest and a mix, each followed by a rerun of the
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -69,9 +70,10 @@ def _size(path: Path) -> int:
 # --- faults of the machine ------------------------------------------------------------------------------------
 
 
-def _cli(*args, wait: float | None = None, sig: int | None = None) -> tuple[int, list[str]]:
+def _cli(*args, wait: float | None = None, sig: int | None = None, quiet: bool = True) -> tuple[int, list[str]]:
     """The CLI in a fresh process (its own process group); with `sig`, sent to the group `wait` s after start."""
-    proc = subprocess.Popen([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args), "--quiet"],
+    proc = subprocess.Popen([sys.executable, "-m", "simvodis_data.pipeline.cli", *map(str, args),
+                             *(["--quiet"] if quiet else [])],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     if sig is not None:
         time.sleep(wait)
@@ -97,6 +99,60 @@ def _mount(where: Path, options: str) -> str | None:
     where.mkdir(parents=True, exist_ok=True)
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True, text=True)
     return done.stderr.strip() or f"mount exit {done.returncode}" if done.returncode else None
+
+
+def _outputs(folder: Path) -> dict[str, str]:
+    """sha256 of every file an infer wrote, but its JSON (which holds wall times)."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.suffix != ".json"}
+
+
+def infer_and_eval_faults(work: Path, seq: Path, mix: Path, one_line) -> list[tuple[str, str, str]]:
+    """infer (a generated clip, an untrained resnet18 run) and eval trajectory under the same faults."""
+    from simvodis_data.pipeline.fixtures.video import make_clip, write_video
+
+    rows: list[tuple[str, str, str]] = []
+    run, data, mix = work / "run", work / "data_128", work / "mix_128"  # the pose branch wants frames over 64x32
+    for args in (("ingest", "tum", seq, "--out", data, "--size", "128x48", "--triplet-dt", "0.1"),
+                 ("mix", "--variant", "r", "--data", data, "--out", mix, "--scheduler", "threads")):
+        code, lines = _cli(*args)
+        assert code == 0, f"{args[0]} at 128x48 failed: {lines[-1:]}"
+    code, lines = _cli("train", "--mix", mix, "--out", run, "--backbone", "resnet18", "--no-pretrained",
+                       "--pose-level", "p3", "--pose-kernels", "3,3,3,3", "--max-steps", 0, "--workers", 0,
+                       "--device", "cpu")
+    assert code == 0, f"the untrained run failed: {lines[-1:]}"
+    video = write_video(work / "clip.mp4", make_clip([("move", 2.0)], fps=10.0, size=(160, 120)))
+    infer = lambda out, **kw: _cli("infer", video, "--run", run, "--out", out, "--intrinsics", "100,100,80,60", **kw)
+    gt = seq / "groundtruth.txt"
+    evaluate = lambda out: _cli("eval", "trajectory", gt, gt, "--out", out, quiet=False)  # it has no bar to silence
+    code, lines = infer(work / "clean_infer")
+    assert code == 0, f"the clean infer failed: {lines[-1:]}"
+    want = _outputs(work / "clean_infer")
+    # infer and eval write with OpenCV and matplotlib: a URL is refused as one, whatever its protocol
+    one_line("unknown protocol", "infer --out", infer("bogus://b/i"), "infer writes to a local folder")
+    one_line("unknown protocol", "eval trajectory --out", evaluate("bogus://b/e"), "eval writes to a local folder")
+    for group, options, expect in (("read-only folder", "size=1m,ro", "read-only file system"),
+                                   ("full disk", "size=64k", "no space left on")):
+        disk = work / f"{group.replace(' ', '_')}_2"
+        why = _mount(disk, options)
+        if why:
+            rows.append((group, "infer, eval", f"skipped: cannot mount a tmpfs ({why})"))
+            continue
+        try:
+            one_line(group, "infer", infer(disk / "infer"), expect)
+            if group == "read-only folder":  # eval's outputs are a few kB: a full disk is not reached
+                one_line(group, "eval trajectory", evaluate(disk / "eval"), expect)
+            left = sorted(p.name for p in disk.iterdir())
+            rows.append((group, "left on the disk by infer/eval", "clean: nothing" if not left else f"NOT CLEAN: {left}"))
+        finally:
+            subprocess.run(["umount", "-l", str(disk)], check=False)
+    for sig, name in ((signal.SIGTERM, "SIGTERM"), (signal.SIGKILL, "SIGKILL")):
+        out = work / f"{name}_infer"
+        code, lines = infer(out, wait=6.0, sig=sig)
+        again, said = infer(out) if code else (0, [])  # a finished OUT: a rerun is refused, by design
+        same = again == 0 and out.is_dir() and _outputs(out) == want
+        rows.append((name, "infer, 6 s in", _ended(code, lines, again, said, same)))
+    return rows
 
 
 def fault_groups(workdir: Path) -> None:
@@ -151,10 +207,13 @@ def fault_groups(workdir: Path) -> None:
                 mix_out = work / f"{name}_{wait}_mix"
                 code, lines = mix(clean, mix_out, wait=wait, sig=sig)
                 again, said = mix(clean, mix_out) if code else (0, [])
+                if again == 2 and said and "already holds a complete mix" in said[0]:  # done before the signal
+                    again = 0
                 same = again == 0 and _record(mix_out, "mix.json") == want_mix
                 rows.append((name, f"mix, {wait:g} s in", _ended(code, lines, again, said, same)))
         code, lines = _cli("verify", clean / "tum")
         rows.append(("verify", "the clean store", f"{'clean' if code == 0 else 'NOT CLEAN'}: exit {code}"))
+        rows += infer_and_eval_faults(work, seq, work / "clean_mix", one_line)
         print(f"load average {os.getloadavg()[0]:.1f}\n\n| group | case | how it ended |\n| --- | --- | --- |")
         for row in rows:
             print("| " + " | ".join(row) + " |")

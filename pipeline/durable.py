@@ -91,3 +91,19 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 def write_text(path: str | os.PathLike, text: str) -> Path:
     return write_bytes(path, text.encode())
+
+
+def local_folder(out: str | os.PathLike, command: str) -> Path:
+    """The local folder an --out names (a file:// URL is one); any other URL is refused at once, because
+    `command` writes with local libraries (OpenCV, matplotlib) that cannot write to object stores."""
+    from .errors import UsageError
+
+    text = str(out)
+    # A URL that went through pathlib has lost a slash ("s3:/b/k"): a scheme is a word before ":/".
+    scheme = re.match(r"([A-Za-z][A-Za-z0-9+.-]+):/", text)
+    if scheme and scheme[1] == "file":
+        text = "/" + text[len("file:"):].lstrip("/")
+    elif scheme:
+        url = re.sub(r"^([A-Za-z][A-Za-z0-9+.-]+):/+", r"\1://", text)
+        raise UsageError(f"--out {url}: {command} writes to a local folder, not to a {scheme[1]}:// URL")
+    return Path(text).expanduser()

@@ -294,6 +294,23 @@ def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_pat
     assert len(pushed) < 10  # stopped at the writer's first failure, not after every frame's compute
 
 
+def test_infer_and_eval_into_a_read_only_folder_or_a_url_are_one_line(small_run, tum_sequence, tmp_path):
+    """Found by benchmarks/reliability.py --faults: tracebacks, and eval wrote `--out bogus://b/e` into ./bogus:."""
+    gt = tum_sequence / "groundtruth.txt"
+    for command, args in (("infer", _infer_args(small_run, "bogus://b/out")),
+                          ("eval", ["eval", "trajectory", gt, gt, "--out", "s3://bucket/eval"])):
+        scheme = str(args[args.index("--out") + 1]).split(":")[0]
+        assert f"{command} writes to a local folder, not to a {scheme}:// URL" in one_line(cli(*args))
+    assert not Path("bogus:").exists() and not Path("s3:").exists()
+    res = cli("eval", "trajectory", gt, gt, "--out", f"file://{tmp_path / 'local'}")
+    assert res.exit_code == 0 and (tmp_path / "local" / "metrics.json").is_file()
+    with small_disk(tmp_path / "ro", "1m", ",ro") as ro:
+        line = one_line(cli(*_infer_args(small_run, ro / "out")))
+        assert line == f"error: {ro / 'out.partial'}: is on a read-only file system: give an --out that can be written"
+        line = one_line(cli("eval", "trajectory", gt, gt, "--out", ro / "eval"))
+        assert line == f"error: {ro / 'eval'}: is on a read-only file system: give an --out that can be written"
+
+
 def test_infer_killed_just_before_its_rename_is_finished_by_a_rerun(small_run, tmp_path, monkeypatch):
     """The marker stays in OUT.partial until after the rename: a run killed in between is redone, not refused."""
     from simvodis_data.pipeline.infer import run as infer_module

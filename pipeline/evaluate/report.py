@@ -23,11 +23,16 @@ def prepare(out: str | Path | None) -> Path | None:
     half way never leaves a folder that looks complete."""
     if out is None:
         return None
-    out = Path(out).expanduser()
+    out = durable.local_folder(out, "eval")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / METRICS_FILE).unlink(missing_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / METRICS_FILE).unlink(missing_ok=True)
+    except OSError as exc:
+        from ..storage.location import fault_of
+
+        raise (fault_of(exc, str(out)) or exc) from None
     return out
 
 

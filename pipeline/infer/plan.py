@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..durable import local_folder
 from ..errors import ExistingOutput, InputError, MissingExtra, UsageError
 from .source import Source, open_source
 
@@ -58,7 +59,7 @@ def plan(source: str | Path, out: str | Path, options: InferOptions,
     `warn` gets one line when an explicit --size differs from the size the run trained on."""
     warn = warn or (lambda line: print(line, file=sys.stderr))
     check_options(options)
-    out = Path(out).expanduser()
+    out = local_folder(out, "infer")
     refuse_existing(out, options.overwrite)
     rerun = None if options.rerun is None else Path(options.rerun).expanduser()
     if rerun is not None:

@@ -123,7 +123,10 @@ def infer(source: str | Path, out: str | Path, options: InferOptions | None = No
     trained = load_trained(find_checkpoint(options.run, options.checkpoint), pick_device(options.device))
     heads = trained.model.maskrcnn.roi_heads
     heads.score_thresh, heads.detections_per_img = options.score, options.max_detections
-    _fresh_partial(partial)
+    try:
+        _fresh_partial(partial)
+    except OSError as exc:  # a read-only or full disk before anything is written: nothing to remove
+        raise (location.fault_of(exc, str(partial)) or exc) from None
     outputs = None
     try:
         outputs = Outputs(partial, src, rows, _sampled_rate(src, rows), rerun)
