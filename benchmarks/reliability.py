@@ -101,6 +101,26 @@ def _mount(where: Path, options: str) -> str | None:
     return done.stderr.strip() or f"mount exit {done.returncode}" if done.returncode else None
 
 
+def _on_small_disks(work: Path, who: str, full: str, cases: list, rows: list, one_line) -> None:
+    """Each case (name, run(disk) -> (exit code, lines), the disks it is for: "ro", "full") on a read-only tmpfs
+    and on a full one of `full` bytes; then what was left on each."""
+    for key, group, options, expect in (("ro", "read-only folder", "size=1m,ro", "read-only file system"),
+                                        ("full", "full disk", f"size={full}", "no space left on")):
+        disk = work / f"{key}_{who.split(',')[0]}"
+        why = _mount(disk, options)
+        if why:
+            rows.append((group, who, f"skipped: cannot mount a tmpfs ({why})"))
+            continue
+        try:
+            for what, run, disks in cases:
+                if key in disks:
+                    one_line(group, what, run(disk), expect)
+            left = sorted(p.name for p in disk.iterdir())
+            rows.append((group, f"left on the disk by {who}", "clean: nothing" if not left else f"NOT CLEAN: {left}"))
+        finally:
+            subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
 def _outputs(folder: Path) -> dict[str, str]:
     """sha256 of every file an infer wrote, but its JSON (which holds wall times)."""
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -131,21 +151,10 @@ def infer_and_eval_faults(work: Path, seq: Path, mix: Path, one_line) -> list[tu
     # infer and eval write with OpenCV and matplotlib: a URL is refused as one, whatever its protocol
     one_line("unknown protocol", "infer --out", infer("bogus://b/i"), "infer writes to a local folder")
     one_line("unknown protocol", "eval trajectory --out", evaluate("bogus://b/e"), "eval writes to a local folder")
-    for group, options, expect in (("read-only folder", "size=1m,ro", "read-only file system"),
-                                   ("full disk", "size=64k", "no space left on")):
-        disk = work / f"{group.replace(' ', '_')}_2"
-        why = _mount(disk, options)
-        if why:
-            rows.append((group, "infer, eval", f"skipped: cannot mount a tmpfs ({why})"))
-            continue
-        try:
-            one_line(group, "infer", infer(disk / "infer"), expect)
-            if group == "read-only folder":  # eval's outputs are a few kB: a full disk is not reached
-                one_line(group, "eval trajectory", evaluate(disk / "eval"), expect)
-            left = sorted(p.name for p in disk.iterdir())
-            rows.append((group, "left on the disk by infer/eval", "clean: nothing" if not left else f"NOT CLEAN: {left}"))
-        finally:
-            subprocess.run(["umount", "-l", str(disk)], check=False)
+    # eval's outputs are a few kB: a full disk is not reached, so eval is tried on the read-only one only
+    _on_small_disks(work, "infer, eval", "64k", [("infer", lambda disk: infer(disk / "infer"), ("ro", "full")),
+                                                  ("eval trajectory", lambda disk: evaluate(disk / "eval"), ("ro",))],
+                    rows, one_line)
     for sig, name in ((signal.SIGTERM, "SIGTERM"), (signal.SIGKILL, "SIGKILL")):
         out = work / f"{name}_infer"
         code, lines = infer(out, wait=6.0, sig=sig)
@@ -183,20 +192,9 @@ def fault_groups(workdir: Path) -> None:
                            ("mix --data", ("mix", "--variant", "r", "--data", "bogus://b/d", "--out", work / "m0")),
                            ("verify", ("verify", "bogus://b/d/tum"))):
             one_line("unknown protocol", what, _cli(*args), "unknown storage protocol 'bogus'")
-        for group, options, expect in (("read-only folder", "size=1m,ro", "read-only file system"),
-                                       ("full disk", "size=256k", "no space left on the device")):
-            disk = work / group.replace(" ", "_")
-            why = _mount(disk, options)
-            if why:
-                rows.append((group, "(all)", f"skipped: cannot mount a tmpfs ({why})"))
-                continue
-            try:
-                one_line(group, "ingest", ingest(disk / "data"), expect)
-                one_line(group, "mix", mix(clean, disk / "mix"), expect)
-                left = sorted(p.name for p in disk.iterdir())
-                rows.append((group, "left on the disk", "clean: nothing" if not left else f"NOT CLEAN: {left}"))
-            finally:
-                subprocess.run(["umount", "-l", str(disk)], check=False)
+        _on_small_disks(work, "ingest, mix", "256k", [("ingest", lambda disk: ingest(disk / "data"), ("ro", "full")),
+                                                       ("mix", lambda disk: mix(clean, disk / "mix"), ("ro", "full"))],
+                        rows, one_line)
         for sig, name in ((signal.SIGTERM, "SIGTERM"), (signal.SIGKILL, "SIGKILL")):
             for wait in (1.5, 3.0):
                 out = work / f"{name}_{wait}"
