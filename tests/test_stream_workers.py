@@ -3,9 +3,13 @@ point from the trainer through the handshake, exactly as fresh workers would, an
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
+import os
+import shutil
 
 import pytest
 
+from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.stream.loader import TripletStream
 from test_stream import loader_order, random_mix
 
@@ -95,3 +99,33 @@ def test_workers_after_the_parent_opened_the_store(mix):
         assert ds._loader is None
     finally:
         ds.close()
+
+
+@pytest.fixture(scope="module")
+def mix32(tmp_path_factory):
+    """8 random 64x32 triplets in shards of 4: big enough for the resnet18 test network."""
+    from test_train import H, W
+
+    return random_mix(tmp_path_factory.mktemp("mix32") / "m", 8, 4, H=H, W=W)[0]
+
+
+def _train(mix: str, run_dir, **kw) -> None:
+    from simvodis_data.pipeline.cli.training import train_from_mix
+    from test_train import _config
+
+    train_from_mix(str(mix), _config(run_dir, batch_size=2, epochs=1, device="cpu", **kw), workers=2)
+
+
+@pytest.mark.slow
+def test_a_training_run_leaves_no_stream_worker_alive(mix32, tmp_path):
+    """Persistent workers belong to the run: stopped when it ends at max_steps (mid-epoch, the loader still
+    holding its workers) and when a damaged shard fails it."""
+    before = set(multiprocessing.active_children())
+    _train(mix32, tmp_path / "run", max_steps=1)
+    assert set(multiprocessing.active_children()) == before
+
+    bad = shutil.copytree(mix32, tmp_path / "bad")
+    os.truncate(bad / "triplets.zarr" / "rgb" / "c" / "1" / "0" / "0" / "0" / "0", 100)
+    with pytest.raises(InputError, match="cannot be read"):
+        _train(bad, tmp_path / "bad_run")
+    assert set(multiprocessing.active_children()) == before

@@ -105,7 +105,7 @@ def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, wo
                 stream.load_state_dict(resume_state)
             return stream.loader(num_workers=workers, worker_init_fn=_quiet_worker if workers else None)
 
-        val = None
+        val, val_stream = None, None
         if val_mix:
             val_stream = TripletStream(val_mix, shuffle=False, augment=False, batch_size=config.batch_size,
                                        rank=0, world_size=1, storage_options=storage_options)
@@ -114,6 +114,10 @@ def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, wo
             return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
         except ShardError as exc:
             raise shard_error(exc, mix) from None
+        finally:  # the loader's workers live across epochs: none may outlive the run, ended or failed
+            stream.close()
+            if val_stream is not None:
+                val_stream.close()
     finally:
         if started:
             torch.distributed.destroy_process_group()
