@@ -54,6 +54,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--size", default=None, help="WIDTHxHEIGHT the stores are ingested at (cpu 128x40, cuda 640x192)")
     p.add_argument("--seed", type=int, default=0, help="training seed: initialisation, stream order, augmentation")
     p.add_argument("--scene-seed", type=int, default=0, help="seed of the rendered scenes (the same for every --seed)")
+    p.add_argument("--scenes", choices=("painted", "waves"), default="painted",
+                   help="painted: lit surfaces in their own colours, the waves modulating them (the default); waves: "
+                        "the waves about grey alone on every surface (rounds 1-2)")
     p.add_argument("--rooms", type=int, default=3, help="training rooms (TUM layout, 10 Hz)")
     p.add_argument("--streets", type=int, default=1, help="training streets (KITTI odometry layout, 10 Hz)")
     p.add_argument("--frames", type=int, default=120, help="frames of each training scene")
@@ -110,29 +113,31 @@ class Commands:
         print(f"  {time.perf_counter() - started:6.1f} s  simvodis-data {' '.join(argv[:2])} ...", flush=True)
 
 
-def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str) -> str:
+def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str, painted: bool) -> str:
     from simvodis_data.pipeline.fixtures.tum import write_tum
 
-    return str(write_tum(root, frames=frames, freiburg=freiburg, name=name, seed=seed, layout="cluttered", fps=10.0))
+    layout = "painted" if painted else "cluttered"
+    return str(write_tum(root, frames=frames, freiburg=freiburg, name=name, seed=seed, layout=layout, fps=10.0))
 
 
-def _render_street(root: str, sequence: str, frames: int, seed: int) -> str:
+def _render_street(root: str, sequence: str, frames: int, seed: int, painted: bool) -> str:
     from simvodis_data.pipeline.fixtures.kitti import write_kitti_odometry
 
     # half KITTI's resolution: the rig (K, baselines) is scaled exactly, and rendering costs a quarter
-    return str(write_kitti_odometry(root, sequences=(sequence,), frames=frames, size=(620, 188), seed=seed))
+    return str(write_kitti_odometry(root, sequences=(sequence,), frames=frames, size=(620, 188), seed=seed,
+                                    painted=painted))
 
 
 def render(args: argparse.Namespace, raw: Path) -> tuple[list[str], str, str | None]:
     """Training rooms, the held-out room and the street, rendered in two processes."""
-    s = args.scene_seed * 1000
+    s, painted = args.scene_seed * 1000, args.scenes == "painted"
     with ProcessPoolExecutor(2) as pool:
-        rooms = [pool.submit(_render_room, str(raw / "train"), args.frames, s + i + 1, 1 + i % 3, f"room{i}")
+        rooms = [pool.submit(_render_room, str(raw / "train"), args.frames, s + i + 1, 1 + i % 3, f"room{i}", painted)
                  for i in range(args.rooms)]
-        held = pool.submit(_render_room, str(raw / "test"), args.held_out_frames, s + 500, 3, "heldout")
+        held = pool.submit(_render_room, str(raw / "test"), args.held_out_frames, s + 500, 3, "heldout", painted)
         # KITTI odometry sequences 01, 02, 03, 06, 08 are no test scene (00, 04, 05, 07 are Eigen test drives)
         streets = [pool.submit(_render_street, str(raw / f"street{j}"), ("01", "02", "03", "06", "08")[j],
-                               args.frames, s + 700 + j) for j in range(args.streets)]
+                               args.frames, s + 700 + j, painted) for j in range(args.streets)]
         return [r.result() for r in rooms], held.result(), [st.result() for st in streets]
 
 
@@ -321,7 +326,8 @@ def main(argv=None) -> int:
     title = f"{args.size}, seed {args.seed}, {args.steps} steps, {'R50' if gpu else 'resnet18'} on {args.device}"
     plot_curve(out / "learning_curve.png", curve, losses(out / "run"), base, title)
     depth_panel(out / "depth_panel.png", out, checkpoint, args.device)
-    body = {"size": args.size, "seed": args.seed, "data_from": str(args.data_from) if args.data_from else None, "scene_seed": args.scene_seed, "device": args.device,
+    body = {"size": args.size, "seed": args.seed, "data_from": str(args.data_from) if args.data_from else None, "scene_seed": args.scene_seed, "scenes": args.scenes,
+            "rooms": args.rooms, "streets": args.streets, "device": args.device,
             "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
             "lr_step": args.lr_step, "lr_gamma": args.lr_gamma, "max_depth": args.max_depth,
             "trained": trained, "baselines": {"untrained": untrained, **base}, "goals": g, "met": met(g),
