@@ -245,6 +245,8 @@ def child(args) -> None:
         t1 = time.time()
         print(json.dumps({"epoch": epoch, "t0": t0, "first": first, "end": t1, "n": n,
                           "cpu": tree_cpu() - cpu0}), flush=True)
+    if args.child.startswith("ours"):  # its workers live across epochs until closed, as the trainer closes them
+        loader.dataset.close()
 
 
 def rank_child(args) -> None:
@@ -264,6 +266,8 @@ def rank_child(args) -> None:
             else:
                 ids.append(i)
     print(json.dumps({"ids": ids, "pads": pads}), flush=True)
+    if args.child.startswith("ours"):
+        loader.dataset.close()
     dist.destroy_process_group()
 
 
