@@ -9,6 +9,7 @@ import shutil
 
 import pytest
 
+from simvodis_data.pipeline.cli.training import WORKER_GRACE_S
 from simvodis_data.pipeline.errors import InputError
 from simvodis_data.pipeline.stream.loader import TripletStream
 from test_stream import loader_order, random_mix
@@ -116,16 +117,25 @@ def _train(mix: str, run_dir, **kw) -> None:
     train_from_mix(str(mix), _config(run_dir, batch_size=2, epochs=1, device="cpu", **kw), workers=2)
 
 
+def _only(before: set, grace: float = WORKER_GRACE_S + 30) -> bool:
+    """Whether the children alive are `before` again. A worker told to stop that is starved past the loader's
+    5 s join gets SIGTERM, which the trainer's workers turn into an alarm of WORKER_GRACE_S: wait that long
+    (a worker never told to stop waits for its next index for ever, so this still fails without close())."""
+    for p in set(multiprocessing.active_children()) - before:
+        p.join(grace)
+    return set(multiprocessing.active_children()) == before
+
+
 @pytest.mark.slow
 def test_a_training_run_leaves_no_stream_worker_alive(mix32, tmp_path):
     """Persistent workers belong to the run: stopped when it ends at max_steps (mid-epoch, the loader still
     holding its workers) and when a damaged shard fails it."""
     before = set(multiprocessing.active_children())
     _train(mix32, tmp_path / "run", max_steps=1)
-    assert set(multiprocessing.active_children()) == before
+    assert _only(before)
 
     bad = shutil.copytree(mix32, tmp_path / "bad")
     os.truncate(bad / "triplets.zarr" / "rgb" / "c" / "1" / "0" / "0" / "0" / "0", 100)
     with pytest.raises(InputError, match="cannot be read"):
         _train(bad, tmp_path / "bad_run")
-    assert set(multiprocessing.active_children()) == before
+    assert _only(before)
