@@ -11,7 +11,7 @@ import importlib
 import pkgutil
 from types import ModuleType
 
-from ..pipeline.errors import UnknownName
+from ..core.errors import UnknownName
 
 _SHARED = {"base", "recording"}  # helpers the adapters share, not adapters
 

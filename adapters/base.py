@@ -31,7 +31,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .. import manifests
-from ..pipeline.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
+from ..core.errors import InputError, UsageError  # noqa: F401  (InputError re-exported: adapters raise it)
 
 # Untrusted headers size allocations: everything below is checked before anything is allocated from it.
 MAX_PIXELS = 64_000_000  # a decoded image (a 48-megapixel photo fits; 8K video is 33)

@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 
 from .base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
-from ..pipeline.errors import UsageError
+from ..core.errors import UsageError
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
 DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)

@@ -26,7 +26,7 @@ import numpy as np
 from . import base
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_color, fixed_triplet_dt, image_header, read_bytes, read_number_rows, read_uint16, reduced_camera, register_depth, resampling, MAX_IMAGE_BYTES
 from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
-from ..pipeline.errors import UsageError
+from ..core.errors import UsageError
 
 NAME = "scannet"
 VERSION = "2"  # 2: colour decoded at the reduced scale the stored size allows (K and crop follow)

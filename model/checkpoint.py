@@ -19,7 +19,7 @@ import torch
 
 from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
-from ..pipeline.errors import InputError, UsageError
+from ..core.errors import InputError, UsageError
 
 RUN_FILE = "run.json"
 LAST = Path("checkpoints") / "last.pt"

@@ -29,7 +29,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from .geometry import disp_to_depth, transformation_from_parameters
-from ..pipeline.errors import MissingInput, UsageError
+from ..core.errors import MissingInput, UsageError
 
 FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
 COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url

@@ -25,8 +25,8 @@ import torch
 from .checkpoint import init_config
 from .config import TrainConfig
 from .network import ANCHOR_SIZES, ANCHOR_STRIDES, ENCODERS, IN_CHECKPOINT, ModelConfig, SimVODIS, build_maskrcnn, detectron_cell_anchors, weights_encoder
-from ..pipeline import durable
-from ..pipeline.errors import InputError, UsageError
+from ..core import durable
+from ..core.errors import InputError, UsageError
 
 ENCODER = "maskrcnn-benchmark"
 INPUT_NORM = "simvodis"   # the official trainer's input (model/network.py, preprocess)
@@ -266,7 +266,7 @@ def _load_strict(model: SimVODIS, state: dict, folder: Path) -> None:
 
 
 def _save(out: Path, body: dict) -> None:
-    """Whole or absent (pipeline/durable.py), so an interrupted import leaves no file that half loads."""
+    """Whole or absent (core/durable.py), so an interrupted import leaves no file that half loads."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = durable.temp_name(out)
     try:

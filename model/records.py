@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..pipeline import pictures
+from ..core import pictures
 
 PANELS_PER_ROW = 2
 

@@ -23,7 +23,7 @@ Entry point for the CLI::
 Checkpoints hold model (without the frozen Mask R-CNN unless finetune_encoder), optimizer,
 scheduler, stream state, step/epoch/position in epoch, config and the loss RNG state, as plain
 data (model/checkpoint.py reads them with ``weights_only=True``). Each is written whole or not at
-all (pipeline/durable.py): at every epoch end, every ``checkpoint_every`` steps, at ``max_steps``,
+all (core/durable.py): at every epoch end, every ``checkpoint_every`` steps, at ``max_steps``,
 and when SIGINT or SIGTERM stops the run between two steps (``train`` then raises ``Stopped``).
 A resume starts from the newest checkpoint that loads and cuts metrics.jsonl and val.jsonl back to
 it, so the logs of a resumed run read as those of an uninterrupted one.
@@ -61,8 +61,8 @@ from .checkpoint import load_init, newest_loadable
 from .config import TrainConfig  # noqa: F401 (documented here: model.train.TrainConfig)
 from .losses import LossConfig, compute_losses
 from .network import ModelConfig, SimVODIS
-from ..pipeline import durable
-from ..pipeline.errors import InputError
+from ..core import durable
+from ..core.errors import InputError
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 LAST = "last.pt"
@@ -476,7 +476,7 @@ def _len_or_none(x) -> Optional[int]:
 
 
 def _remove_stale_temps(folder: str) -> None:
-    """Temp files a killed write left (pipeline/durable.py's names, and the `last.pt.tmp` of older versions);
+    """Temp files a killed write left (core/durable.py's names, and the `last.pt.tmp` of older versions);
     a temp of a process still alive is its write in progress and stays."""
     for name in os.listdir(folder):
         if name.endswith(".pt.tmp") or durable.stale_temp(name):

@@ -19,7 +19,7 @@ import signal
 import sys
 import time
 
-from simvodis_data.pipeline import durable
+from simvodis_data.core import durable
 from simvodis_data.pipeline.storage import location
 
 KINDS = {

@@ -11,7 +11,7 @@ import torch
 
 from simvodis_data.model.checkpoint import find_checkpoint, load_trained
 from simvodis_data.model.train import train
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.cli.training import save_run
 from test_train import _batches, _config
 

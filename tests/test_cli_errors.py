@@ -9,7 +9,7 @@ import simvodis_data.pipeline.ingest.run
 from simvodis_data import pipeline
 import simvodis_data.pipeline.mix.materialize  # noqa: F401 (binds pipeline.mix.materialize)
 from conftest import cli
-from simvodis_data.pipeline.errors import InputError, MissingInput, UsageError
+from simvodis_data.core.errors import InputError, MissingInput, UsageError
 
 
 def _raiser(exc: BaseException):

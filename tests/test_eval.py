@@ -15,7 +15,7 @@ from simvodis_data.adapters import kitti
 from simvodis_data.adapters.base import read_uint16
 from simvodis_data.adapters.tum import associate, read_list
 from conftest import cli
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from simvodis_data.pipeline.evaluate.pose import PoseOptions, evaluate_pose
 from simvodis_data.pipeline.fixtures import kitti as gen

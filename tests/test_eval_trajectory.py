@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import cli
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.evaluate import kitti_segments as ks
 from simvodis_data.pipeline.evaluate import trajectory_error as te
 from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, score_sequence

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from simvodis_data.adapters import base, kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, tum
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix.recipes import RECIPES, load_recipe
 
 pytestmark = pytest.mark.slow  # fuzzing (the two-minute tier is `-m "not slow"`)

@@ -26,9 +26,9 @@ from torchvision.ops.misc import FrozenBatchNorm2d
 from conftest import cli
 from simvodis_data.model.checkpoint import find_checkpoint, load_trained
 from simvodis_data.model.train import train
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.infer.run import FeatureWindow, InferOptions, infer
-from simvodis_data.pipeline.pictures import BAR_WIDTH, TEXT_HEIGHT, display_scale, upscale
+from simvodis_data.core.pictures import BAR_WIDTH, TEXT_HEIGHT, display_scale, upscale
 from simvodis_data.pipeline.infer.source import open_source
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.fixtures.video import make_clip, write_video

@@ -18,7 +18,7 @@ from simvodis_data.adapters import base
 from conftest import cli
 from simvodis_data.pipeline.ingest import run as ingest_mod
 from simvodis_data.pipeline.ingest import write as ingest_shards
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 
 OPTIONS = dict(size=(64, 32), triplet_dt=0.1, scheduler="threads", workers=1)

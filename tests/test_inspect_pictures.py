@@ -12,7 +12,7 @@ import torch
 from simvodis_data.model import records
 from simvodis_data.pipeline.infer import outputs as infer_outputs
 from simvodis_data.pipeline.cli import inspect
-from simvodis_data.pipeline import pictures
+from simvodis_data.core import pictures
 from simvodis_data.pipeline.evaluate import report
 
 

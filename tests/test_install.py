@@ -15,8 +15,10 @@ pytestmark = pytest.mark.slow  # builds and installs the wheel (the two-minute t
 REPO = Path(__file__).resolve().parents[1]
 PROBE = """
 import importlib, importlib.util, json
-found = {name: importlib.util.find_spec(name) is not None for name in ("model", "pipeline", "adapters", "manifests")}
-import simvodis_data.model, simvodis_data.pipeline, simvodis_data.adapters  # no deps installed: only modules without imports
+GENERIC = ("core", "model", "pipeline", "adapters", "manifests")
+found = {name: importlib.util.find_spec(name) is not None for name in GENERIC}
+# no deps installed: only modules without imports
+import simvodis_data.core, simvodis_data.model, simvodis_data.pipeline, simvodis_data.adapters
 from simvodis_data.manifests import split_file
 print(json.dumps({"generic": found, "split": split_file("eigen", "test_files.txt").is_file(),
                   "where": simvodis_data.model.__file__}))
@@ -27,7 +29,7 @@ print(json.dumps({"generic": found, "split": split_file("eigen", "test_files.txt
 def wheel(tmp_path_factory) -> Path:
     out, src = tmp_path_factory.mktemp("wheel"), tmp_path_factory.mktemp("source") / "p"
     # built from a copy: setuptools leaves build/ and *.egg-info in the tree it builds
-    for top in ("adapters", "manifests", "model", "pipeline"):
+    for top in ("core", "adapters", "manifests", "model", "pipeline"):
         shutil.copytree(REPO / top, src / top, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, src / name)
@@ -39,7 +41,7 @@ def wheel(tmp_path_factory) -> Path:
 def test_the_wheel_holds_one_top_level_name_and_every_package(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     assert {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")} == {"simvodis_data"}
-    packages = {str(p.parent.relative_to(REPO)) for top in ("adapters", "manifests", "model", "pipeline")
+    packages = {str(p.parent.relative_to(REPO)) for top in ("core", "adapters", "manifests", "model", "pipeline")
                 for p in (REPO / top).rglob("__init__.py")}
     assert {f"simvodis_data/{p}/__init__.py" for p in packages} <= set(names), "a package missing in pyproject.toml"
 
@@ -54,5 +56,5 @@ def test_a_fresh_venv_imports_simvodis_data_and_not_model(wheel, tmp_path):
     assert res.returncode == 0, res.stderr
 
     got = json.loads(res.stdout)
-    assert got["generic"] == {"model": False, "pipeline": False, "adapters": False, "manifests": False}
+    assert got["generic"] == dict.fromkeys(("core", "model", "pipeline", "adapters", "manifests"), False)
     assert got["split"] and str(venv) in got["where"]

@@ -14,27 +14,29 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "simvodis_data"
-FOLDERS = ("adapters", "manifests", "model", "pipeline")  # installed as simvodis_data.<folder>
+FOLDERS = ("core", "adapters", "manifests", "model", "pipeline")  # installed as simvodis_data.<folder>
 
 # part: (its files, the other parts it may import). Listed from the ground up; a file belongs to the part with
 # the longest path that holds it.
 PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "ground": (("pipeline/errors.py", "pipeline/durable.py", "pipeline/pictures.py", "pipeline/cluster.py",
-                "pipeline/lazy.py"), ()),
+    "core": (("core/",), ()),
     "manifests": (("manifests/",), ()),
     "fixtures": (("pipeline/fixtures/",), ()),
-    "adapters": (("adapters/",), ("ground", "manifests")),
-    "model": (("model/",), ("ground",)),
-    "storage": (("pipeline/storage/",), ("ground",)),
-    "ingest": (("pipeline/ingest/",), ("ground", "manifests", "adapters", "storage")),
-    "mix": (("pipeline/mix/",), ("ground", "manifests", "storage", "ingest")),
-    "stream": (("pipeline/stream/",), ("ground", "storage")),
-    "evaluate": (("pipeline/evaluate/",), ("ground", "manifests", "adapters", "model", "storage")),
-    "infer": (("pipeline/infer/",), ("ground", "adapters", "model", "storage", "ingest", "evaluate")),
-    "cli": (("pipeline/cli/",), ("ground", "manifests", "adapters", "model", "storage", "ingest", "mix", "stream",
-                                 "evaluate", "infer", "fixtures")),
+    "adapters": (("adapters/",), ("core", "manifests")),
+    "model": (("model/",), ("core",)),
+    # pipeline's own ground floor: where work runs, lazy package faces, and the documented path of the errors
+    "ground": (("pipeline/cluster.py", "pipeline/lazy.py", "pipeline/errors.py"), ("core",)),
+    "storage": (("pipeline/storage/",), ("core", "ground",)),
+    "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapters", "storage")),
+    "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
+    "stream": (("pipeline/stream/",), ("core", "ground", "storage")),
+    "evaluate": (("pipeline/evaluate/",), ("core", "ground", "manifests", "adapters", "model", "storage")),
+    "infer": (("pipeline/infer/",), ("core", "ground", "adapters", "model", "storage", "ingest", "evaluate")),
+    "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapters", "model", "storage", "ingest", "mix",
+                                 "stream", "evaluate", "infer", "fixtures")),
     # old module paths kept for one release (a DeprecationWarning), each re-exporting its new home
-    "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py"), ("storage", "ingest")),
+    "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py", "pipeline/durable.py",
+                 "pipeline/pictures.py"), ("core", "storage", "ingest")),
     "faces": (("pipeline/__init__.py",), ()),
 }
 
@@ -127,7 +129,8 @@ def test_the_rules_see_imports_inside_functions():
 
 
 def test_the_old_paths_warn_and_still_work():
-    for old, name in (("verify", "verify"), ("store", "open_store"), ("triplets", "sample_frames")):
+    for old, name in (("verify", "verify"), ("store", "open_store"), ("triplets", "sample_frames"),
+                      ("durable", "write_bytes"), ("pictures", "colour_bar")):
         sys.modules.pop(f"{PACKAGE}.pipeline.{old}", None)
         with pytest.warns(DeprecationWarning, match=f"pipeline.{old} is now"):
             module = __import__(f"{PACKAGE}.pipeline.{old}", fromlist=[name])

@@ -21,7 +21,7 @@ import kill_at
 import synthetic_sources as synth
 from conftest import cli
 from simvodis_data.pipeline.storage import shards
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix import mix
 from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 

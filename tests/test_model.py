@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from simvodis_data.model.network import ModelConfig, SimVODIS, build_maskrcnn
-from simvodis_data.pipeline.errors import UsageError
+from simvodis_data.core.errors import UsageError
 
 H, W, B = 64, 128, 2
 

@@ -15,7 +15,7 @@ import zarr
 from conftest import cli
 from simvodis_data.adapters import malaga, sevenscenes, tum
 from simvodis_data.adapters.kitti_odometry import read_poses
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.fixtures.malaga import write_malaga
 from simvodis_data.pipeline.fixtures.render import indoor_path
 from simvodis_data.pipeline.fixtures.scannet import write_scannet

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix.recipes import load_recipe, variant, variants
 
 

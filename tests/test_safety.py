@@ -60,7 +60,7 @@ def test_an_input_inside_the_target_is_refused(tum_sequence, tmp_path, overwrite
 
 
 def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
-    from simvodis_data.pipeline import durable
+    from simvodis_data.core import durable
 
     path = durable.write_text(tmp_path / "ingest.json", "{}")
     assert path.read_text() == "{}" and [p.name for p in tmp_path.iterdir()] == ["ingest.json"]
@@ -70,7 +70,7 @@ def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
 
 
 def test_a_crash_left_temp_of_ingest_is_not_a_user_file(tum_sequence, tmp_path):
-    from simvodis_data.pipeline import durable
+    from simvodis_data.core import durable
 
     target = tmp_path / "tum"
     target.mkdir()
@@ -97,7 +97,7 @@ def _recipe(tmp_path, body: str):
 
 def test_a_choose_above_what_exists_says_how_many_exist(synth_data, tmp_path):
     """Issue 24: choose = 10**12 passed validation and died in a 7.28 TiB MemoryError."""
-    from simvodis_data.pipeline.errors import UsageError
+    from simvodis_data.core.errors import UsageError
     from simvodis_data.pipeline.mix import plan_mix
 
     with pytest.raises(UsageError, match=r"choose = 1000000000000 is more than the 57 triplets it has in this "
@@ -112,7 +112,7 @@ def test_a_choose_above_what_exists_says_how_many_exist(synth_data, tmp_path):
 
 def test_a_huge_repeat_is_refused_and_the_plan_is_capped(synth_data, tmp_path, monkeypatch):
     """Issue 24: repeat = 1000000 planned 15 M triplets."""
-    from simvodis_data.pipeline.errors import InputError, UsageError
+    from simvodis_data.core.errors import InputError, UsageError
     from simvodis_data.pipeline.mix import plan as plan_module
     from simvodis_data.pipeline.mix import plan_mix
 
@@ -138,7 +138,7 @@ def test_workers_is_checked_at_the_option_for_every_command(tmp_path, command):
 
 
 def test_workers_is_checked_by_the_python_api_too(tum_sequence, tmp_path):
-    from simvodis_data.pipeline.errors import UsageError
+    from simvodis_data.core.errors import UsageError
     from simvodis_data.pipeline.mix import mix
 
     with pytest.raises(UsageError, match="--workers must be at least 1, got 0"):

@@ -40,7 +40,7 @@ def die():
 import torch
 import simvodis_data.model.train as T
 from simvodis_data.model import records
-from simvodis_data.pipeline import durable
+from simvodis_data.core import durable
 
 if point == "run.json":  # half of run.json in its temp file
     write_bytes = durable.write_bytes

@@ -19,7 +19,7 @@ from conftest import cli
 from simvodis_data.model.checkpoint import find_checkpoint
 from simvodis_data.model.network import SimVODIS
 from simvodis_data.model.train import Stopped, drop_padding, loss_for_batch, train
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.cli.training import load_run
 from test_stream import random_mix
 from test_train import H, W, _batches, _config, _metrics, _trainable

@@ -15,7 +15,7 @@ from zarr.codecs import Crc32cCodec, ShardingCodec
 import synthetic_sources as synth
 from conftest import cli
 from simvodis_data.pipeline.storage import checked, shards, verify
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix import mix
 from simvodis_data.pipeline.stream.loader import TripletStream
 

@@ -506,7 +506,7 @@ def test_a_calibration_that_hangs_opencvs_yaml_parser_is_refused(tmp_path):
 
     path = tmp_path / "camera.yaml"
     path.write_text("   cols: 3\n--1--\n")
-    code = ("import sys; from simvodis_data.adapters.recording import read_calibration; from simvodis_data.pipeline.errors import InputError\n"
+    code = ("import sys; from simvodis_data.adapters.recording import read_calibration; from simvodis_data.core.errors import InputError\n"
             "try: read_calibration(sys.argv[1])\nexcept InputError as exc: print(exc)")
     res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
     assert res.stdout.startswith(f"{path}:") and "not OpenCV YAML" in res.stdout, res.stdout + res.stderr

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 from ..storage import checked, location
 from ..ingest import motion
-from .. import pictures
+from ...core import pictures
 from ..storage.store import open_store, read_depth, read_ingest_json
 
 

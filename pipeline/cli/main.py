@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 from typer.core import TyperOption
 
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from .ingest import at_least, group as ingest_group
 
 # Subcommands inherit the help option names from this context, so -h works on every command.
@@ -26,7 +26,7 @@ def _flag_label(self: TyperOption, ctx: typer.Context) -> str | None:
 
 TyperOption.display_type_rich = _flag_label
 
-# Only the project's input errors (pipeline/errors.py) become one line and exit code 2: any other exception is a
+# Only the project's input errors (core/errors.py) become one line and exit code 2: any other exception is a
 # bug and keeps its traceback (exit code 1).
 USER_ERRORS = (InputError,)
 

@@ -29,8 +29,8 @@ from tqdm import tqdm
 
 from ... import adapters
 from ..storage import checked, location
-from .. import pictures
-from ..errors import MissingInput
+from ...core import pictures
+from ...core.errors import MissingInput
 from ..storage.store import read_depth
 
 PAGE = "qa.html"

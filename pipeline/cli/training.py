@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from .. import durable
-from ..errors import InputError
+from ...core import durable
+from ...core.errors import InputError
 from ..stream.loader import ShardError, TripletStream
 
 if TYPE_CHECKING:

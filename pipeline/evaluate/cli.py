@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")

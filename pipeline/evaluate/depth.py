@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from . import metrics, report, resample, splits
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated

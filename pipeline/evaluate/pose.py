@@ -19,7 +19,7 @@ import zarr
 from ... import manifests
 from . import trajectory
 from ..storage import checked
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from . import kitti_segments, report
 from . import trajectory_error as te
 from .depth import read_npy

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from ...model.checkpoint import Trained, find_checkpoint, load_trained
 from ...model.train import pick_device
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 
 class Predictor:

@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import durable, pictures
-from ..errors import UsageError
+from ...core import durable, pictures
+from ...core.errors import UsageError
 
 METRICS_FILE = "metrics.json"
 PANEL_WIDTH = 640

@@ -15,7 +15,7 @@ import zarr
 
 from ... import manifests
 from ..storage import checked
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from ..storage.store import read_depth
 
 SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")

@@ -7,11 +7,11 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from .. import durable
+from ...core import durable
 from . import report
 from .depth import DepthOptions, evaluate_depth
 from .predict import Predictor
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 COLUMNS = (("KITTI", "eigen", "outdoor"), ("Make3D", "make3d", "outdoor"), ("RGB-D", "tum", "indoor"),
            ("7-Scenes", "7scenes", "indoor"))

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ...adapters.base import check_rotations, latest_per_stamp
-from ..errors import InputError
+from ...core.errors import InputError
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 STATS = ("rmse", "mean", "median", "std", "min", "max", "sse")
 ALIGNMENTS = ("se3", "sim3", "scale", "none")

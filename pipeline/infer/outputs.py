@@ -21,12 +21,12 @@ import zarr
 from pycocotools import mask as coco_mask
 from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
 
-from .. import durable
+from ...core import durable
 from ..storage import shards
 from ..evaluate import trajectory
 from .source import Source
-from ..pictures import BAR_WIDTH, TEXT_HEIGHT, colour_bar, display_scale, put_text, text_width, upscale, with_bar
-from ..pictures import top_view as picture_top_view
+from ...core.pictures import BAR_WIDTH, TEXT_HEIGHT, colour_bar, display_scale, put_text, text_width, upscale, with_bar
+from ...core.pictures import top_view as picture_top_view
 
 # torchvision's COCO label i is COCO category id i; "N/A" marks the ids COCO leaves unused.
 LABEL_NAMES = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.meta["categories"]

@@ -12,8 +12,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..durable import local_folder
-from ..errors import ExistingOutput, InputError, MissingExtra, UsageError
+from ...core.durable import local_folder
+from ...core.errors import ExistingOutput, InputError, MissingExtra, UsageError
 from .source import Source, open_source
 
 TOOL = "simvodis-data infer"

@@ -27,14 +27,14 @@ from tqdm import tqdm
 from ...model.checkpoint import MODEL_FIELDS, find_checkpoint, load_trained
 from ...model.network import SimVODIS
 from ...model.train import pick_device
-from .. import durable
+from ...core import durable
 from ..storage import location
 from .outputs import COCO_IDS, SCALE_NOTE, Outputs
 from .plan import TOOL, InferOptions, Plan, plan
 from .source import Source
 from ..evaluate.trajectory import chain_camera_to_world, steps_from_triplets
 from ..ingest.triplets import GAP_TOLERANCE
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 MARKER = ".simvodis-infer"  # in OUT.partial: the folder is infer's own, so a rerun may remove it
 PARTS = ("read", "backbone", "depth", "pose", "detection", "waiting_for_writer")

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ... import adapters
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from ..ingest.normalize import Normalizer
 from ..ingest.triplets import sample_frames
 

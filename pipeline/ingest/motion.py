@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from ..storage.shards import STORE_SHARD as SHARD  # thumbnails come a store shard at a time
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 THUMB_WIDTH = 160  # flow is measured at about this width: fast, and a few tenths of a stored pixel precise
 # Mean absolute grey difference (levels, stored frames) to the previous frame below which a frame repeats it.

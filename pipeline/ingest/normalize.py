@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from ...adapters.base import reduced_camera, resample
-from ..errors import UsageError
+from ...core.errors import UsageError
 
 # Below this scale a resize averages (INTER_AREA); above it bilinear, whose 2x2 footprint still covers the
 # pixels between two samples (and costs a fifth of OpenCV's area path for a non-integer factor).

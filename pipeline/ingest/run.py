@@ -34,7 +34,7 @@ from . import motion
 from ..storage.location import is_name
 from ..storage.location import Folder
 from .triplets import select_triplets, static_mask
-from ..errors import UsageError
+from ...core.errors import UsageError
 from .options import IngestOptions, check_options, check_dt
 from .write import Pending, normalizer, thumbs_dir, write_sequences
 from .target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)

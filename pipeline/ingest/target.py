@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .. import durable
+from ...core import durable
 from ..storage import location
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from ..storage.location import Folder
 
 

@@ -6,7 +6,7 @@ pipeline/mix/sources.py reads both. The guard knows no dataset's names.
 """
 from __future__ import annotations
 
-from ..errors import InputError
+from ...core.errors import InputError
 from .sources import SourceInfo
 from .recipes import Recipe
 

@@ -19,9 +19,9 @@ import zarr
 from tqdm import tqdm
 
 from ..storage import contents, location, lock, shards, verify
-from .. import durable
+from ...core import durable
 from ..cluster import dask_client_soon, run_tasks
-from ..errors import ExistingOutput, UsageError
+from ...core.errors import ExistingOutput, UsageError
 from ..storage.location import Folder
 from ..storage.mix_folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
 from .plan import MixPlan, as_recipe, plan_mix

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from ..storage import location
-from ..errors import InputError, MissingInput, UsageError
+from ...core.errors import InputError, MissingInput, UsageError
 from . import guard, order
 from ..storage.mix_folder import MAX_TRIPLETS
 from .sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas

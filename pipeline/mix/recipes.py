@@ -23,7 +23,7 @@ import tomllib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from ..storage.location import is_name
 from ...manifests import ROOT as MANIFESTS
 

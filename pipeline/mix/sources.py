@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 from zarr.core.metadata import ArrayV3Metadata
 
 from ..storage import contents, location, shards
-from ..errors import InputError, MissingInput
+from ...core.errors import InputError, MissingInput
 
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 SCENE_KEYS = ("test_scene", "test_scene_reason", "derived_from")  # ingest.json, per sequence (docs/FORMAT.md)

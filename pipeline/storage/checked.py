@@ -13,7 +13,7 @@ import numpy as np
 import zarr
 from zarr.storage import FsspecStore, LocalStore
 
-from ..errors import InputError
+from ...core.errors import InputError
 from . import location, shards
 
 

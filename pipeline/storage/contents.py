@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
 from . import location
-from ..errors import InputError
+from ...core.errors import InputError
 from .location import Folder
 
 

@@ -1,7 +1,7 @@
 """Where files live: local folders and fsspec URLs (s3://..., gs://...) alike, opened with storage options.
 
 Every file a later step may take for complete is written whole or not at all on both: locally through
-pipeline/durable.py (unique temp, fsync, rename), on any other file system as one `pipe_file` (one PUT on an
+core/durable.py (unique temp, fsync, rename), on any other file system as one `pipe_file` (one PUT on an
 object store, or a multipart upload, which also appears only when complete).
 
 Bulk files (shards) are written whole too but synced behind the writer (`sync=False`): a background thread
@@ -23,8 +23,8 @@ from typing import Iterable
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from .. import durable
-from ..errors import InputError
+from ...core import durable
+from ...core.errors import InputError
 
 NAME = re.compile(r"[A-Za-z0-9._-]+")  # a DATA/<dataset>/ folder or a sequence group: never a path
 

@@ -23,9 +23,9 @@ import uuid
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
-from .. import durable
+from ...core import durable
 from . import location
-from ..errors import InputError
+from ...core.errors import InputError
 from .location import Folder
 
 _HELD: dict[str, "Held"] = {}  # folder url -> this process's lock on it

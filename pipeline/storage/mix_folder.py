@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 
 from . import location
-from ..errors import InputError, MissingInput
+from ...core.errors import InputError, MissingInput
 
 FORMAT_VERSION = 1
 MANIFEST_COLUMNS = ["index", "dataset", "sequence", "prev", "center", "next", "environment", "shard"]

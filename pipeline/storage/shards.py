@@ -24,7 +24,7 @@ from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, Zstd
 from zarr.core.metadata import ArrayV3Metadata
 
 from . import location
-from ..errors import InputError
+from ...core.errors import InputError
 
 # Items per shard file, one constant per kind of array.
 STORE_SHARD = 32  # frames, for every per-frame array of a store (docs/FORMAT.md)

@@ -18,7 +18,7 @@ import zarr
 
 from . import checked, contents, location, shards
 from .checked import store_url  # noqa: F401 (where a group's files are; used here and by the stages)
-from ..errors import MissingInput
+from ...core.errors import MissingInput
 
 FORMAT_VERSION = 1
 DEPTH_SCALE = {"indoor": 1 / 5000, "outdoor": 1 / 256}  # metres per uint16 step: TUM's and KITTI's own

@@ -15,7 +15,7 @@ import numpy as np
 import zarr
 
 from . import checked, contents, location, shards
-from ..errors import InputError
+from ...core.errors import InputError
 
 WHOLE = ("timestamp", "pose")  # a store's arrays whose checksum is the sha256 of all their bytes, not per shard
 
