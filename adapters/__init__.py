@@ -1,4 +1,5 @@
-"""Dataset adapters, found by name. pipeline/ reaches them only through `get` and `names`.
+"""Dataset adapters, found by name: pipeline/ finds an adapter through `get` and `names`, and imports the helpers
+the adapters share (base.py's frame and sequence types, recording.py's camera options) directly.
 
 Each adapter is one module in this folder exposing the names of `adapters.base.Adapter` (NAME among them);
 adapters never import each other. Adding one means writing its module: the registry finds every module here

@@ -72,7 +72,7 @@ class FrameRef:
 class FrameData:
     """A decoded frame at native resolution."""
 
-    rgb: np.ndarray  # uint8 (H, W, 3), RGB; BGR where `bgr` is set
+    image: np.ndarray  # uint8 (H, W, 3) colour, in RGB order, or in BGR where `bgr` is set
     depth: np.ndarray | None = None  # float32, metres, 0 = unknown: registered to rgb, unless depth_affine is set
     depth_full: np.ndarray | None = None  # float32 native ground truth kept unresized (e.g. KITTI velodyne)
     extra_depth: dict[str, np.ndarray] = field(default_factory=dict)  # further native ground truths, by array name
@@ -83,13 +83,14 @@ class FrameData:
     # so each stored pixel is sampled once; `registered_depth` gives it on rgb's pixels.
     depth_affine: np.ndarray | None = None
 
-    def as_rgb(self) -> np.ndarray:
-        return cv2.cvtColor(self.rgb, cv2.COLOR_BGR2RGB) if self.bgr else self.rgb
+    def rgb_order(self, pixels: np.ndarray) -> np.ndarray:
+        """`pixels` of this frame's image (or of a crop or resize of it) in RGB order."""
+        return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB) if self.bgr else pixels
 
     def registered_depth(self) -> np.ndarray | None:
         if self.depth is None or self.depth_affine is None:
             return self.depth
-        return resample(self.depth, self.depth_affine, self.rgb.shape[1::-1])
+        return resample(self.depth, self.depth_affine, self.image.shape[1::-1])
 
 
 @dataclass
@@ -166,8 +167,8 @@ class Adapter(Protocol):
 
     def discover(self, paths: list[Path], options: dict) -> list[SequenceSource]: ...
 
-    # {sequence: {listing file: sha256}}, for the fingerprint; most adapters import the default rule, `listings`
-    def listings(self, sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, dict[str, str]]: ...
+    # Optional, `listings(sources, texts) -> {sequence: {listing file: sha256}}` for the fingerprint: without it,
+    # ingest applies this module's `listings` (the text files inside each sequence's source, and the shared ones).
 
 
 # --- checked readers shared by adapters -------------------------------------------------------------
@@ -382,7 +383,7 @@ def recording_texts() -> Iterator[dict[str, str]]:
 def listings(sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, dict[str, str]]:
     """The default adapter hook: per sequence, the text files its discovery read (`recording_texts`) that define
     it: those inside its source, and those inside no sequence's source (shared ones, e.g. a date folder's
-    calibration), which then count for every sequence. An adapter module imports it or defines its own."""
+    calibration), which then count for every sequence. An adapter module that needs another rule defines its own."""
     roots = {s.name: Path(s.source).resolve() for s in sources}
     out: dict[str, dict[str, str]] = {name: {} for name in roots}
     for path, digest in texts.items():

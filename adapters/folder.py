@@ -26,7 +26,6 @@ from PIL import Image, UnidentifiedImageError
 
 from . import base
 from .base import MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders, read_image
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
 from ..core.errors import UsageError
 

@@ -26,7 +26,6 @@ import numpy as np
 from .. import manifests
 from . import base
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_uint16, text_lines, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "kitti"
 VERSION = "4"  # 2: depth_eigen; 3: scene facts (test_scene); 4: depth_eigen float32 (lossless)
@@ -226,7 +225,7 @@ def eigen_zhou() -> dict[tuple[str, int], dict[int, str]]:
 ODOMETRY_TEST_DRIVES = {"2011_09_30_drive_0033_sync": "09", "2011_09_30_drive_0034_sync": "10"}
 
 
-def test_scene(drive: str) -> str | None:
+def held_out(drive: str) -> str | None:
     """Why a drive is a test scene (of the Eigen depth split or, as a raw drive, of the odometry benchmark)."""
     if drive in eigen_test():
         return f"Eigen test drive {drive.removesuffix('_sync')}"
@@ -280,7 +279,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         extra_depth_sizes={**({"depth_eigen": size} if velo_P is not None else {}),
                            **({"depth_annotated": size} if has_annotated else {})},
         exact_depth=frozenset({"depth_eigen"}),
-        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=test_scene(drive.name),
+        extra_attrs={"kitti_drive": drive.name, "kitti_camera": cam}, test_scene=held_out(drive.name),
         folders=(str(drive),))  # images, velodyne and annotated depth: all the drive's
 
 

@@ -19,7 +19,6 @@ import numpy as np
 
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, check_rotations, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_table, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "kitti-odometry"
 VERSION = "2"  # 2: scene facts (test_scene, derived_from)
@@ -93,7 +92,7 @@ def read_poses(path: Path) -> np.ndarray:
 
 
 @lru_cache(maxsize=None)
-def test_frames(seq: str) -> frozenset[int]:
+def held_out_frames(seq: str) -> frozenset[int]:
     if seq not in TEST_LISTS:
         return frozenset()
     return frozenset(frame for _, frame, _ in read_split_list(manifests.split_file("odom", TEST_LISTS[seq])))
@@ -105,7 +104,7 @@ def eigen_test_drives() -> frozenset[str]:
     return frozenset(folder.rsplit("/", 1)[-1] for folder, _, _ in read_split_list(manifests.split_file("eigen", "test_files.txt")))
 
 
-def test_scene(seq: str) -> str | None:
+def held_out(seq: str) -> str | None:
     """Why a sequence is a test scene: an odometry test sequence, or cut from an Eigen test drive."""
     if seq in TEST_LISTS:
         return f"KITTI odometry test sequence {seq}"
@@ -141,7 +140,7 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
         return FrameData(rgb)
 
     raw = RAW_DRIVES.get(seq)
-    test = test_frames(seq)
+    test = held_out_frames(seq)
     return SequenceSource(
         name=f"{seq}_image_{cam}", source=str(image_dir), camera=Camera(P[:, :3].copy(), size),
         environment=ENVIRONMENT, fps=FPS, frames=frames, read=read, has_pose=poses is not None,
@@ -149,7 +148,7 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
         splits={i: "test" for i in test if i < len(frames)}, default_split="test" if test else None,
         extra_attrs={"kitti_sequence": seq, "kitti_camera": cam,
                      **({"kitti_raw_drive": raw[0], "kitti_raw_frames": list(raw[1:])} if raw else {})},
-        test_scene=test_scene(seq), derived_from=(f"kitti/{raw[0]}",) if raw else ())
+        test_scene=held_out(seq), derived_from=(f"kitti/{raw[0]}",) if raw else ())
 
 
 def find_sequences(paths: list[Path]) -> list[Path]:

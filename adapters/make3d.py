@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, read_bytes, read_rgb, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "make3d"
 VERSION = "1"

@@ -17,7 +17,6 @@ import numpy as np
 
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, parse_float, read_rgb, read_split_list, read_text, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "malaga"
 VERSION = "1"

@@ -22,7 +22,6 @@ import h5py
 import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders, intrinsics_matrix, nearest, read_bytes, read_rgb, register_depth, text_lines, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from ..manifests import split_file
 
 NAME = "nyu"

@@ -25,7 +25,6 @@ import numpy as np
 
 from . import base
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_color, fixed_triplet_dt, image_header, read_bytes, read_number_rows, read_uint16, reduced_camera, register_depth, resampling, MAX_IMAGE_BYTES
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from ..core.errors import UsageError
 
 NAME = "scannet"

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, parse_float, read_number_rows, read_rgb, read_uint16, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "7scenes"
 VERSION = "1"

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders, inside, intrinsics_matrix, latest_per_stamp, number_rows, parse_float, parse_intrinsics, nearest, read_rgb, read_table, read_uint16, fixed_triplet_dt
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 
 NAME = "tum"
 VERSION = "1"

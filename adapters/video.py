@@ -33,7 +33,6 @@ import numpy as np
 
 from . import base
 from .base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
-from .base import listings  # noqa: F401 (the interface's hook, the default rule: base.listings)
 from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
 
 NAME = "video"

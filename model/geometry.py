@@ -41,28 +41,6 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye + a[..., None] * k + b[..., None] * (k @ k)
 
 
-def matrix_to_axis_angle(rotation: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`axis_angle_to_matrix` for rotation angles in [0, pi).
-
-    Ill-conditioned as the angle approaches pi (the skew part vanishes); relative poses between
-    neighbouring video frames are far from that.
-    """
-    trace = rotation[..., 0, 0] + rotation[..., 1, 1] + rotation[..., 2, 2]
-    cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
-    theta = torch.acos(cos)
-    vee = torch.stack(
-        [
-            rotation[..., 2, 1] - rotation[..., 1, 2],
-            rotation[..., 0, 2] - rotation[..., 2, 0],
-            rotation[..., 1, 0] - rotation[..., 0, 1],
-        ],
-        dim=-1,
-    )
-    sin = torch.sin(theta)
-    scale = torch.where(theta < 1e-3, 0.5 + theta * theta / 12.0, theta / (2.0 * sin))
-    return vee * scale[..., None]
-
-
 def transformation_from_parameters(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
     """(..., 3) rotation vector and (..., 3) translation -> (..., 4, 4) rigid transform [R | t]."""
     rot = axis_angle_to_matrix(axis_angle)

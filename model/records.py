@@ -1,5 +1,5 @@
 """What a training run leaves for people to read: metrics.jsonl and val.jsonl, TensorBoard events, and
-report.png (the loss curves above validation depth maps)."""
+epoch_XXX.png (the loss curves above validation depth maps)."""
 from __future__ import annotations
 
 import json

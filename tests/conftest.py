@@ -74,6 +74,11 @@ def assert_cli_fails(args, where: str, what: str, store: Path) -> None:
     assert not (store / "ingest.json").exists()
 
 
+def ingest_fails(args, where: str, what: str, out: Path) -> None:
+    """`ingest DATASET ... --out OUT` fails as a user error and leaves no complete OUT/DATASET."""
+    assert_cli_fails(args, where, what, Path(out) / str(args[1]))
+
+
 def shifted(dx: float):
     """A camera-to-world pose moved dx metres along x (the adapters' ground-truth tests)."""
     import numpy as np

@@ -14,7 +14,7 @@ PLUGIN = '''
 """A dataset this project does not know: one module, nothing else edited."""
 from pathlib import Path
 
-from simvodis_data.adapters.base import InputError, Option, listings
+from simvodis_data.adapters.base import InputError, Option
 
 NAME = "toy"
 VERSION = "1"
@@ -39,7 +39,7 @@ def test_every_adapter_implements_the_interface():
     for name in adapters.names():
         a = adapters.get(name)
         assert a.NAME == name and all(hasattr(a, f) for f in fields), name
-        assert callable(a.discover) and callable(a.listings) and a.default_triplet_dt({}) > 0, name
+        assert callable(a.discover) and a.default_triplet_dt({}) > 0, name
         assert all(o.kind in (str, int, float, Path) for o in a.OPTIONS), name
 
 

@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from simvodis_data.model.geometry import axis_angle_to_matrix, backproject, disp_to_depth, matrix_to_axis_angle, pixel_grid, project, transformation_from_parameters, warp
+from simvodis_data.model.geometry import axis_angle_to_matrix, backproject, disp_to_depth, pixel_grid, project, transformation_from_parameters, warp
 from simvodis_data.model.synthetic import intrinsics, plane_triplet
 
 
@@ -32,16 +32,16 @@ def test_axis_angle_to_matrix_known_rotation():
     assert torch.allclose(axis_angle_to_matrix(torch.zeros(3)), torch.eye(3))
 
 
-def test_axis_angle_matrix_round_trip_and_orthonormal():
+def test_axis_angle_matrix_is_a_rotation_by_the_angle():
     g = torch.Generator().manual_seed(1)
     vec = torch.randn(64, 3, generator=g)
     vec = vec / vec.norm(dim=-1, keepdim=True) * torch.rand(64, 1, generator=g) * 3.0
     rot = axis_angle_to_matrix(vec)
     assert torch.allclose(rot @ rot.transpose(-1, -2), torch.eye(3).expand(64, 3, 3), atol=1e-5)
     assert torch.allclose(torch.linalg.det(rot), torch.ones(64), atol=1e-5)
-    assert torch.allclose(matrix_to_axis_angle(rot), vec, atol=1e-4)
-    small = torch.tensor([[1e-7, -2e-7, 3e-7]])
-    assert torch.allclose(matrix_to_axis_angle(axis_angle_to_matrix(small)), small, atol=1e-9)
+    angle = torch.acos(((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert torch.allclose(angle, vec.norm(dim=-1), atol=1e-4)
+    assert torch.allclose(rot @ vec[..., None], vec[..., None], atol=1e-5)  # the axis is what stays
 
 
 def test_rotation_gradient_finite_at_zero():

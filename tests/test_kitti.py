@@ -67,8 +67,8 @@ def test_cli_ingest_writes_every_sequence(store, tree):
     # The scene facts a mix's leakage guard reads: the Eigen test drive is a test scene (both cameras), the other not.
     assert {n: e["test_scene"] for n, e in info["sequences"].items()} == {n: TEST in n for n in names}
     assert info["sequences"][f"{TEST}_image_03"]["test_scene_reason"] == f"Eigen test drive {TEST.removesuffix('_sync')}"
-    assert "odometry test sequence 09" in kitti.test_scene("2011_09_30_drive_0033_sync")
-    assert kitti.test_scene("2011_09_30_drive_0028_sync") is None
+    assert "odometry test sequence 09" in kitti.held_out("2011_09_30_drive_0033_sync")
+    assert kitti.held_out("2011_09_30_drive_0028_sync") is None
     g = group(store, f"{ZHOU}_image_03")
     assert g["rgb"].shape == (FRAMES, 48, 160, 3) and "pose" not in g and "depth" not in g
     K = gen.raw_rig(SIZE).P(3)[:, :3]  # P_rect_03's K: the four rectified cameras share it

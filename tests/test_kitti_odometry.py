@@ -130,7 +130,7 @@ def test_splits(store):
     assert seqs["00_image_2"]["test_scene"] and seqs["00_image_2"]["derived_from"] == ["kitti/2011_10_03_drive_0027_sync"]
     assert "cut from Eigen test drive 2011_10_03_drive_0027" in seqs["00_image_2"]["test_scene_reason"]
     assert group(store, "00_image_2").attrs["test_scene"] is True
-    assert odo.test_scene("08") is None and odo.test_scene("10")
+    assert odo.held_out("08") is None and odo.held_out("10")
 
 
 # --- real files --------------------------------------------------------------------------------------------
@@ -269,6 +269,6 @@ def test_shipped_split_lists_are_read_inside_a_confined_ingest(tmp_path):
 
     kitti_odometry.eigen_test_drives.cache_clear()
     with base.confined([tmp_path]):
-        assert kitti_odometry.test_scene("01") is None and kitti_odometry.test_scene("00")
+        assert kitti_odometry.held_out("01") is None and kitti_odometry.held_out("00")
         with pytest.raises(base.InputError, match="outside the dataset folders"):
             base.read_bytes(__file__, 1 << 20)

@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 import zarr
-from conftest import assert_cli_fails, cli
+from conftest import cli, ingest_fails
 
 from simvodis_data.adapters import make3d
 from simvodis_data.pipeline.fixtures.make3d import write_make3d
@@ -65,10 +65,6 @@ def test_grid_orientation(make3d_root):
     assert np.median(bottom) < 0.5 * np.median(middle[middle > 0])
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "make3d")
-
-
 @pytest.mark.parametrize("damage,what", [("garbage", "not a readable MATLAB"), ("empty", "not a readable MATLAB"),
                                          ("wrong_grid", "55x305x4"), ("missing", "missing")])
 def test_bad_depth_mat(make3d_root, tmp_path, damage, what):
@@ -83,5 +79,5 @@ def test_bad_depth_mat(make3d_root, tmp_path, damage, what):
         scipy.io.savemat(str(mat), {"Position3DGrid": np.zeros((55, 305, 3))})
     else:
         mat.unlink()
-    _fails(["ingest", "make3d", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"], str(mat), what,
+    ingest_fails(["ingest", "make3d", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"], str(mat), what,
            tmp_path / "out")

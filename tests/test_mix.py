@@ -262,7 +262,7 @@ TOY = '''
 """A dataset with a test split of its own, unknown to the mix: scenes 1 and 3 are its benchmark's."""
 import numpy as np
 
-from simvodis_data.adapters.base import Camera, FrameData, FrameRef, SequenceSource, fixed_triplet_dt, listings
+from simvodis_data.adapters.base import Camera, FrameData, FrameRef, SequenceSource, fixed_triplet_dt
 
 NAME, VERSION, ENVIRONMENT, DEFAULT_TRIPLET_DT = "toyscenes", "1", "indoor", 0.1
 READS, DEPTH_COST, OPTIONS = "nothing: frames are made up", "none", ()

@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 import zarr
-from conftest import assert_cli_fails, cli
+from conftest import cli, ingest_fails
 
 from simvodis_data.adapters import nyu
 from simvodis_data.adapters.base import InputError, read_rgb
@@ -138,10 +138,6 @@ def test_real_splits_mat_matches_shipped_list(real_samples):
     assert sorted(set(test) | set(train)) == list(range(1, 1450)) and not set(test) & set(train)
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "nyu")
-
-
 @pytest.mark.parametrize("damage", ["size", "truncated", "ascii"])
 def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     scene = tmp_path / "raw" / SCENE
@@ -156,7 +152,7 @@ def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     else:
         pgm.write_bytes(b"P2\n640 480\n65535\n" + b"800 " * 10)
         what = "P5"
-    _fails(["ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--quiet"], str(pgm), what, tmp_path / "out")
+    ingest_fails(["ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--quiet"], str(pgm), what, tmp_path / "out")
 
 
 @pytest.mark.parametrize("content", [b"", b"MATLAB 5.0 MAT-file garbage" * 10, "v5"])
@@ -166,7 +162,7 @@ def test_unreadable_labeled_mat(nyu_raw, tmp_path, content):
         scipy.io.savemat(str(bad), {"images": np.zeros((2, 2))})
     else:
         bad.write_bytes(content)
-    _fails(["ingest", "nyu", nyu_raw, "--labeled", bad, "--out", tmp_path / "out", "--quiet"], str(bad), "MATLAB",
+    ingest_fails(["ingest", "nyu", nyu_raw, "--labeled", bad, "--out", tmp_path / "out", "--quiet"], str(bad), "MATLAB",
            tmp_path / "out")
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli, shifted
+from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import scannet
 from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
@@ -88,7 +88,7 @@ def test_depth_is_registered_to_colour(scannet_root):
     assert both.mean() > 0.9  # the depth camera covers nearly all of the colour view
     rel = np.abs(depth[both] - truth[both]) / truth[both]
     assert np.median(rel) < 0.002 and np.mean(rel < 0.02) > 0.95
-    assert frame.rgb.shape == (COLOR[1], COLOR[0], 3)
+    assert frame.image.shape == (COLOR[1], COLOR[0], 3)
 
 
 def test_register_depth_moves_between_cameras():
@@ -131,10 +131,6 @@ def test_exporter_folders(tmp_path):
     assert (group["depth"][1] > 0).mean() > 0.9
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "scannet")
-
-
 @pytest.mark.parametrize("cut", [40, 400, 5000])
 def test_truncated_sens(scannet_root, tmp_path, cut):
     sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
@@ -142,7 +138,7 @@ def test_truncated_sens(scannet_root, tmp_path, cut):
     broken.parent.mkdir(parents=True)
     data = sens.read_bytes()
     broken.write_bytes(data[:cut] if cut < 1000 else data[:-cut])
-    _fails(["ingest", "scannet", tmp_path / "scans", "--out", tmp_path / "out", "--quiet"], str(broken), "truncated",
+    ingest_fails(["ingest", "scannet", tmp_path / "scans", "--out", tmp_path / "out", "--quiet"], str(broken), "truncated",
            tmp_path / "out")
 
 
@@ -170,7 +166,7 @@ def test_pose_with_15_numbers(tmp_path):
     rows = pose.read_text().splitlines()
     rows[3] = " ".join(rows[3].split()[:3])  # 15 numbers: the last row lost one
     pose.write_text("\n".join(rows) + "\n")
-    _fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
+    ingest_fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
            tmp_path / "out")
 
 
@@ -190,7 +186,7 @@ def _with_empty_colour(scannet_root, tmp_path, frame: int):
 
 def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     sens = _with_empty_colour(scannet_root, tmp_path, 4)
-    _fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{sens}#4", "colour image is empty", tmp_path / "out")
     res = cli("ingest", "scannet", sens, "--out", tmp_path / "out2", "--size", "128x48", "--on-error", "skip",
               "--scheduler", "threads", "--quiet", "--allow-no-triplets")
@@ -302,7 +298,7 @@ def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     x0, y0, cw, ch = group.attrs["crop"]
     same_crop = Plan(HALF, (x0, y0, cw, ch), (256, 96), "crop")
     np.testing.assert_allclose(K, transform_K(src.camera.K, same_crop), rtol=0, atol=1e-9)
-    whole = src.read(src.frames[5]).rgb[y0:y0 + ch, x0:x0 + cw]
+    whole = src.read(src.frames[5]).image[y0:y0 + ch, x0:x0 + cw]
     reference = cv2.cvtColor(cv2.resize(whole, (256, 96), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
     reference = reference.astype(np.float32)
     stored = group["rgb"][5].astype(np.float32)

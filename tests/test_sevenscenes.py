@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli, shifted
+from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import sevenscenes
 from simvodis_data.pipeline.fixtures.sevenscenes import format_number, write_7scenes
@@ -97,10 +97,6 @@ def test_real_samples_ingest(real_samples, tmp_path):
     np.testing.assert_allclose(group["pose"][0][0, 3], -1.4903377)
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "7scenes")
-
-
 def test_pose_with_15_numbers(real_samples, tmp_path):
     root = tmp_path / "7scenes"
     shutil.copytree(real_samples / "7scenes", root)
@@ -109,7 +105,7 @@ def test_pose_with_15_numbers(real_samples, tmp_path):
     lines = pose.read_bytes().split(b"\r\n")
     lines[2] = b"\t".join(lines[2].split(b"\t")[:3])  # third row loses its last number
     pose.write_bytes(b"\r\n".join(lines))
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{pose}:3", "found 3", tmp_path / "out")
 
 
@@ -119,11 +115,11 @@ def test_bad_split_list_and_depth(real_samples, tmp_path):
     split = root / "stairs" / "TestSplit.txt"
     split.chmod(0o644)
     split.write_bytes(b"sequence1\r\nseq4\r\n")
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{split}:2", "sequenceN", tmp_path / "out")
     split.write_bytes(b"sequence1\r\nsequence4\r\n")
     depth = root / "stairs" / "seq-04" / "frame-000002.depth.png"
     depth.chmod(0o644)
     cv2.imwrite(str(depth), np.zeros((240, 320), np.uint16))
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            str(depth), "320x240", tmp_path / "out")

@@ -139,7 +139,7 @@ def test_real_frames_decode(real_samples, tmp_path):
     src = tum.load_sequence(folder)
     data = src.read(src.frames[0])
     raw = cv2.imread(str(real_samples / "tum" / "TUM_depth.png"), cv2.IMREAD_UNCHANGED)
-    assert data.rgb.shape == (480, 640, 3) and data.depth.dtype == np.float32
+    assert data.image.shape == (480, 640, 3) and data.depth.dtype == np.float32
     np.testing.assert_allclose(data.depth[240, 320], raw[240, 320] / 5000.0)
     pose = src.frames[0].pose
     assert np.isfinite(pose).all() and abs(np.linalg.det(pose[:3, :3]) - 1) < 1e-9

@@ -110,12 +110,13 @@ def test_shards_decode_exactly_the_frames_of_a_plain_pass(clip_files):
         got = list(src.read_iter(src.frames[a:b]))
         assert len(got) == b - a
         for k, item in enumerate(got):
-            assert np.array_equal(item.as_rgb(), plain[a + k]), (a, b, k)
-    assert np.array_equal(src.read(src.frames[17]).as_rgb(), plain[17])
+            assert np.array_equal(item.rgb_order(item.image), plain[a + k]), (a, b, k)
+    frame = src.read(src.frames[17])
+    assert np.array_equal(frame.rgb_order(frame.image), plain[17])
     # A seek that lands past its frame (as with a misleading index: here, a wrong frame number) is caught by
     # the times and redone from the start.
     misled = [replace(f, key=f.key + 10) for f in src.frames[40:43]]
-    assert all(np.array_equal(item.as_rgb(), plain[40 + k]) for k, item in enumerate(src.read_iter(misled)))
+    assert all(np.array_equal(item.rgb_order(item.image), plain[40 + k]) for k, item in enumerate(src.read_iter(misled)))
 
 
 def test_a_listed_frame_the_decoder_never_gives_is_an_input_error(clip_files):

@@ -119,7 +119,7 @@ def group(run: Callable[..., None]) -> typer.Typer:
 
     @app.callback()
     def ingest(ctx: typer.Context,
-               list_: bool = typer.Option(False, "--list", help="List the adapters, what each reads, and its defaults.")
+               list_: bool = typer.Option(False, "--list", help="List the adapters: what each reads, its environment and triplet step when --environment and --triplet-dt are not given, its options and its depth.")
                ) -> None:
         if list_:
             typer.echo(adapter_list())

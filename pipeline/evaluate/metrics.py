@@ -10,8 +10,6 @@ from functools import lru_cache
 import numpy as np
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-LABELS = {"abs_rel": "ARD", "sq_rel": "SRD", "rmse": "RMSE", "rmse_log": "RMSE log", "a1": "d<1.25",
-          "a2": "d<1.25^2", "a3": "d<1.25^3"}
 MIN_DEPTH = 1e-3  # predictions are clamped to [MIN_DEPTH, cap]
 # Garg et al.'s crop as fractions of the ground-truth height and width (monodepth2's evaluate_depth.py)
 GARG = (0.40810811, 0.99189189, 0.03594771, 0.96405229)

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator
 
-import cv2
 import numpy as np
 
 from ... import adapters
@@ -24,7 +23,6 @@ if TYPE_CHECKING:  # zarr (and store, the checked reads) are imported where a st
 
 MIN_FRAMES = 3  # a triplet
 DECODE_AHEAD_BYTES = 64 << 20  # native frames a video read holds at once (the adapter decodes a call ahead)
-CAMERA_OPTIONS = ("intrinsics", "calib", "fov", "fps", "environment")
 
 
 @dataclass
@@ -122,8 +120,7 @@ def _read_recording(src, norm: Normalizer, rows: np.ndarray) -> Iterator[np.ndar
 
 
 def _normalized(norm: Normalizer, item) -> np.ndarray:
-    rgb = norm.rgb(item.rgb)
-    return cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb
+    return item.rgb_order(norm.rgb(item.image))
 
 
 def _store_source(path: Path, sequence: str | None) -> Source:

@@ -90,8 +90,8 @@ class SavedShards:
 class _Frames:
     """Thumbnails of the frames a run of triplets needs, loaded a shard at a time and forgotten once passed."""
 
-    def __init__(self, shards, n: int, first: int, scale: float):
-        self.shards, self.n, self.scale = shards, n, scale
+    def __init__(self, shards, n: int, first: int):
+        self.shards, self.n = shards, n
         self.thumbs: dict[int, np.ndarray] = {}
         self.mad: dict[int, float] = {}  # frame -> mean abs grey difference to frame - 1
         start = max(0, first - 1)  # one frame early: `first` is then compared with its predecessor
@@ -131,7 +131,7 @@ def _measure(shards, n: int, scale: float, triplets: np.ndarray) -> tuple[np.nda
     flows = np.full((len(triplets), 2), np.nan)
     if len(triplets) == 0:
         return flows[:, 0], flows[:, 1], {}
-    frames = _Frames(shards, n, int(triplets[0, 0]), scale)
+    frames = _Frames(shards, n, int(triplets[0, 0]))
     for j, (p, c, nx) in enumerate(triplets):
         frames.forget_before(int(p))
         frames.upto(int(nx))

@@ -61,7 +61,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     _check_sources(sources)
-    listed = adapter.listings(sources, texts)
+    listed = getattr(adapter, "listings", base.listings)(sources, texts)
     dt = options.triplet_dt if options.triplet_dt is not None else adapter.default_triplet_dt(options.extra)
     check_dt(dt)
     root = zarr.open_group(target.url_of("store.zarr"), mode="a", **location.zarr_options(target.url, target.options))

@@ -11,7 +11,6 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import zarr
 
@@ -299,8 +298,7 @@ def _frame_shapes(src: SequenceSource, norm: Normalizer) -> dict[str, tuple[tupl
 
 def stored_frame(item: FrameData, src: SequenceSource, norm: Normalizer, scale: float) -> dict[str, np.ndarray]:
     """One decoded frame as the arrays the store holds: normalized rgb and depth, native ground truths as they are."""
-    rgb = norm.rgb(item.rgb)
-    out = {"rgb": cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb}
+    out = {"rgb": item.rgb_order(norm.rgb(item.image))}
     if src.has_depth:
         depth = None if item.depth is None else norm.depth(item.depth, item.depth_affine)
         out["depth"] = store.quantize(depth, norm.plan.size[::-1], scale)

@@ -19,7 +19,7 @@ class LeakageError(InputError, ValueError):
         return f"{self.path} {self.message}"
 
 
-def test_scenes(recipe: Recipe, infos: dict[str, SourceInfo], names: list[list[str]]) -> dict[tuple[str, str], str]:
+def held_out_scenes(recipe: Recipe, infos: dict[str, SourceInfo], names: list[list[str]]) -> dict[tuple[str, str], str]:
     """(dataset, sequence) -> why, for every selected sequence that is a test scene."""
     return {(s.dataset, q): why for s, seqs in zip(recipe.sources, names) for q in seqs
             if (why := infos[s.dataset].test_scenes.get(q))}

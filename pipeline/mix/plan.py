@@ -62,7 +62,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     label = f"{recipe.kind} {recipe.name}"
     infos = _open_sources(recipe, data, so, label)
     names = _select(recipe, infos)
-    leaks = guard.test_scenes(recipe, infos, names)
+    leaks = guard.held_out_scenes(recipe, infos, names)
     dropped = []
     if recipe.drop_test_scenes and leaks:
         dropped = sorted(f"{ds}/{q}" for ds, q in leaks)

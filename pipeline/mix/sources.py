@@ -17,7 +17,6 @@ from ..storage import contents, location, shards
 from ...core.errors import InputError, MissingInput
 
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
-SCENE_KEYS = ("test_scene", "test_scene_reason", "derived_from")  # ingest.json, per sequence (docs/FORMAT.md)
 
 
 def sha(data: bytes) -> str:
