@@ -8,6 +8,14 @@ import pytest
 REAL = Path(__file__).resolve().parent / "data" / "real"  # the project's own copies (see its README)
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects
+def pytest_collection_modifyitems(items) -> None:
+    """Property tests (hypothesis: a hundred examples each) belong to the slow tier wherever they are written."""
+    for item in items:
+        if getattr(getattr(item, "obj", None), "is_hypothesis_test", False):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def real_samples() -> Path:
     if not REAL.is_dir():

@@ -25,6 +25,7 @@ def run(tmp_path_factory):
     return folder, result["model"].eval()
 
 
+@pytest.mark.slow
 def test_a_loaded_run_predicts_what_the_trained_network_does(run):
     folder, trained = run
     loaded = load_trained(find_checkpoint(run=folder))
@@ -35,6 +36,7 @@ def test_a_loaded_run_predicts_what_the_trained_network_does(run):
     assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["T"], b["T"])
 
 
+@pytest.mark.slow
 def test_refusals_name_the_file(run, tmp_path):
     folder, _ = run
     with pytest.raises(InputError, match="without a checkpoint"):
@@ -62,6 +64,7 @@ def test_a_raw_pickle_is_refused_in_one_line_without_torchs_warning(tmp_path):
     assert "\n" not in str(refused.value) and "PyTorch 2.6" not in str(refused.value)
 
 
+@pytest.mark.slow
 def test_a_checkpoint_must_be_of_its_runs_model(run, tmp_path):
     folder, _ = run
     copy = shutil.copytree(folder, tmp_path / "copy")

@@ -70,6 +70,7 @@ def _run_folder(root: Path, size=(320, 96), steps=(0.2,), environments=("indoor"
     return run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["existing_out", "no_intrinsics", "no_run"])
 def test_infer_usage_errors_come_before_torch(case, video, tmp_path):
     run = _run_folder(tmp_path)
@@ -90,6 +91,7 @@ def test_infer_usage_errors_come_before_torch(case, video, tmp_path):
     assert seconds < bound
 
 
+@pytest.mark.slow
 def test_train_and_eval_usage_errors_come_before_torch(tmp_path):
     for args in (["train", "--out", tmp_path / "run"], ["eval", "depth", "--split", "tum", "--data", tmp_path]):
         seconds, res, bound = _timed(*args)
@@ -108,6 +110,7 @@ def test_h_is_help_on_every_command_without_bool_labels(command):
     assert "Usage:" in res.output and "<bool>" not in res.output
 
 
+@pytest.mark.slow
 def test_help_is_quick_in_a_subprocess():
     for command in (["--help"], ["infer", "--help"], ["eval", "depth", "--help"]):
         seconds, res, bound = _timed(*command)

@@ -5,8 +5,11 @@ from __future__ import annotations
 import os
 
 import psutil
+import pytest
 
 from simvodis_data.pipeline.cluster import dask_client
+
+pytestmark = pytest.mark.slow  # starts a local Dask cluster of worker processes (the two-minute tier is `-m "not slow"`)
 
 
 def _worker_view() -> dict:

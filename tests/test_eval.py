@@ -184,6 +184,7 @@ def test_eigen_ground_truth_is_monodepth2s_on_the_real_calibration(real_samples)
     assert not ours[250, 400] and (ours > 0).sum() > 2000
 
 
+@pytest.mark.slow
 def test_stored_eigen_ground_truth_of_a_generated_drive(raw, data):
     group = _group(data, "kitti", f"{TEST}_image_02")
     stored = _stored(group, "depth_eigen")
@@ -204,6 +205,7 @@ def test_stored_eigen_ground_truth_of_a_generated_drive(raw, data):
 # --- perfect predictors on every split ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("split,truth", [("eigen", "depth_eigen"), ("eigen_benchmark", "depth_annotated")])
 def test_a_perfect_predictor_on_kitti(data, tmp_path, split, truth):
     gt = _stored(_group(data, "kitti", f"{TEST}_image_02"), truth)
@@ -221,6 +223,7 @@ def test_a_perfect_predictor_on_kitti(data, tmp_path, split, truth):
     assert body["pixels"]["outside_view_fraction"] == 0.0
 
 
+@pytest.mark.slow
 def test_a_prediction_wrong_by_a_known_amount(data, tmp_path):
     """Depth 1.1x the ground truth, no median scaling: abs_rel 0.1 and sq_rel 0.01 x the mean ground truth, on the
     pixels of the Garg crop between 1e-3 and 80 m (worked out here, not by the code)."""
@@ -240,6 +243,7 @@ def test_a_prediction_wrong_by_a_known_amount(data, tmp_path):
     assert body["metrics"]["a1"] == 1.0 and "ratios" not in body
 
 
+@pytest.mark.slow
 def test_a_perfect_predictor_on_make3d(data, tmp_path):
     grid = _stored(_group(data, "make3d", "test134"), "depth_full")
     assert grid.shape == (3, 55, 305)
@@ -255,6 +259,7 @@ def test_a_perfect_predictor_on_make3d(data, tmp_path):
     assert "a1" not in body["metrics"] and body["protocol"]["log10"] is True
 
 
+@pytest.mark.slow
 def test_a_perfect_predictor_on_tum_and_7scenes_from_the_raw_depth(raw, data, tmp_path):
     """Whole-image predictions made from the dataset's own depth files, not from the store."""
     folder = raw["tum"]
@@ -299,6 +304,7 @@ class TripletsOfTheTruth:
         return {"stand-in": "ground-truth triplet poses"}
 
 
+@pytest.mark.slow
 def test_ground_truth_through_the_triplet_path_gives_ate_zero(data, tmp_path):
     poses = _group(data, "kitti-odometry", "09_image_2")["pose"][:]
     options = PoseOptions(data=data, sequences=("09",), partial=True, progress=False, out=tmp_path)
@@ -327,6 +333,7 @@ def test_ground_truth_steps_as_predictions_give_ate_zero(data, tmp_path):
     assert body["sequences"]["09"]["snippet_ate"]["mean"] < 1e-9 and body["snippet_frames"] == 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("split,dataset,test,frames", [("tum", "tum", "rgbd_dataset_freiburg3_test", 10),
                                                        ("7scenes", "7scenes", "office_seq-02", 8)])
 def test_pose_on_the_indoor_test_sequences(data, tmp_path, split, dataset, test, frames):
@@ -344,6 +351,7 @@ def test_pose_on_the_indoor_test_sequences(data, tmp_path, split, dataset, test,
     assert wrong["sequences"][test]["snippet_ate"]["mean"] > 1e-4
 
 
+@pytest.mark.slow
 def test_pose_on_a_named_train_sequence_every_second_frame(data, tmp_path):
     """A held-out sequence of another split, when named; predictions in the evaluated frames' order."""
     poses = _group(data, "7scenes", "office_seq-01")["pose"][::2]
@@ -367,6 +375,7 @@ def test_pose_on_a_named_train_sequence_every_second_frame(data, tmp_path):
                     str(tmp_path / "tum"), "no complete tum store", tmp_path / "o3")
 
 
+@pytest.mark.slow
 def test_pose_of_a_prediction_that_never_moves(data, tmp_path):
     """The zero-motion baseline: no Sim(3) fits a trajectory standing still, so no APE or RPE, but its snippet ATE
     (the scale fit gives 0: every snippet's whole ground-truth motion is its error) is scored and exit is 0."""
@@ -382,6 +391,7 @@ def test_pose_of_a_prediction_that_never_moves(data, tmp_path):
                      "--rpe-delta", "100m"), "", "--rpe-delta 100 m gives no pose pairs", tmp_path / "o2")
 
 
+@pytest.mark.slow
 def test_pose_where_the_ground_truth_has_a_gap(tmp_path_factory, tmp_path):
     """TUM frames without a ground-truth pose: snippets touching one are left out, APE is over the others."""
     raw = write_tum(tmp_path_factory.mktemp("gap_raw"), frames=14, freiburg=3, name="gap", gt_gap=(0.14, 0.24))
@@ -411,6 +421,7 @@ def _assert_refused(args, where: str, what: str, out: Path) -> None:
     assert not (out / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_bad_predictions_are_refused(data, tmp_path):
     base = ("eval", "depth", "--split", "make3d", "--data", data, "--partial", "--predictions")
     np.save(tmp_path / "short.npy", np.ones((133, 55, 305), np.float32))
@@ -419,6 +430,7 @@ def test_bad_predictions_are_refused(data, tmp_path):
     _assert_refused((*base, tmp_path / "pickle.npy"), "pickle.npy", "not a .npy array", tmp_path / "o4")
 
 
+@pytest.mark.slow
 def test_a_split_missing_from_data_says_how_many(data, tmp_path):
     np.save(tmp_path / "p.npy", np.ones((697, 75, 248), np.float32))
     _assert_refused(("eval", "depth", "--split", "eigen", "--data", data, "--predictions", tmp_path / "p.npy"),
@@ -427,12 +439,14 @@ def test_a_split_missing_from_data_says_how_many(data, tmp_path):
                     str(data / "nyu"), "no complete nyu store", tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_train_sequences_are_refused_by_name(data, tmp_path):
     _assert_refused(("eval", "depth", "--split", "7scenes", "--data", data, "--sequences", "office_seq-01",
                      "--predictions", tmp_path / "p.npy"), "7scenes", "office_seq-01 is a train-split sequence",
                     tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_bad_runs_are_refused(data, runs, tmp_path):
     _assert_refused(("eval", "depth", "--split", "tum", "--data", data, "--run", tmp_path), str(tmp_path),
                     "without a checkpoint", tmp_path / "out")
@@ -452,6 +466,7 @@ def test_bad_runs_are_refused(data, runs, tmp_path):
 # --- end to end ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_end_to_end_heterogeneity_table(data, runs, tmp_path):
     res = cli("eval", "table", "--run", f"r={runs['r']}", "--run", f"k={runs['k']}", "--data", data, "--partial",
               "--out", tmp_path, "--quiet")
@@ -486,6 +501,7 @@ def _tum_frames(raw) -> int:
     return len(associate(t_rgb, t_depth))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", [np.nan, np.inf, 0.0, -1.0])
 def test_unusable_disparities_are_refused_by_frame_unless_partial(raw, data, tmp_path, value):
     n = _tum_frames(raw)
@@ -502,6 +518,7 @@ def test_unusable_disparities_are_refused_by_frame_unless_partial(raw, data, tmp
     assert body["counts"]["skipped"] == {"prediction holds disparities that are not positive and finite": 1}
 
 
+@pytest.mark.slow
 def test_zero_evaluated_frames_is_exit_2_with_the_true_reason(data, tmp_path):
     """Issue 24: zeros.npy exited 0 with `0 evaluated; skipped: ... no valid ground truth` (a false reason)."""
     np.save(tmp_path / "zeros.npy", np.zeros((134, 55, 305), np.float32))

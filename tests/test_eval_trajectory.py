@@ -74,6 +74,7 @@ def test_sim3_ape_on_files_matches_an_independent_computation(tum_files, tmp_pat
     assert se3["ape"]["rmse"] > 10 * body["ape"]["rmse"]  # the scale left uncorrected
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("align", ["sim3", "se3", "scale", "none"])
 @pytest.mark.parametrize("delta", ["1", "4", "0.5m"])
 def test_numbers_equal_evos(tum_files, align, delta):
@@ -275,6 +276,7 @@ def kitti00(real_samples, tmp_path_factory):
     return out / "est.txt", out / "gt.txt"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("relation", list(RELATIONS))
 def test_every_pose_relation_equals_evos_on_kitti_00(kitti00, relation):
     """APE and RPE (not aligned, as evo's default) for each relation, to 1e-9: with np.linalg.inv instead of
@@ -292,6 +294,7 @@ def test_every_pose_relation_equals_evos_on_kitti_00(kitti00, relation):
     assert ours["rpe"]["pairs"] == len(rpe.error) == 999
 
 
+@pytest.mark.slow
 def test_se3_inverse_is_evos_transpose(kitti00):
     metrics, _, file_interface = _evo()
     from evo.core import lie_algebra
@@ -302,6 +305,7 @@ def test_se3_inverse_is_evos_transpose(kitti00):
     assert np.abs(ours - np.linalg.inv(poses)).max() > 1e-6  # not the same thing here (5e-5 m)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delta,all_pairs,tol", [("1", False, 0.1), ("7", True, 0.1), ("0.5m", False, 0.1),
                                                   ("0.5m", True, 0.1), ("0.5m", True, 0.02), ("10deg", False, 0.1),
                                                   ("10deg", True, 0.3), ("0.2rad", False, 0.1), ("0.2rad", True, 0.1)])
@@ -321,6 +325,7 @@ def test_rpe_deltas_and_all_pairs_equal_evos(tum_files, delta, all_pairs, tol):
     _assert_stats(ours["rpe"], rpe.get_all_statistics())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("align,n,origin", [("se3", 40, False), ("sim3", 25, False), ("scale", None, True),
                                             ("none", None, True), ("scale", 30, False)])
 def test_alignment_options_equal_evos(tum_files, align, n, origin):
@@ -345,6 +350,7 @@ def test_alignment_options_equal_evos(tum_files, align, n, origin):
     _assert_stats(ours["rpe"], results[1])
 
 
+@pytest.mark.slow
 def test_time_range_and_offset_equal_evos(tum_files):
     """evo cuts the reference to [t_start, t_end] before associating; the offset moves the estimate's clock."""
     metrics, sync, file_interface = _evo()
@@ -364,6 +370,7 @@ def test_time_range_and_offset_equal_evos(tum_files):
         evaluate_trajectory(est_file, gt_file, TrajectoryOptions(t_start=1305031110.001, t_end=1305031110.02))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("names", [("evo/freiburg1_xyz-rgbdslam.txt", "tum/freiburg1_xyz-groundtruth.txt"),
                                    ("evo/freiburg1_xyz-ORB_kf_mono.txt", "tum/freiburg1_xyz-groundtruth.txt"),
                                    ("tum/freiburg1_xyz-groundtruth.txt", "evo/freiburg1_xyz-rgbdslam.txt")])
@@ -382,6 +389,7 @@ def test_evo_association_gives_evos_pairs(real_samples, names, offset):
     np.testing.assert_array_equal(t_est[pairs[:, 1]], est.timestamps)
 
 
+@pytest.mark.slow
 def test_evos_default_command_line(real_samples, tmp_path):
     """`evo_ape tum GT EST` and `evo_rpe tum GT EST` as a user types them, against --association evo --align none."""
     _, _, file_interface = _evo()
@@ -466,6 +474,7 @@ def devkit_port(poses_gt: np.ndarray, poses_result: np.ndarray, real=np.float64)
     return err
 
 
+@pytest.mark.slow
 def test_segment_errors_equal_a_port_of_the_devkit(kitti00):
     est, gt = read_kitti(kitti00[0]), read_kitti(kitti00[1])
     seg = ks.segments(est, gt)
@@ -527,6 +536,7 @@ def test_eval_pose_scores_segments_after_its_alignment():
     assert aligned["kitti_segments"]["t_err_percent"] < 1e-9 and aligned["kitti_segments"]["alignment"] == "sim3"
 
 
+@pytest.mark.slow
 def test_orb_slam2_on_kitti_00_gives_the_published_figures(real_samples, tmp_path):
     """KITTI's leaderboard: ORB-SLAM2 (stereo) 0.70 % and 0.25 deg/100 m on 00, here on evo's copy of its output."""
     est, gt = real_samples / "evo" / "KITTI_00_ORB.txt", real_samples / "kitti_odometry" / "00.txt"

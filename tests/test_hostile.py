@@ -24,6 +24,7 @@ CASES = ["png-8gib", "png-256mb", "jpeg-claims", "text-1gib", "nyu-labeled-size"
          "sens-sizes", "sens-empty", "make3d-mat"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", CASES)
 def test_hostile_file_is_refused_fast_in_bounded_memory(hostile, name, tmp_path):
     case = hostile[name]

@@ -99,6 +99,7 @@ def test_the_class_map_and_anchors_are_the_official_files():
 
 # --- strict import: every key, the scalars --------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_release_imports_with_no_key_missing_or_left_over(imported, release):
     folder, files = release
     model = imported.model
@@ -115,6 +116,7 @@ def test_a_release_imports_with_no_key_missing_or_left_over(imported, release):
     assert len(state) == len(model.state_dict()) == 312 + 72 + 8 - 5  # the five anchor buffers are semantics
 
 
+@pytest.mark.slow
 def test_the_encoder_scalars_are_read_and_checked(release, tmp_path):
     folder, files = release
     for name in ("depth", "pose"):
@@ -158,6 +160,7 @@ DECODER_RULES = [("depth", "conv1.1.weight", "depth.lateral.4.1.weight"),   # P6
                  ("pose", "vo_conv4.weight", "pose.net.6.weight")]
 
 
+@pytest.mark.slow
 def test_every_mapping_rule_moves_values_unchanged(imported, release):
     files, ours = release[1], imported.model.state_dict()
     for official, mine in RULES:
@@ -176,6 +179,7 @@ def test_every_mapping_rule_moves_values_unchanged(imported, release):
                 assert value.numpy().tobytes() in by_value, f"{name}.pth {key}"
 
 
+@pytest.mark.slow
 def test_class_rows_move_to_their_coco_ids(imported, release):
     enc, ours = release[1]["encoder"], imported.model.state_dict()
     p = "maskrcnn.roi_heads."
@@ -214,6 +218,7 @@ def _caffe2_bottleneck(x, files, key, stride):
     return F.relu(out + skip)
 
 
+@pytest.mark.slow
 def test_a_stage_s_first_block_strides_in_its_1x1_conv_with_eps_0(imported, release):
     enc = dict(release[1]["encoder"])
     key = "maskrcnn.backbone.body.layer2.0"
@@ -226,6 +231,7 @@ def test_a_stage_s_first_block_strides_in_its_1x1_conv_with_eps_0(imported, rele
         torch.testing.assert_close(block(x), _caffe2_bottleneck(x, enc, key, 2), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_the_input_is_the_official_trainers_rgb_minus_bgr_means(imported):
     rgb = np.random.default_rng(0).integers(0, 256, (2, 24, 40, 3), dtype=np.uint8)
     frames = torch.from_numpy(rgb).permute(0, 3, 1, 2)
@@ -257,6 +263,7 @@ def _official_depth(d, p2_to_p6):
     return torch.sigmoid(x)
 
 
+@pytest.mark.slow
 def test_the_depth_decoder_is_the_official_one(imported, release):
     gen = torch.Generator().manual_seed(1)
     levels = [torch.randn(2, 256, 2 * 2 ** (4 - i), 3 * 2 ** (4 - i), generator=gen) for i in range(5)]  # P2..P6
@@ -289,6 +296,7 @@ def _monodepth_matrix(axisangle, translation):
     return M
 
 
+@pytest.mark.slow
 def test_the_pose_decoder_is_the_official_one_in_its_frame_order(imported, release):
     gen = torch.Generator().manual_seed(2)
     prev, centre, nxt = (torch.randn(2, 256, 20, 22, generator=gen) for _ in range(3))
@@ -304,6 +312,7 @@ def test_the_pose_decoder_is_the_official_one_in_its_frame_order(imported, relea
 
 # --- maskrcnn-benchmark's COCO model ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_the_coco_checkpoint_imports_for_train_maskrcnn_weights(tmp_path):
     tensors = fake_coco(tmp_path / "coco.pth")
     res = cli("import-weights", "maskrcnn-benchmark", tmp_path / "coco.pth", "--out", tmp_path / "mrcnn.pth")
@@ -342,6 +351,7 @@ class Evil:
         return (print, ("pickled code ran",))
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_line_exit_2_and_no_output(release, tmp_path):
     folder, files = release
     out = tmp_path / "out.pt"
@@ -371,6 +381,7 @@ def test_bad_input_is_one_line_exit_2_and_no_output(release, tmp_path):
     _refused(("torchvision", tmp_path / "coco.pth"), out, "KIND", "simvodis or maskrcnn-benchmark")
 
 
+@pytest.mark.slow
 def test_a_key_missing_or_left_over_is_named(release, tmp_path):
     folder, files = release
     for name in ("depth", "pose"):

@@ -171,6 +171,7 @@ def _same_detections(a: dict, b: dict, atol: float = 1e-5) -> None:
         torch.testing.assert_close(a[key], b[key], atol=atol, rtol=1e-6)  # box corners are ~100 px: 1e-6 is a few ulp
 
 
+@pytest.mark.slow
 def test_the_feature_window_equals_encoding_every_triplet_on_its_own(run_dir, clip):
     model = _model(run_dir)
     frames, rows = _clip_frames(clip, 5)
@@ -197,6 +198,7 @@ def test_the_feature_window_equals_encoding_every_triplet_on_its_own(run_dir, cl
             _same_detections(dets[k], model.detect_frames(feats, images, (SIZE[1], SIZE[0]))[0])
 
 
+@pytest.mark.slow
 def test_detections_equal_torchvisions_own_mask_rcnn_on_the_upsampled_frame(run_dir, clip):
     model = _model(run_dir)
     frames, rows = _clip_frames(clip, 2)
@@ -261,6 +263,7 @@ def test_every_output_has_a_row_per_sampled_frame(inferred, clip):
     assert not (inferred / "out.partial").exists()
 
 
+@pytest.mark.slow
 def test_frames_and_K_are_what_ingest_video_stores(inferred, clip):
     """The same reading, camera and normalization as `ingest video`, not a second path."""
     ingest("video", [clip[0]], inferred / "DATA", IngestOptions(size=SIZE, extra=_camera(clip)), progress=False)
@@ -286,6 +289,7 @@ def test_depth_previews_are_magma_of_the_disparity(inferred):
     assert (levels == 255).mean() >= 0.05 - 1e-3  # the 95th percentile and above are the brightest
 
 
+@pytest.mark.slow
 def test_detections_load_with_pycocotools_and_masks_are_the_overlays(inferred):
     out = inferred / "out"
     coco = COCO(str(out / "detections.json"))
@@ -318,6 +322,7 @@ def test_detections_load_with_pycocotools_and_masks_are_the_overlays(inferred):
         assert not changed[~union & ~near_boxes].any(), "the overlay changed pixels no detection covers"
 
 
+@pytest.mark.slow
 def test_rerun_recording_holds_poses_images_depth_and_detections(inferred):
     from rerun.chunk import RrdReader
 
@@ -327,6 +332,7 @@ def test_rerun_recording_holds_poses_images_depth_and_detections(inferred):
             "/world/camera/image/boxes", "/world/camera/image/masks"} <= paths
 
 
+@pytest.mark.slow
 def test_an_existing_out_is_kept_without_overwrite(inferred, run_dir, clip):
     out = inferred / "out"
     before = (out / "summary.json").read_bytes()
@@ -341,6 +347,7 @@ def test_an_existing_out_is_kept_without_overwrite(inferred, run_dir, clip):
     assert (foreign / "notes.txt").read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_with_ground_truth_poses_the_trajectory_is_the_ground_truth(run_dir, tum_sequence, tmp_path):
     """The pose branch replaced by the ingested ground truth: trajectory.tum must be that trajectory."""
     ingest("tum", [tum_sequence], tmp_path / "DATA", IngestOptions(size=SIZE, triplet_dt=0.1), progress=False)
@@ -367,8 +374,10 @@ def test_with_ground_truth_poses_the_trajectory_is_the_ground_truth(run_dir, tum
 # --- bad input, interruption ---------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def bad(tmp_path, clip, run_dir):
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory, clip, run_dir):
+    """The bad inputs, made once for every case (each case only reads them)."""
+    tmp_path = tmp_path_factory.mktemp("bad")
     junk = tmp_path / "junk.mp4"
     junk.write_bytes(np.random.default_rng(0).integers(0, 256, 4000, dtype=np.uint8).tobytes())
     (tmp_path / "empty").mkdir()
@@ -404,6 +413,7 @@ def test_bad_input_is_one_line_exit_2_and_no_out(case, bad, tmp_path):
     assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
 
 
+@pytest.mark.slow
 def test_a_video_without_intrinsics_gets_ingests_message(clip, run_dir, tmp_path):
     mine = cli("infer", clip[0], "--run", run_dir, "--out", tmp_path / "out", "--quiet")
     theirs = cli("ingest", "video", clip[0], "--out", tmp_path / "DATA", "--quiet")
@@ -412,6 +422,7 @@ def test_a_video_without_intrinsics_gets_ingests_message(clip, run_dir, tmp_path
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_rerun_without_the_extra_names_it(clip, run_dir, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
     with pytest.raises(ImportError, match=r"simvodis-data\[rerun\]"):
@@ -419,6 +430,7 @@ def test_rerun_without_the_extra_names_it(clip, run_dir, tmp_path, monkeypatch):
     assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
 
 
+@pytest.mark.slow
 def test_an_error_while_writing_leaves_nothing(clip, run_dir, tmp_path, monkeypatch):
     from simvodis_data.pipeline.infer import outputs as infer_outputs
 
@@ -435,6 +447,7 @@ def test_an_error_while_writing_leaves_nothing(clip, run_dir, tmp_path, monkeypa
     assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
 
 
+@pytest.mark.slow
 def test_a_killed_infer_leaves_no_out_and_a_rerun_completes(clip, run_dir, tmp_path):
     out = tmp_path / "out"
     args = ["infer", str(clip[0]), "--run", str(run_dir), "--out", str(out), "--intrinsics", clip[1],

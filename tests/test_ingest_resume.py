@@ -89,6 +89,7 @@ def crash_reading(monkeypatch, sequence: str, frame: int) -> None:
     monkeypatch.setattr(tum, "load_sequence", load)
 
 
+@pytest.mark.slow
 def test_every_kind_of_file_is_fsynced(tum_sequence, tmp_path, monkeypatch):
     """Item 5: ingest.json, the manifests, the partial files, Zarr's metadata and the shard files reach the disk
     (fsync) before they count, and the folder before ingest.json."""
@@ -128,6 +129,7 @@ def test_every_kind_of_file_is_fsynced(tum_sequence, tmp_path, monkeypatch):
     assert last_folder > first_json  # and after its rename
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["report-truncated", "report-empty", "frames-truncated", "triplets-garbage"])
 def test_an_unreadable_partial_file_is_unfinished_work(two, clean, tmp_path, monkeypatch, damage):
     """Item 6: a run stopped after both sequences were finished, one partial file then damaged (as a kill while
@@ -153,6 +155,7 @@ def test_an_unreadable_partial_file_is_unfinished_work(two, clean, tmp_path, mon
     same_as(out / "tum", clean)
 
 
+@pytest.mark.slow
 def test_each_sequence_finishes_when_its_last_shard_lands_and_shards_survive(two, clean, tmp_path, monkeypatch):
     """Item 7: a crash in the second sequence's second shard finds the first sequence finished and the second
     one's first shard marked done; the rerun does only the one shard missing."""
@@ -172,6 +175,7 @@ def test_each_sequence_finishes_when_its_last_shard_lands_and_shards_survive(two
     same_as(out / "tum", clean)
 
 
+@pytest.mark.slow
 def test_a_damaged_shard_or_mark_is_redone(two, clean, tmp_path, monkeypatch):
     """A marked shard whose file is gone or cut short (a power loss before it was synced) and a marker that is
     not JSON are both redone, not believed."""
@@ -190,6 +194,7 @@ def test_a_damaged_shard_or_mark_is_redone(two, clean, tmp_path, monkeypatch):
     same_as(out / "tum", clean)
 
 
+@pytest.mark.slow
 def test_an_edited_listing_redoes_its_sequence(two, tmp_path, monkeypatch):
     """Item 8: rgb.txt edited after a crash (the same frame count: one timestamp moved) redoes that sequence;
     the other one's shards are kept."""
@@ -266,6 +271,7 @@ def test_unusable_options_are_refused_before_any_work(tum_sequence, tmp_path, fl
     assert not (tmp_path / "tum").exists()
 
 
+@pytest.mark.slow
 def test_too_many_skipped_frames_are_not_a_success(tum_sequence, tmp_path):
     """Issue 16: every frame (or more than --max-skipped of them) unreadable under --on-error skip exits 2."""
     raw = shutil.copytree(tum_sequence, tmp_path / "raw" / tum_sequence.name)
@@ -284,6 +290,7 @@ def test_too_many_skipped_frames_are_not_a_success(tum_sequence, tmp_path):
     one_line_error(cli(*args, "--max-skipped", "1", "--overwrite"), str(raw), "gives no triplets: 40 frames")
 
 
+@pytest.mark.slow
 def test_a_key_error_inside_ingest_keeps_its_traceback(tum_sequence, tmp_path, monkeypatch):
     """Issue 16: only input errors become one line; a KeyError is a bug, never printed as its bare key."""
     def broken(*args, **kw):

@@ -61,6 +61,7 @@ def test_mix_page_holds_shares_guard_shards_and_streamed_samples(mix_dir, tmp_pa
     assert text.count("<figure>") == 4
 
 
+@pytest.mark.slow
 def test_the_page_goes_to_an_fsspec_url(tum_store):
     url = write_page(tum_store, "memory://qa/tum.html", progress=False)
     with fsspec.open(url, "rb") as f:

@@ -60,6 +60,7 @@ def group(store: Path, name: str) -> zarr.Group:
 # --- end to end ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_ingest_writes_every_sequence(store, tree):
     info = json.loads((store / "ingest.json").read_text())
     names = sorted(f"{d}_image_0{c}" for d in (ZHOU, TEST) for c in (2, 3))
@@ -84,6 +85,7 @@ def test_cli_ingest_writes_every_sequence(store, tree):
     assert len(trips) > 0 and np.all(np.abs(trips.dt_prev - 0.1036) < 0.01) and set(trips.environment) == {"outdoor"}
 
 
+@pytest.mark.slow
 def test_splits_by_scene(store):
     frames = pq.read_table(store / "frames.parquet").to_pandas()
     test_drive = frames[frames.sequence.str.startswith(TEST)]
@@ -95,6 +97,7 @@ def test_splits_by_scene(store):
     assert set(trips[trips.sequence.str.startswith(TEST)].split) == {"test"}
 
 
+@pytest.mark.slow
 def test_depth_full_only_on_eigen_test_frames(store):
     g = group(store, f"{TEST}_image_02")
     full = g["depth_full"][:]
@@ -105,6 +108,7 @@ def test_depth_full_only_on_eigen_test_frames(store):
         assert "depth_full" not in group(store, name)  # no Eigen test frame in them
 
 
+@pytest.mark.slow
 def test_annotated_depth_kept_native(store, tree):
     g = group(store, f"{ZHOU}_image_02")
     ann = g["depth_annotated"]
@@ -119,6 +123,7 @@ def test_annotated_depth_kept_native(store, tree):
 # --- the velodyne projection -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_velodyne_points_land_where_the_geometry_says(store, tree):
     """Each generated point, moved to camera 2 through the generator's own rig, lands on the pixel and
     depth that depth_full holds (the nearest on collisions); points behind the car are dropped."""
@@ -200,6 +205,7 @@ def test_real_drive_discovers_with_zhou_splits(real_samples):
     assert src.depth_full_size is None and src.frames[5].source_rgb.endswith("image_02/data/0000000005.png")
 
 
+@pytest.mark.slow
 def test_real_calibration_on_an_eigen_test_drive(real_samples, tmp_path):
     date = tmp_path / "2011_09_26"
     shutil.copytree(real_samples / "kitti_raw" / "2011_09_26", date)
@@ -260,6 +266,7 @@ def _timestamps_short(root: Path) -> tuple[str, str]:
     return "image_02/timestamps.txt", f"lists {len(lines) - 3} frames, but"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", [_missing_calib, _truncated_png, _velodyne_size, _bad_timestamp, _p_rect_short,
                                     _timestamps_short])
 def test_bad_input_one_line_error(broken, tmp_path, damage):

@@ -21,6 +21,8 @@ from simvodis_data.pipeline.evaluate.depth import DepthOptions, evaluate_depth
 from simvodis_data.pipeline.fixtures import kitti as gen
 from simvodis_data.pipeline.fixtures.render import outdoor_path
 
+pytestmark = pytest.mark.slow  # reads a real drive and ingests it (the two-minute tier is `-m "not slow"`)
+
 DRIVE = "2011_09_26_drive_0002_sync"  # an Eigen test drive: frames 0, 3, 6 are in the test list
 FRAMES = 7
 PRED_SIZE = (160, 48)  # predictions at a lower resolution than the 1242x375 images, as a network's are

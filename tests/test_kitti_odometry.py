@@ -74,6 +74,7 @@ def true_cam2(dataset: Path, seq: str) -> tuple[np.ndarray, np.ndarray]:
 # --- geometry ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_stored_poses_are_camera_2(store, dataset):
     """Stored poses are camera 2's, relative to camera 0 at frame 0 (not camera 0's, as poses/00.txt has them)."""
     origin, cam2 = true_cam2(dataset, "00")
@@ -82,6 +83,7 @@ def test_stored_poses_are_camera_2(store, dataset):
     assert abs(stored[0, 0, 3] + 0.0599) < 1e-3  # camera 2 sits ~6 cm left of camera 0
 
 
+@pytest.mark.slow
 def test_warp_with_rendered_depth(store, dataset):
     """Depth rendered at the stored K and size for the stored centre pose warps the neighbours onto the centre
     frame; a 5 cm error in the centre pose shows.
@@ -107,6 +109,7 @@ def test_warp_with_rendered_depth(store, dataset):
         assert errors["bad"] > 5 * errors["good"] and errors["bad"] > 10.0, errors
 
 
+@pytest.mark.slow
 def test_K_and_attributes(store):
     g = group(store, "00_image_2")
     K = gen.odometry_rig(SIZE).K
@@ -117,6 +120,7 @@ def test_K_and_attributes(store):
     assert g["rgb"].shape == (FRAMES, STORED[1], STORED[0], 3)
 
 
+@pytest.mark.slow
 def test_splits(store):
     frames = pq.read_table(store / "frames.parquet").to_pandas()
     assert set(frames[frames.sequence == "09_image_2"].split) == {"test"}
@@ -160,6 +164,7 @@ def test_real_poses_move_to_camera_2(real_samples):
                                atol=1e-6)
 
 
+@pytest.mark.slow
 def test_real_poses_with_generated_frames(real_samples, tmp_path):
     """The real 00.txt and times.txt read as one sequence: counts agree, so the pairing is row by row."""
     seq = tmp_path / "dataset" / "sequences" / "00"
@@ -245,6 +250,7 @@ def _singular_projection(root: Path) -> tuple[str, str]:
     return "00/calib.txt", "P2 is not a rectified projection"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", [_pose_11, _missing_calib, _truncated_png, _pose_count, _not_rotation, _times_short,
                                     _times_repeat, _singular_projection])
 def test_bad_input_one_line_error(broken, tmp_path, damage):

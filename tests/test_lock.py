@@ -65,6 +65,7 @@ def wrong_rows(out: Path, data: Path) -> int:
     return bad
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("first, second", [(0, 1), (1, 0)])
 def test_a_second_mix_into_the_same_out_is_refused_and_the_first_is_whole(sources, tmp_path, first, second):
     out, flag = tmp_path / "mix", tmp_path / "flag"
@@ -125,6 +126,7 @@ def test_a_lock_of_a_live_process_or_another_host_is_not_taken(tmp_path):
             lock.acquire(folder, "mix")
 
 
+@pytest.mark.slow
 def test_sigterm_and_errors_release_the_lock(sources, tmp_path):
     out, flag = tmp_path / "mix", tmp_path / "flag"
     proc = start_paused(mix_args(sources, out, 0), flag)
@@ -140,6 +142,7 @@ def test_sigterm_and_errors_release_the_lock(sources, tmp_path):
     assert res.returncode == 2 and not Path(f"{out}.lock").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("what", ["lock", "plan"])
 def test_a_run_that_lost_its_folder_writes_no_mix_json(sources, tmp_path, what):
     """Another run's id in the lock or in partial/plan.json when the mix is about to finish: stop, no mix.json."""
@@ -156,6 +159,7 @@ def test_a_run_that_lost_its_folder_writes_no_mix_json(sources, tmp_path, what):
     assert Path(f"{out}.lock").exists() == (what == "lock")  # another run's lock is left alone
 
 
+@pytest.mark.slow
 def test_a_lease_on_an_object_store_refuses_a_second_run(s3):
     fs, options = s3
     folder = Folder("s3://mixes/leased", options)

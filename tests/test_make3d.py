@@ -34,6 +34,7 @@ def make3d_store(make3d_root, tmp_path_factory):
     return out / "make3d"
 
 
+@pytest.mark.slow
 def test_cli_stills_without_triplets(make3d_store):
     summary = json.loads((make3d_store / "ingest.json").read_text())
     assert summary["counts"] == {**summary["counts"], "sequences": 2, "frames": 5, "triplets": 0}
@@ -65,6 +66,7 @@ def test_grid_orientation(make3d_root):
     assert np.median(bottom) < 0.5 * np.median(middle[middle > 0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage,what", [("garbage", "not a readable MATLAB"), ("empty", "not a readable MATLAB"),
                                          ("wrong_grid", "55x305x4"), ("missing", "missing")])
 def test_bad_depth_mat(make3d_root, tmp_path, damage, what):

@@ -47,6 +47,7 @@ def store(root, tmp_path_factory) -> Path:
     return out / "malaga"
 
 
+@pytest.mark.slow
 def test_cli_ingest_left_camera(store, root):
     g = zarr.open_group(str(store / "store.zarr"), mode="r")[EXTRACT]
     assert g["rgb"].shape == (FRAMES, 96, 256, 3) and "pose" not in g and "depth" not in g
@@ -64,6 +65,7 @@ def test_cli_ingest_left_camera(store, root):
     assert info["counts"]["sequences"] == 2
 
 
+@pytest.mark.slow
 def test_splits_from_simvodis_lists(store):
     frames = pq.read_table(store / "frames.parquet").to_pandas()
     split = frames[frames.sequence == EXTRACT].set_index("frame").split
@@ -133,6 +135,7 @@ def _wrong_size(root: Path) -> tuple[str, str]:
     return jpg.name, "128x100"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", [_missing_params, _no_fx, _truncated_jpeg, _wrong_size])
 def test_bad_input_one_line_error(broken, tmp_path, damage):
     where, what = damage(broken)

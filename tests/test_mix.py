@@ -197,6 +197,7 @@ def test_store_layout_follows_the_contract(weighted):
     assert set(info["sources"]) == {"tum", "scannet"} and info["sources"]["tum"]["ingest_json"].startswith("sha256:")
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_order(weighted, data, tmp_path):
     out, _, _ = weighted
     again = tmp_path / "again"
@@ -209,6 +210,7 @@ def test_same_seed_same_bytes_other_seed_other_order(weighted, data, tmp_path):
     assert sorted(ident(other).values()) == sorted(ident(first).values())  # the same weights, drawn anew
 
 
+@pytest.mark.slow
 def test_local_cluster_equals_threads(weighted, data, tmp_path):
     out, _, _ = weighted
     summary = run(load_recipe(next(out.parent.glob("*.toml"))), data, tmp_path / "cluster", seed=7, scheduler=None,
@@ -217,6 +219,7 @@ def test_local_cluster_equals_threads(weighted, data, tmp_path):
     assert summary["checksums"] == json.loads((out / "mix.json").read_text())["checksums"]
 
 
+@pytest.mark.slow
 def test_existing_scheduler_address_same_result(weighted, data, tmp_path):
     from distributed import LocalCluster
 
@@ -243,6 +246,7 @@ def test_leakage_guard_refuses_test_scenes(data, tmp_path):
     assert summary["dropped_test_scenes"] == ["kitti/" + EIGEN_DRIVE, "nyu/rgbd_dataset_freiburg1_gen"]
 
 
+@pytest.mark.slow
 def test_store_without_scene_facts_is_refused_in_one_line(data, tmp_path):
     """A store ingested before ingest recorded test scenes cannot be guarded: re-ingest it, the error says."""
     old = _copy_dataset(data / "tum", tmp_path / "data" / "tum")
@@ -303,6 +307,7 @@ def test_a_new_dataset_with_its_own_test_scenes_needs_no_change_in_the_mix(tmp_p
     assert set(plan.manifest.sequence) == {"scene0", "scene2"} and plan.dropped == ["toyscenes/scene1", "toyscenes/scene3"]
 
 
+@pytest.mark.slow
 def test_val_mix_takes_val_triplets_only(data, tmp_path):
     r = recipe_file(tmp_path, '[[source]]\ndataset = "tum"\n[[source]]\ndataset = "valset"\n')
     train = plan_mix(load_recipe(r), data, split="train").manifest
@@ -312,6 +317,7 @@ def test_val_mix_takes_val_triplets_only(data, tmp_path):
     assert set(ident(m)) == source_triplets(data, "valset", "val")
 
 
+@pytest.mark.slow
 def test_sizes_must_agree_or_be_resized(data, tmp_path):
     r = recipe_file(tmp_path, '[[source]]\ndataset = "tum"\n[[source]]\ndataset = "big"\n')
     with pytest.raises(ValueError, match="different sizes.*64x32, 96x48"):
@@ -336,6 +342,7 @@ def test_missing_dataset_names_what_to_ingest(data):
         plan_mix(variant("o"), data)
 
 
+@pytest.mark.slow
 def test_interrupted_mix_resumes_keeping_verified_shards(weighted, data, tmp_path, monkeypatch):
     out, _, _ = weighted
     recipe = load_recipe(next(out.parent.glob("*.toml")))
@@ -362,6 +369,7 @@ def test_interrupted_mix_resumes_keeping_verified_shards(weighted, data, tmp_pat
     assert (target / "manifest.parquet").read_bytes() == (out / "manifest.parquet").read_bytes()
 
 
+@pytest.mark.slow
 def test_complete_mix_is_kept_unless_overwrite(weighted, data, tmp_path):
     out, _, _ = weighted
     recipe = load_recipe(next(out.parent.glob("*.toml")))
@@ -406,6 +414,7 @@ def test_target_counts():
         target_counts([Source("a", None, "choose", 3.0)], [0])
 
 
+@pytest.mark.slow
 def test_proportions_in_a_mix(data, tmp_path):
     r = recipe_file(tmp_path, '[[source]]\ndataset = "tum"\nproportion = 0.75\n[[source]]\ndataset = "scannet"\nproportion = 0.25\n')
     m = plan_mix(load_recipe(r), data, seed=3).manifest
@@ -413,6 +422,7 @@ def test_proportions_in_a_mix(data, tmp_path):
     assert len(m) == n and (m.dataset == "tum").sum() == round(0.75 * n) and (m.dataset == "scannet").sum() == round(0.25 * n)
 
 
+@pytest.mark.slow
 def test_bad_source_is_one_line_error(data, tmp_path):
     bad = tmp_path / "data"
     shutil.copytree(data / "tum", bad / "tum")
@@ -425,6 +435,7 @@ def test_bad_source_is_one_line_error(data, tmp_path):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_cli_mix_and_inspect(data, tmp_path):
     runner = CliRunner()
     out = tmp_path / "cli"
@@ -445,6 +456,7 @@ def test_cli_mix_and_inspect(data, tmp_path):
     assert res.exit_code == 2 and "unknown variant" in res.output
 
 
+@pytest.mark.slow
 def test_s3_sources_and_output(s3, data, tmp_path):
     fs, options = s3
     fs.put(str(data / "tum"), "mixes/data/tum", recursive=True)

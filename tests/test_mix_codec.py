@@ -25,6 +25,8 @@ from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix import mix
 from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 
+pytestmark = pytest.mark.slow  # builds mixes of every codec chain (the two-minute tier is `-m "not slow"`)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -54,6 +54,7 @@ def test_outputs_shapes_and_dtypes(model, frames):
         assert (d["boxes"][:, [0, 2]] <= W).all() and (d["boxes"][:, [1, 3]] <= H).all()
 
 
+@pytest.mark.slow
 def test_backbone_runs_once_and_detections_use_its_features(model, frames):
     calls, seen = [], {}
     h1 = model.maskrcnn.backbone.register_forward_hook(
@@ -92,6 +93,7 @@ def test_encoder_frozen_and_in_eval_mode(model):
     assert all(p.requires_grad for p in model.depth.parameters())
 
 
+@pytest.mark.slow
 def test_gradients_reach_branches_only(model, frames):
     model.zero_grad()
     out = model(frames[:1], detect=False)
@@ -102,6 +104,7 @@ def test_gradients_reach_branches_only(model, frames):
     assert out["detections"] is None
 
 
+@pytest.mark.slow
 def test_finetune_encoder_trains_backbone_only():
     m = _model(finetune_encoder=True, pose_kernels=(3, 3, 3, 3))
     assert all(p.requires_grad for p in m.maskrcnn.backbone.parameters())
@@ -111,6 +114,7 @@ def test_finetune_encoder_trains_backbone_only():
     assert m.maskrcnn.backbone.fpn.layer_blocks[0][0].weight.grad is not None
 
 
+@pytest.mark.slow
 def test_batch_norm_encoder_trains_its_statistics_from_random_weights():
     """encoder_norm="batch": trainable BatchNorm2d in the backbone (random FrozenBatchNorm is the identity), its
     statistics updated by training steps; refused where it cannot mean that (pretrained weights, a frozen backbone)."""
@@ -126,6 +130,7 @@ def test_batch_norm_encoder_trains_its_statistics_from_random_weights():
                              finetune_encoder=True))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kw, n_disp", [({"pose_level": "p3", "pose_kernels": (3, 3, 3, 3)}, 1),
                                         ({"pose_kernels": (7, 5, 3, 7), "scales": 4}, 4)],
                          ids=["p3", "paper_kernels_scales4"])
@@ -149,6 +154,7 @@ def test_missing_coco_weights_explain_how_to_get_them(tmp_path, monkeypatch):
         build_maskrcnn("resnet50", pretrained=True, weights="coco")
 
 
+@pytest.mark.slow
 def test_weights_from_state_dict_file(tmp_path):
     torch.manual_seed(1)
     source = build_maskrcnn("resnet18", pretrained=False)
@@ -160,6 +166,7 @@ def test_weights_from_state_dict_file(tmp_path):
         assert torch.equal(a, b)
 
 
+@pytest.mark.slow
 def test_resnet50_layout_matches_torchvision_coco_model():
     # The COCO checkpoint is saved from maskrcnn_resnet50_fpn with FrozenBatchNorm (no
     # num_batches_tracked); our builder must produce exactly that key/shape layout.

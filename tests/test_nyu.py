@@ -45,6 +45,7 @@ def nyu_store(nyu_raw, nyu_labeled, tmp_path_factory):
     return out / "nyu"
 
 
+@pytest.mark.slow
 def test_cli_raw_and_labeled(nyu_store, nyu_labeled):
     summary = json.loads((nyu_store / "ingest.json").read_text())
     assert summary["counts"]["frames"] == 4 + 654 and summary["counts"]["triplets"] == 0
@@ -58,6 +59,7 @@ def test_cli_raw_and_labeled(nyu_store, nyu_labeled):
     assert "pose" not in group[SCENE]
 
 
+@pytest.mark.slow
 def test_labeled_frames_are_the_official_test_frames(nyu_store, nyu_labeled):
     _, rgb, depth = nyu_labeled
     test = [int(v) for v in split_file("nyu", "test_indices.txt").read_text().split()]
@@ -111,6 +113,7 @@ def test_real_depth_pgm_is_little_endian(real_samples):
     assert valid.size > 0.5 * metres.size and 0.4 < np.median(valid) < 10.0
 
 
+@pytest.mark.slow
 def test_real_pair_ingests(real_samples, tmp_path):
     scene = tmp_path / "raw" / "living_room_0001"
     scene.mkdir(parents=True)
@@ -138,6 +141,7 @@ def test_real_splits_mat_matches_shipped_list(real_samples):
     assert sorted(set(test) | set(train)) == list(range(1, 1450)) and not set(test) & set(train)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["size", "truncated", "ascii"])
 def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     scene = tmp_path / "raw" / SCENE
@@ -155,6 +159,7 @@ def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     ingest_fails(["ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--quiet"], str(pgm), what, tmp_path / "out")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content", [b"", b"MATLAB 5.0 MAT-file garbage" * 10, "v5"])
 def test_unreadable_labeled_mat(nyu_raw, tmp_path, content):
     bad = tmp_path / "nyu_depth_v2_labeled.mat"

@@ -14,6 +14,7 @@ def _ingest_cli(source, out, *more):
     return cli("ingest", "tum", source, "--out", out, "--triplet-dt", "0.1", "--quiet", *more)
 
 
+@pytest.mark.slow
 def test_overwrite_keeps_a_raw_dataset_and_user_files_in_the_target(tum_sequence, tmp_path):
     """The reproduction: a raw TUM tree and a notes file under DATA/tum/ survive `ingest --overwrite`."""
     target = tmp_path / "data" / "tum"
@@ -30,6 +31,7 @@ def test_overwrite_keeps_a_raw_dataset_and_user_files_in_the_target(tum_sequence
     assert not (target / "ingest.json").exists()
 
 
+@pytest.mark.slow
 def test_a_user_file_in_partial_is_never_deleted(tum_sequence, tmp_path):
     partial = tmp_path / "tum" / "partial"
     partial.mkdir(parents=True)
@@ -39,6 +41,7 @@ def test_a_user_file_in_partial_is_never_deleted(tum_sequence, tmp_path):
     assert (partial / "todo.md").read_text() == "mine"
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_only_what_ingest_wrote(tum_sequence, tmp_path):
     info = ingest("tum", [tum_sequence], tmp_path, IngestOptions(triplet_dt=0.1), progress=False)
     target = tmp_path / "tum"
@@ -69,6 +72,7 @@ def test_durable_writes_are_whole_and_their_temps_known(tmp_path):
     assert durable.temp_name(path) != tmp  # unique per call: two writers never share one
 
 
+@pytest.mark.slow
 def test_a_crash_left_temp_of_ingest_is_not_a_user_file(tum_sequence, tmp_path):
     from simvodis_data.core import durable
 
@@ -137,6 +141,7 @@ def test_workers_is_checked_at_the_option_for_every_command(tmp_path, command):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_workers_is_checked_by_the_python_api_too(tum_sequence, tmp_path):
     from simvodis_data.core.errors import UsageError
     from simvodis_data.pipeline.mix import mix
@@ -182,6 +187,7 @@ def one_line(res) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_ingest_and_mix_on_a_full_disk_are_one_line_and_leave_nothing(tum_sequence, tum_store, tmp_path):
     with small_disk(tmp_path / "disk", "2m") as disk:
         line = one_line(_ingest_cli(tum_sequence, disk / "data"))
@@ -194,6 +200,7 @@ def test_ingest_and_mix_on_a_full_disk_are_one_line_and_leave_nothing(tum_sequen
         assert sorted(p.name for p in disk.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_ingest_refuses_up_front_where_its_estimate_does_not_fit(tum_sequence, tmp_path, monkeypatch):
     """Issue 24 item 3: ingest knows its size before the work; the disk's free space is faked in-process."""
     from simvodis_data.pipeline.ingest import write as ingest_shards
@@ -214,6 +221,7 @@ def test_ingest_refuses_up_front_where_its_estimate_does_not_fit(tum_sequence, t
     assert abs(sized[0] / written - 1) < 0.03, (sized[0], written)  # within a few %
 
 
+@pytest.mark.slow
 def test_a_mix_that_fills_the_disk_midway_leaves_nothing(tum_store, tmp_path, monkeypatch):
     from simvodis_data.pipeline.mix import materialize
 
@@ -278,6 +286,7 @@ def _infer_args(small_run, out):
             "--environment", "indoor", "--max-detections", "1", "--batch-size", "1", "--quiet"]
 
 
+@pytest.mark.slow
 def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_path, monkeypatch):
     """Issue 24: 23 x `libpng error: Write Error`, the failure only after all the compute, OUT.partial left."""
     from simvodis_data.pipeline.infer import run as infer_module
@@ -294,6 +303,7 @@ def test_infer_on_a_full_disk_stops_at_the_first_failed_write(small_run, tmp_pat
     assert len(pushed) < 10  # stopped at the writer's first failure, not after every frame's compute
 
 
+@pytest.mark.slow
 def test_infer_and_eval_into_a_read_only_folder_or_a_url_are_one_line(small_run, tum_sequence, tmp_path):
     """Found by benchmarks/reliability.py --faults: tracebacks, and eval wrote `--out bogus://b/e` into ./bogus:."""
     gt = tum_sequence / "groundtruth.txt"
@@ -311,6 +321,7 @@ def test_infer_and_eval_into_a_read_only_folder_or_a_url_are_one_line(small_run,
         assert line == f"error: {ro / 'eval'}: is on a read-only file system: give an --out that can be written"
 
 
+@pytest.mark.slow
 def test_infer_killed_just_before_its_rename_is_finished_by_a_rerun(small_run, tmp_path, monkeypatch):
     """The marker stays in OUT.partial until after the rename: a run killed in between is redone, not refused."""
     from simvodis_data.pipeline.infer import run as infer_module
@@ -337,6 +348,7 @@ def _listed(seq: Path, listing: str, line: int) -> Path:
     return seq / entry
 
 
+@pytest.mark.slow
 def test_a_symlink_out_of_the_dataset_is_refused(tum_sequence, tmp_path):
     """Issue 24: `ln -sf OUTSIDE/secret.png rgb/<name on line 6 of rgb.txt>` was ingested, exit 0."""
     secret = tmp_path / "outside" / "secret.png"
@@ -372,6 +384,7 @@ def test_a_frame_linked_to_a_sibling_sequence_is_refused(tmp_path):
     assert _ingest_cli(tmp_path / "tum", tmp_path / "data", "--allow-no-triplets").exit_code == 0
 
 
+@pytest.mark.slow
 def test_a_symlinked_dataset_folder_on_the_command_line_is_fine(tum_sequence, tmp_path):
     link = tmp_path / "links" / tum_sequence.name
     link.parent.mkdir()
@@ -380,6 +393,7 @@ def test_a_symlinked_dataset_folder_on_the_command_line_is_fine(tum_sequence, tm
     assert res.exit_code == 0, res.output
 
 
+@pytest.mark.slow
 def test_overwrite_refuses_a_foreign_file_deep_inside_the_store(tum_sequence, tmp_path):
     """Issue 24 item 6: a file placed inside store.zarr/ was deleted by --overwrite (the check stopped at the top)."""
     ingest("tum", [tum_sequence], tmp_path, IngestOptions(triplet_dt=0.1), progress=False)

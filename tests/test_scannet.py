@@ -55,6 +55,7 @@ def test_cli_store_layout(scannet_store):
     assert frames.source_rgb[3].endswith(f"{SCENE}.sens#3")
 
 
+@pytest.mark.slow
 def test_timestamps_and_lost_pose(scannet_store):
     group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
     t = group["timestamp"][:]
@@ -65,6 +66,7 @@ def test_timestamps_and_lost_pose(scannet_store):
     np.testing.assert_allclose(poses[LOST - 1], indoor_path([(LOST - 1) / 30])[0], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_warp_with_registered_depth(scannet_store):
     group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
     trips = pq.read_table(scannet_store / "triplets.parquet").to_pandas()
@@ -120,6 +122,7 @@ def test_index_reads_headers_only(scannet_root):
     assert index["t_color"][0] == T0_US
 
 
+@pytest.mark.slow
 def test_exporter_folders(tmp_path):
     write_scannet(tmp_path, frames=4, name="scene0001_00", color_size=COLOR, depth_size=DEPTH, lost=[2], export=True)
     ingest("scannet", [tmp_path / "scans"], tmp_path / "out", IngestOptions(size=(256, 96), allow_no_triplets=True),
@@ -131,6 +134,7 @@ def test_exporter_folders(tmp_path):
     assert (group["depth"][1] > 0).mean() > 0.9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cut", [40, 400, 5000])
 def test_truncated_sens(scannet_root, tmp_path, cut):
     sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
@@ -142,6 +146,7 @@ def test_truncated_sens(scannet_root, tmp_path, cut):
            tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_bad_sens_header_and_corrupt_depth(scannet_root, tmp_path):
     data = bytearray((scannet_root / "scans" / SCENE / f"{SCENE}.sens").read_bytes())
     wrong = tmp_path / "v3.sens"
@@ -159,6 +164,7 @@ def test_bad_sens_header_and_corrupt_depth(scannet_root, tmp_path):
         src.read(src.frames[0])
 
 
+@pytest.mark.slow
 def test_pose_with_15_numbers(tmp_path):
     root = tmp_path / "raw"
     write_scannet(root, frames=2, name="scene0002_00", color_size=(64, 48), depth_size=(32, 24), export=True)
@@ -184,6 +190,7 @@ def _with_empty_colour(scannet_root, tmp_path, frame: int):
     return out
 
 
+@pytest.mark.slow
 def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     sens = _with_empty_colour(scannet_root, tmp_path, 4)
     ingest_fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
@@ -195,6 +202,7 @@ def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     assert summary["counts"]["frames"] == 11 and summary["counts"]["skipped_frames"] == 1
 
 
+@pytest.mark.slow
 def test_depth_none_keeps_colour_and_drops_depth(scannet_root, scannet_store, tmp_path):
     res = cli("ingest", "scannet", scannet_root / "scans", "--out", tmp_path, "--size", "256x96", "--triplet-dt", "0.1",
               "--depth", "none", "--quiet")
@@ -278,6 +286,7 @@ def reduced(tmp_path_factory):
     return root / "scans" / SCENE, out / "scannet"
 
 
+@pytest.mark.slow
 def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     """Decoding at 1/2 is a resize by 1/2 (pixel u covers native 2u, 2u + 1): the stored K, crop, depth and
     colour agree with what the scene renders to at that K, and with the full-size decode's picture."""
@@ -307,6 +316,7 @@ def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     assert same < 4.0 and shifted_one > 3 * same, (same, shifted_one)
 
 
+@pytest.mark.slow
 def test_warp_with_colour_decoded_at_half_scale(reduced):
     _, store_dir = reduced
     group = zarr.open_group(str(store_dir / "store.zarr"), mode="r")[SCENE]

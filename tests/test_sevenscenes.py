@@ -43,6 +43,7 @@ def test_cli_splits_by_sequence(sevenscenes_store):
     assert len(trips) and (trips.split == trips.sequence.map({"office_seq-01": "train", "office_seq-02": "test"})).all()
 
 
+@pytest.mark.slow
 def test_warp(sevenscenes_store):
     group = zarr.open_group(str(sevenscenes_store / "store.zarr"), mode="r")["office_seq-01"]
     trips = pq.read_table(sevenscenes_store / "triplets.parquet").to_pandas()
@@ -85,6 +86,7 @@ def test_real_depth_and_splits(real_samples):
     assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 5.0
 
 
+@pytest.mark.slow
 def test_real_samples_ingest(real_samples, tmp_path):
     res = cli("ingest", "7scenes", real_samples / "7scenes", "--out", tmp_path, "--size", "320x96", "--quiet",
               "--allow-no-triplets")  # 3 frames a sequence: none 1/3 s apart
@@ -97,6 +99,7 @@ def test_real_samples_ingest(real_samples, tmp_path):
     np.testing.assert_allclose(group["pose"][0][0, 3], -1.4903377)
 
 
+@pytest.mark.slow
 def test_pose_with_15_numbers(real_samples, tmp_path):
     root = tmp_path / "7scenes"
     shutil.copytree(real_samples / "7scenes", root)
@@ -109,6 +112,7 @@ def test_pose_with_15_numbers(real_samples, tmp_path):
            f"{pose}:3", "found 3", tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_bad_split_list_and_depth(real_samples, tmp_path):
     root = tmp_path / "7scenes"
     shutil.copytree(real_samples / "7scenes", root)

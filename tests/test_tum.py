@@ -29,6 +29,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 # --- geometry ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size,fit", [((640, 192), "crop"), ((640, 192), "resize"), ((416, 128), "crop"), ((416, 128), "resize")])
 def test_warp_reproduces_centre_frame(tum_sequence, tmp_path, size, fit):
     ingest("tum", [tum_sequence], tmp_path, IngestOptions(size=size, fit=fit, triplet_dt=0.1), progress=False)
@@ -214,6 +215,7 @@ def _damage_header_only(seq: Path) -> tuple[str, str]:
     return "rgb.txt", "lists no frames"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", [_damage_missing, _damage_truncated, _damage_depth8, _damage_gt7,
                                     _quaternion("0"), _quaternion("1e200"), _listed("/etc/hostname"),
                                     _listed("../outside.png"), _listed("rgb/../../outside.png"), _damage_header_only])
@@ -227,6 +229,7 @@ def test_bad_input_one_line_error(broken, tmp_path, damage):
     assert not (tmp_path / "out" / "tum" / "ingest.json").exists()
 
 
+@pytest.mark.slow
 def test_skip_bad_frames(broken, tmp_path):
     _damage_missing(broken)
     _damage_truncated(broken)
@@ -242,6 +245,7 @@ def test_skip_bad_frames(broken, tmp_path):
     assert triplet_error(group, row.prev, row.center, row.next) < 4.0
 
 
+@pytest.mark.slow
 def test_repeated_and_unsorted_lines_read_as_the_tum_tools_read_them(broken, tmp_path):
     """groundtruth.txt repeating a stamp (as fr2/desk's does) and rgb.txt with two lines swapped and one repeated:
     the later line of a repeat wins, each file gives one warning line, the lines are sorted, and nothing is lost,
@@ -292,6 +296,7 @@ def test_unknown_camera_needs_intrinsics(broken, tmp_path):
     assert info["counts"]["frames"] == 40
 
 
+@pytest.mark.slow
 def test_interrupted_ingest_reruns_to_a_complete_store(tum_sequence, tum_store, tmp_path, monkeypatch):
     """A crash halfway leaves no ingest.json; the rerun finishes and equals an uninterrupted ingest."""
     second = tmp_path / "raw" / "rgbd_dataset_freiburg1_two"
@@ -324,6 +329,7 @@ def test_interrupted_ingest_reruns_to_a_complete_store(tum_sequence, tum_store, 
     assert info["counts"]["frames"] == 80
 
 
+@pytest.mark.slow
 def test_cli_ingest_and_inspect(tum_sequence, tmp_path):
     res = run_cli("ingest", "tum", tum_sequence, "--out", tmp_path, "--size", "416x128", "--triplet-dt", "0.1")
     assert res.returncode == 0, res.stderr
@@ -337,6 +343,7 @@ def test_cli_ingest_and_inspect(tum_sequence, tmp_path):
     assert res.returncode == 0 and "tum" in res.stdout
 
 
+@pytest.mark.slow
 def test_ingest_tables_without_pandas(tum_sequence, tmp_path):
     """Importing pandas (which pa.array and pq.read_table do) cost every ingest 0.3 s of its serial end."""
     code = ("import sys; from simvodis_data.pipeline.ingest.run import IngestOptions, ingest; "

@@ -80,6 +80,7 @@ def test_verify_names_a_damaged_store_shard(tum_store, tmp_path, array, how, why
     assert "1 problem(s)" in res.stdout
 
 
+@pytest.mark.slow
 def test_verify_names_extra_files_and_a_replaced_shard(tum_store, tmp_path):
     store = tmp_path / "tum"
     shutil.copytree(tum_store, store)
@@ -99,6 +100,7 @@ def test_verify_names_extra_files_and_a_replaced_shard(tum_store, tmp_path):
                                        next(p for p in problems if p.startswith(f"{rgb_dir / lay.key(0)}: changed: "))])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("array, how", [("rgb", "remove"), ("rgb", "flip"), ("K", "zero"), ("K", "flip")])
 def test_verify_names_a_damaged_mix_file(a_mix, tmp_path, array, how):
     out = tmp_path / "mix"
@@ -110,6 +112,7 @@ def test_verify_names_a_damaged_mix_file(a_mix, tmp_path, array, how):
     assert res.exit_code == 2 and len(problems) == 1 and problems[0].startswith(f"{shard}: array "), problems
 
 
+@pytest.mark.slow
 def test_verify_refuses_a_mix_json_claiming_2_36_triplets_before_allocating(a_mix, tmp_path):
     """mix.json sizes verify's manifest check: it is read through the stream's bounded reader."""
     out = tmp_path / "mix"
@@ -121,6 +124,7 @@ def test_verify_refuses_a_mix_json_claiming_2_36_triplets_before_allocating(a_mi
     assert problems[0].startswith(f"error: {out / 'mix.json'}: triplets is 68719476736"), problems
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["remove", "zero", "flip"])
 def test_mix_verify_and_plain_mix_refuse_a_damaged_source(sources, tmp_path, how):
     data = tmp_path / "data"
@@ -177,6 +181,7 @@ def test_every_array_of_a_store_and_a_mix_carries_a_crc32c(tum_store, a_mix):
     assert [n for n, a in store_arrays + mix_arrays if not _crc_in(a)] == []
 
 
+@pytest.mark.slow
 def test_the_stream_refuses_a_flipped_byte_in_the_mix_K(a_mix, tmp_path):
     out = tmp_path / "mix"
     shutil.copytree(a_mix, out)
@@ -187,6 +192,7 @@ def test_the_stream_refuses_a_flipped_byte_in_the_mix_K(a_mix, tmp_path):
     assert str(err.value).startswith(f"{K_file}: K of rows 8-15 cannot be read") and "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_the_stream_refuses_a_K_that_is_not_its_sequences(a_mix, tmp_path):
     """A K that passes its CRC (rewritten whole, or a mix from before the CRC) but is not what mix.json records."""
     out = tmp_path / "mix"
@@ -205,6 +211,7 @@ def test_the_stream_refuses_a_K_that_is_not_its_sequences(a_mix, tmp_path):
 # --- issue 24 item 1: every file a store or mix consists of is recorded (size, sha256) and checked -------------
 
 
+@pytest.mark.slow
 def test_a_flipped_bit_in_a_store_table_is_named_by_verify_and_the_mix(tum_store, tmp_path):
     """Issue 24: byte 234 of triplets.parquet flipped turned triplet (1, 11, 21) into (0, 11, 21), `store ok`."""
     for table in ("triplets.parquet", "frames.parquet"):
@@ -219,6 +226,7 @@ def test_a_flipped_bit_in_a_store_table_is_named_by_verify_and_the_mix(tum_store
         assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / table / "mix").exists()
 
 
+@pytest.mark.slow
 def test_a_damaged_manifest_and_an_edited_zarr_json_of_a_mix_are_named(a_mix, tmp_path):
     out = tmp_path / "mix"
     shutil.copytree(a_mix, out)
@@ -237,6 +245,7 @@ def test_a_damaged_manifest_and_an_edited_zarr_json_of_a_mix_are_named(a_mix, tm
         TripletStream(out, shuffle=False)
 
 
+@pytest.mark.slow
 def test_extra_files_beside_the_arrays_are_named_not_fatal(tum_store, tmp_path):
     store = tmp_path / "tum"
     shutil.copytree(tum_store, store)
@@ -250,6 +259,7 @@ def test_extra_files_beside_the_arrays_are_named_not_fatal(tum_store, tmp_path):
                                   "record it)" in problems
 
 
+@pytest.mark.slow
 def test_an_edited_ingest_json_gives_no_spurious_extra_file(tum_store, tmp_path):
     """Issue 24 item 6: a sequence's entry edited; verify names that, and no zarr.json as an extra file."""
     store = tmp_path / "tum"

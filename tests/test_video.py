@@ -95,6 +95,7 @@ def test_probe_lists_every_frame_with_container_times(clip, clip_files):
     np.testing.assert_allclose(stamps, clip.timestamps, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_shards_decode_exactly_the_frames_of_a_plain_pass(clip_files):
     """Seeking, parked captures and decoding from the start all give the very frames of one sequential pass."""
     path = clip_files["video"]
@@ -119,6 +120,7 @@ def test_shards_decode_exactly_the_frames_of_a_plain_pass(clip_files):
     assert all(np.array_equal(item.rgb_order(item.image), plain[40 + k]) for k, item in enumerate(src.read_iter(misled)))
 
 
+@pytest.mark.slow
 def test_a_listed_frame_the_decoder_never_gives_is_an_input_error(clip_files):
     src = video_adapter.discover([clip_files["video"]], {"fov": 70.0})[0]
     late = src.frames[-1]
@@ -195,6 +197,7 @@ def test_video_keeps_moving_triplets_and_drops_the_stop_and_the_freeze(clip, vid
     check_motion_filter(clip, video_store, expect_static=False)
 
 
+@pytest.mark.slow
 def test_thumbnails_saved_during_ingest_measure_what_the_stored_frames_do(clip, video_store):
     """Ingest measures motion on thumbnails its shard tasks kept; reading the stored frames back gives the
     same flows and the same frozen frames (the store is lossless)."""
@@ -213,6 +216,7 @@ def test_folder_keeps_moving_triplets_and_tells_static_from_frozen(clip, folder_
     check_motion_filter(clip, folder_store, expect_static=True)
 
 
+@pytest.mark.slow
 def test_min_flow_option_moves_the_threshold(clip, clip_files, tmp_path):
     options = dict(size=SIZE, extra={"intrinsics": intrinsics_arg(clip.K), "environment": "indoor", "min_flow": 1e6})
     with pytest.raises(InputError, match=r"gives no triplets: \d+ frames, .* dropped [1-9]\d* as static"):
@@ -232,6 +236,7 @@ def misalignment(group, clip, K: np.ndarray, frames: tuple[int, ...], margin: in
     return float(np.abs(np.mean(shifts, axis=0)).max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("store_name", ["video_store", "folder_store"])
 def test_stored_K_is_exact_for_the_stored_size(clip, store_name, request):
     """Stored frames line up with renders at the stored K and size from the true pose (< 0.2 px in every
@@ -265,6 +270,7 @@ def distorted(tmp_path_factory):
     return clip, path, root / "camera.yaml"
 
 
+@pytest.mark.slow
 def test_calib_yaml_undistorts_onto_the_pinhole_truth(distorted, tmp_path):
     clip, path, calib = distorted
     ingest("video", [path], tmp_path / "a", IngestOptions(size=SIZE, extra={"calib": calib}), progress=False)
@@ -282,11 +288,13 @@ def test_calib_yaml_undistorts_onto_the_pinhole_truth(distorted, tmp_path):
 # --- folders -----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_folder_times_come_from_millisecond_names(clip, folder_store):
     frames = pq.read_table(folder_store / "frames.parquet").to_pandas()
     np.testing.assert_allclose(frames.timestamp, T0 + clip.timestamps, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_folder_of_index_names_needs_fps_and_keeps_natural_order(clip, clip_files, tmp_path):
     with pytest.raises(InputError, match="pass --fps"):
         folder_adapter.discover([clip_files["index"]], {"fov": 70})
@@ -391,6 +399,7 @@ def test_camera_options(capsys):
     assert cam.approximate and "approximate" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_environment_sets_the_default_triplet_step(clip, clip_files, video_store, tmp_path):
     outdoor = ingest("video", [clip_files["video"]], tmp_path, IngestOptions(size=SIZE, extra={"fov": 70.0}),
                      progress=False)
@@ -407,6 +416,7 @@ def test_environment_sets_the_default_triplet_step(clip, clip_files, video_store
 # --- command line and bad input ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_ingest_and_inspect_with_histogram(clip, clip_files, tmp_path):
     runner = CliRunner()
     out = tmp_path / "DATA"
@@ -439,6 +449,7 @@ def bad_inputs(tmp_path):
     return {"junk": junk, "empty": empty, "mixed": mixed, "calib": calib}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["junk", "empty", "mixed", "calib"])
 def test_cli_bad_input_is_one_line_and_no_store(case, bad_inputs, clip_files, tmp_path):
     args = {"junk": ["video", str(bad_inputs["junk"]), "--fov", "60"],
@@ -453,6 +464,7 @@ def test_cli_bad_input_is_one_line_and_no_store(case, bad_inputs, clip_files, tm
     assert not list((tmp_path / "DATA").rglob("ingest.json"))
 
 
+@pytest.mark.slow
 def test_several_videos_are_several_sequences(clip_files, tmp_path):
     copy = tmp_path / "robot_run.mov"
     copy.write_bytes(clip_files["video"].read_bytes())
@@ -464,6 +476,7 @@ def test_several_videos_are_several_sequences(clip_files, tmp_path):
         video_adapter.discover([empty], {"fov": 70})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cut", ["empty", "no_moov", "moov_cut"])
 def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut):
     """In a real process (FFmpeg writes to the C-level stderr): exactly our line, saying why."""
@@ -483,6 +496,7 @@ def test_unfinished_video_is_our_one_line_not_ffmpegs(clip_files, tmp_path, cut)
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: ") and says in lines[0], run.stderr
 
 
+@pytest.mark.slow
 def test_too_few_frames_for_a_triplet(clip_files, tmp_path):
     one = tmp_path / "one"
     one.mkdir()
