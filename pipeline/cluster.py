@@ -41,10 +41,9 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False,
     # Not the default scheduler: only the tasks handed to run_tasks go to the cluster (planning stays local).
     if mode == "processes":
         # Worker processes are forked from one server that imported the tasks' modules once (_start_fork_server),
-        # and keep freed frame buffers as this process does (keep_freed_memory: 258,000 page faults a worker in
-        # a 4,560-triplet mix, 17,000 so). Dask's own housekeeping runs less often: its event-loop tick (20 ms),
-        # system monitor (0.5 s) and memory monitor (0.1 s, in each worker and each nanny) cost an idle 2-worker
-        # cluster 100 ms of CPU a second, 23 ms at 1 s, 5 s and 1 s. Nor do the workers sample their own stacks
+        # and keep freed frame buffers as this process does (keep_freed_memory). Dask's own housekeeping runs
+        # less often: at its defaults it costs an idle cluster a tenth of a core (benchmarks/RESULTS.md,
+        # "Figures behind the code's settings"). Nor do the workers sample their own stacks
         # for the dashboard's profile, which no one reads. No dashboard; the scheduler's HTTP server (health
         # routes) listens on a free local port, not Dask's 8787, which a second cluster finds taken (3 lines).
         with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
@@ -66,8 +65,8 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False,
 def dask_client_soon(scheduler: str | None, workers: int, many: bool = False,
                      preload: Sequence[str] = ()) -> Iterator[Callable[[], object]]:
     """dask_client, started in a background thread while the caller goes on: yields a function that waits for
-    the client (None for threads) and returns it. A local cluster's start (1.5-3 s) then overlaps the caller's
-    own work (the mix's planning) instead of preceding it."""
+    the client (None for threads) and returns it. A local cluster's start (seconds: benchmarks/RESULTS.md) then
+    overlaps the caller's own work (the mix's planning) instead of preceding it."""
     if scheduler_mode(scheduler, workers, many) == "threads":
         yield lambda: None
         return
@@ -151,7 +150,7 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THRE
 
 def _start_fork_server(preload: Sequence[str]) -> None:
     """Start the server local worker processes are forked from, importing `preload` (and Dask) once instead of
-    in each spawned worker (~1 s of CPU a worker, on the cores the caller's planning runs on). Started before
+    in each spawned worker (on the cores the caller's planning runs on). Started before
     this process imports Dask's distributed and starts the scheduler, so that those overlap its imports; in
     the environment Dask would give its worker processes. Workers take this process's working directory and
     sys.path at their start, but the environment the server had at its own (later changes to os.environ in
@@ -202,10 +201,9 @@ def keep_freed_memory() -> None:
 
     glibc's default raises its mmap threshold to the largest buffer freed so far and trims the heap once more
     than twice that lies free at its top; a frame's decode output and its scratch copy, freed together, pass
-    that bound, so each frame's buffers went back and were faulted in again page by page (~1,800 page faults a
-    decoded ScanNet frame, 3 ms of its 7.8 in a loop of decodes). Fixed thresholds keep up to 32 MiB of freed
-    heap (64 MiB let a long ingest's peak RSS creep up): an ingest's or a mix's system time drops by a sixth to
-    a quarter, for ~25 MB more peak RSS, flat with length (benchmarks/RESULTS.md); a local cluster's workers
+    that bound, so each frame's buffers went back and were faulted in again page by page. Fixed thresholds keep
+    up to 32 MiB of freed heap (64 MiB let a long ingest's peak RSS creep up): an ingest's or a mix's system time
+    drops by a sixth to a quarter for a little more peak RSS (benchmarks/RESULTS.md); a local cluster's workers
     call it too (_one_core). glibc only (elsewhere a no-op); process-wide, idempotent."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt

@@ -1,8 +1,8 @@
 """The shard files of every hop, encoded and decoded here: ingest writes a store's, the mix reads those and
 writes its own, the stream reads the mix's. Zarr writes the metadata (zarr.json) and stays the format.
 
-Zarr's sharding codec spends milliseconds of Python per chunk (~3.5 ms to write a 640x192 frame, ~5 ms to read
-one at random) and holds the GIL meanwhile; the compressors themselves release it. The bytes are Zarr's own
+Zarr's sharding codec spends milliseconds of Python per chunk and holds the GIL meanwhile (benchmarks/RESULTS.md,
+"Figures behind the code's settings"); the compressors themselves release it. The bytes are Zarr's own
 layout: the chunks one after another, then an index of (offset, nbytes) uint64 pairs, one per chunk in C order
 (2**64 - 1 twice for a chunk not stored), then the index's CRC32C. Zarr writes the very same bytes for the same
 frames (tests/test_shards.py, which fails if Zarr's shard format changes; pyproject pins Zarr's major version).
