@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from ... import adapters
+from ..ingest.options import SIZE
 def at_least(least: int) -> Callable:
     """An option's callback (--workers of every command): a value under `least` is one line and exit code 2 as
     the option is read, before any work (click's own range check prints a six-line box)."""
@@ -47,7 +48,7 @@ def _flag(name: str) -> str:
 
 
 def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspec URL); the store goes to DATA/<dataset>/."),
-            size: str = typer.Option("640x192", help="Stored WIDTHxHEIGHT (416x128 works too)."),
+            size: str = typer.Option("{}x{}".format(*SIZE), help="Stored WIDTHxHEIGHT (416x128 works too)."),
             fit: str = typer.Option("crop", help="crop: centre-crop to the aspect, then resize; resize: squash."),
             triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the adapter's)."),
             split: str = typer.Option("train", help="Split of frames that no standard split list names."),

@@ -16,6 +16,7 @@ import numpy as np
 from ... import adapters
 from ...core.errors import InputError, UsageError
 from ..ingest.normalize import Normalizer
+from ..ingest.options import SIZE
 from ..ingest.triplets import sample_frames
 
 if TYPE_CHECKING:  # zarr (and store, the checked reads) are imported where a store is read: a usage error never waits on them
@@ -69,9 +70,9 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
     if sequence is not None:
         raise UsageError(f"{path}: --sequence names a sequence of an ingested DATA/<dataset> folder; this is not one")
     if path.is_dir():
-        return _recording("folder", path, size or (640, 192), fit, options)
+        return _recording("folder", path, size or SIZE, fit, options)
     if path.is_file():
-        return _recording("video", path, size or (640, 192), fit, options)
+        return _recording("video", path, size or SIZE, fit, options)
     raise InputError(path, "no such video file, image folder or ingested dataset")
 
 

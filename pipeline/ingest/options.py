@@ -8,11 +8,12 @@ from dataclasses import dataclass, field
 from ...core.errors import UsageError
 
 SPLITS = ("train", "val", "test")
+SIZE = (640, 192)  # stored W, H by default (the paper's): ingest's --size and infer's for videos and folders
 
 
 @dataclass
 class IngestOptions:
-    size: tuple[int, int] = (640, 192)
+    size: tuple[int, int] = SIZE
     fit: str = "crop"
     triplet_dt: float | None = None  # None: the adapter's default
     split: str = "train"  # split of frames no standard list names
