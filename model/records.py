@@ -1,5 +1,5 @@
 """What a training run leaves for people to read: metrics.jsonl and val.jsonl, TensorBoard events, and
-report.png (the loss curves above validation depth maps)."""
+epoch_XXX.png (the loss curves above validation depth maps)."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..pipeline import pictures
+from ..core import pictures
 
 PANELS_PER_ROW = 2
 

@@ -8,6 +8,14 @@ import pytest
 REAL = Path(__file__).resolve().parent / "data" / "real"  # the project's own copies (see its README)
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects
+def pytest_collection_modifyitems(items) -> None:
+    """Property tests (hypothesis: a hundred examples each) belong to the slow tier wherever they are written."""
+    for item in items:
+        if getattr(getattr(item, "obj", None), "is_hypothesis_test", False):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def real_samples() -> Path:
     if not REAL.is_dir():
@@ -72,6 +80,11 @@ def assert_cli_fails(args, where: str, what: str, store: Path) -> None:
     assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
     assert where in lines[0] and what in lines[0], lines[0]
     assert not (store / "ingest.json").exists()
+
+
+def ingest_fails(args, where: str, what: str, out: Path) -> None:
+    """`ingest DATASET ... --out OUT` fails as a user error and leaves no complete OUT/DATASET."""
+    assert_cli_fails(args, where, what, Path(out) / str(args[1]))
 
 
 def shifted(dx: float):

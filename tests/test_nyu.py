@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 import zarr
-from conftest import assert_cli_fails, cli
+from conftest import cli, ingest_fails
 
 from simvodis_data.adapters import nyu
 from simvodis_data.adapters.base import InputError, read_rgb
@@ -45,6 +45,7 @@ def nyu_store(nyu_raw, nyu_labeled, tmp_path_factory):
     return out / "nyu"
 
 
+@pytest.mark.slow
 def test_cli_raw_and_labeled(nyu_store, nyu_labeled):
     summary = json.loads((nyu_store / "ingest.json").read_text())
     assert summary["counts"]["frames"] == 4 + 654 and summary["counts"]["triplets"] == 0
@@ -58,6 +59,7 @@ def test_cli_raw_and_labeled(nyu_store, nyu_labeled):
     assert "pose" not in group[SCENE]
 
 
+@pytest.mark.slow
 def test_labeled_frames_are_the_official_test_frames(nyu_store, nyu_labeled):
     _, rgb, depth = nyu_labeled
     test = [int(v) for v in split_file("nyu", "test_indices.txt").read_text().split()]
@@ -111,6 +113,7 @@ def test_real_depth_pgm_is_little_endian(real_samples):
     assert valid.size > 0.5 * metres.size and 0.4 < np.median(valid) < 10.0
 
 
+@pytest.mark.slow
 def test_real_pair_ingests(real_samples, tmp_path):
     scene = tmp_path / "raw" / "living_room_0001"
     scene.mkdir(parents=True)
@@ -138,10 +141,7 @@ def test_real_splits_mat_matches_shipped_list(real_samples):
     assert sorted(set(test) | set(train)) == list(range(1, 1450)) and not set(test) & set(train)
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "nyu")
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["size", "truncated", "ascii"])
 def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     scene = tmp_path / "raw" / SCENE
@@ -156,9 +156,10 @@ def test_bad_depth_pgm(nyu_raw, tmp_path, damage):
     else:
         pgm.write_bytes(b"P2\n640 480\n65535\n" + b"800 " * 10)
         what = "P5"
-    _fails(["ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--quiet"], str(pgm), what, tmp_path / "out")
+    ingest_fails(["ingest", "nyu", tmp_path / "raw", "--out", tmp_path / "out", "--quiet"], str(pgm), what, tmp_path / "out")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content", [b"", b"MATLAB 5.0 MAT-file garbage" * 10, "v5"])
 def test_unreadable_labeled_mat(nyu_raw, tmp_path, content):
     bad = tmp_path / "nyu_depth_v2_labeled.mat"
@@ -166,7 +167,7 @@ def test_unreadable_labeled_mat(nyu_raw, tmp_path, content):
         scipy.io.savemat(str(bad), {"images": np.zeros((2, 2))})
     else:
         bad.write_bytes(content)
-    _fails(["ingest", "nyu", nyu_raw, "--labeled", bad, "--out", tmp_path / "out", "--quiet"], str(bad), "MATLAB",
+    ingest_fails(["ingest", "nyu", nyu_raw, "--labeled", bad, "--out", tmp_path / "out", "--quiet"], str(bad), "MATLAB",
            tmp_path / "out")
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli, shifted
+from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import scannet
 from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
@@ -55,6 +55,7 @@ def test_cli_store_layout(scannet_store):
     assert frames.source_rgb[3].endswith(f"{SCENE}.sens#3")
 
 
+@pytest.mark.slow
 def test_timestamps_and_lost_pose(scannet_store):
     group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
     t = group["timestamp"][:]
@@ -65,6 +66,7 @@ def test_timestamps_and_lost_pose(scannet_store):
     np.testing.assert_allclose(poses[LOST - 1], indoor_path([(LOST - 1) / 30])[0], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_warp_with_registered_depth(scannet_store):
     group = zarr.open_group(str(scannet_store / "store.zarr"), mode="r")[SCENE]
     trips = pq.read_table(scannet_store / "triplets.parquet").to_pandas()
@@ -88,7 +90,7 @@ def test_depth_is_registered_to_colour(scannet_root):
     assert both.mean() > 0.9  # the depth camera covers nearly all of the colour view
     rel = np.abs(depth[both] - truth[both]) / truth[both]
     assert np.median(rel) < 0.002 and np.mean(rel < 0.02) > 0.95
-    assert frame.rgb.shape == (COLOR[1], COLOR[0], 3)
+    assert frame.image.shape == (COLOR[1], COLOR[0], 3)
 
 
 def test_register_depth_moves_between_cameras():
@@ -120,6 +122,7 @@ def test_index_reads_headers_only(scannet_root):
     assert index["t_color"][0] == T0_US
 
 
+@pytest.mark.slow
 def test_exporter_folders(tmp_path):
     write_scannet(tmp_path, frames=4, name="scene0001_00", color_size=COLOR, depth_size=DEPTH, lost=[2], export=True)
     ingest("scannet", [tmp_path / "scans"], tmp_path / "out", IngestOptions(size=(256, 96), allow_no_triplets=True),
@@ -131,10 +134,7 @@ def test_exporter_folders(tmp_path):
     assert (group["depth"][1] > 0).mean() > 0.9
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "scannet")
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("cut", [40, 400, 5000])
 def test_truncated_sens(scannet_root, tmp_path, cut):
     sens = scannet_root / "scans" / SCENE / f"{SCENE}.sens"
@@ -142,10 +142,11 @@ def test_truncated_sens(scannet_root, tmp_path, cut):
     broken.parent.mkdir(parents=True)
     data = sens.read_bytes()
     broken.write_bytes(data[:cut] if cut < 1000 else data[:-cut])
-    _fails(["ingest", "scannet", tmp_path / "scans", "--out", tmp_path / "out", "--quiet"], str(broken), "truncated",
+    ingest_fails(["ingest", "scannet", tmp_path / "scans", "--out", tmp_path / "out", "--quiet"], str(broken), "truncated",
            tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_bad_sens_header_and_corrupt_depth(scannet_root, tmp_path):
     data = bytearray((scannet_root / "scans" / SCENE / f"{SCENE}.sens").read_bytes())
     wrong = tmp_path / "v3.sens"
@@ -163,6 +164,7 @@ def test_bad_sens_header_and_corrupt_depth(scannet_root, tmp_path):
         src.read(src.frames[0])
 
 
+@pytest.mark.slow
 def test_pose_with_15_numbers(tmp_path):
     root = tmp_path / "raw"
     write_scannet(root, frames=2, name="scene0002_00", color_size=(64, 48), depth_size=(32, 24), export=True)
@@ -170,7 +172,7 @@ def test_pose_with_15_numbers(tmp_path):
     rows = pose.read_text().splitlines()
     rows[3] = " ".join(rows[3].split()[:3])  # 15 numbers: the last row lost one
     pose.write_text("\n".join(rows) + "\n")
-    _fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
+    ingest_fails(["ingest", "scannet", root / "scans", "--out", tmp_path / "out", "--quiet"], f"{pose}:4", "fields",
            tmp_path / "out")
 
 
@@ -188,9 +190,10 @@ def _with_empty_colour(scannet_root, tmp_path, frame: int):
     return out
 
 
+@pytest.mark.slow
 def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     sens = _with_empty_colour(scannet_root, tmp_path, 4)
-    _fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "scannet", sens, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{sens}#4", "colour image is empty", tmp_path / "out")
     res = cli("ingest", "scannet", sens, "--out", tmp_path / "out2", "--size", "128x48", "--on-error", "skip",
               "--scheduler", "threads", "--quiet", "--allow-no-triplets")
@@ -199,6 +202,7 @@ def test_empty_colour_blob_is_one_line_or_skipped(scannet_root, tmp_path):
     assert summary["counts"]["frames"] == 11 and summary["counts"]["skipped_frames"] == 1
 
 
+@pytest.mark.slow
 def test_depth_none_keeps_colour_and_drops_depth(scannet_root, scannet_store, tmp_path):
     res = cli("ingest", "scannet", scannet_root / "scans", "--out", tmp_path, "--size", "256x96", "--triplet-dt", "0.1",
               "--depth", "none", "--quiet")
@@ -282,6 +286,7 @@ def reduced(tmp_path_factory):
     return root / "scans" / SCENE, out / "scannet"
 
 
+@pytest.mark.slow
 def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     """Decoding at 1/2 is a resize by 1/2 (pixel u covers native 2u, 2u + 1): the stored K, crop, depth and
     colour agree with what the scene renders to at that K, and with the full-size decode's picture."""
@@ -302,7 +307,7 @@ def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     x0, y0, cw, ch = group.attrs["crop"]
     same_crop = Plan(HALF, (x0, y0, cw, ch), (256, 96), "crop")
     np.testing.assert_allclose(K, transform_K(src.camera.K, same_crop), rtol=0, atol=1e-9)
-    whole = src.read(src.frames[5]).rgb[y0:y0 + ch, x0:x0 + cw]
+    whole = src.read(src.frames[5]).image[y0:y0 + ch, x0:x0 + cw]
     reference = cv2.cvtColor(cv2.resize(whole, (256, 96), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
     reference = reference.astype(np.float32)
     stored = group["rgb"][5].astype(np.float32)
@@ -311,6 +316,7 @@ def test_colour_decoded_at_half_scale_keeps_K_exact(reduced):
     assert same < 4.0 and shifted_one > 3 * same, (same, shifted_one)
 
 
+@pytest.mark.slow
 def test_warp_with_colour_decoded_at_half_scale(reduced):
     _, store_dir = reduced
     group = zarr.open_group(str(store_dir / "store.zarr"), mode="r")[SCENE]

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from conftest import assert_cli_fails, cli, shifted
+from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import sevenscenes
 from simvodis_data.pipeline.fixtures.sevenscenes import format_number, write_7scenes
@@ -43,6 +43,7 @@ def test_cli_splits_by_sequence(sevenscenes_store):
     assert len(trips) and (trips.split == trips.sequence.map({"office_seq-01": "train", "office_seq-02": "test"})).all()
 
 
+@pytest.mark.slow
 def test_warp(sevenscenes_store):
     group = zarr.open_group(str(sevenscenes_store / "store.zarr"), mode="r")["office_seq-01"]
     trips = pq.read_table(sevenscenes_store / "triplets.parquet").to_pandas()
@@ -85,6 +86,7 @@ def test_real_depth_and_splits(real_samples):
     assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 5.0
 
 
+@pytest.mark.slow
 def test_real_samples_ingest(real_samples, tmp_path):
     res = cli("ingest", "7scenes", real_samples / "7scenes", "--out", tmp_path, "--size", "320x96", "--quiet",
               "--allow-no-triplets")  # 3 frames a sequence: none 1/3 s apart
@@ -97,10 +99,7 @@ def test_real_samples_ingest(real_samples, tmp_path):
     np.testing.assert_allclose(group["pose"][0][0, 3], -1.4903377)
 
 
-def _fails(args, where: str, what: str, out) -> None:
-    assert_cli_fails(args, where, what, out / "7scenes")
-
-
+@pytest.mark.slow
 def test_pose_with_15_numbers(real_samples, tmp_path):
     root = tmp_path / "7scenes"
     shutil.copytree(real_samples / "7scenes", root)
@@ -109,21 +108,22 @@ def test_pose_with_15_numbers(real_samples, tmp_path):
     lines = pose.read_bytes().split(b"\r\n")
     lines[2] = b"\t".join(lines[2].split(b"\t")[:3])  # third row loses its last number
     pose.write_bytes(b"\r\n".join(lines))
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{pose}:3", "found 3", tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_bad_split_list_and_depth(real_samples, tmp_path):
     root = tmp_path / "7scenes"
     shutil.copytree(real_samples / "7scenes", root)
     split = root / "stairs" / "TestSplit.txt"
     split.chmod(0o644)
     split.write_bytes(b"sequence1\r\nseq4\r\n")
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            f"{split}:2", "sequenceN", tmp_path / "out")
     split.write_bytes(b"sequence1\r\nsequence4\r\n")
     depth = root / "stairs" / "seq-04" / "frame-000002.depth.png"
     depth.chmod(0o644)
     cv2.imwrite(str(depth), np.zeros((240, 320), np.uint16))
-    _fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
+    ingest_fails(["ingest", "7scenes", root, "--out", tmp_path / "out", "--scheduler", "threads", "--quiet"],
            str(depth), "320x240", tmp_path / "out")

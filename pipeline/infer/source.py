@@ -11,12 +11,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator
 
-import cv2
 import numpy as np
 
 from ... import adapters
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 from ..ingest.normalize import Normalizer
+from ..ingest.options import SIZE
 from ..ingest.triplets import sample_frames
 
 if TYPE_CHECKING:  # zarr (and store, the checked reads) are imported where a store is read: a usage error never waits on them
@@ -24,7 +24,6 @@ if TYPE_CHECKING:  # zarr (and store, the checked reads) are imported where a st
 
 MIN_FRAMES = 3  # a triplet
 DECODE_AHEAD_BYTES = 64 << 20  # native frames a video read holds at once (the adapter decodes a call ahead)
-CAMERA_OPTIONS = ("intrinsics", "calib", "fov", "fps", "environment")
 
 
 @dataclass
@@ -71,9 +70,9 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
     if sequence is not None:
         raise UsageError(f"{path}: --sequence names a sequence of an ingested DATA/<dataset> folder; this is not one")
     if path.is_dir():
-        return _recording("folder", path, size or (640, 192), fit, options)
+        return _recording("folder", path, size or SIZE, fit, options)
     if path.is_file():
-        return _recording("video", path, size or (640, 192), fit, options)
+        return _recording("video", path, size or SIZE, fit, options)
     raise InputError(path, "no such video file, image folder or ingested dataset")
 
 
@@ -122,8 +121,7 @@ def _read_recording(src, norm: Normalizer, rows: np.ndarray) -> Iterator[np.ndar
 
 
 def _normalized(norm: Normalizer, item) -> np.ndarray:
-    rgb = norm.rgb(item.rgb)
-    return cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB) if item.bgr else rgb
+    return item.rgb_order(norm.rgb(item.image))
 
 
 def _store_source(path: Path, sequence: str | None) -> Source:

@@ -34,7 +34,7 @@ from . import motion
 from ..storage.location import is_name
 from ..storage.location import Folder
 from .triplets import select_triplets, static_mask
-from ..errors import UsageError
+from ...core.errors import UsageError
 from .options import IngestOptions, check_options, check_dt
 from .write import Pending, normalizer, thumbs_dir, write_sequences
 from .target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
@@ -61,7 +61,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     _check_sources(sources)
-    listed = adapter.listings(sources, texts)
+    listed = getattr(adapter, "listings", base.listings)(sources, texts)
     dt = options.triplet_dt if options.triplet_dt is not None else adapter.default_triplet_dt(options.extra)
     check_dt(dt)
     root = zarr.open_group(target.url_of("store.zarr"), mode="a", **location.zarr_options(target.url, target.options))

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from ..storage import location
-from ..errors import InputError, MissingInput, UsageError
+from ...core.errors import InputError, MissingInput, UsageError
 from . import guard, order
 from ..storage.mix_folder import MAX_TRIPLETS
 from .sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
@@ -62,7 +62,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     label = f"{recipe.kind} {recipe.name}"
     infos = _open_sources(recipe, data, so, label)
     names = _select(recipe, infos)
-    leaks = guard.test_scenes(recipe, infos, names)
+    leaks = guard.held_out_scenes(recipe, infos, names)
     dropped = []
     if recipe.drop_test_scenes and leaks:
         dropped = sorted(f"{ds}/{q}" for ds, q in leaks)
