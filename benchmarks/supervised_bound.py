@@ -7,8 +7,8 @@ only through the warp, cannot either: this separates what the data and the step 
 self-supervision achieves. Same model as learn.py's default (resnet18, trainable BatchNorm encoder, max depth 10),
 Adam at the same rate stepped x0.1 at the same step, 12 frames a step (what a batch of 4 triplets puts through the
 encoder), random horizontal flips; loss: the scale-invariant log error (lambda 0.85), since median scaling leaves
-only the shape of the depth to learn. Scored like `eval depth`: per-frame median scaling, abs_rel and δ<1.25, on the
-held-out room and on every sixth training frame (the fit).
+only the shape of the depth to learn. Scored with `eval depth --split tum`'s protocol and metrics (per-frame median
+scaling, abs_rel and δ<1.25), on the held-out room and on every sixth training frame (the fit).
 """
 from __future__ import annotations
 
@@ -24,8 +24,11 @@ import zarr
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from simvodis_data.model.network import ModelConfig, SimVODIS  # noqa: E402
+from simvodis_data.pipeline.evaluate import metrics, splits  # noqa: E402
 from simvodis_data.pipeline.storage import checked  # noqa: E402
 from simvodis_data.pipeline.storage.store import read_depth  # noqa: E402
+
+TUM = splits.PROTOCOLS["tum"]  # the held-out room's protocol in `eval depth --split tum`
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -44,12 +47,10 @@ def load_frames(store: str) -> tuple[np.ndarray, np.ndarray]:
     """Every frame with depth of a store: RGB (N, H, W, 3) uint8 and depth (N, H, W) metres."""
     root = zarr.open_group(store, mode="r")
     rgb, depth = [], []
-    for name in root.group_keys():
-        group = root[name]
-        n = group["rgb"].shape[0]
-        rgb += [np.asarray(checked.read(group, "rgb", i)) for i in range(n)]
-        depth += [read_depth(group, i) for i in range(n)]
-    return np.stack(rgb), np.stack(depth)
+    for name in sorted(root.group_keys()):  # zarr lists groups in no fixed order: a seed must mean one sample order
+        rgb.append(checked.read(root[name], "rgb", slice(None)))
+        depth.append(read_depth(root[name], slice(None)))
+    return np.concatenate(rgb), np.concatenate(depth)
 
 
 def scale_invariant_log(pred: torch.Tensor, gt: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
@@ -61,14 +62,14 @@ def scale_invariant_log(pred: torch.Tensor, gt: torch.Tensor, lam: float = 0.85)
 
 
 def median_scaled(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
-    """Mean abs_rel and δ<1.25 over frames, each prediction scaled to its frame's median (as eval depth does)."""
-    rel, a1 = [], []
+    """Mean abs_rel and δ<1.25 over frames, each scored as `eval depth --split tum` scores it (its valid range,
+    per-frame median scaling, its clamp)."""
+    scores = []
     for p, g in zip(pred, gt):
-        v = (g > 1e-3) & (g < 80)
-        p = p[v] * np.median(g[v]) / np.median(p[v])
-        rel.append(np.mean(np.abs(p - g[v]) / g[v]))
-        a1.append(np.mean(np.maximum(p / g[v], g[v] / p) < 1.25))
-    return float(np.mean(rel)), float(np.mean(a1))
+        valid = (g > TUM.valid_min) & (g < TUM.valid_max)
+        scores.append(metrics.score_image(g[valid], p[valid], cap=TUM.cap)[0])
+    summary = metrics.summarise(scores, [])["metrics"]
+    return summary["abs_rel"], summary["a1"]
 
 
 def main(argv=None) -> int:
