@@ -25,7 +25,7 @@ from . import augment as augmentation
 from . import workers as stream_workers
 from ..storage import checked, contents, location, shards, verify
 from ..storage.mix_folder import mix_url, read_mix_json
-from ..errors import InputError, UsageError
+from ...core.errors import InputError, UsageError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
 
