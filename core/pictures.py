@@ -13,6 +13,7 @@ TEXT_SCALE = 0.45  # about 10 px capitals: readable at 100 %, whatever the size 
 TEXT_HEIGHT = 18  # a line of text with its margins
 BAR_WIDTH = 78  # the colour strip and its tick labels
 MIN_DISPLAY_HEIGHT = 192  # pictures of smaller frames are drawn at an integer multiple of their size
+PATH_COLOURS = [(60, 60, 60), (40, 40, 220), (200, 120, 0), (0, 160, 0)]  # top views: ground truth grey first
 
 
 def display_scale(height: int) -> int:
@@ -59,6 +60,26 @@ def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     return ticks
 
 
+def colour_map(values: np.ndarray, lo: float, hi: float, valid: np.ndarray | None = None,
+               cmap: int = cv2.COLORMAP_MAGMA) -> np.ndarray:
+    """BGR colours of `values` spread linearly over [lo, hi] (clipped; NaN takes lo's colour), black outside
+    `valid`: the one colour rule of every depth, disparity and error picture (its colour_bar matches)."""
+    norm = np.clip((np.nan_to_num(np.asarray(values, np.float32), nan=lo) - lo) / max(hi - lo, 1e-12), 0, 1)
+    out = cv2.applyColorMap(np.round(norm * 255).astype(np.uint8), cmap)
+    if valid is not None:
+        out[~valid] = 0
+    return out
+
+
+def inverse_depth_colours(depth: np.ndarray) -> tuple[np.ndarray, float]:
+    """BGR colours of 1/depth from 0 to its 95th percentile, unknown (depth <= 0) black; and that percentile (1/m),
+    which the brightest colour stands for."""
+    valid = depth > 0
+    inv = np.where(valid, 1 / np.where(valid, depth, 1), 0)
+    top = float(np.percentile(inv[valid], 95)) if valid.any() else 1.0
+    return colour_map(inv, 0.0, top, valid), top
+
+
 def colour_bar(height: int, lo: float, hi: float, unit: str, cmap: int = cv2.COLORMAP_MAGMA,
                inverse: bool = False) -> np.ndarray:
     """A vertical colour bar (BGR, BAR_WIDTH wide) for colours spread linearly over [lo, hi], hi at the top.
@@ -101,11 +122,13 @@ def pad_to(img: np.ndarray, width: int, value: int = 255) -> np.ndarray:
                                                     constant_values=value)
 
 
-def top_view(paths: list[tuple[str, np.ndarray, tuple[int, int, int]]], unit: str, title: str,
-             size: int = 640) -> np.ndarray:
-    """Camera centres seen from above (BGR): x to the right, z up the picture, one scale on both axes, each axis
-    ticked and labelled in `unit` ("m", or "network units" for a monocular trajectory). paths: (name, (N, 2) x
-    and z, BGR colour); each starts at a filled dot and ends at a ring."""
+def top_view(centres: dict[str, np.ndarray], unit: str, title: str, size: int = 640) -> np.ndarray:
+    """Camera centres seen from above (BGR): x to the right, z up the picture (the camera's y points down), one
+    scale on both axes, each axis ticked and labelled in `unit` ("m", or "network units" for a monocular
+    trajectory). centres: name -> (N, 3) positions, one colour each; each path starts at a filled dot and ends at
+    a ring."""
+    paths = [(name, np.asarray(v, float).reshape(-1, 3)[:, [0, 2]], PATH_COLOURS[n % len(PATH_COLOURS)])
+             for n, (name, v) in enumerate(centres.items())]
     left, right, top, bottom = 64, 16, 30 + TEXT_HEIGHT * (len(paths) + 1), 44
     canvas = np.full((size, size, 3), 255, np.uint8)
     points = [np.asarray(p, float) for _, p, _ in paths if len(p)]

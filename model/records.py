@@ -49,8 +49,7 @@ def depth_panel(frame: torch.Tensor, disp: torch.Tensor) -> np.ndarray:
     rgb = frame.permute(1, 2, 0).cpu().numpy()[..., ::-1]
     d = disp.float().cpu().numpy()
     lo, hi = float(np.percentile(d, 1)), float(np.percentile(d, 99))
-    norm = np.clip((d - lo) / max(hi - lo, 1e-8), 0, 1)
-    colour = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    colour = pictures.colour_map(d, lo, hi)
     blank = np.full((rgb.shape[0], pictures.BAR_WIDTH, 3), 255, np.uint8)
     top = pictures.titled(pictures.with_bar(np.ascontiguousarray(rgb), blank), "validation frame")
     bottom = pictures.titled(pictures.with_bar(colour, pictures.colour_bar(colour.shape[0], lo, hi, "1/depth")),

@@ -80,12 +80,12 @@ def _first_triplet(store):
 def test_top_views_are_in_metres_or_network_units(drawn):
     t = np.linspace(0, 6, 30)
     track = np.stack([np.sin(t), 0 * t, t], 1)
-    report.top_view({"ground truth": track})
+    pictures.top_view({"ground truth": track}, "m", "eval pose")
     assert "x (m)" in drawn and "z (m)" in drawn and "6" in drawn
     drawn.clear()
     poses = np.tile(np.eye(4), (30, 1, 1))
     poses[:, :3, 3] = track
-    infer_outputs.top_view(poses)
+    infer_outputs.camera_top_view(poses)
     assert "x (network units)" in drawn and "z (network units)" in drawn and "x (m)" not in drawn
 
 

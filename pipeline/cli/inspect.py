@@ -45,22 +45,6 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join([line(cols), line("-" * w for w in widths)] + [line(r[c] for c in cols) for r in rows])
 
 
-def depth_colour(depth: np.ndarray) -> np.ndarray:
-    """Inverse depth, colour-mapped (RGB) from 0 to its 95th percentile; unknown depth is black."""
-    return _depth_colour(depth)[0]
-
-
-def _depth_colour(depth: np.ndarray) -> tuple[np.ndarray, float]:
-    """depth_colour and the 1/depth (1/m) its brightest colour stands for."""
-    valid = depth > 0
-    inv = np.zeros_like(depth)
-    inv[valid] = 1.0 / depth[valid]
-    top = np.percentile(inv[valid], 95) if valid.any() else 1.0
-    img = cv2.applyColorMap(np.clip(inv / top * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    img[~valid] = 0
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), float(top)
-
-
 def preview(path: str | Path, count: int = 3, out: str | Path | None = None) -> Path:
     """A PNG of `count` triplets (columns prev | centre | next, each titled with its frame), with the centre's
     depth under each where stored, its colour bar in metres."""
@@ -88,8 +72,7 @@ def triplet_sheet(g, sequence: str, prev: int, center: int, nxt: int) -> np.ndar
              for name, i in (("t-k", prev), ("t", center), ("t+k", nxt))]
     sheet = np.concatenate(cells, axis=1)
     if "depth" in g:
-        colours, top = _depth_colour(read_depth(g, center))
-        d = np.ascontiguousarray(colours[..., ::-1])
+        d, top = pictures.inverse_depth_colours(read_depth(g, center))
         bar = pictures.colour_bar(d.shape[0], 1e-6, top, "depth m", inverse=True)
         d = pictures.titled(pictures.with_bar(d, bar), "depth of t (black: unknown)")
         row = np.concatenate([np.full((d.shape[0], cells[0].shape[1], 3), 255, np.uint8), d], 1)

@@ -138,23 +138,13 @@ def _thumbnails(g, n: int, has_depth: bool) -> str:
     for k, frame in enumerate(rgb):
         cell = pictures.titled(_fit(frame[..., ::-1]), f"frame {picks[k]}")
         if depth is not None:
-            coloured, top = _inverse_colours(depth[k])
+            coloured, top = pictures.inverse_depth_colours(depth[k])
             bar = pictures.colour_bar(cell.shape[0] - pictures.TEXT_HEIGHT, 1e-6, top, "depth m", inverse=True)
             below = pictures.titled(pictures.with_bar(_fit(coloured), bar), "depth (black: unknown)")
             cell = np.concatenate([pictures.pad_to(cell, below.shape[1]), below], 0)
         cells.append(cell)
     imgs = "".join(_img(c, f"frame {p}") for c, p in zip(cells, picks))
     return f"<h3>Frames{' and depth' if depth is not None else ''}</h3><div class=strip>{imgs}</div>"
-
-
-def _inverse_colours(depth: np.ndarray) -> tuple[np.ndarray, float]:
-    """BGR magma of 1/depth from 0 to its 95th percentile, unknown black; and that percentile (1/m)."""
-    valid = depth > 0
-    inv = np.where(valid, 1 / np.where(valid, depth, 1), 0)
-    top = float(np.percentile(inv[valid], 95)) if valid.any() else 1.0
-    img = cv2.applyColorMap(np.clip(inv / top * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    img[~valid] = 0
-    return img, top
 
 
 def _depth_stats(g, n: int) -> str:

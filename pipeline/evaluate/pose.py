@@ -19,6 +19,7 @@ import zarr
 from ... import manifests
 from . import trajectory
 from ..storage import checked
+from ...core import pictures
 from ...core.errors import InputError, UsageError
 from . import kitti_segments, report
 from . import trajectory_error as te
@@ -29,6 +30,7 @@ if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
 
 DATASET = "kitti-odometry"
 SNIPPET_COLUMNS = ["sequence", "start", "frames", "ate", "scale"]
+TOP_VIEW_TITLE = "top view: x right, z forward"
 
 
 DELTA_SUFFIXES = {"": "frames", "f": "frames", "m": "m", "d": "deg", "deg": "deg", "r": "rad", "rad": "rad"}
@@ -178,8 +180,9 @@ def evaluate_trajectory(estimate: str | Path, groundtruth: str | Path, options: 
     if out is not None:
         rows = [{"pose": k, "stamp": float(t), "ape": float(e)} for k, (t, e) in enumerate(zip(stamps, result["_ape"]))]
         report.write_csv(out / "per_frame.csv", rows, ["pose", "stamp", "ape"])
-        report.write_png(out / "top_view.png", report.top_view({"ground truth": gt[:, :3, 3],
-                                                                "estimate (aligned)": result["_aligned"][:, :3, 3]}))
+        report.write_png(out / "top_view.png", pictures.top_view({"ground truth": gt[:, :3, 3],
+                                                                  "estimate (aligned)": result["_aligned"][:, :3, 3]},
+                                                                 "m", TOP_VIEW_TITLE))
         if "kitti_segments" in body:
             write_segments(out, "", body["kitti_segments"])
         report.write_json(out / report.METRICS_FILE, body)
@@ -411,9 +414,9 @@ def evaluate_pose(options: PoseOptions, predictor: Predictor | None = None,
 def _write_sequence(out: Path, name: str, trajectories: dict) -> None:
     trajectory.write_kitti(out / f"{name}_predicted.txt", trajectories["prediction"])
     trajectory.write_kitti(out / f"{name}_groundtruth.txt", trajectories["ground truth"])
-    report.write_png(out / f"{name}_top_view.png", report.top_view({
+    report.write_png(out / f"{name}_top_view.png", pictures.top_view({
         "ground truth": trajectories["ground truth"][:, :3, 3],
-        "prediction (aligned)": trajectories["aligned"][:, :3, 3]}))
+        "prediction (aligned)": trajectories["aligned"][:, :3, 3]}, "m", TOP_VIEW_TITLE))
 
 
 def score_sequence(seq: str, pred_steps: np.ndarray, truth: np.ndarray, snippet: int, delta, align: str = "sim3",

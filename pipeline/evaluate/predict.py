@@ -9,7 +9,6 @@ import json
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -17,6 +16,7 @@ from tqdm import tqdm
 from ...model.checkpoint import Trained, find_checkpoint, load_trained
 from ...model.train import pick_device
 from ...core.errors import UsageError
+from ...core.resize import resize_rgb
 
 
 class Predictor:
@@ -48,7 +48,7 @@ class Predictor:
 
     def _tensor(self, frames: list[np.ndarray]) -> torch.Tensor:
         if self.size is not None:
-            frames = [_resize(f, self.size) for f in frames]
+            frames = [resize_rgb(f, self.size) for f in frames]
         return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous().to(self.device)
 
     @torch.inference_mode()
@@ -99,8 +99,3 @@ def training_size(checkpoint: Path) -> tuple[int, int] | None:
         return None
 
 
-def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    if img.shape[1::-1] == tuple(size):
-        return img
-    shrink = img.shape[1] > size[0]  # as pipeline/mix/frames.py resizes a store to a mix's size
-    return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)

@@ -89,14 +89,6 @@ def _fmt(value) -> str:
 # --- pictures -------------------------------------------------------------------------------------------
 
 
-def colour(values: np.ndarray, mask: np.ndarray, lo: float, hi: float, cmap: int = cv2.COLORMAP_MAGMA) -> np.ndarray:
-    """A map coloured over [lo, hi] (BGR); pixels outside `mask` black."""
-    norm = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, 1e-9), 0, 1)
-    out = cv2.applyColorMap((norm * 255).astype(np.uint8), cmap)
-    out[~mask] = 0
-    return out
-
-
 def _fit(img: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
     h = max(1, round(img.shape[0] * width / img.shape[1]))
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_NEAREST if img.shape[1] < width else cv2.INTER_AREA)
@@ -112,11 +104,11 @@ def depth_panel(rgb: np.ndarray, gt: np.ndarray, pred: np.ndarray, mask: np.ndar
     err = np.where(mask, np.abs(gt - pred) / np.where(mask, gt, 1), 0)
     near, far = 1 / max(lo, 1e-3), 1 / max(hi, 1e-3)  # the colour range, in 1/depth
     rows = [("image", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), None),
-            ("ground truth (black: none)", colour(1 / np.maximum(shown, 1e-3), grow(mask), far, near),
+            ("ground truth (black: none)", pictures.colour_map(1 / np.maximum(shown, 1e-3), far, near, grow(mask)),
              (far, near, "depth m", cv2.COLORMAP_MAGMA, True)),
-            ("prediction (scaled as evaluated)", colour(1 / np.maximum(pred, 1e-3), np.isfinite(pred), far, near),
+            ("prediction (scaled as evaluated)", pictures.colour_map(1 / np.maximum(pred, 1e-3), far, near, np.isfinite(pred)),
              (far, near, "depth m", cv2.COLORMAP_MAGMA, True)),
-            ("|error| / ground truth", colour(err, grow(mask), 0.0, 0.5, cv2.COLORMAP_JET),
+            ("|error| / ground truth", pictures.colour_map(err, 0.0, 0.5, grow(mask), cv2.COLORMAP_JET),
              (0.0, 0.5, "rel. err", cv2.COLORMAP_JET, False))]
     out = []
     for label, img, bar in rows:
@@ -125,12 +117,3 @@ def depth_panel(rgb: np.ndarray, gt: np.ndarray, pred: np.ndarray, mask: np.ndar
                  else np.full((img.shape[0], pictures.BAR_WIDTH, 3), 255, np.uint8))
         out.append(pictures.titled(pictures.with_bar(img, strip), label))
     return pictures.titled(np.concatenate(out, 0), title, background=(60, 60, 60))
-
-
-def top_view(trajectories: dict[str, np.ndarray], size: int = 640, unit: str = "m") -> np.ndarray:
-    """Camera positions seen from above (x right, z up the page: the camera's y points down), one colour each,
-    axes ticked in `unit` (metres for trajectories aligned to ground truth; "network units" where unscaled)."""
-    colours = [(60, 60, 60), (40, 40, 220), (200, 120, 0), (0, 160, 0)]
-    paths = [(name, np.asarray(v)[:, [0, 2]] if len(v) else np.zeros((0, 2)), colours[n % len(colours)])
-             for n, (name, v) in enumerate(trajectories.items())]
-    return pictures.top_view(paths, unit, "top view: x right, z forward", size)

@@ -25,8 +25,8 @@ from ...core import durable
 from ..storage import shards
 from ..evaluate import trajectory
 from .source import Source
-from ...core.pictures import BAR_WIDTH, TEXT_HEIGHT, colour_bar, display_scale, put_text, text_width, upscale, with_bar
-from ...core.pictures import top_view as picture_top_view
+from ...core.pictures import (BAR_WIDTH, TEXT_HEIGHT, colour_bar, colour_map, display_scale, put_text, text_width,
+                              top_view, upscale, with_bar)
 
 # torchvision's COCO label i is COCO category id i; "N/A" marks the ids COCO leaves unused.
 LABEL_NAMES = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.meta["categories"]
@@ -52,10 +52,7 @@ def colour(i: int) -> tuple[int, int, int]:
 def disparity_colours(depth: np.ndarray) -> np.ndarray:
     """RGB magma preview of 1 / depth, from its minimum to its 95th percentile (monodepth2's test_simple scaling)."""
     disp = 1.0 / np.maximum(depth, 1e-6)
-    lo, hi = float(disp.min()), float(np.percentile(disp, 95))
-    norm = np.clip((disp - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    bgr = cv2.applyColorMap(np.round(norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return colour_map(disp, float(disp.min()), float(np.percentile(disp, 95)))[..., ::-1].copy()
 
 
 def depth_picture(depth: np.ndarray, scale: int = 1) -> np.ndarray:
@@ -175,7 +172,7 @@ class Outputs:
                    f"x right, y down, z forward\n{SCALE_NOTE}\ntimestamp tx ty tz qx qy qz qw")
         trajectory.write_tum(self.folder / "trajectory.tum", t, poses, comment=comment)
         trajectory.write_kitti(self.folder / "trajectory.kitti", poses)
-        write_png(self.folder / "trajectory.png", top_view(poses))
+        write_png(self.folder / "trajectory.png", camera_top_view(poses))
         if self.rerun is not None:
             self.rerun.finish(t, poses)
 
@@ -250,15 +247,6 @@ class _Writer:
             raise self.error
 
 
-def top_view(poses: np.ndarray, size: int = 480) -> np.ndarray:
-    """RGB picture of the camera centres seen from above (x to the right, z up the picture), equal axes in the
-    network's units: a monocular trajectory has no metric scale."""
-    xz = np.asarray(poses)[:, [0, 2], 3]
-    bgr = picture_top_view([("camera (start: dot, end: ring)", xz, (200, 90, 30))], "network units",
-                           "top view of the camera, monocular scale", size)
-    return bgr[..., ::-1].copy()
-
-
 class RerunLog:
     """The same outputs as a Rerun recording (rerun-sdk, the optional extra `rerun`), written to a temp file and
     renamed when complete."""
@@ -305,3 +293,11 @@ class RerunLog:
     def abort(self) -> None:
         self.rec.disconnect()
         self.tmp.unlink(missing_ok=True)
+
+
+def camera_top_view(poses: np.ndarray, size: int = 480) -> np.ndarray:
+    """trajectory.png (RGB): the camera centres seen from above, equal axes in the network's units (a monocular
+    trajectory has no metric scale)."""
+    bgr = top_view({"camera (start: dot, end: ring)": np.asarray(poses)[:, :3, 3]}, "network units",
+                   "top view of the camera, monocular scale", size)
+    return bgr[..., ::-1].copy()

@@ -17,11 +17,7 @@ import numpy as np
 
 from ...adapters.base import reduced_camera, resample
 from ...core.errors import UsageError
-
-# Below this scale a resize averages (INTER_AREA); above it bilinear, whose 2x2 footprint still covers the
-# pixels between two samples (and costs a fifth of OpenCV's area path for a non-integer factor).
-AREA_BELOW = 0.8
-
+from ...core.resize import resize_rgb
 
 def parse_size(text: str) -> tuple[int, int]:
     """`640x192` -> (640, 192)."""
@@ -124,11 +120,7 @@ class Normalizer:
         return img[y0:y0 + ch, x0:x0 + cw]
 
     def rgb(self, img: np.ndarray) -> np.ndarray:
-        img = self._prepare(img, cv2.INTER_LINEAR)
-        if img.shape[1::-1] == self.plan.size:
-            return np.ascontiguousarray(img)
-        area = min(self.plan.size[0] / img.shape[1], self.plan.size[1] / img.shape[0]) < AREA_BELOW
-        return cv2.resize(img, self.plan.size, interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
+        return np.ascontiguousarray(resize_rgb(self._prepare(img, cv2.INTER_LINEAR), self.plan.size))
 
     def depth(self, depth: np.ndarray, affine: np.ndarray | None = None) -> np.ndarray:
         """Nearest, never averaged across an edge: a mean of foreground and background depth is nowhere. With

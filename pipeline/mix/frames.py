@@ -1,9 +1,9 @@
 """Source frames for a mix shard: checked reads of a DATA/ store's rgb array, resized to the mix's size."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from ...core.resize import resize_rgb
 from ..storage.checked import Reader
 from .sources import SourceArray
 
@@ -31,10 +31,6 @@ def source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so:
     frames = [np.empty((H, W, 3), np.uint8) for _ in want]
     SourceReader(src, so).read(want, frames)
     if src.size != tuple(size):
-        frames = [_resize(f, size) for f in frames]
+        frames = [resize_rgb(f, size) for f in frames]
     return want, frames
 
-
-def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    shrink = img.shape[1] > size[0]
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
