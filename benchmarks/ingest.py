@@ -19,7 +19,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
-import numcodecs
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
@@ -29,6 +28,7 @@ from simvodis_data.adapters import tum  # noqa: E402
 from simvodis_data.adapters.base import read_rgb, read_uint16  # noqa: E402
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest  # noqa: E402
 from simvodis_data.pipeline.ingest.normalize import Normalizer  # noqa: E402
+from simvodis_data.pipeline.storage import shards  # noqa: E402
 from simvodis_data.pipeline.fixtures.tum import write_tum  # noqa: E402
 
 REAL_COLOUR = Path(__file__).resolve().parents[1] / "tests" / "data" / "real" / "tum" / "TUM_color.png"
@@ -65,8 +65,7 @@ def limit_fps(seq: Path, workers: int) -> float:
     """Decode + undistort + crop/resize + compress, nothing else, with `workers` threads."""
     src = tum.load_sequence(seq)
     norm = Normalizer(src.camera.K, src.camera.size, src.camera.dist, (640, 192), "crop")
-    # the compressor the store's BloscCodec runs (lz4, bit planes), by element size
-    blosc = {n: numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=n) for n in (1, 2)}
+    blosc = {n: shards.compressor(shards.STORE_CODEC, f"u{n}") for n in (1, 2)}  # rgb, depth
 
     def one(ref):
         rgb = norm.rgb(read_rgb(ref.source_rgb))
@@ -99,7 +98,7 @@ def codec_table(frames: list[np.ndarray]) -> list[dict]:
     x = np.stack(frames)
     rows = []
     for name, comp in [("none", None), ("zstd-1", ZstdCodec(level=1)), ("zstd-3", ZstdCodec(level=3)),
-                       ("blosc-lz4-bitshuffle (chosen)", BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")),
+                       ("blosc-lz4-bitshuffle (the store's)", shards.STORE_CODEC[0]),
                        ("blosc-zstd1-bitshuffle", BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle"))]:
         d = tempfile.mkdtemp()
         arr = zarr.create_array(d, shape=x.shape, dtype="uint8", chunks=(1,) + x.shape[1:], shards=x.shape,

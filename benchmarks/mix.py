@@ -33,14 +33,13 @@ from pathlib import Path
 
 import cv2
 import google_crc32c
-import numcodecs
 import numpy as np
 import psutil
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 from fsspec.implementations.local import LocalFileSystem
-from zarr.codecs import BloscCodec, Crc32cCodec, GzipCodec, ZstdCodec
+from zarr.codecs import Crc32cCodec, GzipCodec, ZstdCodec
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -112,8 +111,7 @@ def floor_seconds(plan: mixmod.MixPlan, S: int, workers: int) -> tuple[float, fl
     chunks = _source_chunks(plan)
     W, H = plan.size
     refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy()])
-    lz4 = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=1)
-    zstd = numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.BITSHUFFLE, typesize=1)
+    lz4, zstd = shards.compressor(shards.STORE_CODEC), shards.compressor(shards.MIX_CODEC)
 
     def shard(s: int) -> int:
         r = refs[s * S:(s + 1) * S]
@@ -291,10 +289,9 @@ def write_manifest_only(data: Path, total: int) -> None:
             trips.append(pa.table({"dataset": [ds] * len(c), "sequence": [name] * len(c), "prev": c - 1, "center": c,
                                    "next": c + 1, "dt_prev": np.full(len(c), 0.1), "dt_next": np.full(len(c), 0.1),
                                    "split": split[c], "environment": [env] * len(c)}))
-            drive = name.removesuffix("_sync_image_02")
-            test = ds == "kitti" and drive in eigen  # what the KITTI adapter records for an Eigen test drive
-            seqs[name] = {"frames": n, "checksums": {}, "test_scene": test,
-                          "test_scene_reason": f"Eigen test drive {drive}" if test else None, "derived_from": []}
+            reason = kitti.held_out(name.removesuffix("_image_02")) if ds == "kitti" else None
+            seqs[name] = {"frames": n, "checksums": {}, "test_scene": reason is not None,
+                          "test_scene_reason": reason, "derived_from": []}
         pq.write_table(pa.concat_tables(frames), folder / "frames.parquet")
         pq.write_table(pa.concat_tables(trips), folder / "triplets.parquet")
         (folder / "ingest.json").write_text(json.dumps({"dataset": ds, "sequences": seqs}))
@@ -335,9 +332,9 @@ CODECS = {
     "zstd 1 + crc32c": [ZstdCodec(level=1), Crc32cCodec()],
     "zstd 3": [ZstdCodec(level=3)],
     "zstd 9": [ZstdCodec(level=9)],
-    "blosc lz4 bitshuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle", typesize=1)],
-    "blosc zstd 1 bitshuffle": [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1)],
-    "blosc zstd 1 bitshuffle + crc32c": [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle", typesize=1), Crc32cCodec()],
+    "blosc lz4 bitshuffle + crc32c (the store's)": shards.STORE_CODEC,
+    "blosc zstd 1 bitshuffle": shards.MIX_CODEC[:1],
+    "blosc zstd 1 bitshuffle + crc32c (the mix's)": shards.MIX_CODEC,
     "gzip 1": [GzipCodec(level=1)],
 }
 

@@ -147,6 +147,12 @@ def _chain(codecs: list, dtype: np.dtype, name: str) -> tuple[numcodecs.abc.Code
     return (_compressor(middle[0], dtype, name) if middle else None), crc
 
 
+def compressor(codecs: list, dtype=np.uint8) -> numcodecs.abc.Codec | None:
+    """The numcodecs compressor that a chunk's codec chain (e.g. STORE_CODEC, MIX_CODEC) runs on items of
+    `dtype`: what a benchmark's floor must run to be this format's floor."""
+    return _chain([BytesCodec(), *codecs], np.dtype(dtype), "codec chain")[0]
+
+
 def _compressor(codec, dtype: np.dtype, name: str) -> numcodecs.abc.Codec:
     if isinstance(codec, BloscCodec):
         return numcodecs.Blosc(cname=codec.cname.value, clevel=codec.clevel, shuffle=_SHUFFLE[codec.shuffle.value],
