@@ -22,22 +22,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from simvodis_data.pipeline.cli.demo import demo_mix  # noqa: E402
 
 
 def loadavg() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-
-
-def make_mix(work: Path, size: tuple[int, int], frames: int) -> Path:
-    from simvodis_data.pipeline.fixtures.tum import write_tum
-    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
-    from simvodis_data.pipeline.mix import mix
-    from simvodis_data.pipeline.mix.recipes import variant
-
-    seq = write_tum(work / "raw", frames=frames, freiburg=1, name="wait")
-    ingest("tum", [seq], work / "data", IngestOptions(size=size, triplet_dt=0.2, overwrite=True), progress=False)
-    mix(variant("r"), work / "data", work / "mix", seed=0, scheduler="threads", overwrite=True, progress=False)
-    return work / "mix"
 
 
 def main(argv=None) -> int:
@@ -51,9 +40,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     W, H = (int(v) for v in args.size.split("x"))
     work = Path(args.work or tempfile.mkdtemp(prefix="stream-wait-"))
-    mix = work / "mix"
+    mix = work / "mixes" / "r"
     if not (mix / "mix.json").exists():
-        make_mix(work, (W, H), args.frames)
+        demo_mix(work, args.frames, (W, H), echo=lambda line: None, progress=False)
     run = work / "run"
     shutil.rmtree(run, ignore_errors=True)
     load0, t = loadavg(), time.time()

@@ -407,7 +407,7 @@ def test_a_key_missing_or_left_over_is_named(release, tmp_path):
 
 @pytest.mark.slow
 def test_import_then_eval_infer_and_fine_tune(tmp_path):
-    from simvodis_data.pipeline.cli.demo import DEMO_SIZE, mix_demo
+    from simvodis_data.pipeline.cli.demo import DEMO_SIZE, demo_mix
     from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
     from simvodis_data.pipeline.fixtures.tum import write_tum
 
@@ -428,11 +428,8 @@ def test_import_then_eval_infer_and_fine_tune(tmp_path):
     annotations = json.loads((tmp_path / "infer" / "detections.json").read_text())["annotations"]
     assert annotations and {a["category_id"] for a in annotations} == {COCO_IDS[WINNER - 1]}  # a COCO id, not 12
     # fine-tune one step from the import, on the demo's mix
-    write_tum(tmp_path / "raw", frames=24, freiburg=1, name="demo")
-    ingest("tum", [tmp_path / "raw" / "rgbd_dataset_freiburg1_demo"], tmp_path / "data",
-           IngestOptions(size=DEMO_SIZE, triplet_dt=0.2), progress=False)
-    mix_demo(tmp_path, echo=lambda line: None)
-    res = cli("train", "--mix", tmp_path / "mixes" / "r", "--out", tmp_path / "run", "--init", ckpt, "--epochs", 1,
+    mix_dir = demo_mix(tmp_path, 24, echo=lambda line: None, progress=False)
+    res = cli("train", "--mix", mix_dir, "--out", tmp_path / "run", "--init", ckpt, "--epochs", 1,
               "--max-steps", 1, "--batch-size", 1, "--workers", 0, "--device", "cpu", "--quiet")
     assert res.exit_code == 0, res.output
     from simvodis_data.pipeline.evaluate.predict import Predictor

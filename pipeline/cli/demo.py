@@ -18,7 +18,7 @@ from ..ingest.run import IngestOptions, ingest
 from .inspect import inspect_dataset
 from ..fixtures.tum import write_tum
 
-DEMO_SIZE = (320, 96)
+DEMO_SIZE = (320, 96)  # not the paper's 640x192: the CPU training steps below take seconds, not minutes
 
 
 def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[[str], None] = print,
@@ -41,13 +41,7 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
 
 def _stages(root: Path, frames: int, steps: int, echo: Callable[[str], None]) -> Path:
     echo(f"demo folder: {root} (every output below is in it)")
-    echo(f"[1/7] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
-    seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
-    echo("[2/7] ingest tum")
-    # 320x96 rather than the paper's 640x192, so that the CPU training steps below take seconds, not minutes
-    ingest("tum", [seq], root / "data", IngestOptions(size=DEMO_SIZE, triplet_dt=0.2, overwrite=True))
-    echo(inspect_dataset(root / "data" / "tum"))
-    mix_dir = mix_demo(root, echo)
+    mix_dir = demo_mix(root, frames, echo=echo)
     stream_demo(mix_dir, echo)
     train_demo(root, mix_dir, steps, echo)
     eval_demo(root, root / "runs" / "demo", echo)
@@ -55,13 +49,22 @@ def _stages(root: Path, frames: int, steps: int, echo: Callable[[str], None]) ->
     return root
 
 
-def mix_demo(root: Path, echo: Callable[[str], None]) -> Path:
+def demo_mix(root: Path, frames: int, size: tuple[int, int] = DEMO_SIZE, echo: Callable[[str], None] = print,
+             progress: bool = True) -> Path:
+    """The demo's first three stages: a generated room rendered in TUM RGB-D's layout, ingested at `size`, mixed
+    as variant r under root/mixes/r (also benchmarks/stream_wait.py's mix); returns the mix folder."""
     from .inspect import inspect_mix
     from ..mix import mix
     from ..mix.recipes import variant
 
+    echo(f"[1/7] rendering {frames} frames of a generated room in TUM RGB-D layout ...")
+    seq = write_tum(root / "raw", frames=frames, freiburg=1, name="demo")
+    echo("[2/7] ingest tum")
+    ingest("tum", [seq], root / "data", IngestOptions(size=size, triplet_dt=0.2, overwrite=True), progress=progress)
+    echo(inspect_dataset(root / "data" / "tum"))
     echo("[3/7] mix --variant r")
-    mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True)
+    mix(variant("r"), root / "data", root / "mixes" / "r", seed=0, scheduler="threads", overwrite=True,
+        progress=progress)
     echo(inspect_mix(root / "mixes" / "r"))
     return root / "mixes" / "r"
 
