@@ -1,5 +1,6 @@
-"""Dataset adapters, found by name: pipeline/ finds an adapter through `get` and `names`, and imports the helpers
-the adapters share (base.py's frame and sequence types, recording.py's camera options) directly.
+"""Dataset adapters, found by name: pipeline/ finds an adapter through `get` and `names`, and imports what the
+adapters share directly: base.py's interface (frame and sequence types), the readers (files.py, images.py,
+texts.py, cameras.py, depth.py) and recording.py's camera options.
 
 Each adapter is one module in this folder exposing the names of `adapters.base.Adapter` (NAME among them);
 adapters never import each other. Adding one means writing its module: the registry finds every module here
@@ -14,7 +15,7 @@ from types import ModuleType
 
 from ..core.errors import UnknownName
 
-_SHARED = {"base", "recording"}  # helpers the adapters share, not adapters
+_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording"}  # what the adapters share, not adapters
 
 
 @functools.cache

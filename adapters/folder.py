@@ -24,8 +24,9 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from . import base
-from .base import MAX_PIXELS, FrameData, FrameRef, InputError, Option, SequenceSource, input_folders, read_image
+from .base import FrameData, FrameRef, InputError, Option, SequenceSource
+from .files import confine, input_folders
+from .images import MAX_PIXELS, read_image
 from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
 from ..core.errors import UsageError
 
@@ -62,7 +63,7 @@ def name_times(stems: list[str]) -> np.ndarray | None:
 def image_size(path: Path) -> tuple[int, int]:
     """(W, H) as decoded, from the header only."""
     try:
-        with Image.open(base.confine(path)) as img:
+        with Image.open(confine(path)) as img:
             W, H = img.size
             turned = img.getexif().get(EXIF_ORIENTATION, 1) in (5, 6, 7, 8)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:

@@ -24,8 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import manifests
-from . import base
-from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_uint16, text_lines, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
+from .cameras import parse_cameras
+from .files import check_frame_count, confine, input_folders
+from .images import read_rgb, read_uint16
+from .texts import check_increasing, number_rows, parse_float, read_split_list, text_lines
 
 NAME = "kitti"
 VERSION = "4"  # 2: depth_eigen; 3: scene facts (test_scene); 4: depth_eigen float32 (lossless)
@@ -137,7 +140,7 @@ def read_velodyne(path: Path) -> np.ndarray:
         raise InputError(path, f"size {size} bytes is not a whole number of points (16 bytes each)")
     if size > MAX_VELO_BYTES:
         raise InputError(path, f"size {size} bytes is larger than any velodyne scan")
-    return np.fromfile(base.confine(path), dtype="<f4").reshape(-1, 4)
+    return np.fromfile(confine(path), dtype="<f4").reshape(-1, 4)
 
 
 def project_depth(points: np.ndarray, P: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -18,7 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import manifests
-from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, check_frame_count, check_increasing, check_rotations, input_folders, number_rows, parse_cameras, parse_float, read_rgb, read_split_list, read_table, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
+from .cameras import parse_cameras
+from .files import check_frame_count, input_folders
+from .images import read_rgb
+from .texts import check_increasing, check_rotations, number_rows, parse_float, read_split_list, read_table
 
 NAME = "kitti-odometry"
 VERSION = "2"  # 2: scene facts (test_scene, derived_from)

@@ -15,7 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, read_bytes, read_rgb, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
+from .cameras import intrinsics_matrix
+from .files import input_folders, read_bytes
+from .images import read_rgb
 
 NAME = "make3d"
 VERSION = "1"

@@ -16,7 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import manifests
-from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, parse_float, read_rgb, read_split_list, read_text, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
+from .cameras import intrinsics_matrix
+from .files import input_folders
+from .images import read_rgb
+from .texts import parse_float, read_split_list, read_text
 
 NAME = "malaga"
 VERSION = "1"

@@ -21,7 +21,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders, intrinsics_matrix, nearest, read_bytes, read_rgb, register_depth, text_lines, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
+from .cameras import intrinsics_matrix
+from .depth import register_depth
+from .files import find_folders, read_bytes
+from .images import read_rgb
+from .texts import nearest, text_lines
 from ..manifests import split_file
 
 NAME = "nyu"

@@ -16,7 +16,8 @@ from xml.etree import ElementTree
 import numpy as np
 import yaml
 
-from .base import Camera, InputError, Option, intrinsics_matrix, parse_intrinsics
+from .base import Camera, InputError, Option
+from .cameras import intrinsics_matrix, parse_intrinsics
 from ..core.errors import UsageError
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly

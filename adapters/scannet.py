@@ -23,8 +23,11 @@ from typing import BinaryIO
 
 import numpy as np
 
-from . import base
-from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, decode_color, fixed_triplet_dt, image_header, read_bytes, read_number_rows, read_uint16, reduced_camera, register_depth, resampling, MAX_IMAGE_BYTES
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
+from .depth import register_depth, resampling
+from .files import confine, read_bytes
+from .images import MAX_IMAGE_BYTES, decode_color, image_header, read_uint16, reduced_camera
+from .texts import read_number_rows
 from ..core.errors import UsageError
 
 NAME = "scannet"
@@ -106,7 +109,7 @@ def index_sens(path: Path) -> tuple[SensHeader, np.ndarray, np.ndarray]:
     A scene is gigabytes: only the 96-byte frame headers are read (a window at a time), the blobs skipped."""
     try:
         size = path.stat().st_size
-        f = open(base.confine(path), "rb")
+        f = open(confine(path), "rb")
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc.strerror}") from None
     with f:
@@ -205,7 +208,7 @@ def load_sens(path: Path, name: str, depth: str = "registered") -> SequenceSourc
         if c_bytes > max_color or d_bytes > max_depth:
             raise InputError(ref.source_rgb, f"colour/depth blobs of {c_bytes}/{d_bytes} bytes are larger than "
                                              f"images of the header's sizes can be")
-        fd = os.open(base.confine(path), os.O_RDONLY)  # one descriptor per read: threads and processes never share a file offset
+        fd = os.open(confine(path), os.O_RDONLY)  # one descriptor per read: threads and processes never share a file offset
         try:
             c_blob = os.pread(fd, c_bytes, c_off)
             d_blob = os.pread(fd, d_bytes, d_off) if with_depth else b""

@@ -14,7 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, input_folders, intrinsics_matrix, parse_float, read_number_rows, read_rgb, read_uint16, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
+from .cameras import intrinsics_matrix
+from .files import input_folders
+from .images import read_rgb, read_uint16
+from .texts import parse_float, read_number_rows
 
 NAME = "7scenes"
 VERSION = "1"
@@ -47,7 +51,7 @@ def read_pose(path: str | Path) -> np.ndarray:
     return pose
 
 
-def read_split_list(path: Path) -> list[int]:
+def read_split_sequences(path: Path) -> list[int]:
     """TrainSplit.txt / TestSplit.txt: sequence numbers from `sequenceN` lines."""
     out = []
     for n, fields in read_number_rows(path, 1):
@@ -63,7 +67,7 @@ def scene_splits(scene: Path) -> dict[int, str]:
     splits: dict[int, str] = {}
     for name, split in SPLIT_FILES:
         if (scene / name).is_file():
-            for seq in read_split_list(scene / name):
+            for seq in read_split_sequences(scene / name):
                 if splits.get(seq, split) != split:
                     raise InputError(scene / name, f"sequence{seq} is in both TrainSplit.txt and TestSplit.txt")
                 splits[seq] = split

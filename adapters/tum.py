@@ -11,7 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, find_folders, inside, intrinsics_matrix, latest_per_stamp, number_rows, parse_float, parse_intrinsics, nearest, read_rgb, read_table, read_uint16, fixed_triplet_dt
+from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
+from .cameras import intrinsics_matrix, parse_intrinsics
+from .files import find_folders, inside
+from .images import read_rgb, read_uint16
+from .texts import latest_per_stamp, nearest, number_rows, parse_float, read_table
 
 NAME = "tum"
 VERSION = "1"

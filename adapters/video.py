@@ -31,8 +31,9 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from . import base
-from .base import MAX_PIXELS, FrameData, FrameRef, InputError, SequenceSource
+from .base import FrameData, FrameRef, InputError, SequenceSource
+from .files import confine
+from .images import MAX_PIXELS
 from .recording import DEFAULT_MIN_FLOW, default_triplet_dt, environment_of, min_flow_of, natural_key, recording_options, safe_name, sequence_names, user_camera  # noqa: F401
 
 NAME = "video"
@@ -58,7 +59,7 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
 def _open(path: str, raw: bool = False) -> cv2.VideoCapture:
     params = [cv2.CAP_PROP_FORMAT, -1] if raw else []
-    return cv2.VideoCapture(base.confine(path), cv2.CAP_FFMPEG, params)
+    return cv2.VideoCapture(confine(path), cv2.CAP_FFMPEG, params)
 
 
 def _seconds(cap: cv2.VideoCapture) -> float:
@@ -86,7 +87,7 @@ def top_level_boxes(path: Path, limit: int = 64) -> tuple[list[str], str | None]
     """Types of the first top-level boxes of an MP4/MOV file (each box: 32-bit size, 4-letter type), and the
     type of a box that runs past the end of the file, if one does."""
     types = []
-    with open(base.confine(path), "rb") as f:
+    with open(confine(path), "rb") as f:
         size, pos = os.fstat(f.fileno()).st_size, 0
         while pos + 8 <= size and len(types) < limit:
             f.seek(pos)

@@ -26,7 +26,7 @@ from zarr.codecs import BloscCodec, ZstdCodec
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simvodis_data.adapters import tum  # noqa: E402
-from simvodis_data.adapters.base import read_rgb, read_uint16  # noqa: E402
+from simvodis_data.adapters.images import read_rgb, read_uint16  # noqa: E402
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest  # noqa: E402
 from simvodis_data.pipeline.ingest.normalize import Normalizer  # noqa: E402
 from simvodis_data.pipeline.fixtures.tum import write_tum  # noqa: E402

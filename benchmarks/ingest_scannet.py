@@ -37,7 +37,9 @@ import numpy as np
 import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from simvodis_data.adapters import base, scannet  # noqa: E402
+from simvodis_data.adapters import scannet  # noqa: E402
+from simvodis_data.adapters.depth import _project_depth, register_depth, resampling  # noqa: E402
+from simvodis_data.adapters.images import REDUCED_COLOR, reduced_camera  # noqa: E402
 from simvodis_data.pipeline.storage import shards, store  # noqa: E402
 from simvodis_data.pipeline.ingest.normalize import Normalizer  # noqa: E402
 from simvodis_data.pipeline.fixtures.hostile import measure_ingest  # noqa: E402
@@ -84,7 +86,7 @@ def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with
         try:
             for i in range(start, min(start + shards.STORE_SHARD, len(offsets))):
                 c_off, c_bytes, d_bytes = int(offsets[i]), int(index["c_bytes"][i]), int(index["d_bytes"][i])
-                cv2.imdecode(np.frombuffer(os.pread(fd, c_bytes, c_off), np.uint8), base.REDUCED_COLOR[scale])
+                cv2.imdecode(np.frombuffer(os.pread(fd, c_bytes, c_off), np.uint8), REDUCED_COLOR[scale])
                 rgb.append(rgb_stored[i % len(encoded)])
                 if with_depth:
                     zlib.decompress(os.pread(fd, d_bytes, c_off + c_bytes))
@@ -103,13 +105,13 @@ def floor_fps(sens: Path, encoded: list[tuple[bytes, bytes]], workers: int, with
 def registration_ms(encoded: list[tuple[bytes, bytes]]) -> dict[str, float]:
     """CPU ms a frame of registering one ScanNet depth frame onto the colour pixels, each way."""
     raw = np.frombuffer(zlib.decompress(encoded[1][1]), "<u2").reshape(DEPTH_SIZE[::-1]).astype(np.float32) / 1000
-    K_half, half = base.reduced_camera(K_COLOR, COLOR_SIZE, 2)
+    K_half, half = reduced_camera(K_COLOR, COLOR_SIZE, 2)
     stored = Normalizer(K_COLOR, COLOR_SIZE, None, STORED, "crop", reduce=2)
-    affine = base.resampling(K_DEPTH, K_half)
+    affine = resampling(K_DEPTH, K_half)
     out = {}
     for name, run in (("sampled once onto the stored 640x192 grid (ScanNet's ingest)", lambda: stored.depth(raw, affine)),
-                      ("resampling onto the 1296x968 colour pixels", lambda: base.register_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE)),
-                      ("forward z-buffer (cameras apart)", lambda: base._project_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE,
+                      ("resampling onto the 1296x968 colour pixels", lambda: register_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE)),
+                      ("forward z-buffer (cameras apart)", lambda: _project_depth(raw, K_DEPTH, K_COLOR, COLOR_SIZE,
                                                                                          None, None, None))):
         run()
         t0, n = time.process_time(), 20

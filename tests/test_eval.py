@@ -12,7 +12,7 @@ import pytest
 import zarr
 
 from simvodis_data.adapters import kitti
-from simvodis_data.adapters.base import read_uint16
+from simvodis_data.adapters.images import read_uint16
 from simvodis_data.adapters.tum import associate, read_list
 from conftest import cli
 from simvodis_data.core.errors import InputError

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from simvodis_data.adapters import base, kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, tum
+from simvodis_data.adapters import kitti, kitti_odometry, malaga, nyu, recording, scannet, sevenscenes, texts, tum
 from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.mix.recipes import RECIPES, load_recipe
 
@@ -74,11 +74,11 @@ PARSERS: dict[str, tuple[str, str, Callable[[Path], object]]] = {
                    recording.read_calibration),
     "7scenes pose": ("frame-000000.pose.txt", (SEVEN / "seq-01" / "frame-000000.pose.txt").read_text(),
                      sevenscenes.read_pose),
-    "7scenes split": ("TrainSplit.txt", (SEVEN / "TrainSplit.txt").read_text(), sevenscenes.read_split_list),
+    "7scenes split": ("TrainSplit.txt", (SEVEN / "TrainSplit.txt").read_text(), sevenscenes.read_split_sequences),
     "scannet matrix": ("intrinsic_color.txt", "1169.62 0 646.3 0\n0 1167.11 489.93 0\n0 0 1 0\n0 0 0 1\n",
                        scannet.read_matrix),
     "split list": ("test_files.txt", "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l\n"
-                   "2011_09_26/2011_09_26_drive_0002_sync 0000000054 r\n", base.read_split_list),
+                   "2011_09_26/2011_09_26_drive_0002_sync 0000000054 r\n", texts.read_split_list),
     "nyu indices": ("test_indices.txt", "1\n2\n9\n14\n", nyu.read_index_list),
     "recipe toml": ("r.toml", (RECIPES / "o.toml").read_text() + '\n[[source]]\ndataset = "tum"\n'
                     'sequences = ["rgbd_*"]\nproportion = 0.2\n', load_recipe),

@@ -14,7 +14,7 @@ import pytest
 import zarr
 
 import simvodis_data.adapters.tum as tum
-from simvodis_data.adapters import base
+from simvodis_data.adapters import base, texts
 from conftest import cli
 from simvodis_data.pipeline.ingest import run as ingest_mod
 from simvodis_data.pipeline.ingest import write as ingest_shards
@@ -224,11 +224,11 @@ def test_listing_files_count_for_their_own_sequence_and_shared_ones_for_all(tmp_
         folder.mkdir()
         (folder / "rgb.txt").write_text(f"{folder.name}\n")
     calib.write_text("K\n")
-    with base.recording_texts() as texts:
+    with texts.recording_texts() as read:
         for path in (a / "rgb.txt", b / "rgb.txt", calib):
-            base.read_text(path)
+            texts.read_text(path)
     src = lambda folder: base.SequenceSource(folder.name, str(folder), None, "indoor", 30.0, [], None)
-    got = base.listings([src(a), src(b)], texts)
+    got = base.listings([src(a), src(b)], read)
     assert sorted(got["a"]) == sorted([str(a / "rgb.txt"), str(calib)])
     assert sorted(got["b"]) == sorted([str(b / "rgb.txt"), str(calib)])
     assert len(set(got["a"].values())) == 2 and got["a"][str(calib)] == got["b"][str(calib)]

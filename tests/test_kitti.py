@@ -15,7 +15,8 @@ import zarr
 from typer.testing import CliRunner
 
 from simvodis_data.adapters import kitti
-from simvodis_data.adapters.base import InputError, read_uint16
+from simvodis_data.adapters.base import InputError
+from simvodis_data.adapters.images import read_uint16
 from simvodis_data.pipeline.cli.main import app
 from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 from simvodis_data.pipeline.fixtures import kitti as gen

@@ -271,10 +271,10 @@ def test_no_sequences_is_an_error(tmp_path):
 def test_shipped_split_lists_are_read_inside_a_confined_ingest(tmp_path):
     """Confinement is for dataset files: the project's own split lists (manifests/) lie outside any dataset
     folder and are read while it holds (a fresh process's first look at the Eigen list was refused)."""
-    from simvodis_data.adapters import base, kitti_odometry
+    from simvodis_data.adapters import files, kitti_odometry
 
     kitti_odometry.eigen_test_drives.cache_clear()
-    with base.confined([tmp_path]):
+    with files.confined([tmp_path]):
         assert kitti_odometry.held_out("01") is None and kitti_odometry.held_out("00")
-        with pytest.raises(base.InputError, match="outside the dataset folders"):
-            base.read_bytes(__file__, 1 << 20)
+        with pytest.raises(InputError, match="outside the dataset folders"):
+            files.read_bytes(__file__, 1 << 20)

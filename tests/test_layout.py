@@ -22,23 +22,29 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "core": (("core/",), ()),
     "manifests": (("manifests/",), ()),
     "fixtures": (("pipeline/fixtures/",), ()),
-    "adapters": (("adapters/",), ("core", "manifests")),
+    # what the adapters share (the interface, the readers, recording's camera options) and the registry
+    "adapter kit": (tuple(f"adapters/{name}.py" for name in ("__init__", "base", "files", "images", "texts", "cameras",
+                                                             "depth", "recording")), ("core", "manifests")),
+    "adapters": (("adapters/",), ("core", "manifests", "adapter kit")),
     "model": (("model/",), ("core",)),
     # pipeline's own ground floor: where work runs, lazy package faces, and the documented path of the errors
     "ground": (("pipeline/cluster.py", "pipeline/lazy.py", "pipeline/errors.py"), ("core",)),
     "storage": (("pipeline/storage/",), ("core", "ground",)),
-    "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapters", "storage")),
+    "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapter kit", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
     "stream": (("pipeline/stream/",), ("core", "ground", "storage")),
-    "evaluate": (("pipeline/evaluate/",), ("core", "ground", "manifests", "adapters", "model", "storage")),
-    "infer": (("pipeline/infer/",), ("core", "ground", "adapters", "model", "storage", "ingest", "evaluate")),
-    "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapters", "model", "storage", "ingest", "mix",
-                                 "stream", "evaluate", "infer", "fixtures")),
+    "evaluate": (("pipeline/evaluate/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model",
+                                           "storage")),
+    "infer": (("pipeline/infer/",), ("core", "ground", "adapter kit", "adapters", "model", "storage", "ingest",
+                                     "evaluate")),
+    "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model", "storage",
+                                 "ingest", "mix", "stream", "evaluate", "infer", "fixtures")),
     # old module paths kept for one release (a DeprecationWarning), each re-exporting its new home
     "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py", "pipeline/durable.py",
                  "pipeline/pictures.py"), ("core", "storage", "ingest")),
     "faces": (("pipeline/__init__.py",), ()),
 }
+ALONE = {"adapters"}  # parts whose files never import one another: each adapter stands on the kit alone
 
 
 def _files() -> list[Path]:
@@ -97,7 +103,7 @@ def test_each_part_imports_only_the_parts_below_it():
     wrong = []
     for path, targets in GRAPH.items():
         mine = _part(path)
-        allowed = set(PARTS[mine][1]) | {mine}
+        allowed = set(PARTS[mine][1]) | ({mine} - ALONE)
         wrong += [f"{path.relative_to(ROOT)} ({mine}) -> {t.relative_to(ROOT)} ({_part(t)})"
                   for t in sorted(targets) if _part(t) not in allowed]
     assert wrong == []
@@ -135,6 +141,25 @@ def test_the_old_paths_warn_and_still_work():
         with pytest.warns(DeprecationWarning, match=f"pipeline.{old} is now"):
             module = __import__(f"{PACKAGE}.pipeline.{old}", fromlist=[name])
         assert callable(getattr(module, name))
+
+
+def test_the_names_adapters_base_handed_on_warn_and_still_work():
+    """base.py's readers moved to modules of their own; for one release they still import from base, warning."""
+    import importlib
+
+    from simvodis_data.adapters import base
+    for name, home in (("read_split_list", "texts"), ("confined", "files"), ("read_uint16", "images"),
+                       ("register_depth", "depth"), ("parse_intrinsics", "cameras")):
+        with pytest.warns(DeprecationWarning, match=f"adapters.base.{name} is now simvodis_data.adapters.{home}"):
+            moved = getattr(base, name)
+        assert moved is getattr(importlib.import_module(f"{PACKAGE}.adapters.{home}"), name)
+    with pytest.raises(AttributeError):
+        base.no_such_name
+
+
+def test_the_adapter_kit_is_what_the_registry_skips():
+    from simvodis_data import adapters
+    assert set(PARTS["adapter kit"][0]) == {f"adapters/{name}.py" for name in adapters._SHARED | {"__init__"}}
 
 
 @pytest.mark.slow

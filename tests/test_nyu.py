@@ -12,7 +12,8 @@ import zarr
 from conftest import cli, ingest_fails
 
 from simvodis_data.adapters import nyu
-from simvodis_data.adapters.base import InputError, read_rgb
+from simvodis_data.adapters.base import InputError
+from simvodis_data.adapters.images import read_rgb
 from simvodis_data.manifests import split_file
 from simvodis_data.pipeline.fixtures.nyu import labeled_frames, write_nyu_labeled, write_nyu_raw, write_pgm16_le
 from simvodis_data.pipeline.fixtures.render import indoor_path, render, room_scene

@@ -13,7 +13,9 @@ import zarr
 from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import scannet
-from simvodis_data.adapters.base import InputError, decode_color, reduced_camera, register_depth, resampling
+from simvodis_data.adapters.base import InputError
+from simvodis_data.adapters.depth import register_depth, resampling
+from simvodis_data.adapters.images import decode_color, reduced_camera
 from simvodis_data.pipeline.storage import store
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.ingest.normalize import Normalizer, Plan, transform_K
@@ -329,7 +331,7 @@ def test_warp_with_colour_decoded_at_half_scale(reduced):
 
 
 def test_reduced_camera_is_a_resize_by_the_factor():
-    """base.reduced_camera against OpenCV's own JPEG decode at 1/2 and 1/4 of a rendered frame: the decode lines
+    """images.reduced_camera against OpenCV's own JPEG decode at 1/2 and 1/4 of a rendered frame: the decode lines
     up with an area resize by the same factor, and K follows the resize formula."""
     K = scaled_K(K_COLOR, COLOR_SIZE, HALF)
     rgb, _ = render(room_scene(0), K, HALF, indoor_path([0.2])[0])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ...adapters.base import check_rotations, latest_per_stamp
+from ...adapters.texts import check_rotations, latest_per_stamp
 from ...core.errors import InputError
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line

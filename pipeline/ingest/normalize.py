@@ -5,7 +5,7 @@ Resizing a width W to w maps a coordinate u to (u + 0.5) * w / W - 0.5 (OpenCV's
 half-pixel convention), so fx' = fx * sx and cx' = (cx + 0.5) * sx - 0.5.
 
 A JPEG decoded at 1/s of its size (its DCT scaling: `SequenceSource.read_reduced`) is that same resize by 1/s
-(adapters/base.py `reduced_camera`), so the crop and resize below start from the reduced image and K follows by
+(adapters/images.py `reduced_camera`), so the crop and resize below start from the reduced image and K follows by
 the same formulas; `native_crop` is the crop in native pixels.
 """
 from __future__ import annotations
@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ...adapters.base import reduced_camera, resample
+from ...adapters.depth import resample
+from ...adapters.images import reduced_camera
 from ...core.errors import UsageError
 
 # Below this scale a resize averages (INTER_AREA); above it bilinear, whose 2x2 footprint still covers the

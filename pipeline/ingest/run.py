@@ -29,6 +29,8 @@ import zarr
 from ... import adapters
 from ...adapters import base
 from ...adapters.base import InputError, SequenceSource
+from ...adapters.files import confined
+from ...adapters.texts import recording_texts
 from ..storage import contents, location, lock, store
 from . import motion
 from ..storage.location import is_name
@@ -57,7 +59,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
     prepare_target(target, options.overwrite, inputs)
-    with base.recording_texts() as texts, base.confined(inputs):  # no file read through a link out of them
+    with recording_texts() as texts, confined(inputs):  # no file read through a link out of them
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
     _check_sources(sources)

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from ...adapters.base import SEQUENCE, FrameData, FrameRef, InputError, SequenceSource, confined
+from ...adapters.base import FrameData, FrameRef, InputError, SequenceSource
+from ...adapters.files import SEQUENCE, confined
 from ..storage import location, shards, store
 from . import motion
 from ..cluster import dask_client, run_tasks
@@ -43,7 +44,7 @@ class ShardTask:
     scale: float
     on_error: str
     thumbs: tuple[str, dict] | None  # where the motion filter's thumbnails go (sources without poses)
-    roots: tuple[str, ...] = ()  # the sequence's folders every frame file read must resolve inside (base.confined)
+    roots: tuple[str, ...] = ()  # the sequence's folders every frame file read must resolve inside (files.confined)
 
 
 def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], options: IngestOptions, dataset: str,

@@ -1,0 +1,112 @@
+"""Which files a dataset read may touch, and how much of one: the input folders, confinement (no file reached
+through a link out of them), a listing's file names kept inside their folder, and bounded whole-file reads."""
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import os
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+from .. import manifests
+from ..core.errors import InputError
+
+
+def input_folders(paths: list[Path]) -> Iterator[Path]:
+    """The input paths, expanded, each of which must be a folder: an InputError names the first that is not."""
+    for path in paths:
+        path = Path(path).expanduser()
+        if not path.is_dir():
+            raise InputError(path, "no such folder")
+        yield path
+
+
+def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: str) -> list[Path]:
+    """Each path is a folder that `holds` says is one of the dataset's, or a folder of them (sorted by name);
+    `none_here` is the error for a folder that is neither."""
+    found = []
+    for path in paths:
+        path = Path(path).expanduser()
+        if holds(path):
+            found.append(path)
+        elif path.is_dir():
+            subs = sorted(p for p in path.iterdir() if holds(p))
+            if not subs:
+                raise InputError(path, none_here)
+            found.extend(subs)
+        else:
+            raise InputError(path, "no such folder")
+    return found
+
+
+_MANIFESTS = os.path.realpath(manifests.ROOT)
+_CONFINED: contextvars.ContextVar[tuple[tuple[str, ...], str] | None] = contextvars.ContextVar("confined", default=None)
+INPUTS, SEQUENCE = "the dataset folders given", "its sequence's folder"  # what `confined` roots are, for messages
+
+
+@contextlib.contextmanager
+def confined(roots: Iterable[str | os.PathLike], what: str = INPUTS) -> Iterator[None]:
+    """Within the block, every dataset file read through `confine` must resolve (symlinks followed) inside one
+    of `roots`, themselves resolved: a symlinked dataset folder given on the command line is fine, a link inside
+    it to a file elsewhere is not. Ingest sets the input folders around discovery (listings, calibration and
+    poses may lie above a sequence), and each sequence's own folders (`SequenceSource.confinement`) around its
+    shard tasks, so a frame linked to a sibling sequence's file is refused too."""
+    token = _CONFINED.set((tuple(os.path.realpath(r) for r in roots), what))
+    try:
+        yield
+    finally:
+        _CONFINED.reset(token)
+
+
+def confine(path: str | os.PathLike) -> str:
+    """`path`, refused (InputError) where it resolves outside the `confined` roots."""
+    held = _CONFINED.get()
+    if held is not None:
+        roots, what = held
+        real = os.path.realpath(path)
+        # the project's own split lists (manifests/) are read inside the block too, and are no dataset file
+        if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in (*roots, _MANIFESTS)):
+            raise InputError(path, f"resolves to {real}, outside {what} ({', '.join(roots)}): a link out of it is "
+                                   "refused")
+    return str(path)
+
+
+def read_bytes(path: str, limit: int) -> bytes:
+    """The whole file, refused before reading when it is larger than `limit` bytes (or lies outside the
+    `confined` folders)."""
+    try:
+        confine(path)
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > limit:
+                raise InputError(path, f"{size} bytes is larger than any such file may be ({limit})")
+            return f.read(limit + 1)
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a file") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    except ValueError:  # a NUL byte in the name
+        raise InputError(path, "not a usable file name") from None
+
+
+def inside(folder: Path, name: str, listing: str | os.PathLike, line: int | None = None) -> str:
+    """`folder / name` for a file name a listing gives, which must stay inside `folder` (no absolute path,
+    no `..` out of it); the error names the listing and line."""
+    norm = os.path.normpath(name) if name else ""
+    if not norm or "\x00" in name or os.path.isabs(name) or norm == "." or norm == ".." or norm.startswith("../"):
+        raise InputError(listing, f"file name {name!r} does not lie inside {folder}", line=line)
+    return str(folder / norm)
+
+
+def check_frame_count(listing: Path, count: int, images: Path, suffix: str) -> None:
+    """A timestamp file lists every image of its folder, no more and no fewer (a folder not unpacked at all
+    is left to the frame reads, which name each missing file)."""
+    if not count:
+        raise InputError(listing, "lists no frames")
+    if not images.is_dir():
+        return
+    have = sum(1 for p in os.scandir(images) if p.name.endswith(suffix))
+    if have != count:
+        raise InputError(listing, f"lists {count} frames, but {images} holds {have} {suffix} images")
