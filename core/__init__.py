@@ -1,4 +1,5 @@
-"""The ground floor: the errors every part raises, whole-or-absent files, and the pictures' drawing helpers.
+"""The ground floor: the errors every part raises, whole-or-absent files, the pictures' drawing helpers, and
+the names of a training run's folder.
 
 adapters/, model/ and every stage of pipeline/ import these; they import nothing of the product above them.
 """

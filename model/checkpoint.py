@@ -20,9 +20,7 @@ import torch
 from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
 from ..core.errors import InputError, UsageError
-
-RUN_FILE = "run.json"
-LAST = Path("checkpoints") / "last.pt"
+from ..core.run_folder import CHECKPOINTS, LAST, run_file, run_of
 MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
                 "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
@@ -52,7 +50,8 @@ def find_checkpoint(run: str | Path | None = None, checkpoint: str | Path | None
         raise InputError(folder, "no such run folder")
     found = newest_loadable(folder)
     if found is None:
-        raise InputError(folder, f"run folder without a checkpoint ({LAST} is missing; has it trained a step?)")
+        raise InputError(folder, f"run folder without a checkpoint ({CHECKPOINTS}/{LAST} is missing; "
+                                 "has it trained a step?)")
     return found[0]
 
 
@@ -61,9 +60,9 @@ def newest_loadable(run: str | Path, warn: Callable[[str], None] | None = None) 
     checkpoints/*.pt newest first, each file passed over named in a one-line warning (stderr by default).
     None when the run has no checkpoint; an InputError when it has some and none loads."""
     warn = warn or (lambda line: print(line, file=sys.stderr))
-    folder = Path(run).expanduser() / LAST.parent
-    last = folder / LAST.name
-    others = sorted((p for p in folder.glob("*.pt") if p.name != LAST.name and p.is_file()),
+    folder = Path(run).expanduser() / CHECKPOINTS
+    last = folder / LAST
+    others = sorted((p for p in folder.glob("*.pt") if p.name != LAST and p.is_file()),
                     key=lambda p: p.stat().st_mtime_ns, reverse=True)
     candidates = ([last] if last.is_file() else []) + others
     problems = []
@@ -174,13 +173,13 @@ def _config(path: Path, state: dict) -> TrainConfig:
 
 def _check_run_config(path: Path, config: TrainConfig) -> None:
     """A checkpoint inside a run folder must be of the model that run.json describes."""
-    run_file = path.parent.parent / RUN_FILE
-    if path.parent.name != "checkpoints" or not run_file.is_file():
+    record = run_file(run_of(path))
+    if path.parent.name != CHECKPOINTS or not record.is_file():
         return
     try:
-        run = json.loads(run_file.read_text())["config"]
+        run = json.loads(record.read_text())["config"]
     except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(run_file, f"unreadable run file ({exc})") from None
+        raise InputError(record, f"unreadable run file ({exc})") from None
     mine = dataclasses.asdict(config)
     differ = [k for k in MODEL_FIELDS if k in run and _norm(run[k]) != _norm(mine[k])]
     if differ:

@@ -63,9 +63,9 @@ from .losses import LossConfig, compute_losses
 from .network import ModelConfig, SimVODIS
 from ..core import durable
 from ..core.errors import InputError
+from ..core.run_folder import CHECKPOINTS, LAST
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
-LAST = "last.pt"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 RESUME_KEYS = ("model", "optimizer", "scheduler", "generator", "step", "epoch", "batches_in_epoch",
                "samples_in_epoch", "stream", "history", "val_history")
@@ -159,7 +159,7 @@ class _Run:
         self.stop_signal = 0              # set by a SIGINT/SIGTERM handler: stop after this step
         self.whole = False                # the state is one a checkpoint may hold (not mid-step)
         self.bar = None
-        self.ckpt_dir = os.path.join(cfg.run_dir, "checkpoints")
+        self.ckpt_dir = os.path.join(cfg.run_dir, CHECKPOINTS)
         self.writer = None
         if self.rank == 0:
             os.makedirs(self.ckpt_dir, exist_ok=True)

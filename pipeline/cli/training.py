@@ -17,6 +17,7 @@ import torch
 
 from ...core import durable
 from ...core.errors import InputError
+from ...core.run_folder import run_file
 from ..stream.loader import ShardError, TripletStream
 
 if TYPE_CHECKING:
@@ -24,7 +25,6 @@ if TYPE_CHECKING:
 # model.train is imported where it is used: DataLoader workers import this module for _quiet_worker and
 # need none of the network (1.6 s more at every worker start).
 
-RUN_FILE = "run.json"
 WORKER_GRACE_S = 60  # a DataLoader worker outlives a SIGTERM by at most this long
 
 
@@ -42,14 +42,14 @@ def _init_distributed() -> bool:
 def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, config: TrainConfig) -> None:
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     body = {"mix": mix, "val_mix": val_mix, "workers": workers, "config": dataclasses.asdict(config)}
-    durable.write_text(Path(run_dir) / RUN_FILE, json.dumps(body, indent=1))
+    durable.write_text(run_file(run_dir), json.dumps(body, indent=1))
 
 
 def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
     """(mix, val_mix, workers, config) of a run folder; `overrides` that are not None replace config fields."""
     from ...model.train import TrainConfig
 
-    path = Path(run).expanduser() / RUN_FILE
+    path = run_file(Path(run).expanduser())
     if not path.is_file():
         raise InputError(path, "no such run to resume (start one with `simvodis-data train --mix MIX --out RUN`)")
     try:

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from ...model.checkpoint import Trained, find_checkpoint, load_trained
 from ...model.train import pick_device
 from ...core.errors import UsageError
+from ...core.run_folder import run_file, run_of
 
 
 class Predictor:
@@ -91,7 +92,7 @@ class Predictor:
 
 def training_size(checkpoint: Path) -> tuple[int, int] | None:
     """The (W, H) of the mix a run trained on, from its run.json and mix.json; None when unknown."""
-    run = checkpoint.parent.parent / "run.json"
+    run = run_file(run_of(checkpoint))
     try:
         mix = Path(json.loads(run.read_text())["mix"])
         return tuple(json.loads((mix / "mix.json").read_text())["size"])

@@ -12,6 +12,7 @@ from . import report
 from .depth import DepthOptions, evaluate_depth
 from .predict import Predictor
 from ...core.errors import UsageError
+from ...core.run_folder import run_file
 
 COLUMNS = (("KITTI", "eigen", "outdoor"), ("Make3D", "make3d", "outdoor"), ("RGB-D", "tum", "indoor"),
            ("7-Scenes", "7scenes", "indoor"))
@@ -38,7 +39,7 @@ def parse_runs(specs: list[str]) -> dict[str, Path]:
 def indoor_only(label: str, run: Path) -> bool:
     """True for a run trained without outdoor triplets: from its mix's counts where readable, else its label."""
     try:
-        mix = Path(json.loads((run / "run.json").read_text())["mix"])
+        mix = Path(json.loads(run_file(run).read_text())["mix"])
         environments = json.loads((mix / "mix.json").read_text())["counts"]["environments"]
         return environments.get("outdoor", 0) == 0
     except (OSError, ValueError, KeyError, TypeError, AttributeError):

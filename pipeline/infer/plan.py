@@ -14,11 +14,10 @@ import numpy as np
 
 from ...core.durable import local_folder
 from ...core.errors import ExistingOutput, InputError, MissingExtra, UsageError
+from ...core.run_folder import CHECKPOINTS, run_file, run_of
 from .source import Source, open_source
 
 TOOL = "simvodis-data infer"
-RUN_FILE = "run.json"  # pipeline/cli/training.py's record of a run: its mix
-CHECKPOINTS = "checkpoints"
 STEP_AGREEMENT = 0.01  # sequences whose triplet steps differ by less than this share have one step
 
 
@@ -90,9 +89,9 @@ def trained_on(run: str | Path | None, checkpoint: str | Path | None) -> dict:
     """The size (W, H), triplet step and environment of the mix the run trained on, from its run.json and
     mix.json; each key only where the files say it (a step only when all the mix's sequences share one, an
     environment only when the mix has one)."""
-    folder = Path(run).expanduser() if run is not None else Path(checkpoint).expanduser().parent.parent
+    folder = Path(run).expanduser() if run is not None else run_of(Path(checkpoint).expanduser())
     try:
-        mix = Path(json.loads((folder / RUN_FILE).read_text())["mix"]).expanduser()
+        mix = Path(json.loads(run_file(folder).read_text())["mix"]).expanduser()
         info = json.loads((mix / "mix.json").read_text())
     except (OSError, ValueError, KeyError, TypeError):  # a moved mix, a URL, a bare checkpoint: no defaults
         return {}
