@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from simvodis_data.pipeline.errors import UsageError
+from simvodis_data.core.errors import UsageError
 from simvodis_data.pipeline.evaluate import table
 
 

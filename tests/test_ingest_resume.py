@@ -59,13 +59,13 @@ def same_as(got: Path, want: Path) -> None:
 
 def count_shard_tasks(monkeypatch) -> list:
     started = []
-    real = ingest_shards.shard_task
+    real = ingest_shards.write_ingest_shard
 
     def counting(task):
         started.append((task.src.name, task.start))
         return real(task)
 
-    monkeypatch.setattr(ingest_shards, "shard_task", counting)
+    monkeypatch.setattr(ingest_shards, "write_ingest_shard", counting)
     return started
 
 

@@ -24,8 +24,8 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fixtures": (("pipeline/fixtures/",), ()),
     "adapters": (("adapters/",), ("core", "manifests")),
     "model": (("model/",), ("core",)),
-    # pipeline's own ground floor: where work runs, lazy package faces, and the documented path of the errors
-    "ground": (("pipeline/cluster.py", "pipeline/lazy.py", "pipeline/errors.py"), ("core",)),
+    # pipeline's own ground floor: where work runs, lazy package faces
+    "ground": (("pipeline/cluster.py", "pipeline/lazy.py"), ("core",)),
     "storage": (("pipeline/storage/",), ("core", "ground",)),
     "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
@@ -36,7 +36,7 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
                                  "stream", "evaluate", "infer", "fixtures")),
     # old module paths kept for one release (a DeprecationWarning), each re-exporting its new home
     "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py", "pipeline/durable.py",
-                 "pipeline/pictures.py"), ("core", "storage", "ingest")),
+                 "pipeline/pictures.py", "pipeline/errors.py"), ("core", "storage", "ingest")),
     "faces": (("pipeline/__init__.py",), ()),
 }
 
@@ -130,7 +130,7 @@ def test_the_rules_see_imports_inside_functions():
 
 def test_the_old_paths_warn_and_still_work():
     for old, name in (("verify", "verify"), ("store", "open_store"), ("triplets", "sample_frames"),
-                      ("durable", "write_bytes"), ("pictures", "colour_bar")):
+                      ("durable", "write_bytes"), ("pictures", "colour_bar"), ("errors", "InputError")):
         sys.modules.pop(f"{PACKAGE}.pipeline.{old}", None)
         with pytest.warns(DeprecationWarning, match=f"pipeline.{old} is now"):
             module = __import__(f"{PACKAGE}.pipeline.{old}", fromlist=[name])

@@ -347,17 +347,17 @@ def test_interrupted_mix_resumes_keeping_verified_shards(weighted, data, tmp_pat
     out, _, _ = weighted
     recipe = load_recipe(next(out.parent.glob("*.toml")))
     target = tmp_path / "resume"
-    real = materialize.shard_task
+    real = materialize.build_mix_shard
 
     def dies_at_3(task):
         if task.shard == 3:
             raise KeyboardInterrupt("interrupted")
         return real(task)
 
-    monkeypatch.setattr(materialize, "shard_task", dies_at_3)
+    monkeypatch.setattr(materialize, "build_mix_shard", dies_at_3)
     with pytest.raises(KeyboardInterrupt):
         run(recipe, data, target, seed=7, workers=1)
-    monkeypatch.setattr(materialize, "shard_task", real)
+    monkeypatch.setattr(materialize, "build_mix_shard", real)
     assert not (target / "mix.json").exists()
     done = {p.name for p in (target / "partial" / "done").iterdir()}
     assert {f"{s:07d}.json" for s in range(3)} <= done and "0000003.json" not in done
@@ -403,15 +403,15 @@ def test_recipes_shipped_and_checked(tmp_path):
 
 
 def test_target_counts():
-    from simvodis_data.pipeline.mix.recipes import Source
+    from simvodis_data.pipeline.mix.recipes import RecipeSource
 
-    s = [Source("a", None, "repeat", 2.0), Source("b", None, "choose", 30.0, replace=True),
-         Source("c", None, "proportion", 0.5)]
+    s = [RecipeSource("a", None, "repeat", 2.0), RecipeSource("b", None, "choose", 30.0, replace=True),
+         RecipeSource("c", None, "proportion", 0.5)]
     assert target_counts(s, [10, 7, 4]) == [20, 30, 50]  # fixed 50 = the other half
-    p = [Source("a", None, "proportion", 0.25), Source("b", None, "proportion", 0.75)]
+    p = [RecipeSource("a", None, "proportion", 0.25), RecipeSource("b", None, "proportion", 0.75)]
     assert target_counts(p, [100, 60]) == [40, 120]  # as long as everything once, rebalanced
     with pytest.raises(ValueError, match="has none"):
-        target_counts([Source("a", None, "choose", 3.0)], [0])
+        target_counts([RecipeSource("a", None, "choose", 3.0)], [0])
 
 
 @pytest.mark.slow

@@ -543,7 +543,7 @@ def test_stream_from_s3(mix, s3):
 ])
 def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, what):
     """Issue 16: a crafted mix.json must not make the stream allocate: one line naming the file."""
-    from simvodis_data.pipeline.errors import InputError
+    from simvodis_data.core.errors import InputError
 
     bad = copy_of(mix, tmp_path)
     info = json.loads((bad / "mix.json").read_text())
@@ -556,7 +556,7 @@ def test_mix_json_fields_that_size_allocations_are_refused(mix, tmp_path, edit, 
 
 HUGE = textwrap.dedent("""
     import json, sys, time
-    from simvodis_data.pipeline.errors import InputError
+    from simvodis_data.core.errors import InputError
     from simvodis_data.pipeline.stream.loader import TripletStream
 
     def peak():  # this process's own high-water mark (ru_maxrss would carry the parent's over exec)

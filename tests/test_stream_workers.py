@@ -10,7 +10,7 @@ import shutil
 import pytest
 
 from simvodis_data.pipeline.cli.training import WORKER_GRACE_S
-from simvodis_data.pipeline.errors import InputError
+from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.stream.loader import TripletStream
 from test_stream import loader_order, random_mix
 

@@ -18,7 +18,6 @@ from ..storage import checked
 from ...core.errors import InputError, UsageError
 from ..storage.store import read_depth
 
-SPLITS = ("eigen", "eigen_benchmark", "make3d", "nyu", "tum", "7scenes")
 MAKE3D_TEST = 134  # Test134
 NYU_CROP = (45 / 480, 471 / 480, 41 / 640, 601 / 640)  # Eigen's NYU crop, rows 45:471, cols 41:601 of 480x640
 SIDES = {"l": 2, "r": 3}
@@ -65,7 +64,7 @@ GODARD = dict(valid_min=0.0, valid_max=70.0, cap=70.0, log10=True, deltas=False,
 def protocol(split: str, cap: float | None = None, variant: str = "paper") -> Protocol:
     """The protocol of `split`; `cap` only for tum and 7scenes, `variant` godard only for make3d."""
     if split not in PROTOCOLS:
-        raise UsageError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+        raise UsageError(f"--split must be one of {', '.join(PROTOCOLS)}, got {split!r}")
     chosen = PROTOCOLS[split]
     if variant not in ("paper", "godard") or (variant == "godard" and split != "make3d"):
         raise UsageError(f"--protocol {variant} is not a protocol of split {split} (make3d has paper and godard)")

@@ -16,7 +16,7 @@ from ...core.run_folder import run_file
 
 COLUMNS = (("KITTI", "eigen", "outdoor"), ("Make3D", "make3d", "outdoor"), ("RGB-D", "tum", "indoor"),
            ("7-Scenes", "7scenes", "indoor"))
-METRICS = (("ARD", "abs_rel"), ("SRD", "sq_rel"), ("RMSE", "rmse"))
+METRIC_TITLES = (("ARD", "abs_rel"), ("SRD", "sq_rel"), ("RMSE", "rmse"))
 ORDER = ("k", "o", "r", "i", "a")
 INDOOR_VARIANTS = ("r", "i")
 
@@ -67,7 +67,7 @@ def heterogeneity_table(runs: dict[str, Path], options: DepthOptions, device: st
                                     out=out / label / split if out else None)
             body = evaluate_depth(split_options, predictor=predictors[label])
             rows[label]["splits"][split] = {"metrics": body["metrics"], "counts": body["counts"]}
-    result = {"columns": [c[0] for c in COLUMNS], "metrics": [m[0] for m in METRICS], "rows": rows}
+    result = {"columns": [c[0] for c in COLUMNS], "metrics": [m[0] for m in METRIC_TITLES], "rows": rows}
     if out is not None:
         durable.write_text(out / "table.md", markdown(result) + "\n")
         durable.write_text(out / "table.csv", csv_text(result))
@@ -81,18 +81,18 @@ def _cells(result: dict, label: str) -> list[str]:
     cells = []
     for _, split, _ in COLUMNS:
         values = splits.get(split, {}).get("metrics", {})
-        cells += [f"{values[m]:.3f}" if m in values else "-" for _, m in METRICS]
+        cells += [f"{values[m]:.3f}" if m in values else "-" for _, m in METRIC_TITLES]
     return cells
 
 
 def markdown(result: dict) -> str:
-    head = "| Model | " + " | ".join(f"{c} {m}" for c, _, _ in COLUMNS for m, _ in METRICS) + " |"
-    rule = "| --- |" + " --- |" * (len(COLUMNS) * len(METRICS))
+    head = "| Model | " + " | ".join(f"{c} {m}" for c, _, _ in COLUMNS for m, _ in METRIC_TITLES) + " |"
+    rule = "| --- |" + " --- |" * (len(COLUMNS) * len(METRIC_TITLES))
     body = [f"| SimVODIS_{label} | " + " | ".join(_cells(result, label)) + " |" for label in result["rows"]]
     return "\n".join([head, rule, *body])
 
 
 def csv_text(result: dict) -> str:
-    head = ["model"] + [f"{c} {m}" for c, _, _ in COLUMNS for m, _ in METRICS]
+    head = ["model"] + [f"{c} {m}" for c, _, _ in COLUMNS for m, _ in METRIC_TITLES]
     lines = [",".join(head)] + [",".join([label, *_cells(result, label)]) for label in result["rows"]]
     return "\n".join(lines) + "\n"

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from ...core.errors import UsageError
 
-SPLITS = ("train", "val", "test")
+FRAME_SPLITS = ("train", "val", "test")  # the split a stored frame has (frames.parquet's `split`)
 SIZE = (640, 192)  # stored W, H by default (the paper's): ingest's --size and infer's for videos and folders
 
 
@@ -36,8 +36,8 @@ def check_options(adapter, options: IngestOptions) -> None:
         flag = lambda name: "--" + name.replace("_", "-")
         raise UsageError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
                          f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
-    if options.split not in SPLITS:
-        raise UsageError(f"--split must be one of {', '.join(SPLITS)}")
+    if options.split not in FRAME_SPLITS:
+        raise UsageError(f"--split must be one of {', '.join(FRAME_SPLITS)}")
     if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:
         raise UsageError(f"--workers must be at least 1, got {options.workers!r}")
     if options.on_error not in ("fail", "skip"):

@@ -33,7 +33,7 @@ class Pending:
 
 
 @dataclass
-class ShardTask:
+class IngestShardTask:
     """One shard task's arguments: where to write, the source without its frames, this shard's frames."""
     files: dict[str, store.ArrayFiles]
     src: SequenceSource  # its `frames` left out: each task carries only its own refs
@@ -76,7 +76,7 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
     many = len({id(job) for job in owners}) > 1
     readers = {getattr(getattr(job.src.read, "func", job.src.read), "__module__", None) for job in todo} - {None}
     with dask_client(options.scheduler, options.workers, many=many, preload=[__name__, *sorted(readers)]) as client:
-        run_tasks(client, shard_task, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
+        run_tasks(client, write_ingest_shard, [(t,) for t in tasks], weights=[len(t.refs) for t in tasks],
                   total=sum(len(t.refs) for t in tasks), desc=f"ingest {dataset}", progress=progress,
                   workers=options.workers, done=landed)
 
@@ -84,7 +84,7 @@ def write_sequences(root: zarr.Group, target: Folder, todo: list[Pending], optio
 SAMPLES = 12  # frames read ahead to size an ingest: a sequence's frames compress alike, so a few suffice
 
 
-def check_room(target: Folder, tasks: list[ShardTask]) -> None:
+def check_room(target: Folder, tasks: list[IngestShardTask]) -> None:
     """Refuse at once, before any work, an ingest whose files the local disk has no room for (one line naming
     the folder, what it needs and what is free); an object store is not checked."""
     free = location.free_bytes(target)
@@ -97,7 +97,7 @@ def check_room(target: Folder, tasks: list[ShardTask]) -> None:
                                                 "command again")
 
 
-def needed_bytes(tasks: list[ShardTask]) -> int | None:
+def needed_bytes(tasks: list[IngestShardTask]) -> int | None:
     """The bytes the shard files of `tasks` will take: every frame's arrays at the compression each array shows
     on a few frames read and encoded ahead (one a shard, at most SAMPLES, spread evenly over the frames; of a
     source read in order only its first), plus each shard's index. None when no sample frame could be read."""
@@ -125,7 +125,7 @@ def needed_bytes(tasks: list[ShardTask]) -> int | None:
     return int(total)
 
 
-def _samples(tasks: list[ShardTask]) -> list[tuple[ShardTask, FrameRef]]:
+def _samples(tasks: list[IngestShardTask]) -> list[tuple[IngestShardTask, FrameRef]]:
     """needed_bytes' sample frames: evenly spread over the frames of tasks that can read any frame, and the
     first frame of a sequence read in order (reaching a later one would decode all before it)."""
     first = [(t, t.refs[0]) for t in tasks if t.src.sequential and t.start == 0 and t.refs]
@@ -134,7 +134,7 @@ def _samples(tasks: list[ShardTask]) -> list[tuple[ShardTask, FrameRef]]:
     return first[:SAMPLES] + [anywhere[int((k + 0.5) * len(anywhere) / n)] for k in range(n)]
 
 
-def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[ShardTask]:
+def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions) -> list[IngestShardTask]:
     """The shard tasks of a sequence, less the shards a killed run of the same fingerprint left marked done."""
     src = job.src
     norm = normalizer(src, options)
@@ -142,7 +142,7 @@ def _plan_sequence(root: zarr.Group, target: Folder, job: Pending, options: Inge
     group, job.results = _resume_or_create(root, target, job, norm, scale, options)
     files = _array_files(group, target, src.name)
     light, thumbs = replace(src, frames=[]), thumbs_dir(target, src)
-    tasks = [ShardTask(files, light, norm, start, src.frames[start:start + shards.STORE_SHARD], scale,
+    tasks = [IngestShardTask(files, light, norm, start, src.frames[start:start + shards.STORE_SHARD], scale,
                        options.on_error, thumbs)
              for start in range(0, len(src.frames), shards.STORE_SHARD) if start not in job.results]
     job.missing = len(tasks)
@@ -243,7 +243,7 @@ def thumbs_dir(target: Folder, src: SequenceSource) -> tuple[str, dict] | None:
     return (target.url_of("partial", f"{src.name}.thumbs"), target.options) if src.min_flow is not None else None
 
 
-def shard_task(task: ShardTask) -> dict:
+def write_ingest_shard(task: IngestShardTask) -> dict:
     """Read and normalize one shard of frames and write it. Returns digests and the positions kept; with
     `task.thumbs`, saves the motion filter's thumbnails of the shard there and returns its frame differences."""
     shapes = _frame_shapes(task.src, task.norm)
@@ -251,7 +251,7 @@ def shard_task(task: ShardTask) -> dict:
         return _shard(task, shapes)
 
 
-def _shard(task: ShardTask, shapes: dict) -> dict:
+def _shard(task: IngestShardTask, shapes: dict) -> dict:
     files, src, norm, start, refs, scale = task.files, task.src, task.norm, task.start, task.refs, task.scale
     on_error, thumbs_at = task.on_error, task.thumbs
     slabs = {name: [] for name in shapes}

@@ -17,9 +17,9 @@ from .. import lazy
 # Loaded on first use: importing one room needs none of planning's pandas and Dask.
 _WHERE = {"FORMAT_VERSION": ".storage.mix_folder", "MANIFEST_COLUMNS": ".storage.mix_folder",
           "read_mix_json": ".storage.mix_folder",
-          "LeakageError": "guard", "ShardTask": "shard", "mix": "materialize", "SPLITS": "plan",
+          "LeakageError": "guard", "MixShardTask": "shard", "mix": "materialize", "MIX_SPLITS": "plan",
           "MixPlan": "plan", "plan_mix": "plan", "SourceArray": "sources", "SourceInfo": "sources",
-          "open_source": "sources"}
+          "read_source_info": "sources"}
 __all__ = sorted(_WHERE)
 
 __getattr__ = lazy.names_from(__name__, _WHERE)

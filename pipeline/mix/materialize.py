@@ -25,7 +25,7 @@ from ...core.errors import ExistingOutput, UsageError
 from ..storage.location import Folder
 from ..storage.mix_folder import FORMAT_VERSION, MANIFEST_COLUMNS, OUR_NAMES
 from .plan import MixPlan, as_recipe, plan_mix
-from .shard import ShardTask, shard_task
+from .shard import MixShardTask, build_mix_shard
 from .sources import sha
 from .recipes import Recipe
 
@@ -53,7 +53,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds). The threaded
     # scheduler given as its function, not as "threads": Dask then does not import distributed to look for a
     # default client (0.3 s); and a function, unlike an executor, pickles into the config workers are given.
-    with dask_client_soon(scheduler, workers, many=True, preload=[shard_task.__module__]) as client, \
+    with dask_client_soon(scheduler, workers, many=True, preload=[build_mix_shard.__module__]) as client, \
             dask.config.set(scheduler=dask.threaded.get, num_workers=workers):
         with planning_bar(f"plan {resolved.name}", progress):
             plan = plan_mix(resolved, data, seed, split, size, so)
@@ -65,7 +65,7 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
         lock.stamp(folder, "partial", "plan.json")  # this run's id: checked before mix.json
         tasks = _tasks(folder, plan, S, lays, fp)
         try:
-            results = run_tasks(client(), shard_task, [(t,) for t in tasks], weights=[1] * len(tasks),
+            results = run_tasks(client(), build_mix_shard, [(t,) for t in tasks], weights=[1] * len(tasks),
                                 total=len(tasks), desc=f"mix {resolved.name}", progress=progress, workers=workers,
                                 unit="shard")
         except OSError as exc:
@@ -105,12 +105,12 @@ def _room(folder: Folder, plan: MixPlan, so: dict) -> int:
     return needs
 
 
-def _tasks(folder: Folder, plan: MixPlan, S: int, lays: tuple[shards.Layout, shards.Layout], fp: str) -> list[ShardTask]:
+def _tasks(folder: Folder, plan: MixPlan, S: int, lays: tuple[shards.Layout, shards.Layout], fp: str) -> list[MixShardTask]:
     refs = np.column_stack([plan.seq_id, plan.manifest[["prev", "center", "next"]].to_numpy(np.int64)]).astype(np.int64)
     tasks = []
     for s in range(math.ceil(len(plan.manifest) / S)):
         r = refs[s * S:(s + 1) * S]
-        tasks.append(ShardTask(folder.url, folder.options, s, s * S, r, plan.K[s * S:(s + 1) * S],
+        tasks.append(MixShardTask(folder.url, folder.options, s, s * S, r, plan.K[s * S:(s + 1) * S],
                                {int(i): plan.arrays[i] for i in np.unique(r[:, 0])}, plan.size, *lays, fp))
     return tasks
 

@@ -13,11 +13,11 @@ from ..storage import location
 from ...core.errors import InputError, MissingInput, UsageError
 from . import guard, order
 from ..storage.mix_folder import MAX_TRIPLETS
-from .sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, open_source, sequence_metas
+from .sources import SPLIT_CODES, SourceArray, SourceInfo, layout_of, read_source_info, sequence_metas
 from ..ingest.normalize import make_plan, transform_K
 from .recipes import RECIPES, Recipe, load_recipe, target_counts, variant
 
-SPLITS = ("train", "val")
+MIX_SPLITS = ("train", "val")  # the splits a mix draws from (`mix --split`); test frames never go in
 VAL_HINT = ("; val frames are those a split list in manifests/splits/ names val (KITTI's eigen_zhou, SimVODIS's TUM "
             "RGB-D and Malaga lists) or those of an ingest with --split val (for sequences no list names: "
             "`simvodis-data ingest tum SEQUENCE --split val --out DATA`)")
@@ -57,10 +57,10 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     recipe = as_recipe(recipe)
     so = storage_options or {}
     data = str(data)
-    if split not in SPLITS:
-        raise UsageError(f"--split must be one of {', '.join(SPLITS)}")
+    if split not in MIX_SPLITS:
+        raise UsageError(f"--split must be one of {', '.join(MIX_SPLITS)}")
     label = f"{recipe.kind} {recipe.name}"
-    infos = _open_sources(recipe, data, so, label)
+    infos = _read_source_infos(recipe, data, so, label)
     names = _select(recipe, infos)
     leaks = guard.held_out_scenes(recipe, infos, names)
     dropped = []
@@ -86,11 +86,11 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     return _finish_plan(ordered, infos, size, so, dropped)
 
 
-def _open_sources(recipe: Recipe, data: str, so: dict, label: str) -> dict[str, SourceInfo]:
+def _read_source_infos(recipe: Recipe, data: str, so: dict, label: str) -> dict[str, SourceInfo]:
     infos, missing = {}, []
     for ds in dict.fromkeys(s.dataset for s in recipe.sources):
         try:
-            infos[ds] = open_source(data, ds, so, label)
+            infos[ds] = read_source_info(data, ds, so, label)
         except MissingInput as exc:  # name every dataset still to ingest, not only the first
             missing.append(exc.message)
     if missing:

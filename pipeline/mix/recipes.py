@@ -41,7 +41,9 @@ SOURCE_HEADER = re.compile(r"^\s*\[\[\s*source\s*\]\]")
 
 
 @dataclass(frozen=True)
-class Source:
+class RecipeSource:
+    """One [[source]] entry of a recipe: a dataset, the sequences it draws from and its weight."""
+
     dataset: str
     sequences: tuple[str, ...] | None  # names or fnmatch patterns; None = all
     weight: str  # one of WEIGHTS
@@ -65,7 +67,7 @@ class Source:
 @dataclass(frozen=True)
 class Recipe:
     name: str
-    sources: tuple[Source, ...]
+    sources: tuple[RecipeSource, ...]
     drop_test_scenes: bool = False
     description: str = ""
     kind: str = "recipe"  # "variant" for the shipped ones (it names them in messages)
@@ -130,7 +132,7 @@ def load_recipe(path: str | Path) -> Recipe:
     return recipe
 
 
-def _source(path: Path, i: int, entry, line: int | None) -> Source:
+def _source(path: Path, i: int, entry, line: int | None) -> RecipeSource:
     where = f"[[source]] #{i}"
     fail = lambda message: InputError(path, f"{where}: {message}", line=line)
     if not isinstance(entry, dict):
@@ -165,7 +167,7 @@ def _source(path: Path, i: int, entry, line: int | None) -> Source:
         raise fail(f"replace must be true or false, got {replace!r}")
     if replace and weight != "choose":
         raise fail("replace goes with choose (repeat and proportion repeat triplets anyway)")
-    return Source(dataset, None if seqs is None else tuple(seqs), weight, float(value), replace)
+    return RecipeSource(dataset, None if seqs is None else tuple(seqs), weight, float(value), replace)
 
 
 def _check_proportions(path: Path, recipe: Recipe) -> None:
@@ -179,7 +181,7 @@ def _check_proportions(path: Path, recipe: Recipe) -> None:
         raise InputError(path, f"proportions sum to {total:g}; with repeat/choose sources beside them they must sum to less than 1")
 
 
-def target_counts(sources: list[Source], available: list[int]) -> list[int]:
+def target_counts(sources: list[RecipeSource], available: list[int]) -> list[int]:
     """How many triplets each source contributes, given how many it has.
 
     repeat r: round(r * n); choose c: c; proportion p: p * M, where M is the mix size that makes the fixed

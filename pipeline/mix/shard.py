@@ -17,7 +17,7 @@ from .sources import SourceArray, sha
 
 
 @dataclass(frozen=True)
-class ShardTask:
+class MixShardTask:
     """One output shard to build: rows start .. start + len(refs) of the mix at `out`."""
 
     out: str
@@ -33,7 +33,7 @@ class ShardTask:
     fingerprint: str
 
 
-def shard_task(task: ShardTask) -> dict:
+def build_mix_shard(task: MixShardTask) -> dict:
     """Build (or verify and keep) one output shard. Returns the sha256 of the shard's rgb and K bytes."""
     folder = Folder(task.out, task.so)
     marker = ("partial", "done", f"{task.shard:07d}.json")
@@ -62,7 +62,7 @@ def shard_task(task: ShardTask) -> dict:
     return {"rgb": result["rgb"], "K": result["K"], "files": files, "kept": False}
 
 
-def _triplets(task: ShardTask, digest):
+def _triplets(task: MixShardTask, digest):
     """The shard's triplets, assembled one at a time as the encoder takes them: the raw shard is never whole."""
     refs, (W, H) = task.refs, task.size
     frames = {int(sid): source_frames(task.arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), task.size, task.so)

@@ -15,8 +15,9 @@ from zarr.core.metadata import ArrayV3Metadata
 
 from ..storage import contents, location, shards
 from ...core.errors import InputError, MissingInput
+from ..ingest.options import FRAME_SPLITS
 
-SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
+SPLIT_CODES = {name: code for code, name in enumerate(FRAME_SPLITS)}  # int8 per frame, for planning
 
 
 def sha(data: bytes) -> str:
@@ -41,7 +42,7 @@ class SourceInfo:
         return sorted(self.lengths)
 
 
-def open_source(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo:
+def read_source_info(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo:
     """DATA/<dataset>/ of a complete ingest, with its per-frame splits; a clear error naming what to ingest."""
     url = location.join(data, dataset)
     fs, path = location.fs_of(url, so)
