@@ -32,6 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from simvodis_data.core.run_folder import last_checkpoint  # noqa: E402
 from simvodis_data.model.checkpoint import load_trained  # noqa: E402
 from simvodis_data.model.synthetic import plane_batch  # noqa: E402
 from simvodis_data.model.train import TrainConfig, train  # noqa: E402
@@ -81,7 +82,7 @@ def window_and_baseline(work: Path, frames: int, device: str, score: float) -> d
     path, intrinsics = video(work / "walk.mp4", seconds=((frames - 1) * 3 + 1) / 10)  # 10 fps, every 3rd sampled
     options = InferOptions(run=run, size=(640, 192), camera={"intrinsics": intrinsics, "environment": "indoor"},
                            score=score, device=device, batch_size=4, progress=False)
-    trained = load_trained(run / "checkpoints" / "last.pt", torch.device("cuda" if device == "cuda" else "cpu"))
+    trained = load_trained(last_checkpoint(run), torch.device("cuda" if device == "cuda" else "cpu"))
     src = open_source(path, size=(640, 192), options=options.camera)
     rows = src.sample(src.default_dt)[:frames]
     images = np.stack(list(src.read(rows)))

@@ -200,6 +200,8 @@ def schedule(steps: int, points: int) -> list[int]:
 
 
 def train_and_score(args, run: Commands, out: Path) -> tuple[list[dict], Path]:
+    from simvodis_data.core.run_folder import last_checkpoint
+
     run_dir, kept = out / "run", out / "run" / "curve"
     run("train", "--mix", out / "mix", "--out", run_dir, *network_args(args), "--batch-size", args.batch_size,
         "--lr", args.lr, "--lr-step", args.lr_step, "--lr-gamma", args.lr_gamma, "--max-depth", args.max_depth,
@@ -211,7 +213,7 @@ def train_and_score(args, run: Commands, out: Path) -> tuple[list[dict], Path]:
         if step:
             run("train", "--resume", run_dir, "--max-steps", step, "--quiet")
         checkpoint = kept / f"step_{step:05d}.pt"
-        shutil.copyfile(run_dir / "checkpoints" / "last.pt", checkpoint)
+        shutil.copyfile(last_checkpoint(run_dir), checkpoint)
         figures = score(run, out, checkpoint, f"step_{step:05d}", args)
         curve.append({"step": step, "checkpoint": str(checkpoint), **figures})
         print(f"step {step:5d}: abs_rel {figures['abs_rel']:.3f}  a1 {figures['a1']:.3f}  ate5 {figures['ate5']:.4f}",

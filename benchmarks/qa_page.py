@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from simvodis_data.core.run_folder import last_checkpoint
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.cli.qa_page import write_page
 from simvodis_data.pipeline.fixtures.tum import write_tum
@@ -43,8 +44,8 @@ def page_against_ingest(root: Path, frames: int, repeat: int) -> dict:
 def cli_answers(root: Path, repeat: int) -> dict:
     video = write_video(root / "clip" / "walk.mp4", make_clip([("move", 1.0)], fps=10.0, size=(160, 120)))
     run = root / "run"
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "checkpoints" / "last.pt").write_bytes(b"never loaded: every case fails before the model")
+    last_checkpoint(run).parent.mkdir(parents=True)
+    last_checkpoint(run).write_bytes(b"never loaded: every case fails before the model")
     (root / "out").mkdir()
     cases = {"infer into an existing OUT": ["infer", video, "--run", run, "--out", root / "out", "--intrinsics",
                                             "100,100,80,60"],

@@ -18,6 +18,11 @@ def run_file(run: str | os.PathLike) -> Path:
     return Path(run) / RUN_FILE
 
 
+def last_checkpoint(run: str | os.PathLike) -> Path:
+    """RUN/checkpoints/last.pt, the checkpoint every save rewrites."""
+    return Path(run) / CHECKPOINTS / LAST
+
+
 def run_of(checkpoint: str | os.PathLike) -> Path:
     """The run folder a checkpoint file sits in, where it sits in one (RUN/checkpoints/NAME.pt)."""
     return Path(checkpoint).parent.parent
