@@ -20,7 +20,7 @@ import torch
 from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
 from ..core.errors import InputError, UsageError
-from ..core.run_folder import CHECKPOINTS, LAST, run_file, run_of
+from ..core.run_folder import CHECKPOINTS, LAST, last_checkpoint, run_file, run_of
 MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
                 "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
@@ -60,8 +60,8 @@ def newest_loadable(run: str | Path, warn: Callable[[str], None] | None = None) 
     checkpoints/*.pt newest first, each file passed over named in a one-line warning (stderr by default).
     None when the run has no checkpoint; an InputError when it has some and none loads."""
     warn = warn or (lambda line: print(line, file=sys.stderr))
-    folder = Path(run).expanduser() / CHECKPOINTS
-    last = folder / LAST
+    last = last_checkpoint(Path(run).expanduser())
+    folder = last.parent
     others = sorted((p for p in folder.glob("*.pt") if p.name != LAST and p.is_file()),
                     key=lambda p: p.stat().st_mtime_ns, reverse=True)
     candidates = ([last] if last.is_file() else []) + others
