@@ -3,23 +3,22 @@
 Colour jitter follows torchvision's ColorJitter for brightness, contrast and saturation: they blend the image
 with black, with its mean grey level and with its grey image by a factor in [0.8, 1.2], in a random order with the
 hue step. Each of them is an affine map of RGB, and so is the hue step here, so the four compose into one 3x4
-matrix per frame, applied in a single saturating uint8 pass (cv2.transform): 0.8 ms CPU per jittered
-3 x 640 x 192 triplet against 5.3 ms for the per-op OpenCV chain with an HSV round trip that it replaces
-(benchmarks/RESULTS.md, Streaming loader). Two differences from torchvision:
+matrix per frame, applied in a single saturating uint8 pass (cv2.transform), which costs a fraction of the
+per-op OpenCV chain with an HSV round trip that it replaces (the figures: benchmarks/RESULTS.md, Streaming
+loader, jitter). Two differences from torchvision:
 
 - No clamping between the steps, only once at the end. Where no step's values leave 0..255 the result is
   torchvision's float path to within one grey level (uint8 rounding, cv2.transform's fixed point); where one
-  does (e.g. brightness 1.2 on a highlight, then contrast 0.8) ours keeps what torchvision clipped (mean
-  difference 0.3-0.4 grey levels on full-range images, up to ~2 for a draw).
+  does (e.g. brightness 1.2 on a highlight, then contrast 0.8) ours keeps what torchvision clipped (a fraction
+  of a grey level on average: RESULTS.md).
 - Hue is a rotation of chroma about the grey axis by hue x 2 pi that keeps luma Y, instead of torchvision's shift
   of H in HSV, which keeps max(R, G, B) and min(R, G, B) but not luma. The rotation is in the plane of the
   circular hue atan2(sqrt(3) (G - B), 2R - G - B), where the six HSV primaries and secondaries sit at HSV's own
-  hue angles, so a colour's circular hue angle moves by the drawn amount; on the benchmark's rendered triplets our
-  hue step changes the pixels by 12.2 grey levels on average and torchvision's by 9.9, yet the two results lie 8.9
-  apart: a hue augmentation of the same range and similar strength, not an approximation of torchvision's, and no
-  single affine map can be one (HSV's shift is piecewise linear per hue sector). TensorFlow Addons'
-  adjust_hsv_in_yiq rotates hue the same way, about Y in YIQ. Keeping HSV's hue costs ~4.5 ms per jittered triplet
-  (the affine steps around the HSV round trip).
+  hue angles, so a colour's circular hue angle moves by the drawn amount. The two hue steps change the pixels by
+  similar amounts yet their results lie apart (RESULTS.md): a hue augmentation of the same range and similar
+  strength, not an approximation of torchvision's, and no single affine map can be one (HSV's shift is piecewise
+  linear per hue sector). TensorFlow Addons' adjust_hsv_in_yiq rotates hue the same way, about Y in YIQ. Keeping
+  HSV's hue would give back most of what the single pass saves (the affine steps around an HSV round trip).
 
 A horizontal flip mirrors the camera too: a pixel u becomes W - 1 - u, so cx' = W - 1 - cx (pixel centres at
 integer coordinates) and the skew changes sign. The flipped frames are what a camera in the mirror world
