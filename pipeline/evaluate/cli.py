@@ -12,6 +12,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
 USER_ERRORS = (InputError,)  # only the project's input errors are one line; anything else keeps its traceback
 HELP = {"help_option_names": ["-h", "--help"]}
+# Options that the commands share, worded once (typer reads a default's OptionInfo; nothing mutates it).
+DEVICE = typer.Option("auto", help="auto | cpu | cuda | cuda:N.")
+QUIET = typer.Option(False, "--quiet", help="No progress bar.")
+FRAMES_STEP = typer.Option(1, help="tum / 7scenes: every Nth frame.")
+FRAMES_PER_CALL = typer.Option(8, "--batch-size", help="Frames per network call.")
 
 
 def _fail(exc: InputError) -> None:
@@ -49,10 +54,10 @@ def depth(
     partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found when some of the split's are not in DATA."),
     sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="tum / 7scenes: test sequences to evaluate "
                                                                         "(comma-separated or repeated)."),
-    frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth frame."),
-    batch_size: int = typer.Option(8, help="Frames per network call."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    frames_step: int = FRAMES_STEP,
+    batch_size: int = FRAMES_PER_CALL,
+    device: str = DEVICE,
+    quiet: bool = QUIET,
 ) -> None:
     """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
     from .depth import DepthOptions, evaluate_depth, format_result
@@ -95,8 +100,8 @@ def pose(
                                                            "views (kitti: also the segment errors' CSVs and plots)."),
     partial: bool = typer.Option(False, "--partial", help="kitti: evaluate the steps found when the store lacks some."),
     batch_size: int = typer.Option(8, help="Triplets per network call."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    device: str = DEVICE,
+    quiet: bool = QUIET,
 ) -> None:
     """Snippet ATE (monodepth2's protocol) with APE/RPE of the whole predicted trajectories: KITTI odometry, TUM
     RGB-D or 7-Scenes."""
@@ -180,10 +185,10 @@ def table(
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for table.md, table.csv, table.json and each run's metrics."),
     cap: Optional[float] = typer.Option(None, help="Depth cap of the tum and 7scenes columns (default 80)."),
     partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found where DATA lacks some."),
-    frames_step: int = typer.Option(1, help="tum / 7scenes: every Nth frame."),
-    batch_size: int = typer.Option(8, help="Frames per network call."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    frames_step: int = FRAMES_STEP,
+    batch_size: int = FRAMES_PER_CALL,
+    device: str = DEVICE,
+    quiet: bool = QUIET,
 ) -> None:
     """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
     from .depth import DepthOptions
