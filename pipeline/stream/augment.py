@@ -126,6 +126,19 @@ def flip_pose(T: np.ndarray) -> np.ndarray:
     return F @ T @ F
 
 
+def apply_inplace(frames: np.ndarray, K: np.ndarray, p: Params) -> np.ndarray:
+    """`apply` into `frames` itself (C-contiguous (n, H, W, 3) uint8): the same pixels, no new buffer. K out."""
+    if p.jitter:
+        for f, m in zip(frames, affine(p, [cv2.mean(f)[:3] for f in frames])):
+            cv2.transform(f, m, dst=f)  # per pixel, so in place is exact
+    if p.flip:
+        n, H, W, _ = frames.shape
+        rows = frames.reshape(n * H, W, 3)
+        cv2.flip(rows, 1, dst=rows)
+        K = flip_K(K, W)
+    return K
+
+
 def apply(frames: np.ndarray, K: np.ndarray, p: Params) -> tuple[np.ndarray, np.ndarray]:
     """Augmented frames (n, H, W, 3) and their K."""
     if p.jitter:

@@ -22,12 +22,16 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from . import augment as augmentation
+from . import pool as batch_pool
 from . import workers as stream_workers
 from ..storage import checked, contents, location, shards, verify
 from ..storage.mix_folder import mix_url, read_mix_json
 from ...core.errors import InputError, UsageError
 
 REMOTE_READ_THREADS = 8  # concurrent chunk reads per worker from an fsspec URL (one request per chunk)
+# batch buffers per worker beyond the DataLoader's prefetch: the batch the trainer holds while it asks for the
+# next, and one more, so that a trainer that keeps one batch never makes a worker collate a fresh one
+POOL_SPARE_SLOTS = 2
 
 
 class ShardError(InputError, OSError):
@@ -155,10 +159,25 @@ class TripletStream(IterableDataset):
         key = stream_workers.loader_key(num_workers, kwargs)
         if self._loader is None or key != self._loader_key:
             self.close()
-            self._loader = torch.utils.data.DataLoader(self, batch_size=self.batch_size, num_workers=num_workers,
+            if self._pooled(num_workers, kwargs):
+                # one iterator at a time (persistent workers): two worker sets would claim the same buffers
+                pool = batch_pool.BatchPool(num_workers, (kwargs.get("prefetch_factor") or 2) + POOL_SPARE_SLOTS,
+                                            self.batch_size, self.size)
+                self._loader = batch_pool.PooledLoader(batch_pool.Batches(self, pool), num_workers=num_workers,
                                                        **kwargs)
+            else:
+                self._loader = torch.utils.data.DataLoader(self, batch_size=self.batch_size,
+                                                           num_workers=num_workers, **kwargs)
             self._loader_key = key
         return self._loader
+
+    @staticmethod
+    def _pooled(num_workers: int, kwargs: dict) -> bool:
+        """Whether loader() hands out batches from shared buffers (pipeline/stream/pool.py): with workers that
+        live across epochs and the stream's own batching and collation."""
+        own = {"batch_size", "collate_fn", "drop_last", "sampler", "batch_sampler"}
+        return bool(num_workers) and kwargs.get("persistent_workers") and not own & set(kwargs) \
+            and batch_pool.available()
 
     def close(self) -> None:
         """Stop the workers of the DataLoader `loader()` made (they also stop with this process)."""
@@ -181,18 +200,53 @@ class TripletStream(IterableDataset):
             self._yielded = 0
             yield from self._iter_worker(0, 1, count=True)
         else:
-            import cv2
-
-            cv2.setNumThreads(1)  # the workers are the parallelism
-            # A persistent worker's copy still holds the epoch it was started with: take the trainer's.
-            self.epoch, self.start = self._handshake.read()
+            self._enter_worker()
             yield from self._iter_worker(info.id, info.num_workers)
 
-    def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
+    def _enter_worker(self) -> None:
+        import cv2
+
+        cv2.setNumThreads(1)  # the workers are the parallelism
+        # A persistent worker's copy still holds the epoch it was started with: take the trainer's.
+        self.epoch, self.start = self._handshake.read()
+
+    def _open(self) -> None:
         # The store first: its arrays must hold what mix.json claims before the epoch's order is allocated.
         if self._reader is None or self._reader.pid != os.getpid():  # a forked worker opens its own too
             self._reader = _Reader(self.path, self.storage_options, self.shard_triplets, self.triplets, self.size,
                                    verify.mix_K_check(self.path, self.info, self.storage_options))
+
+    def _iter_batches(self, worker: int, num_workers: int, pool: batch_pool.BatchPool,
+                      iteration: int) -> Iterator[dict]:
+        """One DataLoader worker's batches (the blocks of `batch_size` rows `_positions` gives it), each decoded,
+        augmented in place and laid out channels first into a buffer of `pool`: pool.BatchPool.batch's message."""
+        import cv2
+
+        self._enter_worker()
+        self._open()
+        rows, pad = self._positions(worker, num_workers)
+        B = self.batch_size
+        scratch = np.empty((B, 3, self.size[1], self.size[0], 3), np.uint8)  # decoded, channels last
+        for i in range(0, len(rows), B):
+            block, n = rows[i:i + B], len(rows[i:i + B])
+            Ks = self._reader.read_into(block, scratch[:n])
+            Ks = np.stack(Ks)
+            if self.augment:
+                for j, row in enumerate(block):
+                    Ks[j] = augmentation.apply_inplace(scratch[j], Ks[j], augmentation.draw(self.seed, self.epoch,
+                                                                                            int(row)))
+            slot, buffer = pool.claim(worker, iteration)
+            planes = buffer.numpy()
+            for j in range(n):
+                for f in range(3):
+                    cv2.split(scratch[j, f], [planes[j, f, 0], planes[j, f, 1], planes[j, f, 2]])
+            K = Ks.astype(np.float32)
+            yield {"worker": worker, "slot": slot, "n": n, "frames": None if slot is not None else buffer,
+                   "K": K, "inv_K": np.linalg.inv(K.astype(np.float64)).astype(np.float32),
+                   "index": block.astype(np.int64), "pad": pad[i:i + B].copy()}
+
+    def _iter_worker(self, worker: int, num_workers: int, count: bool = False) -> Iterator[dict]:
+        self._open()
         rows, pad = self._positions(worker, num_workers)
         for i in range(0, len(rows), self.read_block):
             block = rows[i:i + self.read_block]
@@ -276,6 +330,16 @@ class _Reader:
                 self.K_check.check(shard * self.S, Ks, K_file)
             self.K_cache[shard] = Ks
         return self.K_cache[shard][row - shard * self.S]
+
+    def read_into(self, rows: np.ndarray, out: np.ndarray) -> list[np.ndarray]:
+        """Decode the frames of `rows` into out[i] (3, H, W, 3) each; their K."""
+        rows = [int(r) for r in rows]
+        if self.pool:
+            for o, f in zip(out, self.pool.map(self._row, rows)):
+                o[...] = f
+        else:
+            self.rows.read(rows, out)
+        return [self._K(r) for r in rows]
 
     def read(self, rows: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Frames (3, H, W, 3) and K (3, 3) of each row."""
