@@ -139,3 +139,77 @@ def test_a_training_run_leaves_no_stream_worker_alive(mix32, tmp_path):
     with pytest.raises(InputError, match="cannot be read"):
         _train(bad, tmp_path / "bad_run")
     assert _only(before)
+
+
+def _in_process_batches(path, epoch: int, **kw) -> list[dict]:
+    """The batches a DataLoader without workers collates from the stream's own samples."""
+    import torch
+
+    ref = TripletStream(path, **kw)
+    ref.set_epoch(epoch)
+    return list(torch.utils.data.DataLoader(ref, batch_size=kw["batch_size"]))
+
+
+@pytest.mark.slow
+def test_pooled_batches_are_the_collated_samples_in_reused_buffers(mix):
+    """loader()'s batches come from the pool (pipeline/stream/pool.py): the same tensors as the DataLoader's own
+    collation of the stream's samples (augmented in place, channels first), in buffers used again and again."""
+    import torch
+
+    path, frames, _ = mix
+    kw = dict(seed=4, augment=True, batch_size=2, rank=1, world_size=2)  # 6 batches an epoch, the last of 1
+    ds = TripletStream(path, **kw)
+    loader = ds.loader(num_workers=2)
+    try:
+        pointers, batches = set(), 0
+        for epoch in range(2):
+            ds.set_epoch(epoch)
+            want = _in_process_batches(path, epoch, **kw)
+            got = 0
+            for batch, expect in zip(loader, want):
+                assert batch.keys() == expect.keys()
+                for k in expect:
+                    assert batch[k].dtype == expect[k].dtype and torch.equal(batch[k], expect[k]), (epoch, k)
+                pointers.add(batch["frames"].data_ptr())
+                got += 1
+            assert got == len(want) == len(loader)
+            batches += got
+        assert loader.dataset.pool.fallbacks == 0
+        assert len(pointers) <= 2 * len(loader.dataset.pool.buffers[0]) < batches
+    finally:
+        ds.close()
+
+
+@pytest.mark.slow
+def test_a_held_batch_is_never_overwritten(mix):
+    """A batch the trainer keeps (itself, a view of it, or a tensor detached from it) is not reused for later
+    batches while anything references it; the pool then collates into fresh memory, and frees the buffer once
+    the last reference is gone."""
+    import torch
+
+    path, frames, _ = mix
+    ds = TripletStream(path, seed=5, augment=True, batch_size=2)
+    loader = ds.loader(num_workers=2)
+    pool = loader.dataset.pool
+    try:
+        it = iter(loader)
+        held = next(it)
+        view = next(it)["frames"][1:]
+        detached = next(it)["frames"].detach()
+        copies = [held["frames"].clone(), view.clone(), detached.clone()]
+        rest = [b["frames"].clone() for b in it]  # the rest of the epoch: every buffer not held is reused
+        for epoch in (1, 2):  # and two more epochs, each batch dropped as the next comes
+            ds.set_epoch(epoch)
+            for b in loader:
+                pass
+        assert torch.equal(held["frames"], copies[0]) and torch.equal(view, copies[1])
+        assert torch.equal(detached, copies[2])
+        assert len(rest) > 3 and not any(torch.equal(r, copies[0]) for r in rest)
+        del held, view, detached, b
+        ds.set_epoch(3)
+        before = pool.fallbacks
+        for b in loader:
+            pass
+        assert pool.fallbacks == before  # the three buffers came back
+    finally:
+        ds.close()
