@@ -246,7 +246,7 @@ def child(args) -> None:
         print(json.dumps({"epoch": epoch, "t0": t0, "first": first, "end": t1, "n": n,
                           "cpu": tree_cpu() - cpu0}), flush=True)
     if args.child.startswith("ours"):  # its workers live across epochs until closed, as the trainer closes them
-        loader.dataset.close()
+        set_epoch.__self__.close()
 
 
 def rank_child(args) -> None:
@@ -267,7 +267,7 @@ def rank_child(args) -> None:
                 ids.append(i)
     print(json.dumps({"ids": ids, "pads": pads}), flush=True)
     if args.child.startswith("ours"):
-        loader.dataset.close()
+        set_epoch.__self__.close()
     dist.destroy_process_group()
 
 

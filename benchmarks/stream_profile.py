@@ -106,6 +106,46 @@ def worker_stages(mix: Path, batch: int, epochs: int) -> dict[str, float]:
     return {k: 1e3 * v / n for k, v in T.items()}
 
 
+def pooled_stages(mix: Path, batch: int, epochs: int) -> dict[str, float]:
+    """ms per triplet of the pooled path (TripletStream._iter_batches): decode straight into a reused buffer,
+    augment in place, channels first into a batch buffer (cv2.split into its planes), K and inv_K a batch."""
+    import cv2
+
+    from simvodis_data.pipeline.stream import augment as augmentation
+    from simvodis_data.pipeline.stream.loader import TripletStream, epoch_order
+
+    ds = TripletStream(mix, shuffle=True, seed=0, augment=True, batch_size=batch)
+    next(iter(ds))
+    W, H = ds.size
+    scratch = np.empty((batch, 3, H, W, 3), np.uint8)
+    slot = np.empty((batch, 3, 3, H, W), np.uint8)
+    T: dict[str, float] = {}
+    clock = time.perf_counter
+    n = 0
+    for epoch in range(epochs):
+        order = epoch_order(ds.triplets, ds.shard_triplets, 0, epoch)
+        for b in range(0, len(order), batch):
+            block = order[b:b + batch]
+            t = clock()
+            Ks = np.stack(ds._reader.read_into(block, scratch[:len(block)]))
+            t1 = clock()
+            T["read + CRC32C + decode into a reused buffer"] = T.get("read + CRC32C + decode into a reused buffer", 0) + t1 - t
+            for j, row in enumerate(block):
+                Ks[j] = augmentation.apply_inplace(scratch[j], Ks[j], augmentation.draw(0, epoch, int(row)))
+            t2 = clock()
+            T["augment in place"] = T.get("augment in place", 0) + t2 - t1
+            for j in range(len(block)):
+                for f in range(3):
+                    cv2.split(scratch[j, f], [slot[j, f, 0], slot[j, f, 1], slot[j, f, 2]])
+            t3 = clock()
+            T["channels first into the batch buffer"] = T.get("channels first into the batch buffer", 0) + t3 - t2
+            K = Ks.astype(np.float32)
+            np.linalg.inv(K.astype(np.float64)).astype(np.float32)
+            T["K, inv_K of the batch"] = T.get("K, inv_K of the batch", 0) + clock() - t3
+            n += len(block)
+    return {k: 1e3 * v / n for k, v in T.items()}
+
+
 def _sample(row, frames, K):
     import torch
 
@@ -174,6 +214,11 @@ def main(argv=None) -> int:
         print(f"  {k:55s} {v:6.3f}")
     print(f"  {'total (without the parenthesised line)':55s} "
           f"{sum(v for k, v in stages.items() if not k.startswith('(')):6.3f}")
+    pooled = pooled_stages(mix, args.batch, args.epochs)
+    print("the pooled worker's work, ms per triplet:")
+    for k, v in pooled.items():
+        print(f"  {k:55s} {v:6.3f}")
+    print(f"  {'total':55s} {sum(pooled.values()):6.3f}")
     if not args.skip_trainer:
         load = loadavg()
         t = trainer_side(mix, args.batch, args.epochs + 1, args.workers, args.cprofile)
