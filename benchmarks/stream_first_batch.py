@@ -9,6 +9,8 @@ imports, the stream and the first batch were done; the whole command's wall time
 interpreter exit included) is measured too. Contexts run alternating, /proc/loadavg recorded at each run.
   spawn       the loader's default (fresh interpreters: each worker imports torch, the stream, cv2 itself)
   forkserver  one server started at loader() that preloads those modules once; workers are forked from it
+  forkserver-early  the same server started as the child's first statement, before it imports the stream, so
+              that the server's imports overlap the child's own
   fork        workers forked from the trainer's own process (a reference: the loader does not default to it)
 The mix is benchmarks/peers.py's (rendered 640x192 triplets, the mix's codec), made once in --work.
 """
@@ -28,6 +30,12 @@ sys.path.insert(0, str(ROOT))
 
 CHILD = """
 import json, sys, time
+PRELOAD = ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"]
+if sys.argv[2] == "forkserver-early":  # before this process imports anything heavy: the imports overlap
+    import multiprocessing, multiprocessing.forkserver
+    early = multiprocessing.get_context("forkserver")
+    early.set_forkserver_preload(PRELOAD)
+    multiprocessing.forkserver.ensure_running()
 from simvodis_data.pipeline.stream.loader import TripletStream
 t_import = time.time()
 ds = TripletStream(sys.argv[1], shuffle=True, seed=0, augment=True, batch_size=8)
@@ -35,7 +43,9 @@ t_stream = time.time()
 context = sys.argv[2]
 if context == "forkserver":
     from simvodis_data.pipeline.stream import workers
-    context = workers.forkserver_context(["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"])
+    context = workers.forkserver_context(PRELOAD)
+elif context == "forkserver-early":
+    context = early
 kw = {} if context == "spawn" else {"multiprocessing_context": context}
 batch = next(iter(ds.loader(num_workers=2, **kw)))
 t_first = time.time()
@@ -65,7 +75,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=None, help="folder holding (or to hold) the mix, as benchmarks/peers.py's --work")
     p.add_argument("--triplets", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--contexts", default="spawn,forkserver,fork")
+    p.add_argument("--contexts", default="spawn,forkserver,forkserver-early,fork")
     args = p.parse_args(argv)
     work = Path(args.work or tempfile.mkdtemp(prefix="first-batch-"))
     mix = work / "mix"

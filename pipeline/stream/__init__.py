@@ -3,6 +3,7 @@
 loader.py   TripletStream: the epoch's order, ranks and workers, resume, the checked shard reads
 augment.py  the seeded augmentation (colour, flip with K)
 workers.py  DataLoader workers that live across epochs: the (epoch, start) handshake
+pool.py     batches in shared buffers the workers fill and the trainer hands back
 """
 from .. import lazy
 
