@@ -7,10 +7,12 @@ multiprocessing context and takes one batch (batch 8, shuffle and augmentation o
 parent's Popen, so interpreter start and imports count, as they do for a user. The child reports when its
 imports, the stream and the first batch were done; the whole command's wall time (worker shutdown and
 interpreter exit included) is measured too. Contexts run alternating, /proc/loadavg recorded at each run.
-  spawn       the loader's default (fresh interpreters: each worker imports torch, the stream, cv2 itself)
-  forkserver  one server started at loader() that preloads those modules once; workers are forked from it
-  forkserver-early  the same server started as the child's first statement, before it imports the stream, so
-              that the server's imports overlap the child's own
+  early       the loader's default (workers.worker_context: a forkserver that preloads torch, cv2, zarr and the
+              stream), started as the child's first statement, before it imports the stream, so that the
+              server's imports overlap the child's own (what `simvodis-data train` does)
+  default     the same server, started at loader() (a script that does not call worker_context first)
+  spawn       fresh interpreters: each worker imports torch, the stream, cv2 itself (the default until 2026-12-18)
+  forkserver  benchmarks' own forkserver_context preloading the same modules, started at loader()
   fork        workers forked from the trainer's own process (a reference: the loader does not default to it)
 The mix is benchmarks/peers.py's (rendered 640x192 triplets, the mix's codec), made once in --work.
 """
@@ -31,11 +33,9 @@ sys.path.insert(0, str(ROOT))
 CHILD = """
 import json, sys, time
 PRELOAD = ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"]
-if sys.argv[2] == "forkserver-early":  # before this process imports anything heavy: the imports overlap
-    import multiprocessing, multiprocessing.forkserver
-    early = multiprocessing.get_context("forkserver")
-    early.set_forkserver_preload(PRELOAD)
-    multiprocessing.forkserver.ensure_running()
+if sys.argv[2] == "early":  # before this process imports anything heavy, as `simvodis-data train` does
+    from simvodis_data.pipeline.stream import workers
+    workers.worker_context()
 from simvodis_data.pipeline.stream.loader import TripletStream
 t_import = time.time()
 ds = TripletStream(sys.argv[1], shuffle=True, seed=0, augment=True, batch_size=8)
@@ -44,9 +44,7 @@ context = sys.argv[2]
 if context == "forkserver":
     from simvodis_data.pipeline.stream import workers
     context = workers.forkserver_context(PRELOAD)
-elif context == "forkserver-early":
-    context = early
-kw = {} if context == "spawn" else {"multiprocessing_context": context}
+kw = {} if context in ("default", "early") else {"multiprocessing_context": context}
 batch = next(iter(ds.loader(num_workers=2, **kw)))
 t_first = time.time()
 assert batch["frames"].shape[0] == 8
@@ -75,7 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=None, help="folder holding (or to hold) the mix, as benchmarks/peers.py's --work")
     p.add_argument("--triplets", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--contexts", default="spawn,forkserver,forkserver-early,fork")
+    p.add_argument("--contexts", default="early,default,spawn,fork")
     args = p.parse_args(argv)
     work = Path(args.work or tempfile.mkdtemp(prefix="first-batch-"))
     mix = work / "mix"

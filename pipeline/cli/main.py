@@ -217,6 +217,10 @@ def train(
 
     if resume is None and (not mix or not out):  # before torch is imported: the error comes at once
         fail(UsageError("give --mix MIX and --out RUN (or --resume RUN)"))
+    if resume is not None or workers:
+        from ..stream import workers as stream_workers
+
+        stream_workers.worker_context()  # the workers' forkserver imports torch while this process does
     import dataclasses
 
     from ...model.official import network_fields  # the network --init or the weights name

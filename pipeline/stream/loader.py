@@ -151,10 +151,10 @@ class TripletStream(IterableDataset):
 
     def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
         """A DataLoader with this stream's batch size (which resuming relies on) and spawned workers that live
-        across epochs. Called again with the same arguments it returns the same DataLoader, so a trainer that
+        across epochs, forked from a forkserver that preloads torch and the stream (workers.worker_context). Called again with the same arguments it returns the same DataLoader, so a trainer that
         asks for a loader every epoch reuses the running workers; `close()` stops them."""
         if num_workers:
-            kwargs.setdefault("multiprocessing_context", "spawn")
+            kwargs.setdefault("multiprocessing_context", stream_workers.worker_context())
             kwargs.setdefault("persistent_workers", True)
         key = stream_workers.loader_key(num_workers, kwargs)
         if self._loader is None or key != self._loader_key:

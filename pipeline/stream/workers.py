@@ -6,18 +6,44 @@ trainer's copy writes and every worker copy reads when it begins an iteration: t
 message (sent on each new `iter(loader)`, after the trainer's calls) orders the two, so a worker always starts
 the epoch the trainer set, from the position the trainer loaded, and keeps its open store, its imports and its
 K cache.
+
+The workers are forked from a forkserver that has imported torch, cv2, zarr and the stream once
+(`worker_context`): a worker starts without importing anything, and shares those modules' pages with the server.
+The server is a fresh interpreter that never opens a store or runs cv2, so it is safe where `fork` from the
+trainer is not. `simvodis-data train` starts it before it imports torch itself, so the two imports overlap
+(this module imports no torch for that reason).
 """
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.forkserver
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:
+    import torch
+
+# what the forkserver imports before it forks the first worker
+PRELOAD = ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"]
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """The context `TripletStream.loader()` starts its workers with: the forkserver preloading PRELOAD, started
+    now if it is not running yet (call it first thing to overlap its imports with the caller's); spawn where the
+    platform has no forkserver."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs
+    multiprocessing.forkserver.ensure_running()
+    return ctx
 
 
 class EpochHandshake:
     """(epoch, start) in a shared-memory tensor: it travels to spawned and forked workers as the same pages."""
 
     def __init__(self) -> None:
+        import torch
+
         self._t = torch.zeros(2, dtype=torch.int64).share_memory_()
 
     def publish(self, epoch: int, start: int) -> None:
