@@ -4,7 +4,7 @@
 
 DIR holds benchmarks/peers.py's mix (made there if absent: 320 rendered 640x192 triplets). Part 1 runs a worker's
 work in this process, one stage at a time, over the epoch's rows in batches (augmentation on), with
-time.perf_counter around each stage: the ranged read, the CRC32C, the zstd decode, the copy into the frame
+time.perf_counter around each stage: the ranged read, the CRC32C, the decode (the mix codec), the copy into the frame
 buffer, the augmentation, the sample dict, the collation into a fresh shared-memory batch (its allocation, then
 the stack that first-touches it; and the same stack into a batch buffer already touched, for the difference),
 and the pickling a worker's queue does (ForkingPickler: each tensor's storage is shared by file descriptor).
@@ -73,7 +73,7 @@ def worker_stages(mix: Path, batch: int, epochs: int) -> dict[str, float]:
                 ok = shards.crc(view[:-4]) == data[-4:]
                 t = add("CRC32C", t)
                 raw = lay.compressor.decode(view[:-4])
-                t = add("zstd decode", t)
+                t = add("decode (the mix codec: Blosc zstd-1, bitshuffle)", t)
                 out = np.empty(lay.chunk_shape, lay.dtype)
                 out.reshape(-1)[:] = np.frombuffer(raw, np.uint8)
                 t = add("copy into frame buffer", t)
