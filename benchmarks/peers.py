@@ -177,7 +177,7 @@ def build(name: str, work: Path, mix: Path, workers: int, batch: int):
         ds = TripletStream(mix, shuffle=True, seed=0, augment=True, batch_size=batch)
         kw = {}
         if name == "ours-fresh-spawn":
-            kw = {"persistent_workers": False}
+            kw = {"persistent_workers": False, "multiprocessing_context": "spawn"}
         elif name == "ours-forkserver-preload":
             kw = {"persistent_workers": False, "multiprocessing_context": stream_workers.forkserver_context(
                 ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"])}
@@ -472,6 +472,10 @@ def main(argv=None) -> int:
     p.add_argument("--rank-child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
+        if args.child == "ours":  # as docs/STREAM.md advises: the workers' forkserver imports while this process does
+            from simvodis_data.pipeline.stream import workers
+
+            workers.worker_context()
         rank_child(args) if args.rank_child else child(args)
         return 0
     if args.codecs_only:
