@@ -150,9 +150,10 @@ class TripletStream(IterableDataset):
         self._handshake.publish(self.epoch, self.start)
 
     def loader(self, num_workers: int = 0, **kwargs) -> torch.utils.data.DataLoader:
-        """A DataLoader with this stream's batch size (which resuming relies on) and spawned workers that live
-        across epochs, forked from a forkserver that preloads torch and the stream (workers.worker_context). Called again with the same arguments it returns the same DataLoader, so a trainer that
-        asks for a loader every epoch reuses the running workers; `close()` stops them."""
+        """A DataLoader with this stream's batch size (which resuming relies on) and workers that live across
+        epochs, forked from a forkserver that preloads torch and the stream (workers.worker_context), their batches
+        in shared buffers (pool.py). Called again with the same arguments it returns the same DataLoader, so a
+        trainer that asks for a loader every epoch reuses the running workers; `close()` stops them."""
         if num_workers:
             kwargs.setdefault("multiprocessing_context", stream_workers.worker_context())
             kwargs.setdefault("persistent_workers", True)
