@@ -472,10 +472,10 @@ def main(argv=None) -> int:
     p.add_argument("--rank-child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        if args.child == "ours":  # as docs/STREAM.md advises: the workers' forkserver imports while this process does
+        if args.child == "ours":  # as `simvodis-data train` does: the workers' server a fork of this process
             from simvodis_data.pipeline.stream import workers
 
-            workers.worker_context()
+            workers.worker_context(fork_here=True)
         rank_child(args) if args.rank_child else child(args)
         return 0
     if args.codecs_only:

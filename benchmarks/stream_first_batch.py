@@ -7,9 +7,10 @@ multiprocessing context and takes one batch (batch 8, shuffle and augmentation o
 parent's Popen, so interpreter start and imports count, as they do for a user. The child reports when its
 imports, the stream and the first batch were done; the whole command's wall time (worker shutdown and
 interpreter exit included) is measured too. Contexts run alternating, /proc/loadavg recorded at each run.
-  early       the loader's default (workers.worker_context: a forkserver that preloads torch, cv2, zarr and the
-              stream), started as the child's first statement, before it imports the stream, so that the
-              server's imports overlap the child's own (what `simvodis-data train` does)
+  forked      workers.worker_context(fork_here=True) as the child's first statement: the server is a fork of
+              the child after it imported torch, cv2, zarr and the stream (what `simvodis-data train` does)
+  early       workers.worker_context() as the child's first statement: a fresh interpreter preloading those
+              modules, whose imports overlap the child's own
   default     the same server, started at loader() (a script that does not call worker_context first)
   spawn       fresh interpreters: each worker imports torch, the stream, cv2 itself (the default until 2026-12-18)
   forkserver  benchmarks' own forkserver_context preloading the same modules, started at loader()
@@ -33,9 +34,9 @@ sys.path.insert(0, str(ROOT))
 CHILD = """
 import json, sys, time
 PRELOAD = ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"]
-if sys.argv[2] == "early":  # before this process imports anything heavy, as `simvodis-data train` does
+if sys.argv[2] in ("early", "forked"):  # first thing, as `simvodis-data train` does
     from simvodis_data.pipeline.stream import workers
-    workers.worker_context()
+    workers.worker_context(fork_here=sys.argv[2] == "forked")
 from simvodis_data.pipeline.stream.loader import TripletStream
 t_import = time.time()
 ds = TripletStream(sys.argv[1], shuffle=True, seed=0, augment=True, batch_size=8)
@@ -44,7 +45,7 @@ context = sys.argv[2]
 if context == "forkserver":
     from simvodis_data.pipeline.stream import workers
     context = workers.forkserver_context(PRELOAD)
-kw = {} if context in ("default", "early") else {"multiprocessing_context": context}
+kw = {} if context in ("default", "early", "forked") else {"multiprocessing_context": context}
 batch = next(iter(ds.loader(num_workers=2, **kw)))
 t_first = time.time()
 assert batch["frames"].shape[0] == 8
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=None, help="folder holding (or to hold) the mix, as benchmarks/peers.py's --work")
     p.add_argument("--triplets", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--contexts", default="early,default,spawn,fork")
+    p.add_argument("--contexts", default="forked,early,default,spawn,fork")
     args = p.parse_args(argv)
     work = Path(args.work or tempfile.mkdtemp(prefix="first-batch-"))
     mix = work / "mix"

@@ -213,3 +213,48 @@ def test_a_held_batch_is_never_overwritten(mix):
         assert pool.fallbacks == before  # the three buffers came back
     finally:
         ds.close()
+
+
+FORKED_SERVER = """
+import json, os, signal, sys, threading
+import multiprocessing.forkserver as forkserver
+
+def report(queue):
+    handler = signal.getsignal(signal.SIGTERM)
+    queue.put({"ppid": os.getppid(), "sigterm_default": handler == signal.SIG_DFL})
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, lambda *a: None)  # a trainer's own handler, which no worker may run
+    if sys.argv[1] == "thread":
+        threading.Thread(target=threading.Event().wait, daemon=True).start()
+    from simvodis_data.pipeline.stream import workers
+    ctx = workers.worker_context(fork_here=True)
+    server = forkserver._forkserver._forkserver_pid
+    queue = ctx.SimpleQueue()
+    p = ctx.Process(target=report, args=(queue,))
+    p.start()
+    got = queue.get()
+    p.join()
+    cmdline = open(f"/proc/{server}/cmdline", "rb").read().split(b"\\0")
+    print(json.dumps({"server": server, "server_cmdline": [c.decode() for c in cmdline if c], **got}))
+"""
+
+
+@pytest.mark.slow  # a fresh interpreter importing torch
+@pytest.mark.parametrize("case", ["alone", "thread"])
+def test_the_workers_server_is_a_fork_of_the_trainer_only_when_safe(case, tmp_path):
+    """worker_context(fork_here=True): the server is a fork of the calling process (so torch's memory is shared,
+    not imported again), its workers are its children and never run the trainer's Python signal handlers;
+    with another thread running it is a fresh interpreter instead."""
+    import json
+    import subprocess
+    import sys
+
+    script = tmp_path / "server.py"
+    script.write_text(FORKED_SERVER)
+    out = subprocess.run([sys.executable, str(script), case], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["ppid"] == got["server"] and got["sigterm_default"]
+    forked = got["server_cmdline"] == [sys.executable, str(script), case]
+    assert forked == (case == "alone"), got["server_cmdline"]

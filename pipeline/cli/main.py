@@ -220,7 +220,8 @@ def train(
     if resume is not None or workers:
         from ..stream import workers as stream_workers
 
-        stream_workers.worker_context()  # the workers' forkserver imports torch while this process does
+        # the workers' server, forked before this process opens a store or runs cv2: it shares torch's memory
+        stream_workers.worker_context(fork_here=True)
     import dataclasses
 
     from ...model.official import network_fields  # the network --init or the weights name

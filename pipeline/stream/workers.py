@@ -7,16 +7,24 @@ message (sent on each new `iter(loader)`, after the trainer's calls) orders the 
 the epoch the trainer set, from the position the trainer loaded, and keeps its open store, its imports and its
 K cache.
 
-The workers are forked from a forkserver that has imported torch, cv2, zarr and the stream once
-(`worker_context`): a worker starts without importing anything, and shares those modules' pages with the server.
-The server is a fresh interpreter that never opens a store or runs cv2, so it is safe where `fork` from the
-trainer is not. `simvodis-data train` starts it before it imports torch itself, so the two imports overlap
-(this module imports no torch for that reason).
+The workers are forked from a forkserver (`worker_context`): a worker starts without importing anything and
+shares the server's pages. Where the caller can promise that nothing it did so far must not reach a worker (one
+thread, no store opened, no cv2 call: `simvodis-data train` right after its imports), the server is a fork of
+the caller itself, so torch's memory is shared with the trainer as with the DataLoader's own fork, and nothing is
+imported twice; otherwise it is a fresh interpreter that imports torch, cv2, zarr and the stream once, never
+opens a store and never runs cv2, so it is safe where `fork` from the trainer is not (this module imports no
+torch, so that the caller can start such a server before its own imports and overlap the two).
 """
 from __future__ import annotations
 
+import importlib
 import multiprocessing
 import multiprocessing.forkserver
+import os
+import signal
+import socket
+import sys
+import threading
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -26,16 +34,74 @@ if TYPE_CHECKING:
 PRELOAD = ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"]
 
 
-def worker_context() -> multiprocessing.context.BaseContext:
-    """The context `TripletStream.loader()` starts its workers with: the forkserver preloading PRELOAD, started
-    now if it is not running yet (call it first thing to overlap its imports with the caller's); spawn where the
-    platform has no forkserver."""
+def worker_context(fork_here: bool = False) -> multiprocessing.context.BaseContext:
+    """The context `TripletStream.loader()` starts its workers with: multiprocessing's forkserver, started now if it
+    is not running yet; spawn where the platform has none.
+
+    fork_here: the server is a fork of this process (its modules and their memory shared with the workers),
+    which the caller may ask for only while nothing it did must reach a worker: no store opened, no cv2 call, no
+    event loop or pool started. It is refused (a fresh interpreter preloading PRELOAD instead) when another
+    Python thread runs or this Python's forkserver is not the one `_fork_server` knows."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
+    if fork_here and _fork_server():
+        return ctx
     ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs
     multiprocessing.forkserver.ensure_running()
     return ctx
+
+
+def _fork_server() -> bool:
+    """Start multiprocessing's forkserver as a fork of this process; False where it cannot be done safely.
+
+    CPython starts its forkserver by executing a fresh interpreter and has no option to fork it instead, so this
+    sets up the same listener and "alive" pipe as `ForkServer.ensure_running` (CPython 3.11-3.12, whose layout is
+    checked here) and runs the server's own loop (`forkserver.main`) in the forked child."""
+    from multiprocessing import connection, forkserver, resource_tracker
+
+    server = getattr(forkserver, "_forkserver", None)
+    known = sys.version_info[:2] in ((3, 11), (3, 12)) and all(
+        hasattr(server, a) for a in ("_lock", "_forkserver_pid", "_forkserver_address", "_forkserver_alive_fd"))
+    if not known:
+        return False
+    for name in PRELOAD:  # what the workers use, imported once, here, for both sides of the fork
+        importlib.import_module(name)
+    if threading.active_count() != 1:
+        return False
+    with server._lock:
+        if server._forkserver_pid is not None:
+            return False  # one runs already: keep it
+        resource_tracker.ensure_running()  # before the fork, so that the workers share the caller's tracker
+        address = connection.arbitrary_address("AF_UNIX")
+        with socket.socket(socket.AF_UNIX) as listener:
+            listener.bind(address)
+            os.chmod(address, 0o600)
+            listener.listen()
+            alive_r, alive_w = os.pipe()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:
+                _serve(listener.fileno(), alive_r, alive_w)
+            os.close(alive_r)
+        server._forkserver_address, server._forkserver_alive_fd, server._forkserver_pid = address, alive_w, pid
+    return True
+
+
+def _serve(listener_fd: int, alive_r: int, alive_w: int) -> None:
+    """The forked server's life: the caller's Python signal handlers off (a worker must not run the trainer's
+    SIGTERM handler), the forkserver loop until the caller is gone, then out without the caller's atexit work."""
+    from multiprocessing import forkserver
+
+    try:
+        os.close(alive_w)
+        for sig in signal.valid_signals():
+            if callable(signal.getsignal(sig)) and sig != signal.SIGINT:
+                signal.signal(sig, signal.SIG_DFL)
+        forkserver.main(listener_fd, alive_r, [])
+    finally:
+        os._exit(0)
 
 
 class EpochHandshake:
