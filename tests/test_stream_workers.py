@@ -258,3 +258,42 @@ def test_the_workers_server_is_a_fork_of_the_trainer_only_when_safe(case, tmp_pa
     assert got["ppid"] == got["server"] and got["sigterm_default"]
     forked = got["server_cmdline"] == [sys.executable, str(script), case]
     assert forked == (case == "alone"), got["server_cmdline"]
+
+
+def _message(pool, value: int) -> tuple[dict, object]:
+    """A worker's message for a batch of 2 whose frames are all `value`, and the buffer it filled."""
+    import numpy as np
+
+    slot, buffer = pool.claim(0, int(pool.iteration))
+    buffer.fill_(value)
+    K = np.repeat(np.eye(3, dtype=np.float32)[None], 2, 0)
+    return {"worker": 0, "slot": slot, "n": 2, "frames": None, "K": K, "inv_K": K.copy(),
+            "index": np.arange(2), "pad": np.zeros(2, bool)}, buffer
+
+
+def test_a_pinned_batch_is_a_copy_and_its_buffer_free_at_once(monkeypatch):
+    """Under pin_memory the trainer gets a pinned copy, so CUDA's non-blocking copies read memory no worker
+    reuses; the buffer is free at once. Unpinned, the buffer stays the trainer's until nothing uses it."""
+    import torch
+
+    from simvodis_data.pipeline.stream import pool as batch_pool
+
+    # no accelerator on this machine, so pin_memory() cannot run: a copy into new memory stands for it
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self, *a, **k: self.clone())
+    pool = batch_pool.BatchPool(1, 2, 2, (8, 4))
+    message, buffer = _message(pool, 7)
+    pinned = pool.batch(message, pin=True)
+    assert int(pool.state[0, message["slot"]]) == batch_pool.FREE
+    buffer.fill_(0)  # a worker refills the freed buffer
+    assert bool((pinned["frames"] == 7).all())
+
+    message, buffer = _message(pool, 5)
+    held = pool.batch(message, pin=False)
+    assert held["frames"].untyped_storage().data_ptr() == buffer.untyped_storage().data_ptr()  # a view, no copy
+    view = held["frames"][0]
+    del held
+    pool.release()
+    assert int(pool.state[0, message["slot"]]) == batch_pool.HANDED  # a view of it is still alive
+    del view
+    pool.release()
+    assert int(pool.state[0, message["slot"]]) == batch_pool.FREE
