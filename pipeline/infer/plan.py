@@ -57,7 +57,7 @@ def plan(source: str | Path, out: str | Path, options: InferOptions,
     """Check everything that can be checked without the network; a UsageError or InputError names what is wrong.
     `warn` gets one line when an explicit --size differs from the size the run trained on."""
     warn = warn or (lambda line: print(line, file=sys.stderr))
-    check_options(options)
+    check_infer_options(options)
     out = local_folder(out, "infer")
     refuse_existing(out, options.overwrite)
     rerun = None if options.rerun is None else Path(options.rerun).expanduser()
@@ -132,7 +132,7 @@ def checkpoint_path(run: str | Path | None, checkpoint: str | Path | None) -> No
                                      "trained a step?)")
 
 
-def check_options(options: InferOptions) -> None:
+def check_infer_options(options: InferOptions) -> None:
     if options.batch_size < 1:
         raise UsageError(f"--batch-size must be 1 or more, got {options.batch_size}")
     if not 0.0 <= options.score <= 1.0:

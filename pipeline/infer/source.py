@@ -78,10 +78,10 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
 
 def _recording(kind: str, path: Path, size: tuple[int, int], fit: str, options: dict) -> Source:
     """A video or image folder through its adapter, as `ingest video|folder` reads it."""
-    from ..ingest.options import IngestOptions, check_options  # ingest's option check: the same messages
+    from ..ingest.options import check_adapter_options  # ingest's check: the same messages
 
     adapter = adapters.get(kind)
-    check_options(adapter, IngestOptions(extra=options))
+    check_adapter_options(adapter, options)
     found = adapter.discover([path], options)
     if len(found) != 1:
         raise InputError(path, f"holds {len(found)} image folders ({', '.join(s.name for s in found[:4])}"

@@ -12,7 +12,7 @@ from .. import lazy
 
 # `from simvodis_data.pipeline.ingest import ingest` (README) keeps working; loaded on first use so that
 # importing one of the rooms above does not import the whole stage.
-_WHERE = {"ingest": "run", "dataset_dir": "run", "IngestOptions": "options", "check_options": "options"}
+_WHERE = {"ingest": "run", "dataset_dir": "run", "IngestOptions": "options", "check_ingest_options": "options"}
 __all__ = sorted(_WHERE)
 
 __getattr__ = lazy.names_from(__name__, _WHERE)

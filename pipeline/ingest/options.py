@@ -28,14 +28,20 @@ class IngestOptions:
     extra: dict = field(default_factory=dict)  # adapter-specific options by name
 
 
-def check_options(adapter, options: IngestOptions) -> None:
-    """The common options and the adapter's own, checked before any file is read (infer takes the same)."""
+def check_adapter_options(adapter, extra: dict) -> None:
+    """The adapter's own options (`extra`: name -> value; unset ones are None, False or ()): none it does not
+    take. Ingest and infer (videos, image folders) check them the same way, with the same messages."""
     allowed = {o.name for o in adapter.OPTIONS}
-    unknown = [k for k, v in options.extra.items() if v not in (None, False, ()) and k not in allowed]
+    unknown = [k for k, v in extra.items() if v not in (None, False, ()) and k not in allowed]
     if unknown:
         flag = lambda name: "--" + name.replace("_", "-")
         raise UsageError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
                          f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
+
+
+def check_ingest_options(adapter, options: IngestOptions) -> None:
+    """The common options and the adapter's own, checked before any file is read."""
+    check_adapter_options(adapter, options.extra)
     if options.split not in FRAME_SPLITS:
         raise UsageError(f"--split must be one of {', '.join(FRAME_SPLITS)}")
     if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:

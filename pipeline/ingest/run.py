@@ -37,7 +37,7 @@ from ..storage.location import is_name
 from ..storage.location import Folder
 from .triplets import select_triplets, static_mask
 from ...core.errors import UsageError
-from .options import IngestOptions, check_options, check_dt
+from .options import IngestOptions, check_dt, check_ingest_options
 from .write import Pending, normalizer, thumbs_dir, write_sequences
 from .target import StoreExistsError, prepare_target, sync_store_root, tidy  # noqa: F401 (StoreExistsError: API)
 
@@ -53,7 +53,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     `storage_options`); returns the ingest.json content."""
     options = options or IngestOptions()
     adapter = adapters.get(dataset)
-    check_options(adapter, options)
+    check_ingest_options(adapter, options)
     if not is_name(dataset):
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
