@@ -49,14 +49,17 @@ GOALS = {"abs_rel_vs_constant": 0.4, "abs_rel_vs_untrained": 0.5, "a1_above_cons
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, required=True, help="folder that keeps everything; learn.json is written last")
+    p.add_argument("--out", type=Path, help="folder that keeps everything; learn.json is written last")
     p.add_argument("--device", default="cpu", help="cpu (resnet18) or cuda (the paper's R50 at 640x192)")
     p.add_argument("--size", default=None, help="WIDTHxHEIGHT the stores are ingested at (cpu 128x40, cuda 640x192)")
     p.add_argument("--seed", type=int, default=0, help="training seed: initialisation, stream order, augmentation")
     p.add_argument("--scene-seed", type=int, default=0, help="seed of the rendered scenes (the same for every --seed)")
-    p.add_argument("--scenes", choices=("painted", "waves"), default="painted",
+    p.add_argument("--scenes", choices=("painted", "waves", "corridors"), default="painted",
                    help="painted: lit surfaces in their own colours, the waves modulating them (the default); waves: "
-                        "the waves about grey alone on every surface (rounds 1-2)")
+                        "the waves about grey alone on every surface (rounds 1-2); corridors: checkered corridors "
+                        "(`corridor_scene`, one per --rooms) and painted streets, held out a corridor of a new seed")
+    p.add_argument("--recipe", action="store_true",
+                   help="print the training recipe as one line of `simvodis-data train` options (no --mix, --out) and exit")
     p.add_argument("--rooms", type=int, default=3, help="training rooms (TUM layout, 10 Hz)")
     p.add_argument("--streets", type=int, default=1, help="training streets (KITTI odometry layout, 10 Hz)")
     p.add_argument("--frames", type=int, default=120, help="frames of each training scene")
@@ -113,10 +116,9 @@ class Commands:
         print(f"  {time.perf_counter() - started:6.1f} s  simvodis-data {' '.join(argv[:2])} ...", flush=True)
 
 
-def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str, painted: bool) -> str:
+def _render_room(root: str, frames: int, seed: int, freiburg: int, name: str, layout: str) -> str:
     from simvodis_data.pipeline.fixtures.tum import write_tum
 
-    layout = "painted" if painted else "cluttered"
     return str(write_tum(root, frames=frames, freiburg=freiburg, name=name, seed=seed, layout=layout, fps=10.0))
 
 
@@ -130,11 +132,12 @@ def _render_street(root: str, sequence: str, frames: int, seed: int, painted: bo
 
 def render(args: argparse.Namespace, raw: Path) -> tuple[list[str], str, str | None]:
     """Training rooms, the held-out room and the street, rendered in two processes."""
-    s, painted = args.scene_seed * 1000, args.scenes == "painted"
+    s, painted = args.scene_seed * 1000, args.scenes != "waves"
+    layout = {"painted": "painted", "waves": "cluttered", "corridors": "corridor"}[args.scenes]
     with ProcessPoolExecutor(2) as pool:
-        rooms = [pool.submit(_render_room, str(raw / "train"), args.frames, s + i + 1, 1 + i % 3, f"room{i}", painted)
+        rooms = [pool.submit(_render_room, str(raw / "train"), args.frames, s + i + 1, 1 + i % 3, f"room{i}", layout)
                  for i in range(args.rooms)]
-        held = pool.submit(_render_room, str(raw / "test"), args.held_out_frames, s + 500, 3, "heldout", painted)
+        held = pool.submit(_render_room, str(raw / "test"), args.held_out_frames, s + 500, 3, "heldout", layout)
         # KITTI odometry sequences 01, 02, 03, 06, 08 are no test scene (00, 04, 05, 07 are Eigen test drives)
         streets = [pool.submit(_render_street, str(raw / f"street{j}"), ("01", "02", "03", "06", "08")[j],
                                args.frames, s + 700 + j, painted) for j in range(args.streets)]
@@ -199,14 +202,19 @@ def schedule(steps: int, points: int) -> list[int]:
     return sorted({max(1, round(steps * (i + 1) / points)) for i in range(points)})
 
 
+def recipe(args: argparse.Namespace) -> list[str]:
+    """The training recipe as `simvodis-data train` options, without --mix, --out and the run's length."""
+    return [str(a) for a in (*network_args(args), "--batch-size", args.batch_size, "--lr", args.lr, "--lr-step",
+                             args.lr_step, "--lr-gamma", args.lr_gamma, "--max-depth", args.max_depth, "--seed",
+                             args.seed, "--workers", args.workers, *args.train_args.split())]
+
+
 def train_and_score(args, run: Commands, out: Path) -> tuple[list[dict], Path]:
     from simvodis_data.core.run_folder import last_checkpoint
 
     run_dir, kept = out / "run", out / "run" / "curve"
-    run("train", "--mix", out / "mix", "--out", run_dir, *network_args(args), "--batch-size", args.batch_size,
-        "--lr", args.lr, "--lr-step", args.lr_step, "--lr-gamma", args.lr_gamma, "--max-depth", args.max_depth,
-        "--epochs", 100000, "--max-steps", 0, "--seed", args.seed, "--workers", args.workers,
-        "--log-every", 10, "--quiet", *args.train_args.split())
+    run("train", "--mix", out / "mix", "--out", run_dir, *recipe(args), "--epochs", 100000, "--max-steps", 0,
+        "--log-every", 10, "--quiet")
     kept.mkdir(parents=True, exist_ok=True)
     curve = []
     for step in [0, *schedule(args.steps, args.curve)]:
@@ -308,6 +316,11 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     gpu = args.device.startswith("cuda")
     args.size = args.size or ("640x192" if gpu else "128x40")
+    if args.recipe:
+        print(" ".join(recipe(args)))
+        return 0
+    if args.out is None:
+        sys.exit("learn.py: give --out DIR (or --recipe)")
     out = args.out.expanduser().resolve()
     if (out / "learn.json").exists():
         sys.exit(f"{out} holds a finished run (learn.json); give another --out")

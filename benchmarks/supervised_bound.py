@@ -23,7 +23,7 @@ import zarr
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from simvodis_data.model.network import ModelConfig, SimVODIS  # noqa: E402
+from simvodis_data.model.network import ModelConfig, SimVODIS, set_bn_momentum  # noqa: E402
 from simvodis_data.pipeline.evaluate import metrics, splits  # noqa: E402
 from simvodis_data.pipeline.storage import checked  # noqa: E402
 from simvodis_data.pipeline.storage.store import read_depth  # noqa: E402
@@ -37,6 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--every", type=int, default=200, help="score every N steps")
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--bn-momentum", type=float, default=0.1, help="as train --bn-momentum (0.01: the runs of round 3)")
     p.add_argument("--lr-step-at", type=int, default=355, help="step where the rate drops x0.1 (learn.py's 3 epochs)")
     p.add_argument("--max-depth", type=float, default=10.0)
     p.add_argument("--seed", type=int, default=0)
@@ -80,6 +81,7 @@ def main(argv=None) -> int:
     test_rgb, test_depth = load_frames(f"{a.data}/test_data/tum/store.zarr")
     model = SimVODIS(ModelConfig(backbone="resnet18", pretrained=False, finetune_encoder=True, encoder_norm="batch",
                                  pose_level="p3", pose_kernels=(3, 3, 3, 3), max_depth=a.max_depth))
+    set_bn_momentum(model, a.bn_momentum)  # as the trainer does (train --bn-momentum)
     opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=a.lr)
 
     def predict(images: np.ndarray) -> torch.Tensor:

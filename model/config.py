@@ -50,6 +50,9 @@ class TrainConfig:
     no_min_reprojection: bool = False
     no_ssim: bool = False
     smoothness_weight: float = 1e-3
+    # training only: how fast the trainable BatchNorms' running statistics follow the weights. The official
+    # decoder's 0.01 leaves them ~100 steps behind, which a short run evaluates on (benchmarks/RESULTS.md, Learning)
+    bn_momentum: float = 0.1
 
     def model_config(self) -> ModelConfig:
         return ModelConfig(backbone=self.backbone, pretrained=self.pretrained,

@@ -165,9 +165,19 @@ class _Pad(nn.Module):
 
 
 def _conv_block(cin: int, cout: int) -> nn.Sequential:
-    # BatchNorm as the official decoder has it (eps 1e-3, momentum 0.01), not PyTorch's defaults.
+    # BatchNorm as the official decoder has it (eps 1e-3, momentum 0.01), not PyTorch's defaults. eps is part of
+    # what the network computes; the momentum only of how training moves the running statistics, which the
+    # trainer sets (TrainConfig.bn_momentum, `set_bn_momentum`).
     return nn.Sequential(_Pad(), nn.Conv2d(cin, cout, 3), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
                          nn.ELU(inplace=True))
+
+
+def set_bn_momentum(model: nn.Module, momentum: float) -> int:
+    """Give every trainable BatchNorm of `model` this running-statistics momentum; returns how many it changed."""
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.momentum = momentum
+    return len(norms)
 
 
 def _disp_head(cin: int) -> nn.Sequential:

@@ -60,7 +60,7 @@ from . import records
 from .checkpoint import load_init, newest_loadable
 from .config import TrainConfig  # noqa: F401 (documented here: model.train.TrainConfig)
 from .losses import LossConfig, compute_losses
-from .network import ModelConfig, SimVODIS
+from .network import ModelConfig, SimVODIS, set_bn_momentum
 from ..core import durable
 from ..core.errors import InputError
 from ..core.run_folder import CHECKPOINTS, LAST
@@ -139,6 +139,7 @@ class _Run:
             self.device = torch.device("cuda", int(local))  # torchrun's per-node GPU index
         torch.manual_seed(cfg.seed)
         self.core = SimVODIS(cfg.model_config()).to(self.device)
+        set_bn_momentum(self.core, cfg.bn_momentum)
         self.model = self.core
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None

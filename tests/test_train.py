@@ -187,3 +187,98 @@ def test_config_switches_reach_model_and_loss():
     assert (defaults.lr, defaults.batch_size, defaults.lr_step, defaults.lr_gamma,
             defaults.epochs) == (2e-5, 4, 15, 0.1, 25)
     assert defaults.pretrained and defaults.maskrcnn_weights == "coco"
+
+
+def _eval_and_train_losses(run_dir, steps: int, **kw) -> tuple[float, float]:
+    """Loss of the batch a short run trained on, with the trained network in eval mode (BatchNorm's running
+    statistics, as eval, infer and validation use it) and in train mode (the batch's own statistics)."""
+    import copy
+
+    from simvodis_data.model.train import loss_for_batch
+
+    batch = _batches(1, batch_size=2)
+    cfg = _config(run_dir, epochs=1, max_steps=steps, log_every=1000, **kw)
+    model = train(cfg, lambda epoch, state: batch * steps)["model"]
+    losses = []
+    with torch.no_grad():
+        for net in (model.eval(), copy.deepcopy(model).train()):  # a copy: train mode moves the statistics
+            loss, _ = loss_for_batch(net, batch[0], cfg.loss_config(), False, torch.Generator().manual_seed(0))
+            losses.append(float(loss["loss"]))
+    return losses[0], losses[1]
+
+
+def test_a_short_run_evaluates_on_statistics_of_its_own_weights(tmp_path):
+    """30 steps at lr 1e-4: the trained network in eval mode gives the loss it gives in train mode (0.96x here).
+    With the official decoder's momentum 0.01 the running statistics are ~100 steps behind, and eval mode's loss
+    is 2.3x train mode's (benchmarks/RESULTS.md, Learning): the guard that short runs evaluate what they trained."""
+    evaluated, trained = _eval_and_train_losses(tmp_path, 30)
+    assert abs(evaluated / trained - 1) <= 0.2, (evaluated, trained)
+
+
+@pytest.mark.slow
+def test_the_statistics_guard_catches_the_official_momentum(tmp_path):
+    evaluated, trained = _eval_and_train_losses(tmp_path, 30, bn_momentum=0.01)
+    assert evaluated / trained >= 1.5, (evaluated, trained)
+
+
+@pytest.fixture(scope="module")
+def small_mix(tum_sequence, tmp_path_factory):
+    """tum_sequence at 64x32 (every 0.1 s a triplet), mixed: 28 triplets."""
+    from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
+    from simvodis_data.pipeline.mix import mix
+    from simvodis_data.pipeline.mix.recipes import load_recipe
+
+    tmp = tmp_path_factory.mktemp("small_mix")
+    ingest("tum", [tum_sequence], tmp / "data", IngestOptions(size=(64, 32), triplet_dt=0.1, split="train"),
+           progress=False)
+    recipe = tmp / "tum.toml"
+    recipe.write_text('name = "tum"\n[[source]]\ndataset = "tum"\n')
+    mix(load_recipe(recipe), tmp / "data", tmp / "mix", seed=0, scheduler="threads", progress=False)
+    return tmp / "mix"
+
+
+def _streamed_samples(mix_dir, epochs: int, batch_size: int) -> dict:
+    """(epoch, row) -> (frames, K) of every sample the stream yields in-process, augmented as for training."""
+    from simvodis_data.pipeline.stream.loader import TripletStream
+
+    stream = TripletStream(mix_dir, shuffle=True, seed=0, augment=True, batch_size=batch_size)
+    out = {}
+    for epoch in range(epochs):
+        stream.set_epoch(epoch)
+        for batch in stream.loader(num_workers=0):
+            for i, row in enumerate(batch["index"].tolist()):
+                out[epoch, row] = (batch["frames"][i].clone(), batch["K"][i].clone())
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [0, 2])
+def test_the_trainer_steps_on_exactly_the_batches_the_stream_yields(small_mix, tmp_path, monkeypatch, workers):
+    """Frames (augmented, flipped), K and rows of every step, with the stream's workers and batch buffers and
+    without, against the stream's own in-process samples; and a batch does not change while its step runs."""
+    from simvodis_data.model import train as train_module
+    from simvodis_data.pipeline.cli.training import train_from_mix
+
+    seen, step = [], train_module._Run.train_step
+
+    def spy(run, batch):
+        before = {k: v.clone() for k, v in batch.items() if torch.is_tensor(v)}
+        out = step(run, batch)
+        assert all(torch.equal(before[k], batch[k]) for k in before), "a batch changed during its step"
+        seen.append((run.epoch, before))
+        return out
+
+    monkeypatch.setattr(train_module._Run, "train_step", spy)
+    cfg = _config(tmp_path / "run", epochs=2, batch_size=4, log_every=1000, val_batches=0)
+    train_from_mix(str(small_mix), cfg, workers=workers)
+    reference = _streamed_samples(small_mix, 2, 4)
+    rows = [(epoch, row) for epoch, batch in seen for row in batch["index"].tolist()]
+    assert sorted(rows) == sorted(reference), "every row of both epochs, once"
+    flipped = 0
+    for epoch, batch in seen:
+        for i, row in enumerate(batch["index"].tolist()):
+            frames, K = reference[epoch, row]
+            assert torch.equal(batch["frames"][i], frames) and torch.equal(batch["K"][i], K), (epoch, row)
+            assert torch.allclose(batch["inv_K"][i], torch.linalg.inv(K), atol=1e-5)
+            flipped += bool(K[0, 2] != reference[1 - epoch, row][1][0, 2])
+    assert flipped > 0  # the flips differ from one epoch to the next: the comparison sees them
