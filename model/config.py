@@ -50,8 +50,12 @@ class TrainConfig:
     no_min_reprojection: bool = False
     no_ssim: bool = False
     smoothness_weight: float = 1e-3
-    # training only: how fast the trainable BatchNorms' running statistics follow the weights. The official
-    # decoder's 0.01 leaves them ~100 steps behind, which a short run evaluates on (benchmarks/RESULTS.md, Learning)
+    # training only (an imported network computes the same): the trainable BatchNorms' running statistics. Before
+    # each checkpoint and validation they are recomputed over this many training batches at the current weights
+    # (0: not; the trainer's caller supplies the batches); between, they follow the weights with this momentum. The
+    # official decoder's 0.01 left a short run evaluating on statistics ~100 steps older than its weights
+    # (benchmarks/RESULTS.md, Learning, round 4).
+    norm_batches: int = 8
     bn_momentum: float = 0.1
 
     def model_config(self) -> ModelConfig:

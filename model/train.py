@@ -5,7 +5,8 @@ Entry point for the CLI::
     train(config: TrainConfig,
           train_batches_factory: Callable[[int, dict | None], Iterable[dict]],
           val_batches_factory: Callable[[], Iterable[dict]] | None = None,
-          stream_state: Callable[[int], dict] | None = None) -> dict
+          stream_state: Callable[[int], dict] | None = None,
+          norm_batches_factory: Callable[[], Iterable[dict]] | None = None) -> dict
 
 * ``train_batches_factory(epoch, resume_state)`` returns the batches of one epoch for this
   process (a DataLoader over TripletStream, or any iterable of batch dicts with ``frames`` uint8
@@ -19,6 +20,13 @@ Entry point for the CLI::
   the trainer resumes mid-epoch by skipping the batches already used, which is exact for any
   deterministic iterable.
 * ``val_batches_factory()`` returns validation batches (same format); optional.
+* ``norm_batches_factory()`` returns training batches (the same ones every call, e.g. a fixed slice of epoch 0)
+  over which every trainable BatchNorm's running statistics are recomputed at the current weights before each
+  checkpoint and each validation (``TrainConfig.norm_batches`` of them: "precise BatchNorm"), so that what is
+  evaluated, saved and inferred uses statistics of its own weights, not an average over the weights of earlier
+  steps (benchmarks/RESULTS.md, Learning, round 4). Without it the statistics are the running average
+  (``bn_momentum``). The same batches every time keep a resumed run's checkpoints and validations bit for bit
+  those of an uninterrupted one.
 
 Checkpoints hold model (without the frozen Mask R-CNN unless finetune_encoder), optimizer,
 scheduler, stream state, step/epoch/position in epoch, config and the loss RNG state, as plain
@@ -127,9 +135,11 @@ def loss_for_batch(model: torch.nn.Module, batch: dict, loss_cfg: LossConfig, am
 class _Run:
     """State of one training run; methods are the steps of train()."""
 
-    def __init__(self, cfg: TrainConfig, stream_state: Optional[Callable[[int], dict]]):
+    def __init__(self, cfg: TrainConfig, stream_state: Optional[Callable[[int], dict]],
+                 norm_factory: Optional[Callable[[], Iterable[dict]]] = None):
         self.cfg = cfg
         self.stream_state = stream_state
+        self.norm_factory = norm_factory
         self.distributed = dist.is_available() and dist.is_initialized()
         self.rank = dist.get_rank() if self.distributed else 0
         self.world = dist.get_world_size() if self.distributed else 1
@@ -191,10 +201,34 @@ class _Run:
         self.whole = True
 
     # -- checkpoints -------------------------------------------------------------------------
+    @torch.no_grad()
+    def refresh_norm_statistics(self) -> None:
+        """Recompute the trainable BatchNorms' running statistics at the current weights, a plain average over
+        the norm factory's batches (train mode for the forward passes, no gradient); nothing without a factory."""
+        norms = [m for m in self.core.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        if self.norm_factory is None or not self.cfg.norm_batches or not norms:
+            return
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # a cumulative average: every batch weighs the same
+        was_training = self.core.training
+        self.core.train()
+        amp = self.cfg.amp and self.device.type == "cuda"
+        try:
+            for batch in itertools.islice(self.norm_factory(), self.cfg.norm_batches):
+                batch, _ = drop_padding(batch)
+                frames = to_device({"frames": batch["frames"]}, self.device)["frames"]
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
+                    self.core(frames, detect=False)
+        finally:
+            set_bn_momentum(self.core, self.cfg.bn_momentum)
+            self.core.train(was_training)
+
     def save(self, name: str = LAST) -> str:
         path = os.path.join(self.ckpt_dir, name)
         if self.rank != 0:
             return path
+        self.refresh_norm_statistics()
         stream = self.stream_state(self.samples_in_epoch) if self.stream_state else None
         cfg = dataclasses.asdict(self.cfg)
         state = {"model": self.model_state(), "optimizer": self.optimizer.state_dict(),
@@ -362,6 +396,7 @@ class _Run:
     @torch.no_grad()
     def validate(self, val_factory: Optional[Callable[[], Iterable[dict]]]) -> list[np.ndarray]:
         """Mean validation loss (logged) and up to val_images (image, disparity) panels."""
+        self.refresh_norm_statistics()
         self.core.eval()
         panels: list[np.ndarray] = []
         sums, count = {"loss": 0.0, "photometric": 0.0}, 0
@@ -445,9 +480,10 @@ def _epochs(run: _Run, factory: BatchesFactory, val_factory) -> None:
 
 def train(config: TrainConfig, train_batches_factory: BatchesFactory,
           val_batches_factory: Optional[Callable[[], Iterable[dict]]] = None,
-          stream_state: Optional[Callable[[int], dict]] = None) -> dict:
+          stream_state: Optional[Callable[[int], dict]] = None,
+          norm_batches_factory: Optional[Callable[[], Iterable[dict]]] = None) -> dict:
     """Train SimVODIS (see the module docstring for the arguments)."""
-    run = _Run(config, stream_state)
+    run = _Run(config, stream_state, norm_batches_factory)
     try:
         with _stop_on_signals(run):
             run.start()

@@ -189,16 +189,19 @@ def test_config_switches_reach_model_and_loss():
     assert defaults.pretrained and defaults.maskrcnn_weights == "coco"
 
 
-def _eval_and_train_losses(run_dir, steps: int, **kw) -> tuple[float, float]:
+def _eval_and_train_losses(run_dir, steps: int, norm: bool = True, **kw) -> tuple[float, float]:
     """Loss of the batch a short run trained on, with the trained network in eval mode (BatchNorm's running
-    statistics, as eval, infer and validation use it) and in train mode (the batch's own statistics)."""
+    statistics, as eval, infer and validation use it) and in train mode (the batch's own statistics). `norm`: the
+    statistics recomputed over that batch before the last checkpoint, as train_from_mix has it; else the
+    running average alone."""
     import copy
 
     from simvodis_data.model.train import loss_for_batch
 
     batch = _batches(1, batch_size=2)
     cfg = _config(run_dir, epochs=1, max_steps=steps, log_every=1000, **kw)
-    model = train(cfg, lambda epoch, state: batch * steps)["model"]
+    model = train(cfg, lambda epoch, state: batch * steps,
+                  norm_batches_factory=(lambda: batch) if norm else None)["model"]
     losses = []
     with torch.no_grad():
         for net in (model.eval(), copy.deepcopy(model).train()):  # a copy: train mode moves the statistics
@@ -208,17 +211,20 @@ def _eval_and_train_losses(run_dir, steps: int, **kw) -> tuple[float, float]:
 
 
 def test_a_short_run_evaluates_on_statistics_of_its_own_weights(tmp_path):
-    """30 steps at lr 1e-4: the trained network in eval mode gives the loss it gives in train mode (0.96x here).
-    With the official decoder's momentum 0.01 the running statistics are ~100 steps behind, and eval mode's loss
-    is 2.3x train mode's (benchmarks/RESULTS.md, Learning): the guard that short runs evaluate what they trained."""
+    """30 steps at lr 1e-4: the trained network in eval mode gives the loss it gives in train mode. With the
+    official decoder's momentum 0.01 and no recomputation the running statistics are ~100 steps behind, and eval
+    mode's loss is 2.3x train mode's (the slow test below; benchmarks/RESULTS.md, Learning, round 4): the guard
+    that a short run evaluates what it trained."""
     evaluated, trained = _eval_and_train_losses(tmp_path, 30)
-    assert abs(evaluated / trained - 1) <= 0.2, (evaluated, trained)
+    assert abs(evaluated / trained - 1) <= 0.05, (evaluated, trained)
 
 
 @pytest.mark.slow
-def test_the_statistics_guard_catches_the_official_momentum(tmp_path):
-    evaluated, trained = _eval_and_train_losses(tmp_path, 30, bn_momentum=0.01)
-    assert evaluated / trained >= 1.5, (evaluated, trained)
+@pytest.mark.parametrize("momentum, caught", [(0.01, True), (0.1, False)])
+def test_the_statistics_guard_catches_stale_statistics(tmp_path, momentum, caught):
+    """The running average alone: the official 0.01 is caught (2.3x), the trainer's 0.1 passes (0.96x)."""
+    evaluated, trained = _eval_and_train_losses(tmp_path, 30, norm=False, bn_momentum=momentum)
+    assert (abs(evaluated / trained - 1) > 0.2) == caught, (evaluated, trained)
 
 
 @pytest.fixture(scope="module")

@@ -209,7 +209,8 @@ def train(
     min_depth: float = typer.Option(0.1, min=1e-3, help="Nearest depth the network can predict (metres, up to scale)."),
     max_depth: float = typer.Option(100.0, min=1e-2, help="Farthest depth the network can predict (metres, up to scale)."),
     smoothness_weight: float = typer.Option(1e-3, min=0.0, help="Weight of the edge-aware disparity smoothness."),
-    bn_momentum: float = typer.Option(0.1, min=1e-4, max=1.0, help="Momentum of the trainable BatchNorms' running statistics (training only: an imported network computes the same; the official decoder's 0.01 leaves a short run's statistics ~100 steps behind its weights)."),
+    norm_batches: int = typer.Option(8, min=0, help="Training batches over which the trainable BatchNorms' running statistics are recomputed at the current weights before each checkpoint and validation (0: not; training only)."),
+    bn_momentum: float = typer.Option(0.1, min=1e-4, max=1.0, help="Momentum of the trainable BatchNorms' running statistics between those recomputations (training only: an imported network computes the same)."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL mixes."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -248,7 +249,8 @@ def train(
                 finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
                 no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim,
                 min_depth=min_depth, max_depth=max_depth,
-                smoothness_weight=smoothness_weight, bn_momentum=bn_momentum, progress=not quiet)
+                smoothness_weight=smoothness_weight, norm_batches=norm_batches, bn_momentum=bn_momentum,
+                progress=not quiet)
             # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
             config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
         result = train_from_mix(mix_path, config, val_path, workers=workers,

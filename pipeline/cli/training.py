@@ -105,17 +105,23 @@ def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, wo
                 stream.load_state_dict(resume_state)
             return stream.loader(num_workers=workers, worker_init_fn=_quiet_worker if workers else None)
 
+        # the same training batches every time (epoch 0's first ones, augmented): the BatchNorms' statistics
+        norm_stream = TripletStream(mix, shuffle=True, seed=config.seed, augment=True, batch_size=config.batch_size,
+                                    rank=0, world_size=1, storage_options=storage_options)
+        norm_stream.set_epoch(0)
         val, val_stream = None, None
         if val_mix:
             val_stream = TripletStream(val_mix, shuffle=False, augment=False, batch_size=config.batch_size,
                                        rank=0, world_size=1, storage_options=storage_options)
             val = lambda: val_stream.loader(num_workers=0)
         try:
-            return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
+            return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n),
+                         norm_batches_factory=lambda: norm_stream.loader(num_workers=0))
         except ShardError as exc:
             raise shard_error(exc, mix) from None
         finally:  # the loader's workers live across epochs: none may outlive the run, ended or failed
             stream.close()
+            norm_stream.close()
             if val_stream is not None:
                 val_stream.close()
     finally:
