@@ -5,9 +5,9 @@ layout: two walks ingested at 128x40 for training, mixed (variant r) and streame
 included) into the trainer (benchmarks/learn.py's recipe, `RECIPE` steps); a third walk, through a corridor of
 another seed, ingested with `--split test` and scored by `eval depth --split tum`, as is the best constant depth
 after median scaling (`eval depth --predictions` of ones). The check: the held-out abs_rel at most 0.6x the
-constant's; the fixed trainer gives far less (benchmarks/RESULTS.md, Learning), so another CPU's kernels cannot
-decide the outcome. A pose used with the wrong sign, or the sources swapped, trains a network that does not
-pass it: the parametrised test runs each.
+constant's, and the predicted translations of the held-out triplets within ~45 degrees of the true ones on average
+(benchmarks/RESULTS.md, Learning, round 4, has the figures). A pose used with the wrong sign, or the sources
+swapped, trains a network that does not pass it: the parametrised test runs each.
 """
 from __future__ import annotations
 
@@ -23,8 +23,10 @@ from conftest import cli
 from simvodis_data.model import losses
 
 SIZE = "128x40"
-RECIPE = dict(steps=150, lr=3e-4, batch_size=4, seed=0)  # the rest: benchmarks/learn.py's CPU network
+RECIPE = dict(steps=200, lr=1e-4, batch_size=4, seed=0)  # the rest: issue 33's resnet18 network
 CHECK = 0.6  # held-out abs_rel / the best constant's
+COSINE = 0.7  # mean cosine of the held-out triplets' predicted and true translations
+STEP = 7  # frames between a held-out triplet's centre and its sources at 20 Hz: ~ the indoor 1/3 s
 
 
 def _walk(root: Path, seed: int, name: str) -> Path:
@@ -62,15 +64,46 @@ def _abs_rel(folder: Path) -> float:
     return json.loads((folder / "metrics.json").read_text())["metrics"]["abs_rel"]
 
 
-def train_and_score(corridors: dict, run: Path) -> float:
-    """Held-out abs_rel of the network the recipe trains, over the best constant's."""
+@torch.no_grad()
+def translation_cosine(checkpoint: Path, test: Path) -> float:
+    """Mean cosine between the predicted and the true translation (T_prev_centre, T_next_centre: centre-camera
+    points into the source camera) of every held-out triplet: a pose with the wrong sign points backwards."""
+    from simvodis_data.model.checkpoint import load_trained
+    from simvodis_data.pipeline.storage import checked
+    from simvodis_data.pipeline.storage.store import open_store
+
+    model = load_trained(checkpoint).model
+    (group,) = [g for _, g in open_store(test / "tum").groups()]
+    n = group["rgb"].shape[0]
+    frames = torch.from_numpy(np.stack([np.asarray(checked.read(group, "rgb", i)) for i in range(n)]))
+    poses = np.asarray(group["pose"][:])
+    feats, _ = model.encode_frames(frames.permute(0, 3, 1, 2).contiguous())
+    level = "0" if model.cfg.pose_level == "p2" else "1"
+    centres = range(STEP, n - STEP)
+    T = model.predict_pose({level: torch.stack([feats[level][[c - STEP, c, c + STEP]] for c in centres])})["T"]
+    cosines = []
+    for i, c in enumerate(centres):
+        for j, src in enumerate((c - STEP, c + STEP)):
+            t_true, t_pred = (np.linalg.inv(poses[src]) @ poses[c])[:3, 3], T[i, j, :3, 3].double().numpy()
+            cosines.append(t_pred @ t_true / (np.linalg.norm(t_pred) * np.linalg.norm(t_true) + 1e-12))
+    return float(np.mean(cosines))
+
+
+def train_and_score(corridors: dict, run: Path) -> tuple[float, float]:
+    """(held-out abs_rel over the best constant's, translation cosine) of the network the recipe trains."""
     _cli("train", "--mix", corridors["mix"], "--out", run, "--backbone", "resnet18", "--no-pretrained",
          "--finetune-encoder", "--pose-level", "p3", "--pose-kernels", "3,3,3,3", "--batch-size",
          RECIPE["batch_size"], "--lr", RECIPE["lr"], "--max-steps", RECIPE["steps"], "--seed", RECIPE["seed"],
          "--workers", 0, "--device", "cpu", "--quiet")
     _cli("eval", "depth", "--run", run, "--data", corridors["test"], "--split", "tum", "--out", run / "eval",
          "--quiet")
-    return _abs_rel(run / "eval") / corridors["constant"]
+    from simvodis_data.core.run_folder import last_checkpoint
+
+    return _abs_rel(run / "eval") / corridors["constant"], translation_cosine(last_checkpoint(run), corridors["test"])
+
+
+def learned(ratio: float, cosine: float) -> bool:
+    return ratio <= CHECK and cosine >= COSINE
 
 
 def pose_sign_flipped(monkeypatch) -> None:
@@ -91,14 +124,15 @@ MUTATIONS = {"pose sign flipped": pose_sign_flipped, "sources swapped": sources_
 
 
 @pytest.mark.slow
-def test_a_short_run_learns_depth_on_a_corridor_it_never_saw(corridors, tmp_path):
-    ratio = train_and_score(corridors, tmp_path / "run")
-    assert ratio <= CHECK, ratio
+def test_a_short_run_learns_depth_and_motion_on_a_corridor_it_never_saw(corridors, tmp_path):
+    ratio, cosine = train_and_score(corridors, tmp_path / "run")
+    assert ratio <= CHECK, (ratio, cosine)  # depth: far better than the best constant
+    assert cosine >= COSINE, (ratio, cosine)  # motion: the translations point the way the camera went
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mutation", MUTATIONS)
 def test_the_learning_check_fails_when_the_geometry_is_wrong(mutation, corridors, tmp_path, monkeypatch):
     MUTATIONS[mutation](monkeypatch)
-    ratio = train_and_score(corridors, tmp_path / "run")
-    assert ratio > CHECK, (mutation, ratio)
+    ratio, cosine = train_and_score(corridors, tmp_path / "run")
+    assert not learned(ratio, cosine), (mutation, ratio, cosine)
