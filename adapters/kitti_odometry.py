@@ -22,7 +22,8 @@ from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSourc
 from .cameras import parse_cameras
 from .files import check_frame_count, input_folders
 from .images import read_rgb
-from .texts import check_increasing, check_rotations, number_rows, parse_float, read_split_list, read_table
+from ..core.trajectory import check_rotations
+from .texts import check_increasing, number_rows, parse_float, read_split_list, read_table
 
 NAME = "kitti-odometry"
 VERSION = "2"  # 2: scene facts (test_scene, derived_from)

@@ -7,7 +7,6 @@ import contextlib
 import hashlib
 import math
 import os
-import sys
 import threading
 from array import array
 from pathlib import Path
@@ -19,7 +18,6 @@ from ..core.errors import InputError
 from .files import read_bytes
 
 MAX_TEXT_BYTES = 32 << 20  # a listing, pose or calibration text file (the longest real one is ~2 MB)
-ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a pose file's 3x3 part: TUM's quaternion norms have the same
 _READ_TEXTS: list[dict[str, str]] = []  # the open `recording_texts` blocks (any thread's reads count)
 _READ_LOCK = threading.Lock()
 _SHIPPED = Path(__file__).resolve().parents[1] / "manifests"  # lists the project ships: versioned with the adapters
@@ -118,31 +116,6 @@ def parse_float(path: str | os.PathLike, line: int, text: str) -> float:
     return value
 
 
-def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None:
-    """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
-    where = f"{path}:{line}" if line is not None else str(path)
-    print(f"warning: {where}: {message}", file=sys.stderr)
-
-
-def latest_per_stamp(path: str | os.PathLike, lines, stamps) -> np.ndarray:
-    """Which rows to keep, in time order, reading a timestamped file as the TUM tools do (associate.py puts the
-    rows in a dict by timestamp, then sorts): of rows sharing a timestamp the later one wins, and an unsorted file
-    is sorted. Repeats are reported in one warning line (their count, the first repeating line); not an error:
-    the benchmark's own fr2/desk groundtruth.txt repeats a stamp."""
-    stamps = np.asarray(stamps, np.float64)
-    _, last = np.unique(stamps[::-1], return_index=True)  # unique sorts: `keep` is in time order
-    keep = len(stamps) - 1 - last
-    if len(keep) < len(stamps):
-        repeats = np.ones(len(stamps), bool)
-        repeats[np.unique(stamps, return_index=True)[1]] = False
-        first = int(np.flatnonzero(repeats)[0])
-        count = len(stamps) - len(keep)
-        warn(path, f"{count} line{'s' if count > 1 else ''} repeat{'' if count > 1 else 's'} an earlier timestamp "
-                   f"(first {stamps[first]:.6f}): the later line of each is kept, as the TUM tools read them",
-             line=int(lines[first]))
-    return keep
-
-
 def check_increasing(path: str | os.PathLike, lines, stamps) -> None:
     """Timestamps must be strictly increasing; the error names the first offending line."""
     stamps = np.asarray(stamps, np.float64)
@@ -151,19 +124,6 @@ def check_increasing(path: str | os.PathLike, lines, stamps) -> None:
         i = int(bad[0]) + 1
         what = "repeats the previous timestamp" if stamps[i] == stamps[i - 1] else "timestamps out of order"
         raise InputError(path, f"{what} ({stamps[i]:.6f} after {stamps[i - 1]:.6f})", line=int(lines[i]))
-
-
-def check_rotations(path: str | Path, lines, R: np.ndarray) -> None:
-    """Each (3, 3) of R (N, 3, 3) must be a rotation: max |R^T R - I| within ROTATION_TOLERANCE (KITTI's
-    files carry 7 to 9 digits) and det R > 0, the rule TUM quaternions follow; the error names the first line that is not."""
-    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test, as they must
-        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        det = np.linalg.det(R)
-    bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | ~(det > 0))
-    if len(bad):
-        k = int(bad[0])
-        raise InputError(path, f"the 3x3 part is not a rotation (max |R^T R - I| = {error[k]:.3g}, det R = "
-                               f"{det[k]:.3g})", line=int(lines[k]))
 
 
 def nearest(stamps: np.ndarray, queries: np.ndarray, max_dt: float) -> np.ndarray:

@@ -15,7 +15,8 @@ from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSourc
 from .cameras import intrinsics_matrix, parse_intrinsics
 from .files import find_folders, inside
 from .images import read_rgb, read_uint16
-from .texts import latest_per_stamp, nearest, number_rows, parse_float, read_table
+from ..core.trajectory import latest_per_stamp
+from .texts import nearest, number_rows, parse_float, read_table
 
 NAME = "tum"
 VERSION = "1"

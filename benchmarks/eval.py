@@ -143,7 +143,7 @@ def bench_trajectory(poses: int = 4500) -> None:
     from simvodis_data.pipeline.evaluate import trajectory_error as te
     from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
     from simvodis_data.pipeline.fixtures.render import outdoor_path
-    from simvodis_data.pipeline.evaluate.trajectory import write_kitti
+    from simvodis_data.core.trajectory import write_kitti
 
     folder = Path(tempfile.mkdtemp(prefix="bench-traj-"))
     gt = outdoor_path(np.arange(poses) * 0.1)
@@ -188,7 +188,7 @@ def bench_trajectory(poses: int = 4500) -> None:
 def bench_predict(device: torch.device, frames: int = 8, batch: int = 4) -> None:
     from simvodis_data.model.checkpoint import Trained
     from simvodis_data.model.network import SimVODIS
-    from simvodis_data.model.train import TrainConfig
+    from simvodis_data.model.config import TrainConfig
     from simvodis_data.pipeline.evaluate.predict import Predictor
 
     config = TrainConfig(run_dir="bench", backbone="resnet50", pretrained=False)

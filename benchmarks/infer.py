@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT))
 from simvodis_data.core.run_folder import last_checkpoint  # noqa: E402
 from simvodis_data.model.checkpoint import load_trained  # noqa: E402
 from simvodis_data.model.synthetic import plane_batch  # noqa: E402
-from simvodis_data.model.train import TrainConfig, train  # noqa: E402
+from simvodis_data.model.config import TrainConfig  # noqa: E402
+from simvodis_data.model.train import train  # noqa: E402
 from simvodis_data.pipeline.infer.run import FeatureWindow, InferOptions, infer  # noqa: E402
 from simvodis_data.pipeline.infer.source import open_source  # noqa: E402
 from simvodis_data.pipeline.fixtures.video import make_clip, write_video  # noqa: E402

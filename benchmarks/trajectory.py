@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from simvodis_data.pipeline.evaluate import trajectory  # noqa: E402
+from simvodis_data.core import trajectory  # noqa: E402
 from simvodis_data.pipeline.evaluate import kitti_segments as ks  # noqa: E402
 from simvodis_data.pipeline.evaluate import trajectory_error as te  # noqa: E402
 

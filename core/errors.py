@@ -7,6 +7,7 @@ same error without importing another room's code.
 from __future__ import annotations
 
 import os
+import sys
 
 
 class InputError(Exception):
@@ -52,3 +53,9 @@ class UnknownName(UsageError, KeyError):
 
 class MissingExtra(UsageError, ImportError):
     """An optional extra the asked-for feature needs is not installed; the message says how to install it."""
+
+
+def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None:
+    """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
+    where = f"{path}:{line}" if line is not None else str(path)
+    print(f"warning: {where}: {message}", file=sys.stderr)

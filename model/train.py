@@ -58,7 +58,8 @@ from tqdm import tqdm
 
 from . import records
 from .checkpoint import load_init, newest_loadable
-from .config import TrainConfig  # noqa: F401 (documented here: model.train.TrainConfig)
+from .config import TrainConfig
+from .device import pick_device
 from .losses import LossConfig, compute_losses
 from .network import ModelConfig, SimVODIS
 from ..core import durable
@@ -77,12 +78,6 @@ class Stopped(KeyboardInterrupt):
     def __init__(self, signum: int, step: int, checkpoint: str):
         self.signum, self.step, self.checkpoint = signum, step, checkpoint
         super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; saved {checkpoint}")
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

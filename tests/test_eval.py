@@ -24,7 +24,7 @@ from simvodis_data.pipeline.fixtures.nyu import labeled_frames, write_nyu_labele
 from simvodis_data.pipeline.fixtures.render import outdoor_path
 from simvodis_data.pipeline.fixtures.sevenscenes import write_7scenes
 from simvodis_data.pipeline.fixtures.tum import write_tum
-from simvodis_data.pipeline.evaluate.trajectory import steps_from_poses
+from simvodis_data.core.trajectory import steps_from_poses
 
 ZHOU, TEST = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"  # an Eigen-Zhou drive, an Eigen test drive
 KITTI_SIZE, KITTI_FRAMES = (248, 75), 16

@@ -6,7 +6,7 @@ import pytest
 
 from simvodis_data.pipeline.evaluate import metrics
 from simvodis_data.pipeline.evaluate.trajectory_error import compute_ate, snippet_ates, snippet_positions
-from simvodis_data.pipeline.evaluate.trajectory import steps_from_poses
+from simvodis_data.core.trajectory import steps_from_poses
 
 
 def test_median_scaled_hand_case():

@@ -14,7 +14,7 @@ from simvodis_data.pipeline.evaluate import kitti_segments as ks
 from simvodis_data.pipeline.evaluate import trajectory_error as te
 from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, score_sequence
 from simvodis_data.pipeline.fixtures.render import indoor_path, outdoor_path
-from simvodis_data.pipeline.evaluate.trajectory import read_kitti, read_tum, write_kitti, write_tum
+from simvodis_data.core.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
 
 def _sim3(scale: float, seed: int = 0) -> np.ndarray:

@@ -93,7 +93,8 @@ def score(model, truth: dict) -> dict:
 
 def train_and_score(mix_dir: Path, run_dir: Path, steps: int = TRAIN["steps"], **recipe) -> tuple[dict, dict]:
     """(held-out scores of the initialised network, of the trained one): the resnet18 recipe of benchmarks/learn.py."""
-    from simvodis_data.model.train import TrainConfig, train
+    from simvodis_data.model.config import TrainConfig
+    from simvodis_data.model.train import train
     from simvodis_data.pipeline.stream.loader import TripletStream
 
     stream = TripletStream(mix_dir, shuffle=True, seed=TRAIN["seed"], augment=True, batch_size=TRAIN["batch"])

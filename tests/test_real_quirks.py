@@ -19,7 +19,7 @@ from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.fixtures.malaga import write_malaga
 from simvodis_data.pipeline.fixtures.render import indoor_path
 from simvodis_data.pipeline.fixtures.scannet import write_scannet
-from simvodis_data.pipeline.evaluate.trajectory import read_kitti, read_tum
+from simvodis_data.core.trajectory import read_kitti, read_tum
 
 
 def _with_repeat(real: Path, out: Path) -> tuple[Path, int, str]:

@@ -9,7 +9,8 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from simvodis_data.model.synthetic import plane_batch
-from simvodis_data.model.train import TrainConfig, train
+from simvodis_data.model.config import TrainConfig
+from simvodis_data.model.train import train
 
 H, W = 32, 64
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from simvodis_data.pipeline.evaluate.trajectory import chain_camera_to_world, steps_from_poses, steps_from_triplets, write_kitti, write_tum
+from simvodis_data.core.trajectory import chain_camera_to_world, steps_from_poses, steps_from_triplets, write_kitti, write_tum
 
 
 def _poses(n: int, seed: int = 0) -> np.ndarray:

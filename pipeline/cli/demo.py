@@ -84,7 +84,7 @@ def stream_demo(mix_dir: Path, echo: Callable[[str], None], batches: int = 3) ->
 
 
 def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None]) -> None:
-    from ...model.train import TrainConfig
+    from ...model.config import TrainConfig
     from .training import train_from_mix
 
     echo(f"[5/7] train {steps} steps (resnet18 backbone, random Mask R-CNN weights, pose branch on P3): they show "
@@ -101,7 +101,7 @@ def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 
     from ..evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
     from ..evaluate.predict import Predictor
     from ..storage.store import open_store
-    from ..evaluate.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
+    from ...core.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory
 
     echo(f"[6/7] eval: depth and trajectory of the run on {frames} generated test frames it never saw")
     seq = write_tum(root / "raw_test", frames=frames, freiburg=1, name="demo_test", seed=1)

@@ -225,7 +225,8 @@ def train(
     import dataclasses
 
     from ...model.official import network_fields  # the network --init or the weights name
-    from ...model.train import Stopped, TrainConfig
+    from ...model.config import TrainConfig
+    from ...model.train import Stopped
     from .training import load_run, train_from_mix
 
     try:

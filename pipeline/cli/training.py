@@ -21,7 +21,7 @@ from ...core.run_folder import run_file
 from ..stream.loader import ShardError, TripletStream
 
 if TYPE_CHECKING:
-    from ...model.train import TrainConfig
+    from ...model.config import TrainConfig
 # model.train is imported where it is used: DataLoader workers import this module for _quiet_worker and
 # need none of the network (1.6 s more at every worker start).
 
@@ -47,7 +47,7 @@ def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, c
 
 def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
     """(mix, val_mix, workers, config) of a run folder; `overrides` that are not None replace config fields."""
-    from ...model.train import TrainConfig
+    from ...model.config import TrainConfig
 
     path = run_file(Path(run).expanduser())
     if not path.is_file():

@@ -1,7 +1,7 @@
 """`simvodis-data eval pose` (KITTI odometry, monodepth2's snippet ATE, plus APE/RPE of whole sequences) and
 `simvodis-data eval trajectory` (evo's APE and RPE between two trajectory files).
 
-Steps are T_{k+1<-k} (pipeline/evaluate/trajectory.py): the network's centre->next pose of the triplet centred at k, and
+Steps are T_{k+1<-k} (core/trajectory.py): the network's centre->next pose of the triplet centred at k, and
 monodepth2's "local pose" inv(inv(G_k) G_{k+1}) of ground-truth camera-to-world poses G.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from ... import manifests
-from . import trajectory
+from ...core import trajectory
 from ..storage import checked
 from ...core import pictures
 from ...core.errors import InputError, UsageError

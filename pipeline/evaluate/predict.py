@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from ...model.checkpoint import Trained, find_checkpoint, load_trained
-from ...model.train import pick_device
+from ...model.device import pick_device
 from ...core.errors import UsageError
 from ...core.resize import resize_rgb
 from ...core.run_folder import run_file, run_of

@@ -23,7 +23,7 @@ from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
 
 from ...core import durable
 from ..storage import shards
-from ..evaluate import trajectory
+from ...core import trajectory
 from .source import Source
 from ...core.pictures import (BAR_WIDTH, TEXT_HEIGHT, colour_bar, colour_map, display_scale, put_text, text_width,
                               top_view, upscale, with_bar)

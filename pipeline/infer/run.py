@@ -3,7 +3,7 @@
 Frames are taken one triplet step apart by time (pipeline/infer/source.py). Each goes through the frozen
 backbone once: depth and detections need only the frame itself, and the pose branch gets its triplets
 (k-1, k, k+1) from a sliding window of the last frames' features. So N frames give N depth maps, N sets of
-detections and N poses, chained from the N-2 triplets' relative poses (pipeline/evaluate/trajectory.py: centre->next of
+detections and N poses, chained from the N-2 triplets' relative poses (core/trajectory.py: centre->next of
 each triplet, the first step from the first triplet's centre->prev, inverted).
 
 Outputs (pipeline/infer/outputs.py, docs/INFER.md) are written to OUT.partial and renamed to OUT when complete:
@@ -26,13 +26,13 @@ from tqdm import tqdm
 
 from ...model.checkpoint import MODEL_FIELDS, find_checkpoint, load_trained
 from ...model.network import SimVODIS
-from ...model.train import pick_device
+from ...model.device import pick_device
 from ...core import durable
 from ..storage import location
 from .outputs import COCO_IDS, SCALE_NOTE, Outputs
 from .plan import TOOL, InferOptions, Plan, plan
 from .source import Source
-from ..evaluate.trajectory import chain_camera_to_world, steps_from_triplets
+from ...core.trajectory import chain_camera_to_world, steps_from_triplets
 from ..ingest.triplets import GAP_TOLERANCE
 from ...core.errors import UsageError
 

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ...adapters.texts import check_rotations, latest_per_stamp
-from ...core.errors import InputError
+from .errors import InputError, warn
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused
 MAX_TRAJECTORY_BYTES = 1 << 30
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a pose file's 3x3 part: the tolerance TUM quaternion norms get
 
 
 def steps_from_triplets(T_prev_centre: np.ndarray, T_next_centre: np.ndarray) -> np.ndarray:
@@ -64,6 +64,38 @@ def _write(path: str | Path, lines: list[str]) -> Path:
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def latest_per_stamp(path: str | os.PathLike, lines, stamps) -> np.ndarray:
+    """Which rows to keep, in time order, reading a timestamped file as the TUM tools do (associate.py puts the
+    rows in a dict by timestamp, then sorts): of rows sharing a timestamp the later one wins, and an unsorted file
+    is sorted. Repeats are reported in one warning line (their count, the first repeating line); not an error:
+    the benchmark's own fr2/desk groundtruth.txt repeats a stamp."""
+    stamps = np.asarray(stamps, np.float64)
+    _, last = np.unique(stamps[::-1], return_index=True)  # unique sorts: `keep` is in time order
+    keep = len(stamps) - 1 - last
+    if len(keep) < len(stamps):
+        repeats = np.ones(len(stamps), bool)
+        repeats[np.unique(stamps, return_index=True)[1]] = False
+        first = int(np.flatnonzero(repeats)[0])
+        count = len(stamps) - len(keep)
+        warn(path, f"{count} line{'s' if count > 1 else ''} repeat{'' if count > 1 else 's'} an earlier timestamp "
+                   f"(first {stamps[first]:.6f}): the later line of each is kept, as the TUM tools read them",
+             line=int(lines[first]))
+    return keep
+
+
+def check_rotations(path: str | Path, lines, R: np.ndarray) -> None:
+    """Each (3, 3) of R (N, 3, 3) must be a rotation: max |R^T R - I| within ROTATION_TOLERANCE (KITTI's
+    files carry 7 to 9 digits) and det R > 0, the rule TUM quaternions follow; the error names the first line that is not."""
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test, as they must
+        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+    bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | ~(det > 0))
+    if len(bad):
+        k = int(bad[0])
+        raise InputError(path, f"the 3x3 part is not a rotation (max |R^T R - I| = {error[k]:.3g}, det R = "
+                               f"{det[k]:.3g})", line=int(lines[k]))
 
 
 # --- reading ------------------------------------------------------------------------------------------------
