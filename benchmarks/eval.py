@@ -140,8 +140,8 @@ def bench_metrics() -> None:
 
 
 def bench_trajectory(poses: int = 4500) -> None:
-    from simvodis_data.pipeline.evaluate import trajectory_error as te
-    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+    from simvodis_data.pipeline.evaluate import trajectory_error
+    from simvodis_data.pipeline.evaluate.trajectory_files import TrajectoryOptions, evaluate_trajectory
     from simvodis_data.pipeline.fixtures.render import outdoor_path
     from simvodis_data.core.trajectory import write_kitti
 
@@ -156,7 +156,7 @@ def bench_trajectory(poses: int = 4500) -> None:
     def limit():
         a = np.fromstring((folder / "est.txt").read_text(), sep=" ").reshape(-1, 3, 4)  # noqa: NPY201
         b = np.fromstring((folder / "gt.txt").read_text(), sep=" ").reshape(-1, 3, 4)  # noqa: NPY201
-        R, t, c = te.umeyama(a[:, :, 3], b[:, :, 3], True)
+        R, t, c = trajectory_error.umeyama(a[:, :, 3], b[:, :, 3], True)
         np.linalg.norm(c * a[:, :, 3] @ R.T + t - b[:, :, 3], axis=1)
 
     t_limit = _best(limit, 5)

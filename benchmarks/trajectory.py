@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from simvodis_data.core import trajectory  # noqa: E402
 from simvodis_data.pipeline.evaluate import kitti_segments as ks  # noqa: E402
-from simvodis_data.pipeline.evaluate import trajectory_error as te  # noqa: E402
+from simvodis_data.pipeline.evaluate import trajectory_error  # noqa: E402
 
 EST = ROOT / "tests/data/real/evo/KITTI_00_ORB.txt"
 GT = ROOT / "tests/data/real/kitti_odometry/00.txt"
@@ -55,7 +55,7 @@ def rows(repeats: int):
         e.align(ref, correct_scale=True)
         return e
 
-    yield ("Sim(3) alignment", lambda: te.align(P, Q, "sim3")[0][:, :3, 3], lambda: evo_aligned().positions_xyz,
+    yield ("Sim(3) alignment", lambda: trajectory_error.align(P, Q, "sim3")[0][:, :3, 3], lambda: evo_aligned().positions_xyz,
            lambda a, b: np.abs(a - b).max())
     for relation, name in (("trans", "translation_part"), ("angle_deg", "rotation_angle_deg"),
                            ("full", "full_transformation")):
@@ -63,7 +63,7 @@ def rows(repeats: int):
             m = metrics.APE(metrics.PoseRelation[name])
             m.process_data((ref, est))
             return m.get_statistic(metrics.StatisticsType.rmse)
-        yield (f"APE {relation}", lambda r=relation: te.statistics(te.ape_errors(P, Q, r))["rmse"], evo_ape, _rel)
+        yield (f"APE {relation}", lambda r=relation: trajectory_error.statistics(trajectory_error.ape_errors(P, Q, r))["rmse"], evo_ape, _rel)
     for relation, name, delta, unit, all_pairs in (("trans", "translation_part", 1, "frames", False),
                                                    ("angle_deg", "rotation_angle_deg", 1, "frames", False),
                                                    ("trans", "translation_part", 100, "m", False),
@@ -76,12 +76,12 @@ def rows(repeats: int):
             return m.get_statistic(metrics.StatisticsType.rmse)
 
         def ours(relation=relation, delta=delta, unit=unit, all_pairs=all_pairs):
-            pairs = te.rpe_pairs(P, delta, unit, all_pairs)
-            return te.statistics(te.rpe_errors(P, Q, pairs, relation))["rmse"]
+            pairs = trajectory_error.rpe_pairs(P, delta, unit, all_pairs)
+            return trajectory_error.statistics(trajectory_error.rpe_errors(P, Q, pairs, relation))["rmse"]
         label = f"RPE {relation}, {delta} {unit}" + (", all pairs" if all_pairs else "")
         yield label, ours, evo_rpe, _rel
 
-    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+    from simvodis_data.pipeline.evaluate.trajectory_files import TrajectoryOptions, evaluate_trajectory
 
     def evo_whole():
         r, e = file_interface.read_kitti_poses_file(str(GT)), file_interface.read_kitti_poses_file(str(EST))

@@ -11,8 +11,9 @@ from scipy.spatial.transform import Rotation
 from conftest import cli
 from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.evaluate import kitti_segments as ks
-from simvodis_data.pipeline.evaluate import trajectory_error as te
-from simvodis_data.pipeline.evaluate.pose import Metrics, TrajectoryOptions, evaluate_trajectory, score_sequence
+from simvodis_data.pipeline.evaluate import trajectory_error
+from simvodis_data.pipeline.evaluate.pose import score_sequence
+from simvodis_data.pipeline.evaluate.trajectory_files import Metrics, TrajectoryOptions, evaluate_trajectory
 from simvodis_data.pipeline.fixtures.render import indoor_path, outdoor_path
 from simvodis_data.core.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
@@ -116,7 +117,7 @@ def test_association_is_the_tum_benchmarks():
         return sorted(out)
 
     for offset in (0.0, 0.013):
-        pairs = te.associate(a, b, 0.02, offset)
+        pairs = trajectory_error.associate(a, b, 0.02, offset)
         assert [(a[i], b[j]) for i, j in pairs] == reference(list(a), list(b), offset, 0.02)
         assert len(set(pairs[:, 1])) == len(pairs)  # one-to-one
 
@@ -300,7 +301,7 @@ def test_se3_inverse_is_evos_transpose(kitti00):
     from evo.core import lie_algebra
 
     poses = read_kitti(kitti00[1])[::500]
-    ours = te.se3_inverse(poses)
+    ours = trajectory_error.se3_inverse(poses)
     np.testing.assert_allclose(ours, [lie_algebra.se3_inverse(p) for p in poses], rtol=0, atol=1e-12)
     assert np.abs(ours - np.linalg.inv(poses)).max() > 1e-6  # not the same thing here (5e-5 m)
 
@@ -384,7 +385,7 @@ def test_evo_association_gives_evos_pairs(real_samples, names, offset):
                                            offset_2=offset)
     t_gt, _ = read_tum(gt_file)
     t_est, _ = read_tum(est_file)
-    pairs = te.associate_nearest(t_gt, t_est, 0.01, offset)
+    pairs = trajectory_error.associate_nearest(t_gt, t_est, 0.01, offset)
     np.testing.assert_array_equal(t_gt[pairs[:, 0]], ref.timestamps)
     np.testing.assert_array_equal(t_est[pairs[:, 1]], est.timestamps)
 

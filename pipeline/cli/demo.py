@@ -98,7 +98,7 @@ def train_demo(root: Path, mix_dir: Path, steps: int, echo: Callable[[str], None
 def eval_demo(root: Path, run: Path, echo: Callable[[str], None], frames: int = 16) -> None:
     """`eval depth --split tum` and `eval trajectory` on a generated test sequence (another stretch of the room)."""
     from ..evaluate.depth import DepthOptions, evaluate_depth, format_result
-    from ..evaluate.pose import TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from ..evaluate.trajectory_files import TrajectoryOptions, evaluate_trajectory, format_trajectory
     from ..evaluate.predict import Predictor
     from ..storage.store import open_store
     from ...core.trajectory import chain_camera_to_world, steps_from_triplets, write_tum as write_trajectory

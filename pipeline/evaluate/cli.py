@@ -162,7 +162,7 @@ def trajectory(
 ) -> None:
     """APE and RPE of a trajectory against ground truth, with evo's definitions (docs/EVAL.md maps every option
     to evo's); for KITTI files also the KITTI odometry benchmark's segment errors."""
-    from .pose import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from .trajectory_files import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:
         if format is not None and format not in ("tum", "kitti"):

@@ -75,7 +75,7 @@ def evaluate_depth(options: DepthOptions, predictor: Predictor | None = None, pr
     given = read_npy(predictions, len(selection.frames), f"frames in split {chosen.split}'s list", 3) \
         if predictions is not None else None
     unusable = check_values(predictions, given, predictions_are, options.partial) if given is not None else set()
-    store = splits.Store(selection)
+    store = splits.Store.of(selection)
     for sequence in sorted({f.sequence for f in selection.found}):
         store.group(sequence)  # every sequence's ground truth checked before any work
     if predictor is not None and chosen.region == "half":

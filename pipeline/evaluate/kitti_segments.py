@@ -12,8 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+
+from . import report
 
 LENGTHS = np.arange(100.0, 801.0, 100.0)  # metres
 STEP = 10  # a segment starts at every 10th frame (every second at 10 Hz)
@@ -144,3 +148,11 @@ def line_plot(x: np.ndarray, y: np.ndarray, xlabel: str, ylabel: str, size: tupl
     for p in points:
         cv2.circle(img, tuple(int(v) for v in p), 4, (40, 40, 220), -1, cv2.LINE_AA)
     return img
+
+
+def write(out: Path, prefix: str, body: dict) -> None:
+    """The segment metric's per-length and per-speed CSVs and the devkit's two plots."""
+    report.write_csv(out / f"{prefix}kitti_lengths.csv", body["lengths"], LENGTH_COLUMNS)
+    report.write_csv(out / f"{prefix}kitti_speeds.csv", body["speeds"], SPEED_COLUMNS)
+    for name, image in plots(body).items():
+        report.write_png(out / f"{prefix}{name}.png", image)

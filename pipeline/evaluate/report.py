@@ -16,6 +16,7 @@ from ...core.errors import UsageError
 
 METRICS_FILE = "metrics.json"
 PANEL_WIDTH = 640
+TOP_VIEW_TITLE = "top view: x right, z forward"
 
 
 def prepare(out: str | Path | None) -> Path | None:
@@ -67,6 +68,12 @@ def write_png(path: Path, image: np.ndarray) -> Path:
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed")
     return durable.write_bytes(path, data.tobytes())
+
+
+def write_top_view(path: Path, trajectories: dict[str, np.ndarray]) -> Path:
+    """A PNG of camera-to-world trajectories (name -> (N, 4, 4)) seen from above, in metres."""
+    return write_png(path, pictures.top_view({name: poses[:, :3, 3] for name, poses in trajectories.items()}, "m",
+                                             TOP_VIEW_TITLE))
 
 
 def table(rows: dict[str, dict[str, float]], columns: list[str], labels: dict[str, str] | None = None,

@@ -104,15 +104,12 @@ class Selection:
 
 def select(chosen: Protocol, data: str | Path, sequences: list[str] | None = None, frames_step: int = 1) -> Selection:
     """The split's frames and where each is in DATA/<dataset> (a store ingest.json marks complete)."""
-    store = Path(data).expanduser() / chosen.dataset
-    if not (store / "ingest.json").is_file():
-        raise InputError(store, f"no complete {chosen.dataset} store here (no ingest.json): split {chosen.split} "
-                                f"needs `simvodis-data ingest {chosen.dataset} ... --out {data}`")
+    store = complete_store(data, chosen.dataset, chosen.split)
     if frames_step < 1:
         raise UsageError("--frames-step must be at least 1")
     if sequences and chosen.split not in ("tum", "7scenes"):
         raise UsageError(f"--sequences picks tum and 7scenes test sequences; split {chosen.split} has a fixed list")
-    table = pq.read_table(store / "frames.parquet", columns=["sequence", "frame", "source_rgb", "split"]).to_pandas()
+    table = frames_table(store)
     if chosen.split in ("eigen", "eigen_benchmark"):
         frames = _kitti_list(table, chosen.split)
     elif chosen.split == "nyu":
@@ -122,6 +119,20 @@ def select(chosen: Protocol, data: str | Path, sequences: list[str] | None = Non
     else:
         frames = _test_sequences(table, store, sequences, frames_step)
     return Selection(chosen, store, frames)
+
+
+def complete_store(data: str | Path, dataset: str, split: str) -> Path:
+    """DATA/<dataset>, refused unless ingest.json marks it complete."""
+    store = Path(data).expanduser() / dataset
+    if not (store / "ingest.json").is_file():
+        raise InputError(store, f"no complete {dataset} store here (no ingest.json): split {split} needs "
+                                f"`simvodis-data ingest {dataset} ... --out {data}`")
+    return store
+
+
+def frames_table(store: Path):
+    """The store's frames.parquet: each stored frame's sequence, index, source image and split."""
+    return pq.read_table(store / "frames.parquet", columns=["sequence", "frame", "source_rgb", "split"]).to_pandas()
 
 
 def _kitti_list(table, split: str) -> list[Frame]:
@@ -177,30 +188,43 @@ def _test_sequences(table, store: Path, names: list[str] | None, step: int) -> l
 
 
 class Store:
-    """Read access to one DATA/<dataset> store: frames, ground truth and each sequence's view."""
+    """Read access to one DATA/<dataset> store: frames, ground truth and each sequence's view. `truth` is the
+    array that holds the split's ground truth; `protocol` (depth splits) how it is compared."""
 
-    def __init__(self, selection: Selection):
-        self.protocol = selection.protocol
-        self.path = selection.store
+    def __init__(self, path: Path, truth: str, split: str, protocol: Protocol | None = None):
+        self.path, self.truth_array, self.split, self.protocol = path, truth, split, protocol
         self.root = zarr.open_group(str(self.path / "store.zarr"), mode="r")
         self._groups: dict[str, zarr.Group] = {}
+
+    @classmethod
+    def of(cls, selection: Selection) -> Store:
+        """The store of a depth split's selection."""
+        chosen = selection.protocol
+        return cls(selection.store, chosen.truth, chosen.split, chosen)
 
     def group(self, sequence: str) -> zarr.Group:
         if sequence not in self._groups:
             g = self.root[sequence]
-            if self.protocol.truth not in g:
+            if self.truth_array not in g:
                 raise InputError(self.path / "store.zarr" / sequence,
-                                 f"no {self.protocol.truth} array, the ground truth of split {self.protocol.split}"
-                                 f"{_reingest_hint(self.protocol.truth)}")
+                                 f"no {self.truth_array} array, the ground truth of split {self.split}"
+                                 f"{_reingest_hint(self.truth_array)}")
             self._groups[sequence] = g
         return self._groups[sequence]
 
+    def read(self, sequence: str, array: str, index) -> np.ndarray:
+        return checked.read(self.group(sequence), array, index)
+
     def rgb(self, frame: Frame) -> np.ndarray:
-        return checked.read(self.group(frame.sequence), "rgb", frame.index)
+        return self.read(frame.sequence, "rgb", frame.index)
 
     def truth(self, frame: Frame) -> np.ndarray:
         """Ground truth of the frame in metres (0 = unknown), on its own grid."""
-        return read_depth(self.group(frame.sequence), frame.index, self.protocol.truth)
+        return read_depth(self.group(frame.sequence), frame.index, self.truth_array)
+
+    def poses(self, sequence: str, frames: list[int]) -> np.ndarray:
+        """Camera-to-world ground-truth poses (N, 4, 4) of the frames, NaN where unknown."""
+        return self.read(sequence, "pose", np.asarray(frames))
 
     def valid(self, truth: np.ndarray) -> np.ndarray:
         p = self.protocol
@@ -225,3 +249,95 @@ def nyu_crop_mask(rows: np.ndarray, cols: np.ndarray, native_size: tuple[int, in
     top, bottom = round(NYU_CROP[0] * H), round(NYU_CROP[1] * H)
     left, right = round(NYU_CROP[2] * W), round(NYU_CROP[3] * W)
     return ((rows >= top) & (rows < bottom))[:, None] & ((cols >= left) & (cols < right))[None, :]
+
+
+# --- pose splits: the sequences `eval pose` evaluates ------------------------------------------------------
+
+POSE_SPLITS = {"kitti": "kitti-odometry", "tum": "tum", "7scenes": "7scenes"}  # --split -> DATA/<dataset>
+KITTI_SEQUENCES = ("09", "10")
+
+
+@dataclass
+class PoseSequence:
+    """One sequence to evaluate: its frames in the store, their ground truth and how steps are labelled."""
+    name: str  # as reported
+    group: str  # the store's sequence
+    frames: list[int]  # store indices of the N frames; the steps are frames[k] -> frames[k + 1]
+    labels: list[int]  # per step, the frame number reported for the snippet starting there
+    truth: np.ndarray  # (N, 4, 4) camera-to-world ground truth, NaN where unknown
+    counts: dict
+    given: np.ndarray | None = None  # (N - 1, 4, 4) predicted steps from a file
+
+
+def pose_store(split: str, data: str | Path) -> Store:
+    """The complete DATA/<dataset> store of a pose split, its ground truth the `pose` array."""
+    if split not in POSE_SPLITS:
+        raise UsageError(f"--split must be one of {', '.join(POSE_SPLITS)}, got {split!r}")
+    return Store(complete_store(data, POSE_SPLITS[split], split), "pose", split)
+
+
+def pose_sequences(store: Store, names: tuple[str, ...] | None, partial: bool, frames_step: int) -> list[PoseSequence]:
+    """The sequences to evaluate, each with its ground truth read and checked. kitti: each odometry sequence's
+    test list (default 09, 10); tum / 7scenes: every `frames_step`th stored frame of the named sequences."""
+    table = frames_table(store.path)
+    if store.split == "kitti":
+        return [_kitti_sequence(store, table, seq, partial) for seq in names or KITTI_SEQUENCES]
+    return _indoor_sequences(store, table, names, frames_step)
+
+
+def _kitti_sequence(store: Store, table, seq: str, partial: bool) -> PoseSequence:
+    """Camera 2 of odometry sequence `seq`: the steps k -> k+1 of its test list that are stored."""
+    name = f"{seq}_image_2"
+    rows = table[table["sequence"] == name]
+    if rows.empty:
+        raise InputError(store.path, f"no sequence {name} (ingest KITTI odometry sequence {seq}'s image_2)")
+    where = {int(Path(src).stem): int(idx) for src, idx in zip(rows["source_rgb"], rows["frame"])}
+    listed = [int(line.split()[1]) for line in
+              manifests.split_file("odom", f"test_files_{seq}.txt").read_text().splitlines() if line.strip()]
+    n = _steps_found(store.path, seq, listed, where, partial)
+    frames = [where[f] for f in listed[:n]] + [where[listed[n - 1] + 1]]
+    return PoseSequence(seq, name, frames, listed[:n], store.poses(name, frames), {"listed": len(listed), "evaluated": n})
+
+
+def _steps_found(store: Path, seq: str, listed: list[int], where: dict[int, int], partial: bool) -> int:
+    """How many of the list's steps k -> k+1 (a prefix of the list) have both frames stored."""
+    n = 0
+    while n < len(listed) and listed[n] in where and listed[n] + 1 in where:
+        n += 1
+    if n < len(listed) and not partial:
+        raise InputError(store, f"sequence {seq}: {len(listed) - n} of the {len(listed)} steps of its test list are "
+                                f"missing (first: frame {listed[n]} -> {listed[n] + 1}); pass --partial to evaluate "
+                                f"the {n} found")
+    if n < 2:
+        raise InputError(store, f"sequence {seq}: {n} steps of its test list stored; pose evaluation needs 2 or more")
+    return n
+
+
+def _indoor_sequences(store: Store, table, names: tuple[str, ...] | None, step: int) -> list[PoseSequence]:
+    """tum / 7scenes: every `step`th stored frame of each sequence. By default the test-split sequences (those
+    `eval depth` evaluates); a sequence named with --sequences may be of any split (a held-out train sequence)."""
+    if step < 1:
+        raise UsageError("--frames-step must be at least 1")
+    splits = table.groupby("sequence")["split"].agg(lambda s: sorted(set(s))).to_dict()
+    test = sorted(seq for seq, s in splits.items() if s == ["test"])
+    for name in names or ():
+        if name not in splits:
+            raise InputError(store.path, f"no sequence {name!r} (sequences: {', '.join(sorted(splits)) or 'none'})")
+    chosen = list(names or test)
+    if not chosen:
+        raise InputError(store.path, "holds no test-split sequence (ingest one with --split test, or name sequences "
+                                     "with --sequences)")
+    found = []
+    for name in chosen:
+        frames = [int(f) for f in sorted(table.loc[table["sequence"] == name, "frame"])[::step]]
+        if len(frames) < 3:
+            raise InputError(store.path, f"sequence {name}: {len(frames)} frames (every {step}th); pose evaluation "
+                                         "needs 3 or more")
+        truth = store.poses(name, frames)
+        known = int(np.isfinite(truth).all(axis=(1, 2)).sum())
+        if known < 3:
+            raise InputError(store.path / "store.zarr" / name, f"{known} of its {len(frames)} frames have a "
+                                                               "ground-truth pose; pose evaluation needs 3 or more")
+        counts = {"frames": len(frames), "with_pose": known, "frames_step": step, "split": "/".join(splits[name])}
+        found.append(PoseSequence(name, name, frames, frames[:-1], truth, counts))
+    return found

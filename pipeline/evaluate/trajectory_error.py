@@ -7,6 +7,9 @@ evo itself where it installs).
 """
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -17,6 +20,7 @@ ALIGNMENTS = ("se3", "sim3", "scale", "none")
 ASSOCIATIONS = {"tum": 0.02, "evo": 0.01}  # --association -> its --max-dt default (evaluate_ate.py's; evo's --t_max_diff)
 RELATIONS = {"trans": "m", "rot": "", "full": "", "angle_deg": "deg", "angle_rad": "rad", "point_distance": "m"}
 DELTA_UNITS = ("frames", "m", "deg", "rad")
+DELTA_SUFFIXES = {"": "frames", "f": "frames", "m": "m", "d": "deg", "deg": "deg", "r": "rad", "rad": "rad"}
 
 
 class DegenerateTrajectory(UsageError):
@@ -170,11 +174,6 @@ def ape_errors(estimate: np.ndarray, reference: np.ndarray, relation: str = "tra
     return relation_errors(se3_inverse(P) @ Q, relation)
 
 
-def ape_translation(estimate: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Per pose: the distance between the estimated and the reference positions (evo's APE, translation part)."""
-    return ape_errors(estimate, reference, "trans")
-
-
 def rpe_pairs(poses: np.ndarray, delta: float, unit: str = "frames", all_pairs: bool = False,
               delta_tol: float = 0.1) -> np.ndarray:
     """evo's pose pairs (i, j) for a delta in frames, metres (of path) or degrees / radians (of rotation).
@@ -259,11 +258,6 @@ def rpe_errors(estimate: np.ndarray, reference: np.ndarray, pairs: np.ndarray, r
     return relation_errors(se3_inverse(rel_q) @ rel_p, relation)
 
 
-def rpe_translation(estimate: np.ndarray, reference: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """Per pair (i, j): ||t(E)|| with E = inv(inv(Q_i) Q_j) inv(P_i) P_j (evo's RPE, translation part)."""
-    return rpe_errors(estimate, reference, pairs, "trans")
-
-
 def compute_ate(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> tuple[float, float]:
     """monodepth2's snippet ATE of paired positions (N, 3): the first points aligned, the scale
     s = sum(g . p) / sum(p^2), ATE = sqrt(sum ||s p - g||^2) / N (not an RMSE). Returns (ATE, s)."""
@@ -295,3 +289,55 @@ def snippet_ates(pred_steps: np.ndarray, gt_steps: np.ndarray, length: int = 5) 
            for i in range(len(gt_steps))]
     out = np.array(out).reshape(-1, 2)
     return out[:, 0], out[:, 1]
+
+
+# --- the errors of one paired trajectory, as both eval commands report them ----------------------------
+
+
+def parse_delta(text: str) -> tuple[float, str]:
+    """`--rpe-delta`: `N` (or `Nf`) frames, `Nm` metres, `Ndeg` (`Nd`) degrees, `Nrad` (`Nr`) radians
+    -> (N, unit) with unit frames | m | deg | rad."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([a-z]*)\s*", str(text))
+    unit = DELTA_SUFFIXES.get(match.group(2)) if match else None
+    if unit is None or float(match.group(1)) <= 0 or (unit == "frames" and not float(match.group(1)).is_integer()):
+        raise UsageError(f"--rpe-delta wants N frames (a positive integer), Nm metres, Ndeg degrees or Nrad "
+                         f"radians (e.g. 10, 2m, 5deg), got {text!r}")
+    return float(match.group(1)), unit
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """How APE and RPE are computed (evo's options: docs/EVAL.md)."""
+    relation: str = "trans"  # --pose-relation, for APE and RPE
+    all_pairs: bool = False
+    delta_tol: float = 0.1  # relative, for all pairs by path or angle
+    pairs_from_reference: bool = False
+    n_to_align: int | None = None
+    align_origin: bool = False
+
+
+def trajectory_errors(estimate: np.ndarray, reference: np.ndarray, mode: str, delta: tuple[float, str],
+                      metrics: Metrics = Metrics()) -> dict:
+    """APE after alignment and RPE of paired camera-to-world poses, with evo's definitions and statistics."""
+    if len(estimate) < 3:
+        raise UsageError(f"{len(estimate)} paired poses: alignment and APE need at least 3")
+    if not metrics.delta_tol >= 0:
+        raise UsageError(f"--delta-tol must be 0 or more, got {metrics.delta_tol}")
+    aligned, alignment = align(estimate, reference, mode, metrics.n_to_align, metrics.align_origin)
+    ape = ape_errors(aligned, reference, metrics.relation)
+    pairs = rpe_pairs(reference if metrics.pairs_from_reference else aligned, *delta, metrics.all_pairs,
+                      metrics.delta_tol)
+    if not len(pairs):
+        raise UsageError(f"--rpe-delta {delta[0]:g} {delta[1]} gives no pose pairs on this trajectory")
+    rpe = rpe_errors(aligned, reference, pairs, metrics.relation)
+    unit = RELATIONS[metrics.relation]
+    return {"alignment": alignment,
+            "ape": {"relation": metrics.relation, "error_unit": unit, **statistics(ape)},
+            "rpe": {"delta": delta[0], "unit": delta[1], "pairs": len(pairs), "all_pairs": metrics.all_pairs,
+                    "relation": metrics.relation, "error_unit": unit, **statistics(rpe)},
+            "_aligned": aligned, "_ape": ape}
+
+
+def public_part(result: dict) -> dict:
+    """A result without its arrays (the keys starting with _), as metrics.json holds it."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}
