@@ -21,7 +21,7 @@ from simvodis_data.pipeline.cli.main import app
 from simvodis_data.pipeline.ingest.normalize import make_plan, transform_K
 from simvodis_data.pipeline.fixtures import kitti as gen
 from simvodis_data.pipeline.fixtures.render import outdoor_path, render
-from simvodis_data.pipeline.cli.warp import warp_into
+from warping import warp_into
 from conftest import shifted
 
 SIZE, FRAMES = (640, 194), 8  # about half of odometry 00's 1241x376

@@ -21,7 +21,7 @@ from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 from simvodis_data.pipeline.ingest.normalize import Normalizer, Plan, transform_K
 from simvodis_data.pipeline.fixtures.render import indoor_path, render, room_scene
 from simvodis_data.pipeline.fixtures.scannet import COLOR_SIZE, DEPTH_SIZE, K_COLOR, K_DEPTH, T0_US, scaled_K, write_scannet
-from simvodis_data.pipeline.cli.warp import triplet_error
+from warping import triplet_error
 
 COLOR, DEPTH = (324, 242), (160, 120)  # a quarter of ScanNet's sizes: the format takes any
 SCENE = "scene0000_00"

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 import zarr
 
-from simvodis_data.pipeline.cli.warp import triplet_error
+from warping import triplet_error
 from simvodis_data.pipeline.fixtures.render import cluttered_room, handheld_path, render, street_scene
 from simvodis_data.pipeline.fixtures.tum import write_tum
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest

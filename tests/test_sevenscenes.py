@@ -13,7 +13,7 @@ from conftest import cli, ingest_fails, shifted
 
 from simvodis_data.adapters import sevenscenes
 from simvodis_data.pipeline.fixtures.sevenscenes import format_number, write_7scenes
-from simvodis_data.pipeline.cli.warp import triplet_error
+from warping import triplet_error
 
 
 

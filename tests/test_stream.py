@@ -258,7 +258,7 @@ def scene_mix(tmp_path_factory):
 
 
 def test_flip_keeps_geometry(scene_mix):
-    from simvodis_data.pipeline.cli.warp import photometric_error, warp_into
+    from warping import photometric_error, warp_into
 
     path, poses, depth, K0 = scene_mix
 
@@ -474,7 +474,7 @@ def tum_mix(tum_store, tmp_path_factory):
 
 def test_stream_of_a_real_mix_end_to_end(tum_mix, tum_store):
     from simvodis_data.pipeline.storage.store import read_depth
-    from simvodis_data.pipeline.cli.warp import photometric_error, warp_into
+    from warping import photometric_error, warp_into
 
     manifest = pq.read_table(tum_mix / "manifest.parquet").to_pandas()
     store = zarr.open_group(str(tum_store / "store.zarr"), mode="r")

@@ -16,7 +16,7 @@ import zarr
 from simvodis_data.adapters import tum
 from simvodis_data.adapters.base import InputError
 from simvodis_data.pipeline.ingest.run import IngestOptions, StoreExistsError, ingest
-from simvodis_data.pipeline.cli.warp import triplet_error
+from warping import triplet_error
 from conftest import shifted
 
 SEQ = "rgbd_dataset_freiburg1_gen"

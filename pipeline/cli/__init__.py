@@ -3,7 +3,9 @@
 main.py      the commands (typer); each imports its stage only when it runs, so --help stays fast
 ingest.py    `ingest DATASET`, one command per adapter with the adapter's own options
 training.py  `train`: a mix streamed into the trainer, the run folder's run.json
-inspect.py   `inspect`: the table and preview.png; qa_page.py and warp.py: `inspect --html`
+inspect.py   `inspect`: the table and preview.png
+qa_page.py   `inspect --html`: the page, a store's part and its geometric self-check; qa_mix.py a mix's part;
+             html_kit.py the HTML, PNG and SVG pieces both use
 demo.py      `demo`: the whole pipeline on a generated sequence
 """
 from .main import main
