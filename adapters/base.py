@@ -15,8 +15,6 @@ rows of numbers, split lists, timestamp checks), cameras.py (K, --intrinsics, --
 """
 from __future__ import annotations
 
-import importlib
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Protocol
@@ -164,25 +162,3 @@ def listings(sources: list[SequenceSource], texts: dict[str, str]) -> dict[str, 
         for name in owners:
             out[name][path] = digest
     return out
-
-
-# Names that lived here before the shared readers had modules of their own: for one release they still import
-# from here, with a DeprecationWarning naming their new home.
-_MOVED = {name: module for module, names in (
-    ("files", "input_folders find_folders INPUTS SEQUENCE confined confine read_bytes inside check_frame_count"),
-    ("images", "MAX_PIXELS MAX_IMAGE_BYTES PNG_MAGIC PNG_END HEADER_ERRORS image_header decode_image REDUCED_COLOR "
-               "reduced_camera reduced_size decode_color read_image read_rgb read_uint16"),
-    ("texts", "MAX_TEXT_BYTES ROTATION_TOLERANCE recording_texts read_text text_lines number_rows read_number_rows "
-              "read_table read_split_list parse_float warn latest_per_stamp check_increasing check_rotations nearest"),
-    ("cameras", "intrinsics_matrix parse_intrinsics parse_cameras"),
-    ("depth", "register_depth resampling resample"),
-) for name in names.split()}
-
-
-def __getattr__(name: str) -> object:
-    module = _MOVED.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(f"simvodis_data.adapters.base.{name} is now simvodis_data.adapters.{module}.{name}",
-                  DeprecationWarning, stacklevel=2)
-    return getattr(importlib.import_module(f"{__package__}.{module}"), name)

@@ -33,15 +33,11 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapter kit", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
     "stream": (("pipeline/stream/",), ("core", "ground", "storage")),
-    "evaluate": (("pipeline/evaluate/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model",
-                                           "storage")),
-    "infer": (("pipeline/infer/",), ("core", "ground", "adapter kit", "adapters", "model", "storage", "ingest",
-                                     "evaluate")),
+    "evaluate": (("pipeline/evaluate/",), ("core", "ground", "manifests", "model", "storage")),
+    # infer and evaluate share the trajectory files through core/, not each other
+    "infer": (("pipeline/infer/",), ("core", "ground", "adapter kit", "adapters", "model", "storage", "ingest")),
     "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model", "storage",
                                  "ingest", "mix", "stream", "evaluate", "infer", "fixtures")),
-    # old module paths kept for one release (a DeprecationWarning), each re-exporting its new home
-    "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py", "pipeline/durable.py",
-                 "pipeline/pictures.py", "pipeline/errors.py"), ("core", "storage", "ingest")),
     "faces": (("pipeline/__init__.py",), ()),
 }
 ALONE = {"adapters"}  # parts whose files never import one another: each adapter stands on the kit alone
@@ -132,29 +128,6 @@ def test_no_import_cycle_between_product_modules():
 def test_the_rules_see_imports_inside_functions():
     """The parser is what the rules stand on: a lazy, relative import is found."""
     assert ROOT / "pipeline/cli/demo.py" in GRAPH[ROOT / "pipeline/cli/main.py"]
-
-
-def test_the_old_paths_warn_and_still_work():
-    for old, name in (("verify", "verify"), ("store", "open_store"), ("triplets", "sample_frames"),
-                      ("durable", "write_bytes"), ("pictures", "colour_bar"), ("errors", "InputError")):
-        sys.modules.pop(f"{PACKAGE}.pipeline.{old}", None)
-        with pytest.warns(DeprecationWarning, match=f"pipeline.{old} is now"):
-            module = __import__(f"{PACKAGE}.pipeline.{old}", fromlist=[name])
-        assert callable(getattr(module, name))
-
-
-def test_the_names_adapters_base_handed_on_warn_and_still_work():
-    """base.py's readers moved to modules of their own; for one release they still import from base, warning."""
-    import importlib
-
-    from simvodis_data.adapters import base
-    for name, home in (("read_split_list", "texts"), ("confined", "files"), ("read_uint16", "images"),
-                       ("register_depth", "depth"), ("parse_intrinsics", "cameras")):
-        with pytest.warns(DeprecationWarning, match=f"adapters.base.{name} is now simvodis_data.adapters.{home}"):
-            moved = getattr(base, name)
-        assert moved is getattr(importlib.import_module(f"{PACKAGE}.adapters.{home}"), name)
-    with pytest.raises(AttributeError):
-        base.no_such_name
 
 
 def test_the_adapter_kit_is_what_the_registry_skips():
