@@ -171,7 +171,7 @@ def build(name: str, work: Path, mix: Path, workers: int, batch: int):
     shape = tuple(info["size"])
     how = name.rsplit("-", 1)[-1]
     if name.startswith("ours"):
-        from simvodis_data.pipeline.stream import workers as stream_workers
+        from simvodis_data.pipeline import forkserver as process_forkserver
         from simvodis_data.pipeline.stream.loader import TripletStream
 
         ds = TripletStream(mix, shuffle=True, seed=0, augment=True, batch_size=batch)
@@ -179,7 +179,7 @@ def build(name: str, work: Path, mix: Path, workers: int, batch: int):
         if name == "ours-fresh-spawn":
             kw = {"persistent_workers": False, "multiprocessing_context": "spawn"}
         elif name == "ours-forkserver-preload":
-            kw = {"persistent_workers": False, "multiprocessing_context": stream_workers.forkserver_context(
+            kw = {"persistent_workers": False, "multiprocessing_context": process_forkserver.context(
                 ["torch", "cv2", "zarr", "simvodis_data.pipeline.stream.loader"])}
         return ds.loader(num_workers=workers, **kw), ds.set_epoch
     if name.startswith("mds"):

@@ -13,7 +13,7 @@ interpreter exit included) is measured too. Contexts run alternating, /proc/load
               modules, whose imports overlap the child's own
   default     the same server, started at loader() (a script that does not call worker_context first)
   spawn       fresh interpreters: each worker imports torch, the stream, cv2 itself (the default until 2026-12-18)
-  forkserver  benchmarks' own forkserver_context preloading the same modules, started at loader()
+  forkserver  pipeline/forkserver.py's context() preloading the same modules, started at loader()
   fork        workers forked from the trainer's own process (a reference: the loader does not default to it)
 The mix is benchmarks/peers.py's (rendered 640x192 triplets, the mix's codec), made once in --work.
 """
@@ -43,8 +43,8 @@ ds = TripletStream(sys.argv[1], shuffle=True, seed=0, augment=True, batch_size=8
 t_stream = time.time()
 context = sys.argv[2]
 if context == "forkserver":
-    from simvodis_data.pipeline.stream import workers
-    context = workers.forkserver_context(PRELOAD)
+    from simvodis_data.pipeline import forkserver
+    context = forkserver.context(PRELOAD)
 kw = {} if context in ("default", "early", "forked") else {"multiprocessing_context": context}
 batch = next(iter(ds.loader(num_workers=2, **kw)))
 t_first = time.time()

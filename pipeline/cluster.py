@@ -7,10 +7,9 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from multiprocessing import forkserver
+from . import forkserver
 from typing import Callable, Iterator, Sequence
 
 from tqdm import tqdm
@@ -34,13 +33,15 @@ def dask_client(scheduler: str | None, workers: int, many: bool = False,
         yield None
         return
     if mode == "processes":
-        _start_fork_server(preload)
+        # the server the workers fork from, importing the tasks' modules (and Dask) once, before this process
+        # imports distributed and starts the scheduler, so that those overlap its imports
+        forkserver.start(["distributed", *preload])
     import dask
     from distributed import Client, LocalCluster
 
     # Not the default scheduler: only the tasks handed to run_tasks go to the cluster (planning stays local).
     if mode == "processes":
-        # Worker processes are forked from one server that imported the tasks' modules once (_start_fork_server),
+        # Worker processes are forked from one server that imported the tasks' modules once (pipeline/forkserver.py),
         # and keep freed frame buffers as this process does (keep_freed_memory). Dask's own housekeeping runs
         # less often: at its defaults it costs an idle cluster a tenth of a core (benchmarks/RESULTS.md,
         # "Figures behind the code's settings"). Nor do the workers sample their own stacks
@@ -142,30 +143,6 @@ def run_tasks(client, fn: Callable, args: Sequence[tuple], weights: Sequence[int
     finally:
         bar.close()
     return results
-
-
-# What Dask's nanny sets before it starts a worker process (its pre-spawn environ): a worker is one core.
-ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-
-
-def _start_fork_server(preload: Sequence[str]) -> None:
-    """Start the server local worker processes are forked from, importing `preload` (and Dask) once instead of
-    in each spawned worker (on the cores the caller's planning runs on). Started before
-    this process imports Dask's distributed and starts the scheduler, so that those overlap its imports; in
-    the environment Dask would give its worker processes. Workers take this process's working directory and
-    sys.path at their start, but the environment the server had at its own (later changes to os.environ in
-    this process do not reach them; storage credentials travel in storage_options)."""
-    saved = {k: os.environ.get(k) for k in ONE_THREAD}
-    forkserver.set_forkserver_preload(["distributed", *preload])
-    os.environ.update(ONE_THREAD)
-    try:
-        forkserver.ensure_running()  # a no-op once running: one server for the life of this process
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _one_core() -> None:

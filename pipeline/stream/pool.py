@@ -21,16 +21,43 @@ DataLoader's reset); their buffers, claimed in an earlier iteration and never ha
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 FREE, HANDED = 0, -1
-_use_count = getattr(torch._C, "_storage_Use_Count", None)  # private: without it the DataLoader's own collation
 
 
+def storage_users(storage: torch.UntypedStorage) -> int | None:
+    """The reference count of a storage's C++ object, read through torch's private `_storage_Use_Count`: the one
+    private torch call of the pool. None where this torch lacks it (docs/STREAM.md, "Private APIs")."""
+    count = getattr(torch._C, "_storage_Use_Count", None)
+    handle = getattr(storage, "_cdata", None)
+    return None if count is None or handle is None else int(count(handle))
+
+
+def _users(storage: torch.UntypedStorage) -> int:
+    users = storage_users(storage)
+    if users is None:  # loader() builds a pool only where available()
+        raise RuntimeError("batch buffers need torch's storage reference count: see pool.available()")
+    return users
+
+
+@functools.cache
 def available() -> bool:
-    return _use_count is not None
+    """Whether the pool can tell a held buffer from a free one on this torch: `storage_users` answers, and a
+    view of a tensor counts as a user while it lives. Where not, loader() collates as the DataLoader does."""
+    tensor = torch.empty(4, dtype=torch.uint8)
+    storage = tensor.untyped_storage()
+    base = storage_users(storage)
+    if base is None:
+        return False
+    view = tensor[1:]
+    held = storage_users(storage)
+    del view
+    return held is not None and held > base and storage_users(storage) == base
 
 
 def keep(message):
@@ -53,7 +80,7 @@ class BatchPool:
     def _local(self) -> None:
         # The storage objects stay referenced here, so a buffer nobody else uses has a constant count.
         self.storages = [[b.untyped_storage() for b in row] for row in self.buffers]
-        self.base = [[_use_count(s._cdata) for s in row] for row in self.storages]
+        self.base = [[_users(s) for s in row] for row in self.storages]
         self.handed: set[tuple[int, int]] = set()
         self.fallbacks = 0  # batches collated into a fresh segment (every buffer held): for benchmarks
 
@@ -89,7 +116,7 @@ class BatchPool:
     def release(self) -> None:
         """Free every handed-out buffer whose storage nothing but the pool uses any more."""
         for w, k in list(self.handed):
-            if _use_count(self.storages[w][k]._cdata) <= self.base[w][k]:
+            if _users(self.storages[w][k]) <= self.base[w][k]:
                 self.state[w, k] = FREE
                 self.handed.discard((w, k))
 

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
-import multiprocessing.forkserver
 import os
 import signal
 import socket
 import sys
 import threading
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
+
+from .. import forkserver as process_forkserver
 
 if TYPE_CHECKING:
     import torch
@@ -44,26 +45,31 @@ def worker_context(fork_here: bool = False) -> multiprocessing.context.BaseConte
     Python thread runs or this Python's forkserver is not the one `_fork_server` knows."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
-    ctx = multiprocessing.get_context("forkserver")
-    if fork_here and _fork_server():
-        return ctx
-    ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs
-    multiprocessing.forkserver.ensure_running()
-    return ctx
+    return process_forkserver.start(PRELOAD, _fork_server if fork_here else None)
+
+
+def cpython_forkserver() -> object | None:
+    """CPython's own ForkServer object, whose private fields `_fork_server` reads and sets, where this Python's
+    layout is the one known here (3.11-3.12); None elsewhere, and then the server is a fresh interpreter. The one
+    place that looks at CPython's forkserver internals (docs/STREAM.md says what the next releases change)."""
+    from multiprocessing import forkserver as cpython
+
+    server = getattr(cpython, "_forkserver", None)
+    fields = ("_lock", "_forkserver_pid", "_forkserver_address", "_forkserver_alive_fd")
+    known = sys.version_info[:2] in ((3, 11), (3, 12)) and all(hasattr(server, a) for a in fields)
+    return server if known and callable(getattr(cpython, "main", None)) else None
 
 
 def _fork_server() -> bool:
     """Start multiprocessing's forkserver as a fork of this process; False where it cannot be done safely.
 
     CPython starts its forkserver by executing a fresh interpreter and has no option to fork it instead, so this
-    sets up the same listener and "alive" pipe as `ForkServer.ensure_running` (CPython 3.11-3.12, whose layout is
-    checked here) and runs the server's own loop (`forkserver.main`) in the forked child."""
-    from multiprocessing import connection, forkserver, resource_tracker
+    sets up the same listener and "alive" pipe as `ForkServer.ensure_running` (on the layout `cpython_forkserver`
+    checks) and runs the server's own loop (`forkserver.main`) in the forked child."""
+    from multiprocessing import connection, resource_tracker
 
-    server = getattr(forkserver, "_forkserver", None)
-    known = sys.version_info[:2] in ((3, 11), (3, 12)) and all(
-        hasattr(server, a) for a in ("_lock", "_forkserver_pid", "_forkserver_address", "_forkserver_alive_fd"))
-    if not known:
+    server: Any = cpython_forkserver()
+    if server is None:
         return False
     for name in PRELOAD:  # what the workers use, imported once, here, for both sides of the fork
         importlib.import_module(name)
@@ -133,11 +139,3 @@ def shutdown(loader: torch.utils.data.DataLoader | None) -> None:
     if it is not None and hasattr(it, "_shutdown_workers"):
         it._shutdown_workers()
         loader._iterator = None
-
-
-def forkserver_context(preload: list[str]) -> multiprocessing.context.BaseContext:
-    """A forkserver context whose server imports `preload` once: fresh workers per epoch that skip the imports
-    (measured against persistent workers in benchmarks/peers.py)."""
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(preload)
-    return ctx
