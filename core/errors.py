@@ -55,6 +55,11 @@ class MissingExtra(UsageError, ImportError):
     """An optional extra the asked-for feature needs is not installed; the message says how to install it."""
 
 
+def flag(name: str) -> str:
+    """An option's name as the command line spells it, for messages: min_motion -> --min-motion."""
+    return "--" + name.replace("_", "-")
+
+
 def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None:
     """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
     where = f"{path}:{line}" if line is not None else str(path)

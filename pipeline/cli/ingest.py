@@ -14,14 +14,16 @@ import typer
 from typer.core import TyperGroup
 
 from ... import adapters
+from ...core.errors import flag
 from ..ingest.options import SIZE
+from .common import HELP, fail
 def at_least(least: int) -> Callable:
     """An option's callback (--workers of every command): a value under `least` is one line and exit code 2 as
     the option is read, before any work (click's own range check prints a six-line box)."""
 
     def check(param: typer.CallbackParam, value: Optional[int]) -> Optional[int]:
         if value is not None and value < least:
-            _fail(f"--{param.name.replace('_', '-')} must be at least {least}, got {value}")
+            fail(f"{flag(param.name)} must be at least {least}, got {value}")
         return value
 
     return check
@@ -31,7 +33,7 @@ def adapter_list() -> str:
     lines = []
     for name in adapters.names():
         a = adapters.get(name)
-        extra = ", ".join(_flag(o.name) for o in a.OPTIONS) or "none"
+        extra = ", ".join(flag(o.name) for o in a.OPTIONS) or "none"
         lines.append(f"{name:15s} {a.ENVIRONMENT:8s} triplet step {a.DEFAULT_TRIPLET_DT:.3f} s  reads: {a.READS}\n"
                      f"{'':15s} options: {extra}\n"
                      f"{'':15s} depth: {a.DEPTH_COST}")
@@ -40,11 +42,7 @@ def adapter_list() -> str:
 
 def _parameter(option, hidden: bool = False) -> inspect.Parameter:
     return inspect.Parameter(option.name, inspect.Parameter.KEYWORD_ONLY, annotation=Optional[option.kind],
-                             default=typer.Option(None, _flag(option.name), help=option.help, hidden=hidden))
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
+                             default=typer.Option(None, flag(option.name), help=option.help, hidden=hidden))
 
 
 def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspec URL); the store goes to DATA/<dataset>/."),
@@ -78,10 +76,10 @@ def _command(name: str, run: Callable[..., None]) -> Callable[..., None]:
               for p in inspect.signature(_common, eval_str=True).parameters.values()]
 
     def command(paths: List[Path], **values) -> None:
-        slips = [_flag(n) for n in theirs if values.pop(n) is not None]
+        slips = [flag(n) for n in theirs if values.pop(n) is not None]
         if slips:
-            _fail(f"{name} takes no {', '.join(slips)} (it takes: "
-                  f"{', '.join(_flag(o.name) for o in adapter.OPTIONS) or 'no options of its own'})")
+            fail(f"{name} takes no {', '.join(slips)} (it takes: "
+                  f"{', '.join(flag(o.name) for o in adapter.OPTIONS) or 'no options of its own'})")
         run(name, paths, extra={n: values.pop(n) for n in mine}, **values)
 
     command.__signature__ = inspect.Signature([paths, *common, *options])
@@ -99,22 +97,17 @@ class AdapterCommands(TyperGroup):
 
     def get_command(self, ctx: typer.Context, name: str) -> object:
         if name not in adapters.names():
-            _fail(f"unknown dataset {name!r}; known: {', '.join(adapters.names())}")
+            fail(f"unknown dataset {name!r}; known: {', '.join(adapters.names())}")
         single = typer.Typer(add_completion=False)
-        single.command(name, context_settings={"help_option_names": ["-h", "--help"]})(_command(name, self.run))
+        single.command(name, context_settings=HELP)(_command(name, self.run))
         return typer.main.get_command(single)
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def group(run: Callable[..., None]) -> typer.Typer:
     """The `ingest` group; `run(dataset, paths, extra=..., **common options)` does the work."""
     cls = type("IngestCommands", (AdapterCommands,), {"run": staticmethod(run)})
     app = typer.Typer(cls=cls, invoke_without_command=True, add_completion=False,
-                      context_settings={"help_option_names": ["-h", "--help"]},
+                      context_settings=HELP,
                       help="Read a dataset as downloaded and write DATA/<dataset>/ (store.zarr, frames/triplets."
                            "parquet, ingest.json). `ingest DATASET --help` lists the adapter's own options.")
 

@@ -8,11 +8,10 @@ from typing import List, Optional
 import typer
 from typer.core import TyperOption
 
-from ...core.errors import InputError, UsageError
+from ...core.errors import UsageError
+from .common import HELP, USER_ERRORS, fail
 from .ingest import at_least, group as ingest_group
 
-# Subcommands inherit the help option names from this context, so -h works on every command.
-HELP = {"help_option_names": ["-h", "--help"]}
 app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings=HELP,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
 
@@ -25,16 +24,6 @@ def _flag_label(self: TyperOption, ctx: typer.Context) -> str | None:
 
 
 TyperOption.display_type_rich = _flag_label
-
-# Only the project's input errors (core/errors.py) become one line and exit code 2: any other exception is a
-# bug and keeps its traceback (exit code 1).
-USER_ERRORS = (InputError,)
-
-
-def fail(exc: InputError) -> None:
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(2)
-
 
 def _storage_options(text: str | None) -> dict | None:
     """--storage-options: a JSON object of fsspec options."""
@@ -116,7 +105,7 @@ def inspect(path: str = typer.Argument(..., help="An ingested DATA/<dataset> fol
         fail(exc)
 
 
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+@app.command(context_settings=HELP)
 def mix(
     variant: Optional[str] = typer.Option(None, help="A shipped variant: k (KITTI), o (outdoor: KITTI + Malaga), r (RGB-D: TUM RGB-D), i (indoor: ScanNet + NYU + TUM), a (all five)."),
     recipe: Optional[Path] = typer.Option(None, help="A recipe TOML file (datasets, sequences, weights)."),
@@ -173,7 +162,7 @@ def verify_command(
         raise typer.Exit(2)
 
 
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+@app.command(context_settings=HELP)
 def train(
     mix: Optional[str] = typer.Option(None, "--mix", help="Training mix folder (or fsspec URL)."),
     val_mix: Optional[str] = typer.Option(None, "--val-mix", help="Validation mix, evaluated every epoch."),
@@ -285,7 +274,7 @@ def import_weights(
         fail(exc)
 
 
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+@app.command(context_settings=HELP)
 def infer(
     source: Path = typer.Argument(..., help="A video file, an image folder, or an ingested DATA/<dataset> (with --sequence)."),
     out: Path = typer.Option(..., "--out", help="Output folder (written as OUT.partial, renamed when complete)."),
@@ -340,8 +329,8 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     run_demo(out, frames, echo=typer.echo, keep=keep)
 
 
-# `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)
-from ..evaluate.cli import app as eval_app  # noqa: E402
+# `simvodis-data eval depth | pose | trajectory | table` (evaluate.py)
+from .evaluate import app as eval_app  # noqa: E402
 
 app.add_typer(eval_app, name="eval")
 

@@ -12,5 +12,5 @@ pose.py             `eval pose` (a store's sequences)
 trajectory_files.py `eval trajectory` (two trajectory files)
 table.py            `eval table` (the heterogeneity table)
 report.py           metrics.json, per_frame.csv, PNG panels, printed tables
-cli.py              the `simvodis-data eval` sub-commands
+(the `simvodis-data eval` sub-commands are pipeline/cli/evaluate.py)
 """

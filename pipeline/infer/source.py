@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable, Iterator
 import numpy as np
 
 from ... import adapters
-from ...core.errors import InputError, UsageError
+from ...core.errors import InputError, UsageError, flag
 from ..ingest.normalize import Normalizer
 from ..ingest.options import SIZE
 from ..ingest.triplets import sample_frames
@@ -62,7 +62,7 @@ def open_source(path: str | Path, sequence: str | None = None, size: tuple[int, 
     path = Path(path).expanduser()
     options = {k: v for k, v in (options or {}).items() if v is not None}
     if (path / "ingest.json").is_file() or (path / "store.zarr").exists():
-        refused = [f"--{k.replace('_', '-')}" for k in options] + (["--size"] if size is not None else [])
+        refused = [flag(k) for k in options] + (["--size"] if size is not None else [])
         if refused:
             raise UsageError(f"{path}: {', '.join(refused)}: not for an ingested sequence, which has its own camera, "
                              "size and triplet step")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ...core.errors import UsageError
+from ...core.errors import UsageError, flag
 
 FRAME_SPLITS = ("train", "val", "test")  # the split a stored frame has (frames.parquet's `split`)
 SIZE = (640, 192)  # stored W, H by default (the paper's): ingest's --size and infer's for videos and folders
@@ -34,7 +34,6 @@ def check_adapter_options(adapter, extra: dict) -> None:
     allowed = {o.name for o in adapter.OPTIONS}
     unknown = [k for k, v in extra.items() if v not in (None, False, ()) and k not in allowed]
     if unknown:
-        flag = lambda name: "--" + name.replace("_", "-")
         raise UsageError(f"{adapter.NAME} takes no {', '.join(map(flag, unknown))} (it takes: "
                          f"{', '.join(map(flag, sorted(allowed))) or 'no extra options'})")
 

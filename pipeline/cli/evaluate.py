@@ -6,12 +6,11 @@ from typing import List, Optional
 
 import typer
 
-from ...core.errors import InputError, UsageError
+from ...core.errors import UsageError
+from .common import HELP, USER_ERRORS, fail
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
-USER_ERRORS = (InputError,)  # only the project's input errors are one line; anything else keeps its traceback
-HELP = {"help_option_names": ["-h", "--help"]}
 # Options that the commands share, worded once (typer reads a default's OptionInfo; nothing mutates it).
 DEVICE = typer.Option("auto", help="auto | cpu | cuda | cuda:N.")
 QUIET = typer.Option(False, "--quiet", help="No progress bar.")
@@ -19,16 +18,11 @@ FRAMES_STEP = typer.Option(1, help="tum / 7scenes: every Nth frame.")
 FRAMES_PER_CALL = typer.Option(8, "--batch-size", help="Frames per network call.")
 
 
-def _fail(exc: InputError) -> None:
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(2)
-
-
 def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, device: str, batch_size: int):
     given = sum(x is not None and x != [] for x in (run, checkpoint, predictions))
     if given != 1:
         raise UsageError("give exactly one of --run RUN, --checkpoint FILE or --predictions FILE.npy")
-    from .predict import Predictor  # after the check: it imports torch
+    from ..evaluate.predict import Predictor  # after the check: it imports torch
 
     return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
 
@@ -60,7 +54,7 @@ def depth(
     quiet: bool = QUIET,
 ) -> None:
     """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
-    from .depth import DepthOptions, evaluate_depth, format_result
+    from ..evaluate.depth import DepthOptions, evaluate_depth, format_result
 
     try:
         predictor = _predictor(run, checkpoint, predictions, device, batch_size)
@@ -70,7 +64,7 @@ def depth(
                                frames_step=frames_step, progress=not quiet)
         body = evaluate_depth(options, predictor, predictions, predictions_are)
     except USER_ERRORS as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(format_result(body))
 
 
@@ -105,7 +99,7 @@ def pose(
 ) -> None:
     """Snippet ATE (monodepth2's protocol) with APE/RPE of the whole predicted trajectories: KITTI odometry, TUM
     RGB-D or 7-Scenes."""
-    from .pose import PoseOptions, evaluate_pose, format_pose
+    from ..evaluate.pose import PoseOptions, evaluate_pose, format_pose
 
     try:
         predictor = _predictor(run, checkpoint, predictions or None, device, batch_size)
@@ -117,7 +111,7 @@ def pose(
                               frames_step=frames_step, align=align)
         body = evaluate_pose(options, predictor, predictions or None)
     except USER_ERRORS as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(format_pose(body))
 
 
@@ -162,7 +156,7 @@ def trajectory(
 ) -> None:
     """APE and RPE of a trajectory against ground truth, with evo's definitions (docs/EVAL.md maps every option
     to evo's); for KITTI files also the KITTI odometry benchmark's segment errors."""
-    from .trajectory_files import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
+    from ..evaluate.trajectory_files import Metrics, TrajectoryOptions, evaluate_trajectory, format_trajectory
 
     try:
         if format is not None and format not in ("tum", "kitti"):
@@ -174,7 +168,7 @@ def trajectory(
                                     metrics=metrics)
         body = evaluate_trajectory(estimate, groundtruth, options)
     except USER_ERRORS as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(format_trajectory(body))
 
 
@@ -191,8 +185,8 @@ def table(
     quiet: bool = QUIET,
 ) -> None:
     """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
-    from .depth import DepthOptions
-    from .table import heterogeneity_table, markdown, parse_runs
+    from ..evaluate.depth import DepthOptions
+    from ..evaluate.table import heterogeneity_table, markdown, parse_runs
 
     try:
         runs = parse_runs(run)
@@ -200,5 +194,5 @@ def table(
                                progress=not quiet)
         result = heterogeneity_table(runs, options, device, batch_size)
     except USER_ERRORS as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(markdown(result))
