@@ -21,16 +21,16 @@ def input_folders(paths: list[Path]) -> Iterator[Path]:
         yield path
 
 
-def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: str) -> list[Path]:
-    """Each path is a folder that `holds` says is one of the dataset's, or a folder of them (sorted by name);
-    `none_here` is the error for a folder that is neither."""
+def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: str, depth: int = 1) -> list[Path]:
+    """Each path is a folder that `holds` says is one of the dataset's, or a folder of them up to `depth` levels
+    down (sorted); `none_here` is the error for a folder that is neither."""
     found = []
     for path in paths:
         path = Path(path).expanduser()
         if holds(path):
             found.append(path)
         elif path.is_dir():
-            subs = sorted(p for p in path.iterdir() if holds(p))
+            subs = sorted(p for level in range(1, depth + 1) for p in path.glob("/".join(["*"] * level)) if holds(p))
             if not subs:
                 raise InputError(path, none_here)
             found.extend(subs)

@@ -26,7 +26,7 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import parse_cameras
-from .files import check_frame_count, confine, input_folders
+from .files import check_frame_count, confine, find_folders
 from .images import read_rgb, read_uint16
 from .texts import check_increasing, number_rows, parse_float, read_split_list, text_lines
 
@@ -288,16 +288,9 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
 
 def find_drives(paths: list[Path]) -> list[Path]:
     """Each path is a drive folder, a date folder, or a root holding date folders."""
-    found = []
-    for path in input_folders(paths):
-        if DRIVE.match(path.name):
-            found.append(path)
-            continue
-        drives = sorted(p for pattern in ("*", "*/*") for p in path.glob(pattern) if DRIVE.match(p.name) and p.is_dir())
-        if not drives:
-            raise InputError(path, "no KITTI raw drive here (no <date>_drive_XXXX_sync folder in it or its subfolders)")
-        found.extend(drives)
-    return sorted(set(found), key=lambda p: p.name)
+    drives = find_folders(paths, lambda p: bool(DRIVE.match(p.name)) and p.is_dir(),
+                          "no KITTI raw drive here (no <date>_drive_XXXX_sync folder in it or its subfolders)", depth=2)
+    return sorted(set(drives), key=lambda p: p.name)
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:

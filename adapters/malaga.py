@@ -18,7 +18,7 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix
-from .files import input_folders
+from .files import find_folders
 from .images import read_rgb
 from .texts import parse_float, read_split_list, read_text
 
@@ -145,16 +145,8 @@ def load_sequence(extract: Path) -> SequenceSource:
 
 def find_extracts(paths: list[Path]) -> list[Path]:
     """Each path is an extract folder or a folder of them."""
-    found = []
-    for path in input_folders(paths):
-        if EXTRACT.match(path.name):
-            found.append(path)
-            continue
-        extracts = sorted(p for p in path.iterdir() if EXTRACT.match(p.name) and p.is_dir())
-        if not extracts:
-            raise InputError(path, "no malaga-urban-dataset-extract-XX folder here")
-        found.extend(extracts)
-    return sorted(set(found), key=lambda p: p.name)
+    return find_folders(paths, lambda p: bool(EXTRACT.match(p.name)) and p.is_dir(),
+                        "no malaga-urban-dataset-extract-XX folder here")
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:

@@ -1,8 +1,8 @@
 """The project's input errors: what the CLI prints as a single line and exit code 2 (any other exception is a bug
 and keeps its traceback).
 
-It lives here, outside adapters/, so that every room (adapters, ingest, mix, evaluation, inference) raises the
-same error without importing another room's code.
+It lives in core/, below adapters/ and every pipeline stage (ingest, mix, stream, evaluation, inference), so
+that each raises the same error without importing another stage's code.
 """
 from __future__ import annotations
 

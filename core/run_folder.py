@@ -1,6 +1,6 @@
 """A training run's folder, named once: `train` writes it; `--resume`, eval and infer read it.
 
-Here on the ground floor, not in model/, because infer's plan and the eval table read a run before (or without)
+Here in core/, not in model/, because infer's plan and the eval table read a run before (or without)
 importing torch.
 """
 from __future__ import annotations

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError, warn
+from .text_file import read_text_file
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused
@@ -140,17 +141,7 @@ def read_kitti(path: str | Path) -> np.ndarray:
 
 def _rows(path: str | Path):
     """(line number, fields) of each non-blank, non-comment line; commas count as spaces, as the TUM tools read them."""
-    path = Path(path)
-    try:
-        if path.stat().st_size > MAX_TRAJECTORY_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes: too large for a trajectory file")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a trajectory file") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a text file") from None
+    text = read_text_file(Path(path), MAX_TRAJECTORY_BYTES, "a trajectory file")
     for n, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):

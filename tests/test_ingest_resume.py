@@ -140,7 +140,7 @@ def test_an_unreadable_partial_file_is_unfinished_work(two, clean, tmp_path, mon
     def stop(*args, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ingest_mod, "_finalize", stop)
+    monkeypatch.setattr(ingest_mod, "_complete_store", stop)
     with pytest.raises(KeyboardInterrupt):
         ingest("tum", [two], out, IngestOptions(**OPTIONS), progress=False)
     monkeypatch.undo()
@@ -296,7 +296,7 @@ def test_a_key_error_inside_ingest_keeps_its_traceback(tum_sequence, tmp_path, m
     def broken(*args, **kw):
         raise KeyError("rgb")
 
-    monkeypatch.setattr(ingest_mod, "_finalize", broken)
+    monkeypatch.setattr(ingest_mod, "_complete_store", broken)
     res = cli("ingest", "tum", tum_sequence, "--out", tmp_path, "--triplet-dt", "0.1", "--size", "64x32", "--quiet")
     assert res.exit_code == 1 and isinstance(res.exception, KeyError), res.output
     assert "error: rgb" not in res.stderr

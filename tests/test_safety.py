@@ -225,7 +225,7 @@ def test_ingest_refuses_up_front_where_its_estimate_does_not_fit(tum_sequence, t
 def test_a_mix_that_fills_the_disk_midway_leaves_nothing(tum_store, tmp_path, monkeypatch):
     from simvodis_data.pipeline.mix import materialize
 
-    monkeypatch.setattr(materialize, "_room", lambda *a: 10**9)  # an estimate the disk passed, then wrong
+    monkeypatch.setattr(materialize, "_space_needed", lambda *a: 10**9)  # an estimate the disk passed, then wrong
     with small_disk(tmp_path / "disk", "4m") as disk:
         res = cli("mix", "--variant", "r", "--data", tum_store.parent, "--out", disk / "mix", "--scheduler",
                   "threads", "--quiet")

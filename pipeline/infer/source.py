@@ -3,7 +3,7 @@
 Videos and folders go through their adapters (the registry) and pipeline/ingest/normalize.py exactly as `ingest video`
 and `ingest folder` do: the same options, camera, messages, and K exact after crop and resize. An ingested
 sequence is read from its store as stored. Frames are taken one triplet step apart by time
-(pipeline.triplets.sample_frames) and decoded lazily, a few at a time, so memory does not grow with the length.
+(pipeline/ingest/triplets.py's sample_frames) and decoded lazily, a few at a time, so memory does not grow with the length.
 """
 from __future__ import annotations
 

@@ -71,13 +71,13 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     todo = []
     for src in sources:
         fingerprint = _fingerprint(adapter, src, options, dt, listed.get(src.name, {}))
-        if not _finished(root, target, src.name, fingerprint):
+        if not _ingested_before(root, target, src.name, fingerprint):
             todo.append(Pending(src, fingerprint))
     t0 = time.time()
     try:
         write_sequences(root, target, todo, options, dataset, progress,
-                        lambda job: _finish(root, target, job, options, dataset, dt, adapter), inputs)
-        return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
+                        lambda job: _complete_sequence(root, target, job, options, dataset, dt, adapter), inputs)
+        return _complete_store(root, target, sources, adapter, options, dt, time.time() - t0)
     except OSError as exc:
         raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None
 
@@ -127,7 +127,7 @@ def _fingerprint(adapter, src: SequenceSource, options: IngestOptions, dt: float
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _finished(root: zarr.Group, target: Folder, name: str, fingerprint: str) -> bool:
+def _ingested_before(root: zarr.Group, target: Folder, name: str, fingerprint: str) -> bool:
     """The sequence was finished with this fingerprint and its partial files read back whole."""
     if name not in root or root[name].attrs.get("fingerprint") != fingerprint:
         return False
@@ -151,8 +151,8 @@ def _read_report(target: Folder, name: str) -> dict:
 # --- per-sequence bookkeeping ----------------------------------------------------------------------
 
 
-def _finish(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions, dataset: str, dt: float,
-            adapter) -> None:
+def _complete_sequence(root: zarr.Group, target: Folder, job: Pending, options: IngestOptions, dataset: str, dt: float,
+                       adapter) -> None:
     """A sequence whose shards all landed: compact skipped frames away, write its timestamps, poses, attributes
     and checksums, then its partial files (frames, triplets, report), the report last."""
     src, fingerprint = job.src, job.fingerprint
@@ -284,8 +284,10 @@ def _read_parquet(target: Folder, *parts: str) -> pa.Table:
     return pq.ParquetFile(pa.BufferReader(target.read(*parts))).read()  # read_table's dataset path imports pandas
 
 
-def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,
-              dt: float, seconds: float) -> dict:
+def _complete_store(root: zarr.Group, target: Folder, sources: list[SequenceSource], adapter, options: IngestOptions,
+                    dt: float, seconds: float) -> dict:
+    """Every sequence complete: stale groups dropped, the store's frames and triplets tables, then ingest.json
+    (its presence marks the store complete)."""
     names = [s.name for s in sources]
     for stale in set(root.group_keys()) - set(names):
         del root[stale]

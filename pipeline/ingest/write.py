@@ -264,7 +264,7 @@ def _shard(task: IngestShardTask, shapes: dict) -> dict:
                 raise item
             errors.append(str(item))
             item = None
-        if item is None:  # keeps the shard aligned; _finish compacts skipped frames away
+        if item is None:  # keeps the shard aligned; _complete_sequence compacts skipped frames away
             stored = {name: np.zeros(shape, dtype) for name, (shape, dtype) in shapes.items()}
         else:
             kept.append(start + k)
@@ -279,7 +279,7 @@ def _shard(task: IngestShardTask, shapes: dict) -> dict:
         thumbs, result["mad"] = motion.thumbnails(slabs["rgb"])
         buf = io.BytesIO()
         np.save(buf, thumbs)
-        folder = Folder(*thumbs_at)  # read by this run's _finish only (a rerun redoes the sequence): no fsync
+        folder = Folder(*thumbs_at)  # read by this run's _complete_sequence only (a rerun redoes the sequence): no fsync
         location.write_whole(folder.fs, folder.path_of(motion.SavedShards.path(Path(), start).name), buf.getvalue(),
                              sync=False)
     return result

@@ -1,6 +1,6 @@
 """Mix: ingested DATA/<dataset>/ stores -> one shuffled, sharded training set MIX/ (docs/FORMAT.md, "Mix folder").
 
-The rooms, in the order a mix runs through them:
+The modules, in the order a mix runs through them:
 - sources.py: what a mix reads of each DATA/<dataset>/ folder (splits, scene facts, sequence metadata);
 - guard.py: the leakage guard, which refuses any mix that would hold a frame of a test scene;
 - order.py: the seeded order, a pure function of the seed and each triplet's identity;
@@ -14,7 +14,7 @@ Paths may be fsspec URLs (s3://...), opened with `storage_options`.
 """
 from .. import lazy
 
-# Loaded on first use: importing one room needs none of planning's pandas and Dask.
+# Loaded on first use: importing one module needs none of planning's pandas and Dask.
 _WHERE = {"FORMAT_VERSION": ".storage.mix_folder", "MANIFEST_COLUMNS": ".storage.mix_folder",
           "read_mix_json": ".storage.mix_folder",
           "LeakageError": "guard", "MixShardTask": "shard", "mix": "materialize", "MIX_SPLITS": "plan",

@@ -13,15 +13,15 @@ class SourceReader(Reader):
 
     unit = "frame"
 
-    def __init__(self, src: SourceArray, so: dict):
+    def __init__(self, src: SourceArray, storage_options: dict):
         self.store = src.store
-        super().__init__(src.url, so, layout=src.layout, length=src.frames, name=src.name)
+        super().__init__(src.url, storage_options, layout=src.layout, length=src.frames, name=src.name)
 
     def where(self) -> str:
         return f"store {self.store}, array {self.name}"
 
 
-def source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so: dict) -> tuple[np.ndarray, list]:
+def source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], storage_options: dict) -> tuple[np.ndarray, list]:
     """(want, frames): the source frames at positions `want` (sorted, unique), resized to `size` if needed.
 
     Each shard's index is read once and the reads grouped by shard (pipeline/storage/shards.py); a damaged or
@@ -29,7 +29,7 @@ def source_frames(src: SourceArray, want: np.ndarray, size: tuple[int, int], so:
     W, H = src.size
     # A buffer a frame: one for all (~35 MB) would be a fresh mmap, faulted in page by page, every task.
     frames = [np.empty((H, W, 3), np.uint8) for _ in want]
-    SourceReader(src, so).read(want, frames)
+    SourceReader(src, storage_options).read(want, frames)
     if src.size != tuple(size):
         frames = [resize_rgb(f, size) for f in frames]
     return want, frames

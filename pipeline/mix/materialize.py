@@ -40,8 +40,8 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     scheduler: pipeline/cluster.py's rule (None: a local Dask cluster of `workers` processes when workers > 1);
     "threads"; "processes"; or a scheduler address.
     """
-    so = storage_options or {}
-    folder = Folder(out, so)
+    storage_options = storage_options or {}
+    folder = Folder(out, storage_options)
     if not 1 <= shard_triplets <= 4096:
         raise UsageError("--shard-triplets must be within 1..4096")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -49,18 +49,18 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     t0 = time.time()
     resolved = as_recipe(recipe)
     if verify_sources:  # `mix --verify`: every source file checked against its ingest.json before any is read
-        verify.check_sources(str(data), [s.dataset for s in resolved.sources], so, progress)
+        verify.check_sources(str(data), [s.dataset for s in resolved.sources], storage_options, progress)
     # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds). The threaded
     # scheduler given as its function, not as "threads": Dask then does not import distributed to look for a
     # default client (0.3 s); and a function, unlike an executor, pickles into the config workers are given.
     with dask_client_soon(scheduler, workers, many=True, preload=[build_mix_shard.__module__]) as client, \
             dask.config.set(scheduler=dask.threaded.get, num_workers=workers):
         with planning_bar(f"plan {resolved.name}", progress):
-            plan = plan_mix(resolved, data, seed, split, size, so)
+            plan = plan_mix(resolved, data, seed, split, size, storage_options)
         S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
-        needs = _room(folder, plan, so)
+        needs = _space_needed(folder, plan, storage_options)
         resumed, lays = _prepare_out(folder, plan, S, fp, overwrite)
         lock.stamp(folder, "partial", "plan.json")  # this run's id: checked before mix.json
         tasks = _tasks(folder, plan, S, lays, fp)
@@ -86,12 +86,12 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     return summary
 
 
-def _room(folder: Folder, plan: MixPlan, so: dict) -> int:
+def _space_needed(folder: Folder, plan: MixPlan, storage_options: dict) -> int:
     """The bytes the mix will write (each source frame's stored size scaled to the mix's pixels, three a row:
     the codecs differ by a few %), refused at once where the disk has less free (a local --out)."""
     per_frame = []
     for arr in plan.arrays:
-        fs, root = location.fs_of(arr.url, so)
+        fs, root = location.fs_of(arr.url, storage_options)
         W, H = arr.size
         per_frame.append(fs.du(root) / max(arr.frames, 1) * plan.size[0] * plan.size[1] / (W * H))
     counts = np.bincount(plan.seq_id, minlength=len(plan.arrays))

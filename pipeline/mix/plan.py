@@ -55,12 +55,12 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
              size: tuple[int, int] | None = None, storage_options: dict | None = None) -> MixPlan:
     """Select, check, weight and order the triplets of a mix (runs on the current Dask scheduler)."""
     recipe = as_recipe(recipe)
-    so = storage_options or {}
+    storage_options = storage_options or {}
     data = str(data)
     if split not in MIX_SPLITS:
         raise UsageError(f"--split must be one of {', '.join(MIX_SPLITS)}")
     label = f"{recipe.kind} {recipe.name}"
-    infos = _read_source_infos(recipe, data, so, label)
+    infos = _read_source_infos(recipe, data, storage_options, label)
     names = _select(recipe, infos)
     leaks = guard.held_out_scenes(recipe, infos, names)
     dropped = []
@@ -68,7 +68,7 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
         dropped = sorted(f"{ds}/{q}" for ds, q in leaks)
         names = [[q for q in seqs if (s.dataset, q) not in leaks] for s, seqs in zip(recipe.sources, names)]
     sel_salt, order_salt = order.salt(seed, "select"), order.salt(seed, "order")
-    parts = [_read_entry(i, infos[s.dataset], seqs, split, so, sel_salt)
+    parts = [_read_entry(i, infos[s.dataset], seqs, split, storage_options, sel_salt)
              for i, (s, seqs) in enumerate(zip(recipe.sources, names)) if seqs]
     if not parts:
         raise UsageError(f"{label} selects no sequences")
@@ -83,14 +83,14 @@ def plan_mix(recipe: str | Path | Recipe, data: str | Path, seed: int = 0, split
     ordered = _weighted_order(recipe, checked, per_seq, order_salt)
     if len(ordered) == 0:
         raise UsageError(f"{label} selects no {split} triplets" + (VAL_HINT if split == "val" else ""))
-    return _finish_plan(ordered, infos, size, so, dropped)
+    return _finish_plan(ordered, infos, size, storage_options, dropped)
 
 
-def _read_source_infos(recipe: Recipe, data: str, so: dict, label: str) -> dict[str, SourceInfo]:
+def _read_source_infos(recipe: Recipe, data: str, storage_options: dict, label: str) -> dict[str, SourceInfo]:
     infos, missing = {}, []
     for ds in dict.fromkeys(s.dataset for s in recipe.sources):
         try:
-            infos[ds] = read_source_info(data, ds, so, label)
+            infos[ds] = read_source_info(data, ds, storage_options, label)
         except MissingInput as exc:  # name every dataset still to ingest, not only the first
             missing.append(exc.message)
     if missing:
@@ -130,13 +130,13 @@ def _select(recipe: Recipe, infos: dict[str, SourceInfo]) -> list[list[str]]:
     return names
 
 
-def _read_entry(entry: int, info: SourceInfo, sequences: list[str], split: str, so: dict, sel_salt: np.uint64):
+def _read_entry(entry: int, info: SourceInfo, sequences: list[str], split: str, storage_options: dict, sel_salt: np.uint64):
     import dask.dataframe as dd
 
     url = location.join(info.url, "triplets.parquet")
     try:
         df = dd.read_parquet(url, columns=COLUMNS, filters=[("split", "==", split), ("sequence", "in", sequences)],
-                             storage_options=so or None)
+                             storage_options=storage_options or None)
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(url, f"cannot read triplets: {exc}") from None
     return df.map_partitions(_checked, entry, info.url, info.dataset, info.offsets, info.lengths, info.splits, split,
@@ -172,13 +172,13 @@ def _checked(df: pd.DataFrame, entry: int, info_url: str, dataset: str, offsets:
                          "sel": order.mix64(h ^ sel_salt)}, index=df.index)
 
 
-def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tuple[int, int] | None, so: dict,
+def _finish_plan(ordered: pd.DataFrame, infos: dict[str, SourceInfo], size: tuple[int, int] | None, storage_options: dict,
                  dropped: list[str]) -> MixPlan:
     """Sizes, K per triplet and the source checksums of the sequences the mix uses."""
     pairs = ordered[["dataset", "sequence"]].drop_duplicates().sort_values(["dataset", "sequence"])
     groups = [location.join(infos[ds].url, "store.zarr", q) for ds, q in pairs.itertuples(index=False)]
     lengths = [infos[ds].lengths[q] for ds, q in pairs.itertuples(index=False)]
-    metas, rgbs = sequence_metas(groups, so, lengths)
+    metas, rgbs = sequence_metas(groups, storage_options, lengths)
     Ks = [np.array(attrs["K"], np.float64) for attrs in metas]
     sizes = [tuple(attrs["size"]) for attrs in metas]
     arrays = [SourceArray(location.join(g, "rgb"), infos[ds].url, f"{q}/rgb", n, size, layout_of(rgb, g))

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from ...core.errors import InputError, UsageError
+from ...core.text_file import read_text_file
 from ..storage.location import is_name
 from ...manifests import ROOT as MANIFESTS
 
@@ -95,17 +96,9 @@ def load_recipe(path: str | Path) -> Recipe:
     """Parse and check a recipe file; every mistake is an InputError naming the file (and line, where TOML
     or a [[source]] table gives one)."""
     path = Path(path).expanduser()
+    text = read_text_file(path, MAX_RECIPE_BYTES, "a TOML recipe")
     try:
-        if path.stat().st_size > MAX_RECIPE_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes is too large for a recipe")
-        text = path.read_bytes().decode("utf-8")  # bytes: line numbers count \n only, as editors do
         doc = tomllib.loads(text)
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a recipe file") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a valid TOML recipe: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         where = TOML_WHERE.search(str(exc))
         raise InputError(path, f"not a valid TOML recipe: {TOML_WHERE.sub('', str(exc))}",

@@ -21,7 +21,7 @@ class MixShardTask:
     """One output shard to build: rows start .. start + len(refs) of the mix at `out`."""
 
     out: str
-    so: dict
+    storage_options: dict
     shard: int
     start: int
     refs: np.ndarray  # (n, 4) int64 of (sequence id, prev, center, next)
@@ -35,13 +35,13 @@ class MixShardTask:
 
 def build_mix_shard(task: MixShardTask) -> dict:
     """Build (or verify and keep) one output shard. Returns the sha256 of the shard's rgb and K bytes."""
-    folder = Folder(task.out, task.so)
+    folder = Folder(task.out, task.storage_options)
     marker = ("partial", "done", f"{task.shard:07d}.json")
     rgb_root = folder.path_of("triplets.zarr", "rgb")
     stop = task.start + len(task.refs)
     if folder.exists(*marker):
         done = _marker(folder, marker)
-        K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r", **location.zarr_options(task.out, task.so))
+        K_out = zarr.open_array(folder.url_of("triplets.zarr", "K"), mode="r", **location.zarr_options(task.out, task.storage_options))
         reader = shards.ShardReader(folder.fs, rgb_root, task.lay, K_out.shape[0])
         if _verified(done, task.fingerprint, reader, K_out, task.start, stop):
             return {"rgb": done["rgb"], "K": done["K"], "files": done["files"], "kept": True}
@@ -65,7 +65,7 @@ def build_mix_shard(task: MixShardTask) -> dict:
 def _triplets(task: MixShardTask, digest):
     """The shard's triplets, assembled one at a time as the encoder takes them: the raw shard is never whole."""
     refs, (W, H) = task.refs, task.size
-    frames = {int(sid): source_frames(task.arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), task.size, task.so)
+    frames = {int(sid): source_frames(task.arrays[int(sid)], np.unique(refs[refs[:, 0] == sid, 1:]), task.size, task.storage_options)
               for sid in np.unique(refs[:, 0])}
     triplet = np.empty((3, H, W, 3), np.uint8)
     for sid, *positions in refs:

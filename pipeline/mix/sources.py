@@ -42,17 +42,17 @@ class SourceInfo:
         return sorted(self.lengths)
 
 
-def read_source_info(data: str, dataset: str, so: dict, needed_by: str) -> SourceInfo:
+def read_source_info(data: str, dataset: str, storage_options: dict, needed_by: str) -> SourceInfo:
     """DATA/<dataset>/ of a complete ingest, with its per-frame splits; a clear error naming what to ingest."""
     url = location.join(data, dataset)
-    fs, path = location.fs_of(url, so)
+    fs, path = location.fs_of(url, storage_options)
     if not fs.exists(location.join(path, "ingest.json")):
         state = "holds an unfinished ingest (no ingest.json)" if fs.exists(path) else "does not exist"
         raise MissingInput(data, f"{needed_by} needs {url}, which {state}: run `simvodis-data ingest {dataset} ... "
                                  f"--out {data}`")
     raw = fs.cat_file(location.join(path, "ingest.json"))
     ingest = location.json_object(raw, location.join(url, "ingest.json"))
-    contents.require(location.Folder(url, so), contents.STORE, ingest)  # its tables and metadata as ingest wrote them
+    contents.require(location.Folder(url, storage_options), contents.STORE, ingest)  # its tables and metadata as ingest wrote them
     frames = _frames(fs, path, url)
     lengths = frames.groupby("sequence", sort=True).size()
     offsets = np.concatenate([[0], np.cumsum(lengths.to_numpy())[:-1]]).astype(np.int64)
@@ -113,7 +113,7 @@ def layout_of(rgb: dict, group_url: str) -> shards.Layout | None:
         raise InputError(location.join(group_url, "rgb", "zarr.json"), f"not valid Zarr v3 array metadata ({exc})") from None
 
 
-def sequence_metas(urls: list[str], so: dict, frames: list[int]) -> tuple[list[dict], list[dict]]:
+def sequence_metas(urls: list[str], storage_options: dict, frames: list[int]) -> tuple[list[dict], list[dict]]:
     """Attributes of source sequences and the metadata of their rgb arrays, checked against each other before
     anything is allocated.
 
@@ -122,7 +122,7 @@ def sequence_metas(urls: list[str], so: dict, frames: list[int]) -> tuple[list[d
     """
     if not urls:
         return [], []
-    fs, _ = location.fs_of(urls[0], so)
+    fs, _ = location.fs_of(urls[0], storage_options)
     paths = [fsspec.core.strip_protocol(p) for u in urls for p in (location.join(u, "zarr.json"), location.join(u, "rgb", "zarr.json"))]
     blobs = fs.cat(paths, on_error="return")
     out, rgbs = [], []
