@@ -7,6 +7,7 @@ camera k into camera k+1 (inv(G_{k+1}) @ G_k for camera-to-world G), which is wh
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np

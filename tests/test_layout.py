@@ -27,8 +27,8 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
                                                              "depth", "recording")), ("core", "manifests")),
     "adapters": (("adapters/",), ("core", "manifests", "adapter kit")),
     "model": (("model/",), ("core",)),
-    # pipeline's own ground floor: where work runs, lazy package faces
-    "ground": (("pipeline/cluster.py", "pipeline/lazy.py"), ("core",)),
+    # pipeline's own ground: where work runs, the one forkserver, the lazy __init__ names
+    "ground": (("pipeline/cluster.py", "pipeline/forkserver.py", "pipeline/lazy.py"), ("core",)),
     "storage": (("pipeline/storage/",), ("core", "ground",)),
     "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapter kit", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
