@@ -20,24 +20,29 @@ STYLE = ("body{font-family:sans-serif;margin:24px;color:#222}table{border-collap
 
 
 def document(title: str, body: str, seconds: float) -> str:
+    """The whole page: its style, title and how long it took to write, around `body`."""
     return (f"<!DOCTYPE html><html><head><meta charset=utf-8><title>{escape(title)}</title><style>{STYLE}</style>"
             f"</head><body><h1>{escape(title)}</h1><p>written by simvodis-data inspect --html in {seconds:.2f} s</p>"
             f"{body}</body></html>\n")
 
 
-def escape(value) -> str:
+def escape(value: object) -> str:
+    """Any value as HTML text."""
     return html.escape(str(value))
 
 
 def flag(text: str) -> str:
+    """Text shown in red: what a reader should look at."""
     return f"<span class=flag>{escape(text)}</span>"
 
 
 def facts(pairs: list[tuple[str, object]]) -> str:
+    """A two-column table of (name, value) pairs."""
     return "<table>" + "".join(f"<tr><th>{escape(k)}</th><td>{escape(v)}</td></tr>" for k, v in pairs) + "</table>"
 
 
 def table(rows: list[dict]) -> str:
+    """A table with a column for each key of the first row; nothing for no rows."""
     if not rows:
         return ""
     cols = list(rows[0])
@@ -46,16 +51,19 @@ def table(rows: list[dict]) -> str:
 
 
 def fit(bgr: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray:
+    """The picture resized to `width` pixels, its aspect kept."""
     h = max(1, round(bgr.shape[0] * width / bgr.shape[1]))
     return cv2.resize(np.ascontiguousarray(bgr), (width, h), interpolation=cv2.INTER_AREA)
 
 
 def image(bgr: np.ndarray, alt: str) -> str:
+    """An <img> holding the BGR picture as an inline PNG."""
     ok, data = cv2.imencode(".png", bgr)
     return f'<img alt="{escape(alt)}" src="data:image/png;base64,{base64.b64encode(data.tobytes()).decode()}">'
 
 
 def svg_histogram(counts: np.ndarray, edges: np.ndarray, xlabel: str, ylabel: str, W: int = 420, H: int = 160) -> str:
+    """An inline SVG bar chart of a histogram (numpy's counts and bin edges)."""
     left, bottom = 46, 30
     tall = max(int(np.max(counts)) if len(counts) else 1, 1)
     bw = (W - left - 8) / max(len(counts), 1)
@@ -73,6 +81,7 @@ def svg_histogram(counts: np.ndarray, edges: np.ndarray, xlabel: str, ylabel: st
 
 
 def svg_series(y: np.ndarray, flagged: np.ndarray, ylabel: str, W: int = 640, H: int = 150) -> str:
+    """An inline SVG line of a series over frames, the `flagged` indices marked red."""
     left, bottom = 46, 24
     y = np.nan_to_num(np.asarray(y, float))
     hi = max(float(y.max()) if len(y) else 1.0, 1e-12)
