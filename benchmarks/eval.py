@@ -140,10 +140,10 @@ def bench_metrics() -> None:
 
 
 def bench_trajectory(poses: int = 4500) -> None:
-    from simvodis_data.pipeline.evaluate import trajectory_error as te
-    from simvodis_data.pipeline.evaluate.pose import TrajectoryOptions, evaluate_trajectory
+    from simvodis_data.pipeline.evaluate import trajectory_error
+    from simvodis_data.pipeline.evaluate.trajectory_files import TrajectoryOptions, evaluate_trajectory
     from simvodis_data.pipeline.fixtures.render import outdoor_path
-    from simvodis_data.pipeline.evaluate.trajectory import write_kitti
+    from simvodis_data.core.trajectory import write_kitti
 
     folder = Path(tempfile.mkdtemp(prefix="bench-traj-"))
     gt = outdoor_path(np.arange(poses) * 0.1)
@@ -156,7 +156,7 @@ def bench_trajectory(poses: int = 4500) -> None:
     def limit():
         a = np.fromstring((folder / "est.txt").read_text(), sep=" ").reshape(-1, 3, 4)  # noqa: NPY201
         b = np.fromstring((folder / "gt.txt").read_text(), sep=" ").reshape(-1, 3, 4)  # noqa: NPY201
-        R, t, c = te.umeyama(a[:, :, 3], b[:, :, 3], True)
+        R, t, c = trajectory_error.umeyama(a[:, :, 3], b[:, :, 3], True)
         np.linalg.norm(c * a[:, :, 3] @ R.T + t - b[:, :, 3], axis=1)
 
     t_limit = _best(limit, 5)
@@ -188,7 +188,7 @@ def bench_trajectory(poses: int = 4500) -> None:
 def bench_predict(device: torch.device, frames: int = 8, batch: int = 4) -> None:
     from simvodis_data.model.checkpoint import Trained
     from simvodis_data.model.network import SimVODIS
-    from simvodis_data.model.train import TrainConfig
+    from simvodis_data.model.config import TrainConfig
     from simvodis_data.pipeline.evaluate.predict import Predictor
 
     config = TrainConfig(run_dir="bench", backbone="resnet50", pretrained=False)

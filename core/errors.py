@@ -1,12 +1,13 @@
 """The project's input errors: what the CLI prints as a single line and exit code 2 (any other exception is a bug
 and keeps its traceback).
 
-It lives here, outside adapters/, so that every room (adapters, ingest, mix, evaluation, inference) raises the
-same error without importing another room's code.
+It lives in core/, below adapters/ and every pipeline stage (ingest, mix, stream, evaluation, inference), so
+that each raises the same error without importing another stage's code.
 """
 from __future__ import annotations
 
 import os
+import sys
 
 
 class InputError(Exception):
@@ -52,3 +53,14 @@ class UnknownName(UsageError, KeyError):
 
 class MissingExtra(UsageError, ImportError):
     """An optional extra the asked-for feature needs is not installed; the message says how to install it."""
+
+
+def flag(name: str) -> str:
+    """An option's name as the command line spells it, for messages: min_motion -> --min-motion."""
+    return "--" + name.replace("_", "-")
+
+
+def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None:
+    """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
+    where = f"{path}:{line}" if line is not None else str(path)
+    print(f"warning: {where}: {message}", file=sys.stderr)

@@ -7,17 +7,19 @@ camera k into camera k+1 (inv(G_{k+1}) @ G_k for camera-to-world G), which is wh
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ...adapters.texts import check_rotations, latest_per_stamp
-from ...core.errors import InputError
+from .errors import InputError, warn
+from .text_file import read_text_file
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused
 MAX_TRAJECTORY_BYTES = 1 << 30
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a pose file's 3x3 part: the tolerance TUM quaternion norms get
 
 
 def steps_from_triplets(T_prev_centre: np.ndarray, T_next_centre: np.ndarray) -> np.ndarray:
@@ -66,6 +68,38 @@ def _write(path: str | Path, lines: list[str]) -> Path:
     return path
 
 
+def latest_per_stamp(path: str | os.PathLike, lines, stamps) -> np.ndarray:
+    """Which rows to keep, in time order, reading a timestamped file as the TUM tools do (associate.py puts the
+    rows in a dict by timestamp, then sorts): of rows sharing a timestamp the later one wins, and an unsorted file
+    is sorted. Repeats are reported in one warning line (their count, the first repeating line); not an error:
+    the benchmark's own fr2/desk groundtruth.txt repeats a stamp."""
+    stamps = np.asarray(stamps, np.float64)
+    _, last = np.unique(stamps[::-1], return_index=True)  # unique sorts: `keep` is in time order
+    keep = len(stamps) - 1 - last
+    if len(keep) < len(stamps):
+        repeats = np.ones(len(stamps), bool)
+        repeats[np.unique(stamps, return_index=True)[1]] = False
+        first = int(np.flatnonzero(repeats)[0])
+        count = len(stamps) - len(keep)
+        warn(path, f"{count} line{'s' if count > 1 else ''} repeat{'' if count > 1 else 's'} an earlier timestamp "
+                   f"(first {stamps[first]:.6f}): the later line of each is kept, as the TUM tools read them",
+             line=int(lines[first]))
+    return keep
+
+
+def check_rotations(path: str | Path, lines, R: np.ndarray) -> None:
+    """Each (3, 3) of R (N, 3, 3) must be a rotation: max |R^T R - I| within ROTATION_TOLERANCE (KITTI's
+    files carry 7 to 9 digits) and det R > 0, the rule TUM quaternions follow; the error names the first line that is not."""
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail the test, as they must
+        error = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+    bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE) | ~(det > 0))
+    if len(bad):
+        k = int(bad[0])
+        raise InputError(path, f"the 3x3 part is not a rotation (max |R^T R - I| = {error[k]:.3g}, det R = "
+                               f"{det[k]:.3g})", line=int(lines[k]))
+
+
 # --- reading ------------------------------------------------------------------------------------------------
 
 
@@ -108,17 +142,7 @@ def read_kitti(path: str | Path) -> np.ndarray:
 
 def _rows(path: str | Path):
     """(line number, fields) of each non-blank, non-comment line; commas count as spaces, as the TUM tools read them."""
-    path = Path(path)
-    try:
-        if path.stat().st_size > MAX_TRAJECTORY_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes: too large for a trajectory file")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a trajectory file") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a text file") from None
+    text = read_text_file(Path(path), MAX_TRAJECTORY_BYTES, "a trajectory file")
     for n, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
