@@ -145,6 +145,42 @@ def _weights_for(state: dict, path: str, encoder: str) -> dict:
     return state["maskrcnn"]
 
 
+def fold_frozen_norms(module: nn.Module) -> int:
+    """Fold each FrozenBatchNorm2d that follows a bias-free Conv2d (a ResNet's convK/bnK, a downsample's [conv, bn])
+    into the conv: the conv gets the norm's scale in its weights and its shift as bias, the norm becomes Identity.
+    The same function to float rounding, one memory pass fewer per norm, and under bf16 autocast no fp32 buffers
+    that promote the activations to fp32. Changes the state dict's keys: only for a network whose frozen weights
+    are never saved or loaded again. Returns the number of norms folded."""
+    folded = 0
+    for parent in list(module.modules()):
+        children = dict(parent.named_children())
+        for name, norm in children.items():
+            if not isinstance(norm, FrozenBatchNorm2d):
+                continue
+            conv_name = ("conv" + name[2:] if name.startswith("bn") else
+                         str(int(name) - 1) if isinstance(parent, nn.Sequential) and name.isdigit() else None)
+            conv = children.get(conv_name) if conv_name is not None else None
+            if not isinstance(conv, nn.Conv2d) or conv.bias is not None:
+                continue
+            setattr(parent, conv_name, _folded(conv, norm))
+            setattr(parent, name, nn.Identity())
+            folded += 1
+    return folded
+
+
+@torch.no_grad()
+def _folded(conv: nn.Conv2d, norm: FrozenBatchNorm2d) -> nn.Conv2d:
+    # FrozenBatchNorm2d: y = x * w / sqrt(var + eps) + (b - mean * w / sqrt(var + eps)); in float64, then rounded once.
+    scale = norm.weight.double() * (norm.running_var.double() + norm.eps).rsqrt()
+    shift = norm.bias.double() - norm.running_mean.double() * scale
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                    conv.dilation, conv.groups, bias=True, padding_mode=conv.padding_mode,
+                    device=conv.weight.device, dtype=conv.weight.dtype)
+    out.weight.copy_(conv.weight.double() * scale.view(-1, 1, 1, 1))
+    out.bias.copy_(shift)
+    return out.requires_grad_(conv.weight.requires_grad)
+
+
 def weights_encoder(path: str) -> str | None:
     """The semantics a weights file declares (None: a plain state dict, torchvision's)."""
     if path in ("coco", IN_CHECKPOINT) or not os.path.isfile(path):
@@ -170,8 +206,17 @@ def _conv_block(cin: int, cout: int) -> nn.Sequential:
                          nn.ELU(inplace=True))
 
 
+class _Float32(nn.Sequential):
+    """Layers that run in float32 under autocast too: the disparity head, whose bf16 sigmoid would give depth in
+    steps of 0.2-0.4 % (1 output channel: its cost is nothing next to the decoder's)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return super().forward(x.float())
+
+
 def _disp_head(cin: int) -> nn.Sequential:
-    return nn.Sequential(_Pad(), nn.Conv2d(cin, 1, 3), nn.Sigmoid())
+    return _Float32(_Pad(), nn.Conv2d(cin, 1, 3), nn.Sigmoid())
 
 
 class PoseBranch(nn.Module):
@@ -193,8 +238,11 @@ class PoseBranch(nn.Module):
         if min(feats.shape[-2:]) <= self.shrink:
             raise UsageError(f"pose feature map {tuple(feats.shape[-2:])} too small for "
                              f"unpadded kernels (needs > {self.shrink} px); use larger frames")
-        # The 0.01 keeps initial poses near identity so early warps are sensible.
-        out = 0.01 * self.net(feats).mean((2, 3)).view(-1, 2, 6)
+        # The last conv (12 channels) and the mean over the map in float32: in bf16 the poses would come in
+        # steps of 0.4 %. The 0.01 keeps initial poses near identity so early warps are sensible.
+        hidden = self.net[:-1](feats)
+        with torch.autocast(feats.device.type, enabled=False):
+            out = 0.01 * self.net[-1](hidden.float()).mean((2, 3)).view(-1, 2, 6)
         return out[..., :3], out[..., 3:]
 
 

@@ -59,15 +59,18 @@ from tqdm import tqdm
 from . import records
 from .checkpoint import load_init, newest_loadable
 from .config import TrainConfig  # noqa: F401 (documented here: model.train.TrainConfig)
+from .device import cuda_settings, pick_device, print_line, process_device, silent, use_amp  # noqa: F401 (pick_device: infer's)
 from .losses import LossConfig, compute_losses
-from .network import ModelConfig, SimVODIS
+from .network import ModelConfig, SimVODIS, fold_frozen_norms
 from ..core import durable
 from ..core.errors import InputError
 from ..core.run_folder import CHECKPOINTS, LAST
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-RESUME_KEYS = ("model", "optimizer", "scheduler", "generator", "step", "epoch", "batches_in_epoch",
+# No generator state: the tie-break noise of each step is seeded from (seed, rank, step) (`tie_break_seed`), so a
+# checkpoint resumes on any device kind and world size, each rank with its own noise.
+RESUME_KEYS = ("model", "optimizer", "scheduler", "step", "epoch", "batches_in_epoch",
                "samples_in_epoch", "stream", "history", "val_history")
 
 
@@ -79,10 +82,18 @@ class Stopped(KeyboardInterrupt):
         super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; saved {checkpoint}")
 
 
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+def tie_break_seed(seed: int, rank: int, step: int) -> int:
+    """The seed of the auto-mask tie-break noise of optimiser step `step` on `rank`. A checkpoint then needs no
+    generator state, whose kind and size depend on the device (the CPU's Mersenne Twister is 5,056 bytes, CUDA's
+    Philox 16): a run resumes on another device kind or world size, and every rank draws its own noise."""
+    return int(np.random.SeedSequence([seed, rank, step]).generate_state(1, np.uint64)[0])
+
+
+def foldable(cfg: TrainConfig) -> bool:
+    """Whether the backbone's FrozenBatchNorm may be folded into its convolutions: frozen, with weights that
+    checkpoints leave out (rebuilt from their source), so no state dict of the folded network is ever read or written."""
+    return (not cfg.finetune_encoder and cfg.encoder_norm == "frozen" and cfg.init is None
+            and cfg.maskrcnn_weights != "checkpoint")
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -133,12 +144,19 @@ class _Run:
         self.distributed = dist.is_available() and dist.is_initialized()
         self.rank = dist.get_rank() if self.distributed else 0
         self.world = dist.get_world_size() if self.distributed else 1
-        self.device = pick_device(cfg.device)
-        if self.device.type == "cuda" and self.distributed and self.device.index is None:
-            local = os.environ.get("LOCAL_RANK", self.rank % torch.cuda.device_count())
-            self.device = torch.device("cuda", int(local))  # torchrun's per-node GPU index
+        say = print_line if self.rank == 0 else silent
+        self.device = process_device(cfg.device, rank=self.rank if self.distributed else None, warn=say)
+        cuda_settings(self.device)
+        self.amp = use_amp(cfg.amp, self.device, say)
         torch.manual_seed(cfg.seed)
-        self.core = SimVODIS(cfg.model_config()).to(self.device)
+        self.core = SimVODIS(cfg.model_config())
+        if self.device.type == "cuda":
+            # GPU speed (docs/MODEL.md, "On a GPU"): no FrozenBatchNorm pass, whose fp32 buffers also turn bf16
+            # activations into fp32, and NHWC convolutions for the tensor cores. The CPU keeps the network as built.
+            if foldable(cfg):
+                fold_frozen_norms(self.core.maskrcnn.backbone.body)
+            self.core.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.core.to(self.device)
         self.model = self.core
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -147,8 +165,8 @@ class _Run:
         self.optimizer = torch.optim.Adam(params, lr=cfg.lr)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         # Own generator for the auto-mask tie-break so data loaders drawing from the global RNG
-        # cannot change the result of a resumed run.
-        self.generator = torch.Generator(self.device).manual_seed(cfg.seed + self.rank)
+        # cannot change the result of a resumed run; seeded at every step (tie_break_seed).
+        self.generator = torch.Generator(self.device)
         self.loss_cfg = cfg.loss_config()
         self.step, self.epoch, self.batches_in_epoch, self.samples_in_epoch = 0, 0, 0, 0
         self.resume_stream: Optional[dict] = None
@@ -200,7 +218,7 @@ class _Run:
                  "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                  "batches_in_epoch": self.batches_in_epoch,
                  "samples_in_epoch": self.samples_in_epoch, "stream": stream, "config": cfg,
-                 "generator": self.generator.get_state(), "history": self.history,
+                 "history": self.history,
                  "val_history": self.val_history}
         tmp = durable.temp_name(path)
         try:
@@ -233,7 +251,6 @@ class _Run:
             first = str(exc).strip().splitlines()[0][:200]
             raise InputError(path, f"checkpoint of another model config than this run's ({first})") from None
         self.scheduler.load_state_dict(state["scheduler"])
-        self.generator.set_state(state["generator"].cpu())
         self.step, self.epoch = state["step"], state["epoch"]
         self.batches_in_epoch = state["batches_in_epoch"]
         self.samples_in_epoch = state["samples_in_epoch"]
@@ -267,8 +284,8 @@ class _Run:
         batch, weight = drop_padding(batch)
         batch = to_device(batch, self.device)
         with self.busy():
-            losses, _ = loss_for_batch(self.model, batch, self.loss_cfg, self.cfg.amp, self.generator,
-                                       weight)
+            self.generator.manual_seed(tie_break_seed(self.cfg.seed, self.rank, self.step))
+            losses, _ = loss_for_batch(self.model, batch, self.loss_cfg, self.amp, self.generator, weight)
             self.optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             self.optimizer.step()
@@ -286,23 +303,26 @@ class _Run:
         window = {"wait": 0.0, "time": 0.0, "examples": 0}
         it = iter(batches)
         try:
+            # data_wait_frac: the time spent in next(it) alone. A GPU step returns before its kernels ran, and
+            # what waits for them (the stop flag's all-reduce, logging) is the GPU's time, not the data's.
             tick = time.perf_counter()
             batch = next(it, None)
+            window["wait"] += time.perf_counter() - tick
             while batch is not None:
-                got = time.perf_counter()
                 losses, n = self.train_step(batch)
-                done = time.perf_counter()
-                window["wait"] += got - tick
-                window["time"] += done - tick
                 window["examples"] += n * self.world
-                tick = done
                 self.bar.update(1)
                 self.pending = (losses, window)  # before the peek, which may raise KeyboardInterrupt
                 ends = self.reached_max_steps()
                 # Peek to know whether this was the epoch's last step (which is logged); not past
                 # max_steps, whose resumed run must find the next batch unread.
+                asked = time.perf_counter()
                 batch = None if ends else next(it, None)
+                window["wait"] += time.perf_counter() - asked
                 stop = self.stop_agreed()
+                now = time.perf_counter()
+                window["time"] += now - tick
+                tick = now
                 if self.step % self.cfg.log_every == 0 or ends or stop or batch is None:
                     self.log(losses, window)
                     window = {"wait": 0.0, "time": 0.0, "examples": 0}
@@ -370,7 +390,7 @@ class _Run:
         for batch in itertools.islice(source, self.cfg.val_batches):
             batch, weight = drop_padding(batch)
             batch = to_device(batch, self.device)
-            losses, out = loss_for_batch(self.core, batch, self.loss_cfg, self.cfg.amp, generator, weight)
+            losses, out = loss_for_batch(self.core, batch, self.loss_cfg, self.amp, generator, weight)
             for k in sums:
                 sums[k] += float(losses[k])
             count += 1
