@@ -28,14 +28,16 @@ if TYPE_CHECKING:
 WORKER_GRACE_S = 60  # a DataLoader worker outlives a SIGTERM by at most this long
 
 
-def _init_distributed() -> bool:
-    """Join the process group torchrun describes in the environment; False when not under torchrun."""
+def _init_distributed(device_name: str) -> bool:
+    """Join the process group torchrun describes in the environment; False when not under torchrun. The backend
+    follows the device this process trains on (model/device.py), not what the node has."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or torch.distributed.is_initialized():
         return False
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    torch.distributed.init_process_group(backend)
+    from ...model.device import backend_for, cuda_settings, process_device, silent
+
+    device = process_device(device_name, warn=silent)  # the trainer says it again, on rank 0 only
+    cuda_settings(device)
+    torch.distributed.init_process_group(backend_for(device))
     return True
 
 
@@ -92,12 +94,13 @@ def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, wo
     """Train on the mix at `mix` (local path or fsspec URL); returns model.train.train's summary."""
     from ...model.train import train
 
-    started = _init_distributed()
+    started = _init_distributed(config.device)
     try:
-        if not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0:
-            save_run(config.run_dir, mix, val_mix, workers, config)
         stream = TripletStream(mix, shuffle=True, seed=config.seed, augment=True, batch_size=config.batch_size,
                                storage_options=storage_options)
+        stream.check_shared_memory(workers)  # before any work: past /dev/shm's size a worker dies of a bus error
+        if not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0:
+            save_run(config.run_dir, mix, val_mix, workers, config)
 
         def batches(epoch: int, resume_state: dict | None):
             stream.set_epoch(epoch)

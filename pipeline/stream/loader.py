@@ -155,6 +155,7 @@ class TripletStream(IterableDataset):
         in shared buffers (pool.py). Called again with the same arguments it returns the same DataLoader, so a
         trainer that asks for a loader every epoch reuses the running workers; `close()` stops them."""
         if num_workers:
+            self.check_shared_memory(num_workers, kwargs.get("prefetch_factor"))
             kwargs.setdefault("multiprocessing_context", stream_workers.worker_context())
             kwargs.setdefault("persistent_workers", True)
         key = stream_workers.loader_key(num_workers, kwargs)
@@ -171,6 +172,13 @@ class TripletStream(IterableDataset):
                                                            num_workers=num_workers, **kwargs)
             self._loader_key = key
         return self._loader
+
+    def check_shared_memory(self, num_workers: int, prefetch_factor: int | None = None) -> None:
+        """Refuse (InputError naming /dev/shm, one line) workers whose batches shared memory cannot hold: the
+        pool's buffers and one fresh batch a worker (pool.py), before any worker starts."""
+        if num_workers:
+            per_worker = (prefetch_factor or 2) + POOL_SPARE_SLOTS + 1
+            batch_pool.check_shared_memory(num_workers * per_worker, self.batch_size, self.size)
 
     @staticmethod
     def _pooled(num_workers: int, kwargs: dict) -> bool:

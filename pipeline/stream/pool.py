@@ -21,11 +21,17 @@ DataLoader's reset); their buffers, claimed in an earlier iteration and never ha
 """
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from ...core.errors import InputError
+
 FREE, HANDED = 0, -1
+SHM = "/dev/shm"  # where torch's shared tensors live on Linux (shm_open); Docker gives a container 64 MB of it
 _use_count = getattr(torch._C, "_storage_Use_Count", None)  # private: without it the DataLoader's own collation
 
 
@@ -36,6 +42,36 @@ def available() -> bool:
 def keep(message):
     """The DataLoader's collate_fn for pooled batches: a worker's message goes to the trainer as it is."""
     return message
+
+
+def check_shared_memory(buffers: int, batch: int, size: tuple[int, int], path: str = SHM) -> None:
+    """Refuse, in one line, batch buffers that `path` cannot hold: `buffers` (B, 3, 3, H, W) uint8 batches for
+    each training process on the node (torchrun's LOCAL_WORLD_SIZE). Past its size a worker's write is a bus
+    error in the middle of a run, not an error; so this is said before any work."""
+    if not os.path.isdir(path):
+        return  # no /dev/shm: not Linux, where shared memory has no such fixed size
+    W, H = size
+    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    need = ranks * buffers * batch * 3 * 3 * H * W
+    free = free_bytes(path)
+    if need > free:
+        ranks_text = f" x {ranks} processes" if ranks > 1 else ""
+        raise InputError(path, f"{free / 2**20:.0f} MiB free, the loader's batches need {need / 2**20:.0f} MiB "
+                               f"({buffers} buffers of batch {batch} at {W}x{H}{ranks_text}): run the container "
+                               f"with --ipc=host or --shm-size={_shm_size(need)}, or fewer --workers or a smaller "
+                               f"--batch-size")
+
+
+def free_bytes(path: str) -> int:
+    return shutil.disk_usage(path).free
+
+
+def _shm_size(need: int) -> str:
+    """Docker's --shm-size for `need` bytes and the rest of the system's use: the next power of two GiB above 1.5x."""
+    gib = 1
+    while gib * 2**30 < 1.5 * need:
+        gib *= 2
+    return f"{gib}g"
 
 
 class BatchPool:
