@@ -13,6 +13,7 @@ Both branches are layer for layer those of the official SimVODIS code (docs/MODE
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from collections import OrderedDict
@@ -206,12 +207,18 @@ def _conv_block(cin: int, cout: int) -> nn.Sequential:
                          nn.ELU(inplace=True))
 
 
+def no_autocast(device: torch.device):
+    """Autocast off on `device` (float32 from here); nothing to turn off on a device without autocast (meta: the
+    FLOP count of benchmarks/gpu_check.py)."""
+    return torch.autocast(device.type, enabled=False) if device.type in ("cuda", "cpu") else contextlib.nullcontext()
+
+
 class _Float32(nn.Sequential):
     """Layers that run in float32 under autocast too: the disparity head, whose bf16 sigmoid would give depth in
     steps of 0.2-0.4 % (1 output channel: its cost is nothing next to the decoder's)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        with torch.autocast(x.device.type, enabled=False):
+        with no_autocast(x.device):
             return super().forward(x.float())
 
 
@@ -241,7 +248,7 @@ class PoseBranch(nn.Module):
         # The last conv (12 channels) and the mean over the map in float32: in bf16 the poses would come in
         # steps of 0.4 %. The 0.01 keeps initial poses near identity so early warps are sensible.
         hidden = self.net[:-1](feats)
-        with torch.autocast(feats.device.type, enabled=False):
+        with no_autocast(feats.device):
             out = 0.01 * self.net[-1](hidden.float()).mean((2, 3)).view(-1, 2, 6)
         return out[..., :3], out[..., 3:]
 
@@ -359,7 +366,7 @@ class SimVODIS(nn.Module):
         level = feats["0" if self.cfg.pose_level == "p2" else "1"]
         stacked = torch.cat([level[:, 1], level[:, 0], level[:, 2]], 1)  # [centre, prev, next]
         axisangle, translation = self.pose(stacked)
-        with torch.autocast(stacked.device.type, enabled=False):  # keep rotations in float32
+        with no_autocast(stacked.device):  # keep rotations in float32
             T = transformation_from_parameters(axisangle.float(), translation.float())
         return {"axisangle": axisangle, "translation": translation, "T": T}
 
