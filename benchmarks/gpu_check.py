@@ -46,7 +46,7 @@ NEEDS_CUDA = {"skipped": "needs CUDA"}
 PAPER = dict(backbone="resnet50", size=(640, 192), batch=12, kernels=(7, 5, 5, 3), pose_level="p2", steps=10,
              warmup=3, run_steps=60, workers=2, frames=120, infer_frames=24)
 TINY = dict(backbone="resnet18", size=(64, 32), batch=2, kernels=(3, 3, 3, 3), pose_level="p2", steps=1,
-            warmup=1, run_steps=3, workers=1, frames=30, infer_frames=5)
+            warmup=0, run_steps=2, workers=1, frames=12, infer_frames=4)
 # (name, autocast, FrozenBatchNorm folded, channels last, cudnn.benchmark): each row adds one fix to the one before
 VARIANTS = (("fp32", False, False, False, False), ("bf16 autocast", True, False, False, False),
             ("bf16 + folded FrozenBN", True, True, False, False),
