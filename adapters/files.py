@@ -10,13 +10,54 @@ from typing import Callable, Iterable, Iterator
 
 from .. import manifests
 from ..core.errors import InputError
+from . import archives
+
+
+# Archives as folders (archives.py): these four are what an adapter asks of the tree instead of Path's own
+# is_file / is_dir / iterdir / stat, so that a member of a mounted archive answers as an unpacked file would.
+def is_file(path: str | os.PathLike) -> bool:
+    try:
+        return archives.kind(path) == "file"
+    except KeyError:
+        return os.path.isfile(path)
+
+
+def is_dir(path: str | os.PathLike) -> bool:
+    try:
+        return archives.kind(path) == "folder"
+    except KeyError:
+        return os.path.isdir(path)
+
+
+def listdir(path: Path) -> list[Path]:
+    """The entries of a folder, sorted by name; an archive among them is given as its mount point (`x.zip:`),
+    a folder to look into."""
+    try:
+        names = archives.children(path) if archives.split(path) else sorted(os.listdir(path))
+    except OSError:
+        return []
+    out = []
+    for name in names:
+        entry = path / name
+        out.append(Path(f"{entry}:") if archives.is_archive_name(name) and is_file(entry) else entry)
+    return out
+
+
+def file_size(path: str | os.PathLike) -> int:
+    """Bytes of a file (or archive member); a missing one is an InputError."""
+    if archives.split(path):
+        return archives.size(path)
+    try:
+        return os.stat(confine(path)).st_size
+    except FileNotFoundError:
+        raise InputError(path, "file is missing") from None
 
 
 def input_folders(paths: list[Path]) -> Iterator[Path]:
     """The input paths, expanded, each of which must be a folder: an InputError names the first that is not."""
     for path in paths:
-        path = Path(path).expanduser()
-        if not path.is_dir():
+        path = archives.mount(Path(path).expanduser())
+        if not is_dir(path):
             raise InputError(path, "no such folder")
         yield path
 
@@ -26,11 +67,11 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
     `none_here` is the error for a folder that is neither."""
     found = []
     for path in paths:
-        path = Path(path).expanduser()
+        path = archives.mount(Path(path).expanduser())
         if holds(path):
             found.append(path)
-        elif path.is_dir():
-            subs = sorted(p for p in path.iterdir() if holds(p))
+        elif is_dir(path):
+            subs = [p for p in listdir(path) if holds(p)]
             if not subs:
                 raise InputError(path, none_here)
             found.extend(subs)
@@ -51,7 +92,7 @@ def confined(roots: Iterable[str | os.PathLike], what: str = INPUTS) -> Iterator
     it to a file elsewhere is not. Ingest sets the input folders around discovery (listings, calibration and
     poses may lie above a sequence), and each sequence's own folders (`SequenceSource.confinement`) around its
     shard tasks, so a frame linked to a sibling sequence's file is refused too."""
-    token = _CONFINED.set((tuple(os.path.realpath(r) for r in roots), what))
+    token = _CONFINED.set((tuple(_real(r) for r in roots), what))
     try:
         yield
     finally:
@@ -63,7 +104,7 @@ def confine(path: str | os.PathLike) -> str:
     held = _CONFINED.get()
     if held is not None:
         roots, what = held
-        real = os.path.realpath(path)
+        real = _real(path)
         # the project's own split lists (manifests/) are read inside the block too, and are no dataset file
         if not any(real == r or real.startswith(r.rstrip(os.sep) + os.sep) for r in (*roots, _MANIFESTS)):
             raise InputError(path, f"resolves to {real}, outside {what} ({', '.join(roots)}): a link out of it is "
@@ -71,9 +112,23 @@ def confine(path: str | os.PathLike) -> str:
     return str(path)
 
 
+def _real(path: str | os.PathLike) -> str:
+    """Where a path leads, links followed: for a member of a mounted archive, the archive's own real path with
+    the member's name after it (member names are checked at opening: none climbs out or links)."""
+    parts = archives.split(path)
+    if parts is None:
+        return os.path.realpath(path)
+    outer, members = parts
+    outer = outer if "://" in outer else os.path.realpath(outer)
+    return ":/".join([outer, *members]).rstrip("/")
+
+
 def read_bytes(path: str, limit: int) -> bytes:
     """The whole file, refused before reading when it is larger than `limit` bytes (or lies outside the
     `confined` folders)."""
+    if archives.split(path):
+        confine(path)
+        return archives.read(path, limit)
     try:
         confine(path)
         with open(path, "rb") as f:
@@ -105,8 +160,8 @@ def check_frame_count(listing: Path, count: int, images: Path, suffix: str) -> N
     is left to the frame reads, which name each missing file)."""
     if not count:
         raise InputError(listing, "lists no frames")
-    if not images.is_dir():
+    if not is_dir(images):
         return
-    have = sum(1 for p in os.scandir(images) if p.name.endswith(suffix))
+    have = sum(1 for p in listdir(images) if p.name.endswith(suffix))
     if have != count:
         raise InputError(listing, f"lists {count} frames, but {images} holds {have} {suffix} images")

@@ -13,7 +13,7 @@ import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix, parse_intrinsics
-from .files import find_folders, inside
+from .files import find_folders, inside, is_file
 from .images import read_rgb, read_uint16
 from .texts import latest_per_stamp, nearest, number_rows, parse_float, read_table
 
@@ -133,7 +133,7 @@ def load_sequence(folder: Path, intrinsics: str | None = None) -> SequenceSource
 
 def find_sequences(paths: list[Path]) -> list[Path]:
     """Each path is a sequence folder (holding rgb.txt) or a folder of them."""
-    return find_folders(paths, lambda p: (p / "rgb.txt").is_file(),
+    return find_folders(paths, lambda p: is_file(p / "rgb.txt"),
                         "no TUM sequence here (no rgb.txt in it or in its subfolders)")
 
 

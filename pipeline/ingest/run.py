@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from ... import adapters
-from ...adapters import base
+from ...adapters import archives, base
 from ...adapters.base import InputError, SequenceSource
 from ...adapters.files import confined
 from ...adapters.texts import recording_texts
@@ -57,7 +57,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     if not is_name(dataset):
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
-    inputs = [Path(p).expanduser() for p in paths]
+    inputs = [archives.mount(Path(p).expanduser()) for p in paths]  # an archive is read as the folder it holds
     prepare_target(target, options.overwrite, inputs)
     with recording_texts() as texts, confined(inputs):  # no file read through a link out of them
         sources = adapter.discover(inputs, options.extra)
@@ -316,6 +316,8 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
                           "skipped": reports[n]["errors"][:20],
                           **{k: root[n].attrs.get(k) for k in ("test_scene", "test_scene_reason", "derived_from")}}
                       for n in names},
+        # archives read in place of folders, each with a fingerprint of its member index (adapters/archives.py)
+        "archives": _archives(sources),
         "seconds": round(seconds, 2),
         "files": contents.record(target, contents.STORE, {n: sorted(root[n].array_keys()) for n in names}, written),
     }
@@ -325,6 +327,12 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     target.write(text.encode(), "ingest.json")
     tidy(target)  # after: a kill before ingest.json lands keeps every finished sequence
     return summary
+
+
+def _archives(sources: list[SequenceSource]) -> dict[str, str]:
+    """Location -> fingerprint of each outermost archive a sequence was read from."""
+    used = {parts[0] for s in sources for parts in [archives.split(s.source)] if parts}
+    return {where: archives.archive(where).fingerprint for where in sorted(used)}
 
 
 def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:

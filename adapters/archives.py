@@ -1,0 +1,388 @@
+"""Dataset archives read as they are published, never unpacked to disk: zip (also zips inside a zip, as
+7-Scenes ships them), .tgz / .tar.gz and .tar, local or as fsspec URLs (s3://…, https://… with range requests).
+
+An archive given as an input is mounted as a folder whose name is the archive's with a colon after it:
+`~/dl/2011_09_26_drive_0001_sync.zip` becomes the folder `~/dl/2011_09_26_drive_0001_sync.zip:`, so
+`…_sync.zip:/2011_09_26/2011_09_26_drive_0001_sync/image_02/data/0000000042.png` is a member, every adapter's
+path arithmetic works unchanged and every error names the archive and the member. A member that is itself an
+archive is a folder the same way (`chess.zip:/chess/seq-01.zip:/frame-000000.color.png`).
+
+Archives are untrusted: opening one checks every member name (no absolute name, no `..`, no link, no device,
+no duplicate) and reads nothing else; a member's size comes from the central directory (zip) or its header
+(tar) and is checked against the reader's limit before a byte is inflated; a member cut short is an error.
+A compressed tar cannot be read at random: it is indexed in one sequential pass with indexed_gzip (seek points
+every MiB, kept in memory), after which any member costs at most one MiB of inflating (benchmarks/archives.py
+measures the other ways). Each process opens an archive once, on first use (Dask workers open their own).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import re
+import stat
+import struct
+import tarfile
+import threading
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Callable
+
+from ..core.errors import InputError
+
+SUFFIXES = (".zip", ".tgz", ".tar.gz", ".tar")
+MAX_MEMBERS = 5_000_000  # a KITTI drive holds ~10^4 files; refuses a central directory claiming absurd counts
+MAX_NESTED_INFLATE = 1 << 30  # a compressed archive inside an archive is inflated into memory, at most this
+_MARK = re.compile(r"(?:\.zip|\.tgz|\.tar\.gz|\.tar):(?=/|$)", re.IGNORECASE)
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]+):/+")  # pathlib folds `s3://b` to `s3:/b`
+
+
+def is_archive_name(name: str) -> bool:
+    return name.lower().endswith(SUFFIXES)
+
+
+def mount(path: str | os.PathLike) -> Path:
+    """An input path as a folder: an archive file (or URL) becomes its mount point (`x.zip:`), anything else
+    is returned as it is."""
+    text = str(path)
+    if text.endswith(":") or not is_archive_name(text):
+        return Path(path)
+    if _SCHEME.match(text) or os.path.isfile(text):
+        return Path(text + ":")
+    return Path(path)
+
+
+def split(path: str | os.PathLike) -> tuple[str, list[str]] | None:
+    """(outermost archive's location, [member path in it, member path in the nested one, …]) of a path inside
+    a mounted archive, the last entry "" for an archive's own top; None for a plain path."""
+    text = str(path)
+    if ":" not in text:  # the fast path: every plain file read passes here
+        return None
+    cuts = [m.end() for m in _MARK.finditer(text)]
+    if not cuts:
+        return None
+    outer = text[:cuts[0] - 1]
+    scheme = _SCHEME.match(outer)
+    if scheme:
+        outer = f"{scheme.group(1)}://{outer[scheme.end():]}"
+    bounds = [*cuts, len(text) + 1]
+    members = [text[a:b - 1].strip("/") for a, b in zip(bounds[:-1], bounds[1:])]
+    return outer, members
+
+
+def shown(path: str | os.PathLike) -> str:
+    """A member path as messages print it: URLs with their `//` back."""
+    parts = split(path)
+    if parts is None:
+        return str(path)
+    return ":/".join([parts[0], *parts[1]]).rstrip("/")
+
+
+# --- one archive's index ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Member:
+    name: str
+    size: int  # inflated bytes, as the directory says
+    handle: object  # ZipInfo or TarInfo
+
+
+class Archive:
+    """An opened archive: its checked member index, folders and reads. Thread-safe."""
+
+    def __init__(self, where: str, opener: Callable[[], BinaryIO], size: int):
+        self.where, self.opener, self.size = where, opener, size
+        self.members: dict[str, Member] = {}
+        self.folders: dict[str, set[str]] = {"": set()}
+        self.lock = threading.Lock()
+        self.fingerprint = ""
+
+    def _add(self, name: str, size: int, handle: object, folder: bool = False) -> None:
+        clean = _check_name(self.where, name)
+        if clean in self.members or (clean in self.folders and not folder):
+            raise InputError(f"{self.where}:{clean}", "appears twice in the archive: refused (which one is meant?)")
+        if len(self.members) >= MAX_MEMBERS:
+            raise InputError(self.where, f"holds more than {MAX_MEMBERS} members")
+        parts = clean.split("/")
+        for k in range(len(parts)):
+            parent, child = "/".join(parts[:k]), parts[k]
+            self.folders.setdefault(parent, set()).add(child)
+            if "/".join(parts[:k + 1]) in self.members and k + 1 < len(parts):
+                raise InputError(f"{self.where}:{clean}", "lies under a member that is a file")
+        if folder:
+            self.folders.setdefault(clean, set())
+        else:
+            if clean in self.folders:
+                raise InputError(f"{self.where}:{clean}", "is both a file and a folder in the archive")
+            self.members[clean] = Member(clean, size, handle)
+
+    def member(self, name: str) -> Member | None:
+        return self.members.get(name)
+
+    def read(self, name: str, limit: int) -> bytes:
+        member = self.members[name]
+        if member.size > limit:  # the directory's size, before anything is inflated
+            raise InputError(f"{self.where}:{name}", f"{member.size} bytes is larger than any such file may be ({limit})")
+        data = self._read(member, limit)
+        if len(data) != member.size:
+            raise InputError(f"{self.where}:{name}", f"archive member cut short ({len(data)} of {member.size} bytes)")
+        return data
+
+    def _read(self, member: Member, limit: int) -> bytes:
+        raise NotImplementedError
+
+    def nested(self, name: str) -> Archive:
+        raise NotImplementedError
+
+
+class _Zip(Archive):
+    def __init__(self, where: str, opener: Callable[[], BinaryIO], size: int):
+        super().__init__(where, opener, size)
+        self.file = opener()
+        try:
+            self.zip = zipfile.ZipFile(self.file)
+            infos = self.zip.infolist()
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, struct.error) as exc:
+            raise InputError(where, f"not a readable zip archive ({exc})") from None
+        for info in infos:
+            mode = info.external_attr >> 16
+            if stat.S_ISLNK(mode):
+                raise InputError(f"{where}:{info.filename}", "is a link: links in archives are refused")
+            self._add(info.filename, info.file_size, info, folder=info.is_dir())
+        # the central directory holds every member's name, size and CRC-32: a change to any member changes it
+        digest = hashlib.sha256(str(size).encode())
+        with self.lock:
+            self.file.seek(self.zip.start_dir)
+            digest.update(self.file.read(min(size - self.zip.start_dir, 1 << 28)))
+        self.fingerprint = "zip-cd-sha256:" + digest.hexdigest()
+
+    def _read(self, member: Member, limit: int) -> bytes:
+        info = member.handle
+        assert isinstance(info, zipfile.ZipInfo)
+        try:
+            with self.zip.open(info) as f:  # zipfile's own lock keeps threads' seeks apart
+                return f.read(limit + 1)
+        except (zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, NotImplementedError,
+                RuntimeError) as exc:  # RuntimeError: an encrypted member
+            raise InputError(f"{self.where}:{member.name}", f"cannot read the archive member ({exc})") from None
+
+    def nested(self, name: str) -> Archive:
+        member = self.members[name]
+        info = member.handle
+        assert isinstance(info, zipfile.ZipInfo)
+        where = f"{self.where}:{name}"
+        if info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 1:
+            start = self._data_offset(info)
+            return _open_kind(where, lambda: _Window(self.opener(), start, info.file_size), info.file_size)
+        data = self.read(name, MAX_NESTED_INFLATE)  # a compressed inner archive: no seeking into it, so memory
+        return _open_kind(where, lambda: io.BytesIO(data), len(data))
+
+    def _data_offset(self, info: zipfile.ZipInfo) -> int:
+        with self.lock, self.opener() as f:
+            f.seek(info.header_offset)
+            head = f.read(30)
+        if len(head) < 30 or head[:4] != b"PK\x03\x04":
+            raise InputError(f"{self.where}:{info.filename}", "bad local header in the zip archive")
+        name_len, extra_len = struct.unpack("<HH", head[26:30])
+        return info.header_offset + 30 + name_len + extra_len
+
+
+class _Tar(Archive):
+    def __init__(self, where: str, opener: Callable[[], BinaryIO], size: int):
+        super().__init__(where, opener, size)
+        raw = opener()
+        compressed = not where.lower().endswith(".tar")
+        self.stream: BinaryIO = _indexed_gzip(raw) if compressed else raw
+        digest = hashlib.sha256(str(size).encode())
+        try:
+            with tarfile.open(fileobj=self.stream, mode="r:") as tar:
+                for info in tar:  # one sequential pass; the gzip index grows as it goes
+                    if info.issym() or info.islnk():
+                        raise InputError(f"{where}:{info.name}", "is a link: links in archives are refused")
+                    if not (info.isfile() or info.isdir()):
+                        raise InputError(f"{where}:{info.name}", "is not a file or folder (a device or FIFO): refused")
+                    self._add(info.name, info.size, info, folder=info.isdir())
+                    digest.update(f"{info.name}\0{info.size}\0{info.mtime}\0{info.chksum}\n".encode())
+            end = self.stream.seek(0, io.SEEK_END)  # inflates to the end: a cut gzip stream fails here
+        except InputError:
+            raise
+        except Exception as exc:  # tarfile, gzip and zran each have their own ways of saying "corrupt"
+            raise InputError(where, f"not a readable tar archive ({type(exc).__name__}: {exc})") from None
+        for member in self.members.values():
+            info = member.handle
+            assert isinstance(info, tarfile.TarInfo)
+            if info.offset_data + info.size > end:
+                raise InputError(f"{where}:{member.name}", f"archive member cut short (the archive ends "
+                                                           f"{info.offset_data + info.size - end} bytes into it)")
+        if compressed:  # the gzip trailer's CRC-32 covers every inflated byte
+            with opener() as f:
+                f.seek(max(size - 8, 0))
+                digest.update(f.read(8))
+        self.fingerprint = "tar-index-sha256:" + digest.hexdigest()
+
+    def _read(self, member: Member, limit: int) -> bytes:
+        info = member.handle
+        assert isinstance(info, tarfile.TarInfo)
+        try:
+            with self.lock:
+                self.stream.seek(info.offset_data)
+                return self.stream.read(min(info.size, limit + 1))
+        except Exception as exc:
+            raise InputError(f"{self.where}:{member.name}", f"cannot read the archive member ({exc})") from None
+
+    def nested(self, name: str) -> Archive:
+        data = self.read(name, MAX_NESTED_INFLATE)
+        return _open_kind(f"{self.where}:{name}", lambda: io.BytesIO(data), len(data))
+
+
+def _indexed_gzip(raw: BinaryIO) -> BinaryIO:
+    try:
+        import indexed_gzip
+    except ImportError:  # the index is what makes members cheap; without it every backward seek re-inflates
+        import gzip
+        return gzip.GzipFile(fileobj=raw)
+    return indexed_gzip.IndexedGzipFile(fileobj=raw, spacing=1 << 20, auto_build=True)
+
+
+class _Window(io.RawIOBase):
+    """A read-only, seekable view of bytes start .. start + length of a file (a stored zip inside a zip)."""
+
+    def __init__(self, file: BinaryIO, start: int, length: int):
+        self.file, self.start, self.length, self.pos = file, start, length, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self.pos, io.SEEK_END: self.length}[whence]
+        self.pos = max(0, base + offset)
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def readinto(self, buffer) -> int:
+        n = max(0, min(len(buffer), self.length - self.pos))
+        if not n:
+            return 0
+        self.file.seek(self.start + self.pos)
+        data = self.file.read(n)
+        buffer[:len(data)] = data
+        self.pos += len(data)
+        return len(data)
+
+    def close(self) -> None:
+        self.file.close()
+        super().close()
+
+
+def _check_name(where: str, name: str) -> str:
+    """A member name as a relative path inside the archive, or an InputError naming it."""
+    clean = name.rstrip("/")
+    parts = clean.split("/")
+    if (not clean or "\x00" in name or "\\" in name or name.startswith("/") or re.match(r"^[A-Za-z]:", name)
+            or any(p in ("..", "") for p in parts)):
+        raise InputError(f"{where}:{name}", "member name is absolute or climbs out of the archive: refused")
+    return "/".join(p for p in parts if p != ".")
+
+
+def _open_kind(where: str, opener: Callable[[], BinaryIO], size: int) -> Archive:
+    kind = _Zip if where.lower().endswith(".zip") else _Tar
+    return kind(where, opener, size)
+
+
+# --- every process's open archives ---------------------------------------------------------------------
+
+_OPEN: dict[str, Archive] = {}
+_OPEN_LOCK = threading.Lock()
+
+
+def _outer(location: str) -> Archive:
+    if _SCHEME.match(location) and not location.startswith("file://"):
+        import fsspec
+
+        fs, path = fsspec.core.url_to_fs(location)
+        try:
+            size = int(fs.size(path))
+        except FileNotFoundError:
+            raise InputError(location, "no such archive") from None
+        except OSError as exc:
+            raise InputError(location, f"cannot read the archive: {exc}") from None
+        return _open_kind(location, lambda: fs.open(path, "rb"), size)
+    if not os.path.isfile(location):
+        raise InputError(location, "no such archive")
+    return _open_kind(location, lambda: open(location, "rb"), os.path.getsize(location))
+
+
+def archive(location: str, members: list[str] = ()) -> Archive:
+    """The archive at `location` (or the one nested in it at `members`), opened once per process."""
+    key = ":/".join([location, *members])
+    with _OPEN_LOCK:
+        found = _OPEN.get(key)
+    if found is not None:
+        return found
+    opened = _outer(location) if not members else archive(location, list(members[:-1])).nested(members[-1])
+    with _OPEN_LOCK:
+        return _OPEN.setdefault(key, opened)
+
+
+def opened() -> dict[str, str]:
+    """Location -> fingerprint of every archive this process opened (the outermost ones)."""
+    with _OPEN_LOCK:
+        return {k: a.fingerprint for k, a in _OPEN.items() if ":/" not in k.split("://", 1)[-1]}
+
+
+def _resolve(path: str | os.PathLike) -> tuple[Archive, str] | None:
+    """(innermost archive, member name) of a path inside mounted archives; None for a plain path."""
+    parts = split(path)
+    if parts is None:
+        return None
+    location, members = parts
+    return archive(location, members[:-1]), members[-1]
+
+
+def kind(path: str | os.PathLike) -> str | None:
+    """"file", "folder" or None (nothing there) for a path inside a mounted archive; raises KeyError for a
+    plain path."""
+    found = _resolve(path)
+    if found is None:
+        raise KeyError(path)
+    arch, name = found
+    if name in arch.members:
+        return "file"
+    return "folder" if name in arch.folders else None
+
+
+def children(path: str | os.PathLike) -> list[str]:
+    """The names in a folder inside a mounted archive (a nested archive's mount point lists its top)."""
+    found = _resolve(path)
+    assert found is not None
+    arch, name = found
+    return sorted(arch.folders.get(name, ()))
+
+
+def read(path: str | os.PathLike, limit: int) -> bytes:
+    """A member's bytes, its size checked against `limit` first; a missing member reads as a missing file."""
+    found = _resolve(path)
+    assert found is not None
+    arch, name = found
+    if name not in arch.members:
+        if name in arch.folders:
+            raise InputError(shown(path), "is a folder, not a file")
+        raise InputError(shown(path), "file is missing")
+    return arch.read(name, limit)
+
+
+def size(path: str | os.PathLike) -> int:
+    found = _resolve(path)
+    assert found is not None
+    arch, name = found
+    if name not in arch.members:
+        raise InputError(shown(path), "file is missing")
+    return arch.members[name].size
