@@ -71,7 +71,9 @@ def find_folders(paths: list[Path], holds: Callable[[Path], bool], none_here: st
         if holds(path):
             found.append(path)
         elif is_dir(path):
-            subs = [p for p in listdir(path) if holds(p)]
+            # an archive among them (TUM's .tgz) holds the folder as it would unpack
+            subs = [q for p in listdir(path) for q in ([p] if holds(p) or not p.name.endswith(":") else listdir(p))
+                    if holds(q)]
             if not subs:
                 raise InputError(path, none_here)
             found.extend(subs)

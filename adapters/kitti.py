@@ -26,7 +26,7 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import parse_cameras
-from .files import check_frame_count, confine, input_folders
+from .files import check_frame_count, confine, file_size, input_folders, is_dir, is_file, listdir, read_bytes
 from .images import read_rgb, read_uint16
 from .texts import check_increasing, number_rows, parse_float, read_split_list, text_lines
 
@@ -132,14 +132,13 @@ def read_timestamps(path: Path) -> np.ndarray:
 
 def read_velodyne(path: Path) -> np.ndarray:
     """A scan as (N, 4) float32 x y z reflectance, little-endian as KITTI writes it."""
-    try:
-        size = Path(path).stat().st_size
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
+    size = file_size(path)
     if size % 16:
         raise InputError(path, f"size {size} bytes is not a whole number of points (16 bytes each)")
     if size > MAX_VELO_BYTES:
         raise InputError(path, f"size {size} bytes is larger than any velodyne scan")
+    if str(path).find(":/") >= 0:  # an archive member: no file to map
+        return np.frombuffer(read_bytes(str(path), MAX_VELO_BYTES), dtype="<f4").reshape(-1, 4)
     return np.fromfile(confine(path), dtype="<f4").reshape(-1, 4)
 
 
@@ -240,8 +239,8 @@ def held_out(drive: str) -> str | None:
 # --- sequences -----------------------------------------------------------------------------------------
 
 
-def load_sequence(drive: Path, cam: int) -> SequenceSource:
-    date_dir = drive.parent
+def load_sequence(drive: Path, cam: int, date_dir: Path | None = None) -> SequenceSource:
+    date_dir = date_dir or drive.parent
     P, size = camera_of(date_dir, cam)
     image_dir = drive / f"image_0{cam}"
     stamps = read_timestamps(image_dir / "timestamps.txt")
@@ -251,7 +250,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
     test = {i for i in test if i < len(frames)}
     velo_P = velo_to_image(date_dir, P) if test else None
     annotated = drive / "proj_depth" / "groundtruth" / f"image_0{cam}"
-    has_annotated = annotated.is_dir()
+    has_annotated = is_dir(annotated)
 
     def read(ref: FrameRef) -> FrameData:
         rgb = read_rgb(ref.source_rgb)
@@ -268,7 +267,7 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         if has_annotated:
             png = annotated / f"{ref.key:010d}.png"  # KITTI leaves out each drive's first and last 5 frames
             data.extra_depth["depth_annotated"] = (read_uint16(png, size).astype(np.float32) / ANNOTATED_SCALE
-                                                   if png.is_file() else np.zeros(size[::-1], np.float32))
+                                                   if is_file(png) else np.zeros(size[::-1], np.float32))
         return data
 
     # A drive of the Eigen test split is test as a whole (both cameras, every frame): no test scene in train.
@@ -286,20 +285,43 @@ def load_sequence(drive: Path, cam: int) -> SequenceSource:
         folders=(str(drive),))  # images, velodyne and annotated depth: all the drive's
 
 
-def find_drives(paths: list[Path]) -> list[Path]:
-    """Each path is a drive folder, a date folder, or a root holding date folders."""
-    found = []
+def _below(path: Path) -> list[Path]:
+    """Folders one and two levels below `path` (an archive's top counts as a folder)."""
+    first = [p for p in listdir(path) if is_dir(p)]
+    return first + [q for p in first for q in listdir(p) if is_dir(q)]
+
+
+def find_drives(paths: list[Path]) -> tuple[list[Path], dict[str, Path]]:
+    """The drive folders and the date folders holding calibration (date -> folder) of the inputs: each path is a
+    drive folder, a date folder, a root holding date folders, or an archive of any of them (KITTI publishes
+    one zip per drive and one `<date>_calib.zip` per date, each holding `<date>/…`)."""
+    found, calib = [], {}
     for path in input_folders(paths):
         if DRIVE.match(path.name):
             found.append(path)
             continue
-        drives = sorted(p for pattern in ("*", "*/*") for p in path.glob(pattern) if DRIVE.match(p.name) and p.is_dir())
-        if not drives:
+        below = [path, *_below(path)]
+        drives = [p for p in below if DRIVE.match(p.name)]
+        dates = {p.name: p for p in below if is_file(p / "calib_cam_to_cam.txt")}
+        if not drives and not dates:
             raise InputError(path, "no KITTI raw drive here (no <date>_drive_XXXX_sync folder in it or its subfolders)")
         found.extend(drives)
-    return sorted(set(found), key=lambda p: p.name)
+        for name, folder in dates.items():
+            calib.setdefault(name, folder)
+    if not found:
+        raise InputError(paths[0], "no KITTI raw drive here (only calibration): give the drives' folders or zips too")
+    return sorted(set(found), key=lambda p: p.name), calib
+
+
+def date_folder(drive: Path, calib: dict[str, Path]) -> Path:
+    """Where a drive's calibration lies: its own parent (an unpacked date folder), else the inputs' folder of
+    that date (the date's calibration zip beside the drive's)."""
+    if is_file(drive.parent / "calib_cam_to_cam.txt") or drive.parent.name not in calib:
+        return drive.parent
+    return calib[drive.parent.name]
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     cams = parse_cameras(options.get("cameras"))
-    return [load_sequence(drive, cam) for drive in find_drives(paths) for cam in cams]
+    drives, calib = find_drives(paths)
+    return [load_sequence(drive, cam, date_folder(drive, calib)) for drive in drives for cam in cams]

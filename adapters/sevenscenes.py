@@ -16,7 +16,7 @@ import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix
-from .files import input_folders
+from .files import input_folders, is_dir, is_file, listdir
 from .images import read_rgb, read_uint16
 from .texts import parse_float, read_number_rows
 
@@ -66,7 +66,7 @@ def scene_splits(scene: Path) -> dict[int, str]:
     """Sequence number -> split, from the scene's lists (a sequence in both is an error)."""
     splits: dict[int, str] = {}
     for name, split in SPLIT_FILES:
-        if (scene / name).is_file():
+        if is_file(scene / name):
             for seq in read_split_sequences(scene / name):
                 if splits.get(seq, split) != split:
                     raise InputError(scene / name, f"sequence{seq} is in both TrainSplit.txt and TestSplit.txt")
@@ -79,17 +79,18 @@ def read_depth(path: str | Path) -> np.ndarray:
     return np.where(mm == INVALID_DEPTH, 0, mm).astype(np.float32) / np.float32(1000.0)
 
 
-def load_sequence(folder: Path, split: str | None) -> SequenceSource:
-    numbers = sorted(int(m.group(1)) for m in (_FRAME.match(p.name) for p in folder.iterdir()) if m)
+def load_sequence(folder: Path, split: str | None, scene: str | None = None) -> SequenceSource:
+    """One seq-XX folder; `scene` is its scene's name where the folder is not its child (inside seq-XX.zip)."""
+    numbers = sorted(int(m.group(1)) for m in (_FRAME.match(p.name) for p in listdir(folder)) if m)
     if not numbers:
         raise InputError(folder, "no frame-*.pose.txt files")
     frames = []
     for i in numbers:
         stem = folder / f"frame-{i:06d}"
         color = stem.with_name(stem.name + ".color.png")
-        if not color.is_file():
+        if not is_file(color):
             color = stem.with_name(stem.name + ".color.jpg")
-        if not color.is_file():
+        if not is_file(color):
             raise InputError(stem.with_name(stem.name + ".color.png"), "file is missing")
         frames.append(FrameRef(i / FPS, str(color), read_pose(stem.with_name(stem.name + ".pose.txt")),
                                key=str(stem.with_name(stem.name + ".depth.png"))))
@@ -100,19 +101,27 @@ def load_sequence(folder: Path, split: str | None) -> SequenceSource:
             raise InputError(ref.source_rgb, f"size {rgb.shape[1]}x{rgb.shape[0]}, 7-Scenes frames are 640x480")
         return FrameData(rgb, read_depth(ref.key))
 
-    return SequenceSource(name=f"{folder.parent.name}_{folder.name}", source=str(folder),
+    return SequenceSource(name=f"{scene or folder.parent.name}_{folder.name}", source=str(folder),
                           camera=Camera(K, NATIVE_SIZE), environment=ENVIRONMENT, fps=FPS, frames=frames, read=read,
                           has_depth=True, has_pose=True, default_split=split,
                           extra_attrs={"depth_registration": "none (stored as registered)"})
 
 
 def _seq_folders(scene: Path) -> list[Path]:
-    return sorted((p for p in scene.iterdir() if p.is_dir() and _SEQ.match(p.name)), key=lambda p: int(p.name[4:]))
+    """The scene's seq-XX folders, unpacked or as published: `seq-XX.zip` (mounted, `seq-XX.zip:`) holding
+    `seq-XX/`."""
+    found = []
+    for p in listdir(scene):
+        if p.name.endswith(".zip:") and _SEQ.match(p.name[:-5]) and is_dir(p / p.name[:-5]):
+            found.append(p / p.name[:-5])
+        elif _SEQ.match(p.name) and is_dir(p):
+            found.append(p)
+    return sorted(found, key=lambda p: int(p.name[4:]))
 
 
 def load_scene(scene: Path) -> list[SequenceSource]:
     splits = scene_splits(scene)
-    return [load_sequence(seq, splits.get(int(seq.name[4:]))) for seq in _seq_folders(scene)]
+    return [load_sequence(seq, splits.get(int(seq.name[4:])), scene.name) for seq in _seq_folders(scene)]
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
@@ -124,7 +133,9 @@ def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
         elif _seq_folders(path):
             out.extend(load_scene(path))
         else:
-            scenes = [p for p in sorted(path.iterdir()) if p.is_dir() and _seq_folders(p)]
+            scenes = [p for p in listdir(path) if is_dir(p) and _seq_folders(p)]
+            # a scene's zip (`office.zip:`) holds the scene folder
+            scenes += [q for p in listdir(path) if p.name.endswith(":") for q in listdir(p) if _seq_folders(q)]
             if not scenes:
                 raise InputError(path, "no 7-Scenes scene here (no seq-XX folders in it or its subfolders)")
             for scene in scenes:

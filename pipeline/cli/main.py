@@ -339,6 +339,11 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     run_demo(out, frames, echo=typer.echo, keep=keep)
 
 
+# `simvodis-data download DATASET [ITEMS...] --to DIR` (pipeline/cli/download.py)
+from .download import command as _download  # noqa: E402
+
+app.command(name="download", context_settings=HELP)(_download)
+
 # `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)
 from ..evaluate.cli import app as eval_app  # noqa: E402
 

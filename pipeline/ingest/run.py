@@ -77,7 +77,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     try:
         write_sequences(root, target, todo, options, dataset, progress,
                         lambda job: _finish(root, target, job, options, dataset, dt, adapter), inputs)
-        return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
+        return _finalize(target, root, sources, adapter, options, dt, time.time() - t0, inputs)
     except OSError as exc:
         raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None
 
@@ -285,7 +285,7 @@ def _read_parquet(target: Folder, *parts: str) -> pa.Table:
 
 
 def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,
-              dt: float, seconds: float) -> dict:
+              dt: float, seconds: float, inputs: list[Path] = ()) -> dict:
     names = [s.name for s in sources]
     for stale in set(root.group_keys()) - set(names):
         del root[stale]
@@ -317,7 +317,7 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
                           **{k: root[n].attrs.get(k) for k in ("test_scene", "test_scene_reason", "derived_from")}}
                       for n in names},
         # archives read in place of folders, each with a fingerprint of its member index (adapters/archives.py)
-        "archives": _archives(sources),
+        "archives": _archives(inputs),
         "seconds": round(seconds, 2),
         "files": contents.record(target, contents.STORE, {n: sorted(root[n].array_keys()) for n in names}, written),
     }
@@ -329,9 +329,9 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     return summary
 
 
-def _archives(sources: list[SequenceSource]) -> dict[str, str]:
-    """Location -> fingerprint of each outermost archive a sequence was read from."""
-    used = {parts[0] for s in sources for parts in [archives.split(s.source)] if parts}
+def _archives(inputs: list[Path]) -> dict[str, str]:
+    """Location -> fingerprint of each archive given as an input (a drive's zip, a date's calibration zip)."""
+    used = {parts[0] for p in inputs for parts in [archives.split(p)] if parts}
     return {where: archives.archive(where).fingerprint for where in sorted(used)}
 
 
