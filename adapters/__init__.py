@@ -15,7 +15,7 @@ from types import ModuleType
 
 from ..core.errors import UnknownName
 
-_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording"}  # what the adapters share, not adapters
+_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives"}  # what the adapters share, not adapters
 
 
 @functools.cache

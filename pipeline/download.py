@@ -29,6 +29,7 @@ from ..core.errors import InputError, UnknownName, UsageError
 LISTS = manifests.ROOT / "downloads"
 CHUNK = 1 << 20
 RETRIES = 5  # dropped connections per archive before giving up
+BACKOFF = 0.2  # seconds before the first retry, doubling (at most 5)
 TIMEOUT = 60.0
 
 
@@ -149,9 +150,7 @@ def fetch(archive: Archive, folder: Path, size: int | None, progress: Callable[[
             have = 0
         try:
             got = _transfer(archive.url, part, have, progress)
-        except (ConnectionError, socket.timeout, http.client.HTTPException, OSError) as exc:
-            if isinstance(exc, InputError):
-                raise
+        except (ConnectionError, socket.timeout, http.client.HTTPException):  # dropped mid-body: resume
             got = None
         if got == "done" and size is None:
             break
@@ -162,7 +161,7 @@ def fetch(archive: Archive, folder: Path, size: int | None, progress: Callable[[
             now = part.stat().st_size if part.exists() else 0
             raise InputError(archive.url, f"connection closed early {tries} times; {now} of "
                                           f"{size if size is not None else '?'} bytes are in {part} (run again to resume)")
-        time.sleep(min(0.2 * 2 ** tries, 5.0))
+        time.sleep(min(BACKOFF * 2 ** tries, 5.0))
     _check_sum(archive, part)
     os.replace(part, dest)
     return dest

@@ -55,6 +55,7 @@ def tum(tmp_path_factory):
             "zip": packs.pack(dl / f"{seq.name}.zip", seq.parent, [seq], "zip")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["tgz", "zip"])
 def test_tum_archive_gives_the_folders_arrays(tum, kind, tmp_path):
     summary = ingest("tum", [tum[kind]], tmp_path, OPTIONS, progress=False)
@@ -67,6 +68,7 @@ def test_tum_archive_gives_the_folders_arrays(tum, kind, tmp_path):
         f"{where}:/{tum['seq'].name}"
 
 
+@pytest.mark.slow
 def test_folder_of_archives_and_a_mix(tum, tmp_path):
     """A folder holding archives is searched as a folder of sequences; a folder and an archive mix."""
     from simvodis_data.pipeline.fixtures.tum import write_tum
@@ -83,6 +85,7 @@ def test_folder_of_archives_and_a_mix(tum, tmp_path):
     same_arrays({k: v for k, v in got.items() if k.startswith(tum["seq"].name)}, tum["folder"])
 
 
+@pytest.mark.slow
 def test_errors_name_the_archive_and_member(tum, tmp_path):
     """A truncated PNG inside a zip says so as for the folder, naming archive:member."""
     with zipfile.ZipFile(tum["zip"]) as src, zipfile.ZipFile(tmp_path / "bad.zip", "w") as dst:
@@ -120,6 +123,7 @@ def test_bomb_refused_before_inflating(tmp_path, monkeypatch):
         read_bytes(f"{archives.mount(bad)}/rgbd_dataset_freiburg1_x/rgb.txt", 1 << 20)
 
 
+@pytest.mark.slow
 def test_cut_tgz_one_line(tum, tmp_path):
     bad = packs.cut_tgz(tmp_path / f"{tum['seq'].name}.tgz", tum["seq"])
     res = invoke("ingest", "tum", bad, "--out", tmp_path / "out", "--quiet", "--scheduler", "threads")
@@ -142,6 +146,7 @@ def test_member_names_checked(tmp_path):
         archives.children(archives.mount(path))
 
 
+@pytest.mark.slow
 def test_nested_7scenes_zips(tmp_path):
     """7-Scenes' scene zip holding a zip per sequence, stored or deflated: the folder's arrays, its splits."""
     from simvodis_data.pipeline.fixtures.sevenscenes import write_7scenes
@@ -173,6 +178,7 @@ def kitti(tmp_path_factory):
             "zips": packs.pack_kitti(root / "dl", raw)}
 
 
+@pytest.mark.slow
 def test_kitti_zips_as_published(kitti, tmp_path):
     """`<date>_calib.zip` and a zip per drive, given together: the calibration is found in its own zip."""
     zips = kitti["zips"]
@@ -184,12 +190,14 @@ def test_kitti_zips_as_published(kitti, tmp_path):
     assert set(json.loads((tmp_path / "kitti" / "ingest.json").read_text())["archives"]) == {str(z) for z in zips}
 
 
+@pytest.mark.slow
 def test_kitti_drive_zip_without_its_calibration(kitti, tmp_path):
     res = invoke("ingest", "kitti", kitti["zips"][1], "--out", tmp_path, "--quiet", "--scheduler", "threads")
     assert res.exit_code == 2
     assert "2011_09_26_drive_0001_sync.zip:/2011_09_26/calib_cam_to_cam.txt: file is missing" in res.stderr
 
 
+@pytest.mark.slow
 def test_zip_on_s3(kitti, s3, tmp_path, monkeypatch):
     """Zips read from the moto server, member by member: the folder's arrays."""
     import fsspec
@@ -203,6 +211,7 @@ def test_zip_on_s3(kitti, s3, tmp_path, monkeypatch):
     same_arrays(arrays(tmp_path, "kitti"), kitti["folder"])
 
 
+@pytest.mark.slow
 def test_archives_over_http_ranges(tum, tmp_path):
     """A .zip and a .tgz served on loopback: the zip is read by ranges, never whole."""
     faults = Faults()

@@ -24,12 +24,13 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fixtures": (("pipeline/fixtures/",), ()),
     # what the adapters share (the interface, the readers, recording's camera options) and the registry
     "adapter kit": (tuple(f"adapters/{name}.py" for name in ("__init__", "base", "files", "images", "texts", "cameras",
-                                                             "depth", "recording")), ("core", "manifests")),
+                                                             "depth", "recording", "archives")), ("core", "manifests")),
     "adapters": (("adapters/",), ("core", "manifests", "adapter kit")),
     "model": (("model/",), ("core",)),
     # pipeline's own ground floor: where work runs, lazy package faces
     "ground": (("pipeline/cluster.py", "pipeline/lazy.py"), ("core",)),
     "storage": (("pipeline/storage/",), ("core", "ground",)),
+    "download": (("pipeline/download.py",), ("core", "manifests")),
     "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapter kit", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
     "stream": (("pipeline/stream/",), ("core", "ground", "storage")),
@@ -38,7 +39,7 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "infer": (("pipeline/infer/",), ("core", "ground", "adapter kit", "adapters", "model", "storage", "ingest",
                                      "evaluate")),
     "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model", "storage",
-                                 "ingest", "mix", "stream", "evaluate", "infer", "fixtures")),
+                                 "ingest", "mix", "stream", "evaluate", "infer", "fixtures", "download")),
     # old module paths kept for one release (a DeprecationWarning), each re-exporting its new home
     "aliases": (("pipeline/verify.py", "pipeline/store.py", "pipeline/triplets.py", "pipeline/durable.py",
                  "pipeline/pictures.py", "pipeline/errors.py"), ("core", "storage", "ingest")),

@@ -24,10 +24,10 @@ def command(dataset: str = typer.Argument(..., help="kitti, tum or 7scenes (the 
             quiet: bool = typer.Option(False, "--quiet", help="No progress bar.")) -> None:
     """Fetch a dataset's archives as published, resuming with HTTP Range; `ingest` reads them without unpacking."""
     from ..download import download
-    from .main import fail
 
     try:
         download(dataset, list(items or []), to, split=split, mirror=mirror, dry_run=dry_run, jobs=jobs,
                  list_file=list_file, progress=not quiet, echo=typer.echo)
-    except InputError as exc:
-        fail(exc)
+    except InputError as exc:  # one line, exit 2, as main.fail says it (importing main here would be a cycle)
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
