@@ -20,7 +20,7 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import parse_cameras
-from .files import check_frame_count, input_folders
+from .files import check_frame_count, input_folders, is_dir, is_file, listdir
 from .images import read_rgb
 from .texts import check_increasing, check_rotations, number_rows, parse_float, read_split_list, read_table
 
@@ -130,7 +130,7 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
     size = (first.shape[1], first.shape[0])
     pose_path = folder.parent.parent / "poses" / f"{seq}.txt"
     poses = None
-    if pose_path.is_file():
+    if is_file(pose_path):
         poses = read_poses(pose_path)
         if len(poses) != len(stamps):
             raise InputError(pose_path, f"{len(poses)} poses for the {len(stamps)} frames of {folder / 'times.txt'}")
@@ -162,8 +162,10 @@ def find_sequences(paths: list[Path]) -> list[Path]:
         if SEQUENCE.match(path.name) and path.parent.name == "sequences":
             found.append(path)
             continue
-        base = path / "sequences" if (path / "sequences").is_dir() else path
-        seqs = sorted(p for p in base.iterdir() if SEQUENCE.match(p.name) and p.is_dir())
+        if not is_dir(path / "sequences") and is_dir(path / "dataset" / "sequences"):  # the zips hold dataset/
+            path = path / "dataset"
+        base = path / "sequences" if is_dir(path / "sequences") else path
+        seqs = sorted(p for p in listdir(base) if SEQUENCE.match(p.name) and is_dir(p))
         if not seqs:
             raise InputError(path, "no KITTI odometry sequence here (no sequences/XX folders)")
         found.extend(seqs)

@@ -17,7 +17,7 @@ import numpy as np
 
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix
-from .files import input_folders, read_bytes
+from .files import input_folders, is_dir, is_file, listdir, read_bytes
 from .images import read_rgb
 
 NAME = "make3d"
@@ -94,13 +94,13 @@ def check_mat5(path: Path, data: bytes) -> None:
 
 
 def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> SequenceSource:
-    images = sorted(img_dir.glob("img-*.jpg"))
+    images = [p for p in listdir(img_dir) if p.name.startswith("img-") and p.name.endswith(".jpg")]
     if not images:
         raise InputError(img_dir, "no img-*.jpg images")
     pairs = []
     for img in images:
         depth = depth_dir / f"depth_sph_corr-{img.stem[len('img-'):]}.mat"
-        if not depth.is_file():
+        if not is_file(depth):
             raise InputError(img, f"no depth grid for it ({depth} is missing)")
         pairs.append((img, depth))
     first = read_rgb(images[0])
@@ -123,13 +123,22 @@ def load_part(img_dir: Path, depth_dir: Path, name: str, split: str) -> Sequence
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     """Each path is the folder holding Test134/ + Gridlaserdata/ and/or Train400Img/ + Train400Depth/."""
-    out = []
+    out, where = [], {}
+    # Make3D publishes the images and the depths as separate tarballs (Test134.tar.gz, Test134Depth.tar.gz):
+    # a part's two folders may come from two inputs
     for path in input_folders(paths):
-        found = [(path / i, path / d, n, s) for i, d, n, s in PARTS if (path / i).is_dir()]
-        if not found:
+        held = {p.name: p for p in [path, *listdir(path)] if is_dir(p)}
+        for p in [q for q in held.values() if q.name.endswith(":")]:
+            held.update({q.name: q for q in listdir(p) if is_dir(q)})
+        if not any(n in held for part in PARTS for n in part[:2]):
             raise InputError(path, "no Make3D here (no Test134/ or Train400Img/ folder)")
-        for img_dir, depth_dir, name, split in found:
-            if not depth_dir.is_dir():
-                raise InputError(depth_dir, f"missing: the depth of {img_dir.name}/")
-            out.append(load_part(img_dir, depth_dir, name, split))
+        for name, folder in held.items():
+            where.setdefault(name, folder)
+    for img, depth, name, split in PARTS:
+        if img in where:
+            if depth not in where:
+                raise InputError(where[img].parent / depth, f"missing: the depth of {img}/")
+            out.append(load_part(where[img], where[depth], name, split))
+    if not out:
+        raise InputError(paths[0], "no Make3D here (no Test134/ or Train400Img/ folder)")
     return out

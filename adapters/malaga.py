@@ -18,7 +18,7 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix
-from .files import input_folders
+from .files import input_folders, is_dir, listdir
 from .images import read_rgb
 from .texts import parse_float, read_split_list, read_text
 
@@ -84,9 +84,9 @@ def _line_of(text: str, section: str, key: str) -> int | None:
 def image_folder(extract: Path) -> tuple[Path, tuple[int, int]]:
     """The rectified image folder of an extract (the largest, where several resolutions were unpacked)."""
     found = []
-    for p in extract.iterdir():
+    for p in listdir(extract):
         match = IMAGES.search(p.name)
-        if match and p.is_dir():
+        if match and is_dir(p):
             found.append(((int(match.group(1)), int(match.group(2))), p))
     if not found:
         raise InputError(extract, "no *_rectified_<W>x<H>_Images folder in this extract")
@@ -97,7 +97,7 @@ def image_folder(extract: Path) -> tuple[Path, tuple[int, int]]:
 def left_frames(folder: Path) -> tuple[list[float], list[str]]:
     """Times (from the names) and paths of the left images, in time order."""
     named = []
-    for p in folder.iterdir():
+    for p in listdir(folder):
         match = LEFT.match(p.name)
         if match:
             named.append((float(match.group(1)), str(p)))
@@ -150,7 +150,9 @@ def find_extracts(paths: list[Path]) -> list[Path]:
         if EXTRACT.match(path.name):
             found.append(path)
             continue
-        extracts = sorted(p for p in path.iterdir() if EXTRACT.match(p.name) and p.is_dir())
+        # an extract's zip holds the extract's folder
+        entries = [q for p in listdir(path) for q in (listdir(p) if p.name.endswith(":") else [p])]
+        extracts = sorted(p for p in entries if EXTRACT.match(p.name) and is_dir(p))
         if not extracts:
             raise InputError(path, "no malaga-urban-dataset-extract-XX folder here")
         found.extend(extracts)

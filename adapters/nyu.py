@@ -24,7 +24,7 @@ import numpy as np
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import intrinsics_matrix
 from .depth import register_depth
-from .files import find_folders, read_bytes
+from .files import find_folders, is_dir, listdir, read_bytes
 from .images import read_rgb
 from .texts import nearest, text_lines
 from ..manifests import split_file
@@ -127,7 +127,7 @@ def read_depth(path: str | Path) -> np.ndarray:
 
 def _stream(folder: Path, kind: str) -> tuple[np.ndarray, list[Path]]:
     entries = []
-    for p in folder.iterdir():
+    for p in listdir(folder):
         m = _NAME.match(p.name)
         if m and m.group(1) == kind:
             entries.append((float(m.group(2)), p))
@@ -229,7 +229,7 @@ def load_labeled(path: Path) -> SequenceSource:
 
 def find_scenes(paths: list[Path]) -> list[Path]:
     """Each path is a scene folder (holding d-*.pgm) or a folder of them."""
-    return find_folders(paths, lambda p: p.is_dir() and any(_NAME.match(q.name) for q in p.glob("d-*.pgm")),
+    return find_folders(paths, lambda p: is_dir(p) and any(q.name.startswith("d-") and q.name.endswith(".pgm") and _NAME.match(q.name) for q in listdir(p)),
                         "no NYU raw scene here (no d-*.pgm in it or in its subfolders)")
 
 

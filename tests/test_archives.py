@@ -228,3 +228,48 @@ def test_missing_remote_archive(tmp_path):
     with serve(tmp_path) as base:
         res = invoke("ingest", "tum", f"{base}/nothing.zip", "--out", tmp_path / "out", "--quiet")
     assert res.exit_code == 2 and "nothing.zip" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.output
+
+
+def _make3d(root: Path, dl: Path) -> list[Path]:
+    from simvodis_data.pipeline.fixtures.make3d import write_make3d
+
+    raw = write_make3d(root, test=2, image_size=(170, 227))
+    return [raw, packs.pack(dl / "Test134.tar.gz", raw, [raw / "Test134"], "tgz"),
+            packs.pack(dl / "Test134Depth.tar.gz", raw, [raw / "Gridlaserdata"], "tgz")]
+
+
+def _malaga(root: Path, dl: Path) -> list[Path]:
+    from simvodis_data.pipeline.fixtures.malaga import write_malaga
+
+    raw = write_malaga(root, extracts=("02",), frames=6, size=(256, 192))
+    extract = next(p for p in raw.iterdir() if p.is_dir())
+    return [raw, packs.pack(dl / f"{extract.name}.zip", raw, [extract])]
+
+
+def _nyu(root: Path, dl: Path) -> list[Path]:
+    from simvodis_data.pipeline.fixtures.nyu import write_nyu_raw
+
+    scene = write_nyu_raw(root, frames=3)
+    return [scene, packs.pack(dl / "bedroom_0001.zip", root, [scene])]
+
+
+def _odometry(root: Path, dl: Path) -> list[Path]:
+    from simvodis_data.pipeline.fixtures.kitti import write_kitti_odometry
+
+    dataset = write_kitti_odometry(root, sequences=("00",), frames=6, size=(248, 75))
+    return [dataset, packs.pack(dl / "data_odometry.zip", root, [dataset])]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("adapter,make", [("make3d", _make3d), ("malaga", _malaga), ("nyu", _nyu),
+                                          ("kitti-odometry", _odometry)])
+def test_other_adapters_read_their_archives(adapter, make, tmp_path):
+    """Make3D's two tarballs (images, depths), a Málaga extract's zip, an NYU scene's zip, a KITTI odometry zip
+    holding dataset/: the folder's arrays."""
+    (tmp_path / "dl").mkdir()
+    folder, *packed = make(tmp_path / "raw", tmp_path / "dl")
+    opts = IngestOptions(size=(160, 48), triplet_dt=0.1, scheduler="threads", allow_no_triplets=True)
+    ingest(adapter, [folder], tmp_path / "folder", opts, progress=False)
+    summary = ingest(adapter, packed, tmp_path / "packed", opts, progress=False)
+    same_arrays(arrays(tmp_path / "packed", adapter), arrays(tmp_path / "folder", adapter))
+    assert set(summary["archives"]) == {str(p) for p in packed}
