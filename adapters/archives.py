@@ -164,7 +164,9 @@ class _Zip(Archive):
         assert isinstance(info, zipfile.ZipInfo)
         try:
             with self.zip.open(info) as f:  # zipfile's own lock keeps threads' seeks apart
-                return f.read(limit + 1)
+                # no more than the directory says: zipfile stops there and checks the CRC-32 (a lying size fails
+                # it); asking for `limit` would have zlib size its buffers for that
+                return f.read(member.size)
         except (zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, NotImplementedError,
                 RuntimeError) as exc:  # RuntimeError: an encrypted member
             raise InputError(f"{self.where}:{member.name}", f"cannot read the archive member ({exc})") from None
@@ -301,6 +303,7 @@ def _open_kind(where: str, opener: Callable[[], BinaryIO], size: int) -> Archive
 
 _OPEN: dict[str, Archive] = {}
 _OPEN_LOCK = threading.Lock()
+_OPEN_PID = os.getpid()  # a forked child opens its own: a file offset shared with the parent would race
 
 
 def _outer(location: str) -> Archive:
@@ -322,8 +325,12 @@ def _outer(location: str) -> Archive:
 
 def archive(location: str, members: list[str] = ()) -> Archive:
     """The archive at `location` (or the one nested in it at `members`), opened once per process."""
+    global _OPEN_PID
     key = ":/".join([location, *members])
     with _OPEN_LOCK:
+        if _OPEN_PID != os.getpid():
+            _OPEN.clear()
+            _OPEN_PID = os.getpid()
         found = _OPEN.get(key)
     if found is not None:
         return found
