@@ -16,6 +16,8 @@ measures the other ways). Each process opens an archive once, on first use (Dask
 """
 from __future__ import annotations
 
+import abc
+import atexit
 import hashlib
 import io
 import os
@@ -90,7 +92,7 @@ class Member:
     handle: object  # ZipInfo or TarInfo
 
 
-class Archive:
+class Archive(abc.ABC):
     """An opened archive: its checked member index, folders and reads. Thread-safe."""
 
     def __init__(self, where: str, opener: Callable[[], BinaryIO], size: int):
@@ -131,11 +133,13 @@ class Archive:
             raise InputError(f"{self.where}:{name}", f"archive member cut short ({len(data)} of {member.size} bytes)")
         return data
 
+    @abc.abstractmethod
     def _read(self, member: Member, limit: int) -> bytes:
-        raise NotImplementedError
+        """The member's bytes (at most its directory size; `read` checks the count)."""
 
+    @abc.abstractmethod
     def nested(self, name: str) -> Archive:
-        raise NotImplementedError
+        """The archive that member `name` holds."""
 
 
 class _Zip(Archive):
@@ -295,8 +299,20 @@ def _check_name(where: str, name: str) -> str:
 
 
 def _open_kind(where: str, opener: Callable[[], BinaryIO], size: int) -> Archive:
+    """A zip or a tar by its name; the file handles of one refused on opening are closed."""
+    handles: list[BinaryIO] = []
+
+    def tracked() -> BinaryIO:
+        handles.append(opener())
+        return handles[-1]
+
     kind = _Zip if where.lower().endswith(".zip") else _Tar
-    return kind(where, opener, size)
+    try:
+        return kind(where, tracked, size)
+    except BaseException:
+        for handle in handles:
+            handle.close()
+        raise
 
 
 # --- every process's open archives ---------------------------------------------------------------------
@@ -337,6 +353,17 @@ def archive(location: str, members: list[str] = ()) -> Archive:
     opened = _outer(location) if not members else archive(location, list(members[:-1])).nested(members[-1])
     with _OPEN_LOCK:
         return _OPEN.setdefault(key, opened)
+
+
+@atexit.register
+def _close_all() -> None:
+    """The open archives' handles, closed at exit (each process keeps its archives open while it runs)."""
+    with _OPEN_LOCK:
+        for arch in _OPEN.values():
+            for handle in (getattr(arch, "zip", None), getattr(arch, "file", None), getattr(arch, "stream", None)):
+                if handle is not None:
+                    handle.close()
+        _OPEN.clear()
 
 
 def opened() -> dict[str, str]:

@@ -69,7 +69,7 @@ def _command(name: str, run: Callable[..., None]) -> Callable[..., None]:
     """The function typer turns into `ingest NAME`: PATHS, the common options, then the adapter's own."""
     adapter = adapters.get(name)
     paths = inspect.Parameter("paths", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=List[Path],
-                              default=typer.Argument(..., help="Dataset folders or files, as downloaded."))
+                              default=typer.Argument(..., help="Dataset folders, files or their archives (.zip, .tgz, .tar.gz, .tar; also fsspec URLs), as downloaded."))
     mine = {o.name for o in adapter.OPTIONS}
     # Other adapters' options are accepted, hidden, to say whose they are instead of "no such option".
     theirs = {o.name: o for other in adapters.names() for o in adapters.get(other).OPTIONS if o.name not in mine}
