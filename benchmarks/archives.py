@@ -24,11 +24,11 @@ from pathlib import Path
 def _ingest_once(way: str, path: str, out: str) -> dict:
     from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     summary = ingest("tum", [path], out, IngestOptions(scheduler="threads", workers=1), progress=False)
     seconds = time.perf_counter() - t0
     return {"way": way, "frames": summary["counts"]["frames"], "seconds": seconds,
-            "rss_mb": _peak_rss_mb()}
+            "cpu": time.process_time() - cpu0, "rss_mb": _peak_rss_mb()}
 
 
 def _peak_rss_mb() -> float:
@@ -44,7 +44,7 @@ def _tgz_reads(way: str, path: str) -> dict:
     import gzip
     import tarfile
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     total = 0
     if way == "tar-stream":
         with tarfile.open(path, "r|gz") as tar:
@@ -66,7 +66,8 @@ def _tgz_reads(way: str, path: str) -> dict:
                 for name in (a, b):
                     stream.seek(members[name].offset_data)
                     total += len(stream.read(members[name].size))
-    return {"way": way, "seconds": time.perf_counter() - t0, "bytes": total, "rss_mb": _peak_rss_mb()}
+    return {"way": way, "seconds": time.perf_counter() - t0, "cpu": time.process_time() - cpu0, "bytes": total,
+            "rss_mb": _peak_rss_mb()}
 
 
 def _child(args: list[str], env: dict | None = None) -> dict:
@@ -127,15 +128,18 @@ def main() -> None:
     moto.stop()
     best = {way: min(runs, key=lambda x: x["seconds"]) for way, runs in rows.items()}
     floor = best["folder"]["frames"] / best["folder"]["seconds"]
-    print("\nway                  frames/s  vs folder  peak RSS MB  temp disk B")
+    cpu_floor = best["folder"]["cpu"] / best["folder"]["frames"]
+    # CPU time per frame is the figure to compare on a loaded machine (wall-clock rates follow the load)
+    print("\nway                  frames/s  vs folder  CPU ms/frame  vs folder  peak RSS MB  temp disk B")
     for way, row in best.items():
-        rate = row["frames"] / row["seconds"]
-        print(f"{way:<20} {rate:8.1f}  {rate / floor:9.2f}  {row['rss_mb']:11.0f}  {row['tmp_bytes']:11d}")
+        rate, cpu = row["frames"] / row["seconds"], row["cpu"] / row["frames"]
+        print(f"{way:<20} {rate:8.1f}  {rate / floor:9.2f}  {cpu * 1e3:12.0f}  {cpu_floor / cpu:9.2f}  "
+              f"{row['rss_mb']:11.0f}  {row['tmp_bytes']:11d}")
 
     print("\n.tgz member reads in ingest's order (rgb i, depth i, …)")
     for way in ("tar-stream", "tar-gzip", "tar-indexed-gzip"):
         row = min((_child(["--child", "tgz", way, str(tpath)]) for _ in range(args.repeat)), key=lambda x: x["seconds"])
-        print(f"{way:<20} {row['seconds']:7.2f} s  {row['bytes'] / row['seconds'] / 1e6:7.1f} MB/s  "
+        print(f"{way:<20} {row['seconds']:7.2f} s  CPU {row['cpu']:6.2f} s  {row['bytes'] / row['cpu'] / 1e6:7.1f} MB per CPU s  "
               f"peak RSS {row['rss_mb']:.0f} MB  temp disk {row['tmp_bytes']} B")
 
 
