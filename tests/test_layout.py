@@ -24,12 +24,13 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fixtures": (("pipeline/fixtures/",), ()),
     # what the adapters share (the interface, the readers, recording's camera options) and the registry
     "adapter kit": (tuple(f"adapters/{name}.py" for name in ("__init__", "base", "files", "images", "texts", "cameras",
-                                                             "depth", "recording")), ("core", "manifests")),
+                                                             "depth", "recording", "archives")), ("core", "manifests")),
     "adapters": (("adapters/",), ("core", "manifests", "adapter kit")),
     "model": (("model/",), ("core",)),
     # pipeline's own ground: where work runs, the one forkserver, the lazy __init__ names
     "ground": (("pipeline/cluster.py", "pipeline/forkserver.py", "pipeline/lazy.py"), ("core",)),
     "storage": (("pipeline/storage/",), ("core", "ground",)),
+    "download": (("pipeline/download.py",), ("core", "manifests")),
     "ingest": (("pipeline/ingest/",), ("core", "ground", "manifests", "adapter kit", "adapters", "storage")),
     "mix": (("pipeline/mix/",), ("core", "ground", "manifests", "storage", "ingest")),
     "stream": (("pipeline/stream/",), ("core", "ground", "storage")),
@@ -37,7 +38,7 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # infer and evaluate share the trajectory files through core/, not each other
     "infer": (("pipeline/infer/",), ("core", "ground", "adapter kit", "adapters", "model", "storage", "ingest")),
     "cli": (("pipeline/cli/",), ("core", "ground", "manifests", "adapter kit", "adapters", "model", "storage",
-                                 "ingest", "mix", "stream", "evaluate", "infer", "fixtures")),
+                                 "ingest", "mix", "stream", "evaluate", "infer", "fixtures", "download")),
     "faces": (("pipeline/__init__.py",), ()),
 }
 ALONE = {"adapters"}  # parts whose files never import one another: each adapter stands on the kit alone

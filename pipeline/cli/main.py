@@ -332,6 +332,11 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     run_demo(out, frames, echo=typer.echo, keep=keep)
 
 
+# `simvodis-data download DATASET [ITEMS...] --to DIR` (download.py)
+from .download import command as _download  # noqa: E402
+
+app.command(name="download", context_settings=HELP)(_download)
+
 # `simvodis-data eval depth | pose | trajectory | table` (evaluate.py)
 from .evaluate import app as eval_app  # noqa: E402
 

@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from ... import adapters
-from ...adapters import base
+from ...adapters import archives, base
 from ...adapters.base import InputError, SequenceSource
 from ...adapters.files import confined
 from ...adapters.texts import recording_texts
@@ -57,7 +57,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     if not is_name(dataset):
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
-    inputs = [Path(p).expanduser() for p in paths]
+    inputs = [archives.mount(Path(p).expanduser()) for p in paths]  # an archive is read as the folder it holds
     prepare_target(target, options.overwrite, inputs)
     with recording_texts() as texts, confined(inputs):  # no file read through a link out of them
         sources = adapter.discover(inputs, options.extra)
@@ -77,7 +77,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     try:
         write_sequences(root, target, todo, options, dataset, progress,
                         lambda job: _complete_sequence(root, target, job, options, dataset, dt, adapter), inputs)
-        return _complete_store(root, target, sources, adapter, options, dt, time.time() - t0)
+        return _complete_store(root, target, sources, adapter, options, dt, time.time() - t0, inputs)
     except OSError as exc:
         raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None
 
@@ -285,7 +285,7 @@ def _read_parquet(target: Folder, *parts: str) -> pa.Table:
 
 
 def _complete_store(root: zarr.Group, target: Folder, sources: list[SequenceSource], adapter, options: IngestOptions,
-                    dt: float, seconds: float) -> dict:
+                    dt: float, seconds: float, inputs: list[Path] = ()) -> dict:
     """Every sequence complete: stale groups dropped, the store's frames and triplets tables, then ingest.json
     (its presence marks the store complete)."""
     names = [s.name for s in sources]
@@ -318,6 +318,8 @@ def _complete_store(root: zarr.Group, target: Folder, sources: list[SequenceSour
                           "skipped": reports[n]["errors"][:20],
                           **{k: root[n].attrs.get(k) for k in ("test_scene", "test_scene_reason", "derived_from")}}
                       for n in names},
+        # archives read in place of folders, each with a fingerprint of its member index (adapters/archives.py)
+        "archives": _archives(inputs),
         "seconds": round(seconds, 2),
         "files": contents.record(target, contents.STORE, {n: sorted(root[n].array_keys()) for n in names}, written),
     }
@@ -327,6 +329,12 @@ def _complete_store(root: zarr.Group, target: Folder, sources: list[SequenceSour
     target.write(text.encode(), "ingest.json")
     tidy(target)  # after: a kill before ingest.json lands keeps every finished sequence
     return summary
+
+
+def _archives(inputs: list[Path]) -> dict[str, str]:
+    """Location -> fingerprint of each archive given as an input (a drive's zip, a date's calibration zip)."""
+    used = {parts[0] for p in inputs for parts in [archives.split(p)] if parts}
+    return {where: archives.archive(where).fingerprint for where in sorted(used)}
 
 
 def _refuse_no_triplets(count: int, sources: list[SequenceSource], reports: dict, dt: float) -> None:
