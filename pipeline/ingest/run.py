@@ -31,7 +31,7 @@ from ...adapters import base
 from ...adapters.base import InputError, SequenceSource
 from ...adapters.files import confined
 from ...adapters.texts import recording_texts
-from ..storage import contents, location, lock, store
+from ..storage import contents, location, lock, store, swap
 from . import motion
 from ..storage.location import is_name
 from ..storage.location import Folder
@@ -58,7 +58,17 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [Path(p).expanduser() for p in paths]
+    if target.local:
+        swap.recover(target, "ingest.json")
     prepare_target(target, options.overwrite, inputs)
+    with swap.building(target, "ingest.json", options.overwrite) as work:
+        if work is not target:
+            prepare_target(work, False, inputs)  # the sibling the new store is built in (a killed run's: resumed)
+        return _ingest_into(work, dataset, adapter, inputs, options, progress)
+
+
+def _ingest_into(target: Folder, dataset: str, adapter, inputs: list[Path], options: IngestOptions,
+                 progress: bool) -> dict:
     with recording_texts() as texts, confined(inputs):  # no file read through a link out of them
         sources = adapter.discover(inputs, options.extra)
     sources = _select(sources, options.sequences)
@@ -77,7 +87,7 @@ def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, option
     try:
         write_sequences(root, target, todo, options, dataset, progress,
                         lambda job: _finish(root, target, job, options, dataset, dt, adapter), inputs)
-        return _finalize(target, root, sources, adapter, options, dt, time.time() - t0)
+        return _finalize(target, root, sources, adapter, options, dataset, dt, time.time() - t0)
     except OSError as exc:
         raise location.fault_of(exc, target.url, _needs(sources, todo)) or exc from None
 
@@ -285,7 +295,7 @@ def _read_parquet(target: Folder, *parts: str) -> pa.Table:
 
 
 def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], adapter, options: IngestOptions,
-              dt: float, seconds: float) -> dict:
+              dataset: str, dt: float, seconds: float) -> dict:
     names = [s.name for s in sources]
     for stale in set(root.group_keys()) - set(names):
         del root[stale]
@@ -302,7 +312,7 @@ def _finalize(target: Folder, root: zarr.Group, sources: list[SequenceSource], a
     if not options.allow_no_triplets:
         _refuse_no_triplets(trips.num_rows, sources, reports, dt)
     summary = {
-        "format_version": store.FORMAT_VERSION, "dataset": target.url.rstrip("/").rsplit("/", 1)[-1],
+        "format_version": store.FORMAT_VERSION, "dataset": dataset,
         "adapter": adapter.NAME, "adapter_version": adapter.VERSION,
         "options": {**{k: v for k, v in asdict(options).items()
                        if k not in ("extra", "scheduler", "workers", "overwrite", "max_skipped", "allow_no_triplets")},

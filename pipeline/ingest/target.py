@@ -34,7 +34,9 @@ def prepare_target(target: Folder, overwrite: bool, inputs: list[Path]) -> None:
     if overwrite and target.exists():
         if target.exists("ingest.json"):
             _refuse_foreign_inside(target)
-            target.remove("ingest.json")  # first, so an interrupted overwrite never looks complete
+            if target.local:
+                return  # kept whole until the new store is complete, then replaced in one step (storage/swap.py)
+            target.remove("ingest.json")  # an object store has no rename: first, so it never looks complete
         for name in target.names():
             if _owned(name):
                 target.remove(name)

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import zarr
 from tqdm import tqdm
 
-from ..storage import contents, location, lock, shards, verify
+from ..storage import contents, location, lock, shards, swap, verify
 from ...core import durable
 from ..cluster import dask_client_soon, run_tasks
 from ...core.errors import ExistingOutput, UsageError
@@ -50,6 +50,19 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
     resolved = as_recipe(recipe)
     if verify_sources:  # `mix --verify`: every source file checked against its ingest.json before any is read
         verify.check_sources(str(data), [s.dataset for s in resolved.sources], so, progress)
+    if folder.local:
+        swap.recover(folder, "mix.json")
+    _refuse_others(folder)
+    if folder.exists("mix.json") and not overwrite:
+        raise ExistingOutput(folder, "already holds a complete mix; pass --overwrite to replace it")
+    with swap.building(folder, "mix.json", overwrite) as work:  # a complete local mix stays until the new one is whole
+        return _build(work, resolved, data, seed, split, workers, scheduler, size, so, shard_triplets, overwrite,
+                      progress, t0)
+
+
+def _build(folder: Folder, resolved: Recipe, data: str | Path, seed: int, split: str, workers: int,
+           scheduler: str | None, size: tuple[int, int] | None, so: dict, S: int, overwrite: bool, progress: bool,
+           t0: float) -> dict:
     # The cluster starts while the plan is made here, on threads (a Dask dataframe job of seconds). The threaded
     # scheduler given as its function, not as "threads": Dask then does not import distributed to look for a
     # default client (0.3 s); and a function, unlike an executor, pickles into the config workers are given.
@@ -57,7 +70,6 @@ def mix(recipe: str | Path | Recipe, data: str | Path, out: str | Path, seed: in
             dask.config.set(scheduler=dask.threaded.get, num_workers=workers):
         with planning_bar(f"plan {resolved.name}", progress):
             plan = plan_mix(resolved, data, seed, split, size, so)
-        S = shard_triplets
         plan.manifest["shard"] = plan.manifest["index"] // S
         fp = _fingerprint(plan, S)
         needs = _room(folder, plan, so)
@@ -148,18 +160,22 @@ def _fingerprint(plan: MixPlan, S: int) -> str:
     return h.hexdigest()
 
 
-def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool
-                 ) -> tuple[bool, tuple[shards.Layout, shards.Layout]]:
-    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb and K layouts."""
-    for name in out.names():  # half a manifest.parquet or mix.json of a killed run (the lock: no live writer's)
+def _refuse_others(out: Folder) -> None:
+    """Only a mix's own files at OUT; half a manifest.parquet or mix.json of a killed run is removed (the lock:
+    no live writer's)."""
+    for name in out.names():
         if durable.temp_of(name) in OUR_NAMES:
             out.remove(name)
     others = [name for name in out.names() if name not in OUR_NAMES]
     if others:
         raise ExistingOutput(out, f"holds other files ({', '.join(others[:5])}); a mix needs its own folder")
-    if out.exists("mix.json"):
-        if not overwrite:
-            raise ExistingOutput(out, "already holds a complete mix; pass --overwrite to replace it")
+
+
+def _prepare_out(out: Folder, plan: MixPlan, S: int, fp: str, overwrite: bool
+                 ) -> tuple[bool, tuple[shards.Layout, shards.Layout]]:
+    """Create (or, resuming the same plan, keep) the output arrays. True when resuming; the rgb and K layouts."""
+    _refuse_others(out)
+    if out.exists("mix.json"):  # --overwrite on an object store (a local mix is replaced whole: swap.building)
         out.remove("mix.json")  # first, so an interrupted overwrite never looks complete
     M, (W, H) = len(plan.manifest), plan.size
     zkw = location.zarr_options(out.url, out.options)

@@ -241,6 +241,20 @@ def hold(folder: Folder, what: str) -> Iterator[Held]:
         release(held)
 
 
+@contextmanager
+def shared(folder: Folder, other: Folder) -> Iterator[None]:
+    """For the block, this run's lock on `folder` also stands for `other` (a sibling it builds the output in,
+    pipeline/storage/swap.py): `confirm`, `stamp` and `run_id` on `other` see the same lock."""
+    held = _HELD.get(folder.url)
+    if held is not None:
+        _HELD[other.url] = held
+    try:
+        yield
+    finally:
+        if held is not None:
+            _HELD.pop(other.url, None)
+
+
 def _sigterm_as_exit():
     """In the main thread, make SIGTERM unwind the stack (so `finally` releases the lock); the old handler."""
     if threading.current_thread() is not threading.main_thread():
