@@ -7,6 +7,7 @@ same error without importing another room's code.
 from __future__ import annotations
 
 import os
+import re
 
 
 class InputError(Exception):
@@ -52,3 +53,9 @@ class UnknownName(UsageError, KeyError):
 
 class MissingExtra(UsageError, ImportError):
     """An optional extra the asked-for feature needs is not installed; the message says how to install it."""
+
+
+def one_line(text: str) -> str:
+    """An error line stays one line also when a path in it holds a newline or another control character:
+    those are escaped as Python writes them (\\n, \\x1b)."""
+    return re.sub(r"[\x00-\x1f\x7f]", lambda m: repr(m.group())[1:-1], text)

@@ -40,3 +40,11 @@ def test_option_mistakes_are_input_errors(tmp_path):
     assert res.exit_code == 2 and res.stderr.strip() == "error: --size wants WIDTHxHEIGHT, e.g. 640x192; got 'big'"
     res = cli("mix", "--data", tmp_path, "--out", tmp_path / "mix")
     assert res.exit_code == 2 and res.stderr.strip() == "error: give one of --variant NAME or --recipe FILE"
+
+
+def test_a_path_with_a_newline_stays_on_one_error_line(tmp_path):
+    odd = tmp_path / "a\nb\x1b[2J"
+    for args in (("eval", "trajectory", odd / "est.txt", odd / "gt.txt"), ("inspect", odd)):
+        res = cli(*args)
+        lines = res.stderr.strip().splitlines()
+        assert res.exit_code == 2 and len(lines) == 1 and "a\\nb\\x1b[2J" in lines[0], res.stderr

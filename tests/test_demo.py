@@ -61,3 +61,24 @@ def test_a_given_demo_folder_is_kept(tmp_path, monkeypatch):
     (tmp_path / "mine").mkdir()
     demo.run_demo(tmp_path / "mine", echo=lambda line: None)
     assert (tmp_path / "mine" / "output.bin").is_file()
+
+
+def test_the_demo_writes_only_into_a_folder_it_made_or_an_empty_one(tmp_path, monkeypatch):
+    from conftest import cli
+    from simvodis_data.pipeline.cli import demo
+
+    seen: list = []
+    monkeypatch.setattr(demo, "_stages", _fake_stages(seen))
+    home = tmp_path / "simvodis"  # README's layout: a store, a mix and a run of the user's
+    for part in ("data/tum/ingest.json", "mixes/r/mix.json", "runs/demo/run.json"):
+        (home / part).parent.mkdir(parents=True)
+        (home / part).write_text("{}")
+    (tmp_path / "file").write_text("mine")
+    for out, why in ((home, "holds files the demo did not write"), (tmp_path / "file", "is not a folder")):
+        res = cli("demo", "--out", out)
+        lines = res.stderr.strip().splitlines()
+        assert res.exit_code == 2 and len(lines) == 1 and why in lines[0], res.output
+    assert not seen and sorted(p.name for p in home.iterdir()) == ["data", "mixes", "runs"]
+    assert cli("demo", "--out", tmp_path / "new").exit_code == 0
+    assert cli("demo", "--out", tmp_path / "new").exit_code == 0  # its own folder: a rerun may write there again
+    assert len(seen) == 2

@@ -104,3 +104,32 @@ def test_chromium_loads_every_image_and_the_page_is_not_blank(tum_store, mix_dir
         assert img is not None and img.shape[:2] == (2000, 1280)
         inked = (img < 200).any(axis=2).mean()  # text, tables, thumbnails: not an empty white page
         assert inked > 0.05 and img.std() > 20, (inked, img.std())
+
+
+def test_the_page_never_lands_on_a_file_it_did_not_write(tmp_path):
+    """Checked before the page is made, so a store's bare ingest.json is store enough here."""
+    store, run = tmp_path / "data" / "tum", tmp_path / "run"
+    (store / "store.zarr").mkdir(parents=True)
+    (store / "ingest.json").write_text("{}")
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "run.json").write_text("{}")
+    (tmp_path / "notes.html").write_text("mine")
+    cases = {store / "ingest.json": "not a QA page", store / "store.zarr" / "x.html": "lies among the files",
+             run / "checkpoints" / "x.html": "lies among the files", run / "metrics.jsonl": "lies among the files",
+             tmp_path / "notes.html": "not a QA page", tmp_path: "is a folder", "/proc/self/x.html": "",
+             "http://127.0.0.1:9/qa.html": "", "nosuch://b/qa.html": "unknown storage protocol"}
+    for page, why in cases.items():
+        res = cli("inspect", store, "--html", "--page", page, "--quiet")
+        assert res.exit_code == 2 and res.exception is None or isinstance(res.exception, SystemExit), res.output
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and why in lines[0], (page, res.output)
+    assert (store / "ingest.json").read_text() == "{}" and (tmp_path / "notes.html").read_text() == "mine"
+    assert not (store / "store.zarr" / "x.html").exists() and not (run / "metrics.jsonl").exists()
+
+
+def test_inspect_of_a_store_whose_ingest_json_is_not_json_is_one_line(tmp_path):
+    (tmp_path / "tum").mkdir()
+    (tmp_path / "tum" / "ingest.json").write_text("<!DOCTYPE html>")
+    res = cli("inspect", tmp_path / "tum")
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and "ingest.json: not valid JSON" in lines[0], res.output

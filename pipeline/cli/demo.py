@@ -13,11 +13,13 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from ...core.errors import UsageError
 from ..storage import checked
 from ..ingest.run import IngestOptions, ingest
 from .inspect import inspect_dataset
 from ..fixtures.tum import write_tum
 
+MARKER = ".simvodis-demo"  # in a folder the demo made: a rerun may write there again
 DEMO_SIZE = (320, 96)  # not the paper's 640x192: the CPU training steps below take seconds, not minutes
 
 
@@ -26,7 +28,7 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
     """Generate, ingest, inspect, mix, stream, train, evaluate and infer; returns the demo folder. Without `out`
     the demo runs in a temporary folder, removed at the end (also after an error or Ctrl-C) unless `keep`."""
     if out is not None:
-        return _stages(Path(out), frames, steps, echo)
+        return _stages(claim(Path(out).expanduser()), frames, steps, echo)
     root = Path(tempfile.mkdtemp(prefix="simvodis-demo-"))
     try:
         return _stages(root, frames, steps, echo)
@@ -37,6 +39,18 @@ def run_demo(out: Path | None, frames: int = 48, steps: int = 4, echo: Callable[
             # a demo is some hundred MB: left in the temp folder, every run would add to it
             shutil.rmtree(root, ignore_errors=True)
             echo(f"removed the demo folder {root} (--keep or --out DIR keeps it)")
+
+
+def claim(out: Path) -> Path:
+    """--out DIR as the demo's own: a new or empty folder, or one an earlier demo made (its marker). The demo
+    replaces stores, mixes and runs by their names: in any other folder those could be the user's."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder; give a new or empty folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
+        raise UsageError(f"--out {out}: holds files the demo did not write; give a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("made by simvodis-data demo: a later demo may replace what is in this folder\n")
+    return out
 
 
 def _stages(root: Path, frames: int, steps: int, echo: Callable[[str], None]) -> Path:

@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from ... import adapters
+from ...core.errors import one_line
 from ..ingest.options import SIZE
 def at_least(least: int) -> Callable:
     """An option's callback (--workers of every command): a value under `least` is one line and exit code 2 as
@@ -106,7 +107,7 @@ class AdapterCommands(TyperGroup):
 
 
 def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
+    typer.echo(f"error: {one_line(message)}", err=True)
     raise typer.Exit(2)
 
 

@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 from typer.core import TyperOption
 
-from ...core.errors import InputError, UsageError
+from ...core.errors import InputError, UsageError, one_line
 from .ingest import at_least, group as ingest_group
 
 # Subcommands inherit the help option names from this context, so -h works on every command.
@@ -32,7 +32,7 @@ USER_ERRORS = (InputError,)
 
 
 def fail(exc: InputError) -> None:
-    typer.echo(f"error: {exc}", err=True)
+    typer.echo(f"error: {one_line(str(exc))}", err=True)
     raise typer.Exit(2)
 
 
@@ -336,7 +336,10 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     eval, then infer on a generated video clip."""
     from .demo import run_demo
 
-    run_demo(out, frames, echo=typer.echo, keep=keep)
+    try:
+        run_demo(out, frames, echo=typer.echo, keep=keep)
+    except USER_ERRORS as exc:
+        fail(exc)
 
 
 # `simvodis-data eval depth | pose | trajectory | table` (pipeline/evaluate/cli.py)

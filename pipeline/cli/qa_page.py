@@ -29,11 +29,17 @@ from tqdm import tqdm
 
 from ... import adapters
 from ..storage import checked, location
-from ...core import pictures
-from ...core.errors import MissingInput
+from ...core import durable, pictures
+from ...core.errors import InputError, MissingInput, UsageError
 from ..storage.store import read_depth
 
 PAGE = "qa.html"
+MARK = "written by simvodis-data inspect --html"  # what tells a page of ours from any other file
+PAGE_HEAD = 1 << 16  # the mark sits within this many bytes of a page's start (after the title and style)
+OWNERS = ("ingest.json", "mix.json", "run.json")  # a folder holding one is a store's, a mix's or a run's
+OWNED = {"ingest.json", "mix.json", "run.json", "frames.parquet", "triplets.parquet", "manifest.parquet",
+         "metrics.jsonl", "val.jsonl", "preview.png", "motion.png", "store.zarr", "triplets.zarr", "partial",
+         "checkpoints"}
 THUMBNAILS = 6  # frames shown per sequence
 DEPTH_SAMPLES = 24  # frames whose depth is read for the valid fraction and histogram
 CHECKS = 3  # triplets of the geometric self-check per sequence
@@ -51,17 +57,54 @@ def write_page(path: str | Path, page: str | None = None, storage_options: dict 
     url = str(path)
     fs, root = location.fs_of(url, so)
     start = time.perf_counter()
+    target = page or location.join(url, PAGE)
+    tfs, tpath = _writable(target, so, lambda tfs, tpath: check_page(tfs, tpath, target))
     if fs.exists(location.join(root, "mix.json")):
         title, body = _mix_page(url, fs, root, so, progress)
     elif fs.exists(location.join(root, "ingest.json")):
         title, body = _store_page(url, fs, root, so, progress)
     else:
         raise MissingInput(url, "neither a store (ingest.json) nor a mix (mix.json)")
-    target = page or location.join(url, PAGE)
     text = _document(title, body, time.perf_counter() - start)
-    tfs, tpath = location.fs_of(target, so)
-    location.write_whole(tfs, tpath, text.encode())
+    _writable(target, so, lambda tfs, tpath: location.write_whole(tfs, tpath, text.encode()))
     return target
+
+
+def _writable(target: str, so: dict, act):
+    """act(fs, path) at the page's place, its failure one line: (fs, path)."""
+    try:
+        tfs, tpath = location.fs_of(target, so)
+        act(tfs, tpath)
+        return tfs, tpath
+    except InputError:
+        raise
+    except Exception as exc:  # OSError, an object store's or a web server's own: the page cannot go there
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise location.fault_of(exc, target) or InputError(target, f"cannot write the page here ({why})") from None
+
+
+def check_page(fs, path: str, shown: str) -> None:
+    """The page replaces only a page written earlier, and never lands among a store's, a mix's or a run's own
+    files: not on one (ingest.json, a checkpoint), and not inside their folders (store.zarr/, checkpoints/)."""
+    if fs.isdir(path):
+        raise UsageError(f"--page {shown}: is a folder; give the page's file name")
+    if fs.exists(path):
+        with fs.open(path, "rb") as f:
+            head = f.read(PAGE_HEAD)
+        if MARK.encode() not in head:
+            raise UsageError(f"--page {shown}: exists and is not a QA page that inspect --html wrote; give another "
+                             "file name, or move it away")
+    if not location.is_local(fs):
+        return  # an object store's listing costs a request per level: the existing-file check above stands
+    here = Path(path).resolve()
+    probe = durable.temp_name(here)  # a place that cannot take the page fails now, not after the page is made
+    probe.write_bytes(b"")
+    probe.unlink()
+    for folder in here.parents:
+        owner = next((m for m in OWNERS if (folder / m).is_file()), None)
+        if owner is not None and (folder != here.parent or here.name in OWNED or here.name.endswith(".lock")):
+            raise UsageError(f"--page {shown}: lies among the files of the folder {folder} ({owner}); write the "
+                             f"page beside them, e.g. {folder / PAGE}")
 
 
 # --- a store ----------------------------------------------------------------------------------------------
@@ -364,8 +407,9 @@ STYLE = ("body{font-family:sans-serif;margin:24px;color:#222}table{border-collap
 
 
 def _document(title: str, body: str, seconds: float) -> str:
-    return (f"<!DOCTYPE html><html><head><meta charset=utf-8><title>{_e(title)}</title><style>{STYLE}</style>"
-            f"</head><body><h1>{_e(title)}</h1><p>written by simvodis-data inspect --html in {seconds:.2f} s</p>"
+    return (f"<!DOCTYPE html><html><head><meta charset=utf-8><meta name=generator content='{MARK}'>"
+            f"<title>{_e(title)}</title><style>{STYLE}</style>"
+            f"</head><body><h1>{_e(title)}</h1><p>{MARK} in {seconds:.2f} s</p>"
             f"{body}</body></html>\n")
 
 

@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from ...core.errors import InputError, UsageError
+from ...core.errors import InputError, UsageError, one_line
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Evaluate depth, pose and trajectories with the field's protocols (docs/EVAL.md).")
@@ -20,7 +20,7 @@ FRAMES_PER_CALL = typer.Option(8, "--batch-size", help="Frames per network call.
 
 
 def _fail(exc: InputError) -> None:
-    typer.echo(f"error: {exc}", err=True)
+    typer.echo(f"error: {one_line(str(exc))}", err=True)
     raise typer.Exit(2)
 
 

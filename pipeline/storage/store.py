@@ -207,7 +207,11 @@ def open_store(dataset_dir: str | Path) -> zarr.Group:
 
 
 def read_ingest_json(dataset_dir: str | Path) -> dict:
-    return json.loads((Path(dataset_dir) / "ingest.json").read_text())
+    """A local store's ingest.json; one line naming the folder or the file when it is missing or not JSON."""
+    path = Path(dataset_dir) / "ingest.json"
+    if not path.is_file():
+        raise MissingInput(dataset_dir, "neither a store (ingest.json) nor a mix (mix.json)")
+    return location.json_object(path.read_bytes(), str(path))
 
 
 def read_depth(group: zarr.Group, index, name: str = "depth") -> np.ndarray:
