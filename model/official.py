@@ -32,6 +32,7 @@ ENCODER = "maskrcnn-benchmark"
 INPUT_NORM = "simvodis"   # the official trainer's input (model/network.py, preprocess)
 RELEASE_FILES = ("encoder.pth", "depth.pth", "pose.pth")
 ENCODER_SCALARS = {"height": int, "width": int, "use_stereo": bool}
+MAX_SIDE = 8192  # the largest trained size taken, as ingest's --size: a network input beyond it cannot be run
 # COCO's category ids run 1..90 with these ten never used; maskrcnn-benchmark numbers the other 80 from 1 in order.
 UNUSED_COCO_IDS = (12, 26, 29, 30, 45, 66, 68, 69, 71, 83)
 COCO_IDS = tuple(i for i in range(1, 91) if i not in UNUSED_COCO_IDS)
@@ -102,6 +103,7 @@ def maskrcnn_state(path: Path, tensors: dict, expected: dict, anchors: list) -> 
         if not torch.is_tensor(value) or not value.is_floating_point():
             what = f"a {value.dtype} tensor" if torch.is_tensor(value) else f"a {type(value).__name__}"
             raise InputError(path, f"{key}: {what}, expected a float tensor")
+        _finite(path, key, value)
         found = ANCHORS.match(key)
         if found:
             level = int(found[1])
@@ -159,6 +161,7 @@ def import_maskrcnn_benchmark(path: str | Path, out: str | Path) -> dict:
     """Write the COCO checkpoint as a weights file for `train --maskrcnn-weights` (the network is then built
     with encoder="maskrcnn-benchmark"); returns a summary."""
     path, out = Path(path).expanduser(), Path(out).expanduser()
+    _check_out(out, [path])
     weights = read_benchmark_coco(path)
     _save(out, {"maskrcnn": weights, "encoder": ENCODER, "input_norm": INPUT_NORM,
                               "source": f"maskrcnn-benchmark {path.name}"})
@@ -199,8 +202,18 @@ def _branch(path: Path, state: dict, rename) -> dict:
             raise InputError(path, f"{key}: unexpected key (not of the official {path.stem} decoder)")
         if not torch.is_tensor(value):
             raise InputError(path, f"{key}: not a tensor ({type(value).__name__})")
+        want = torch.int64 if key.endswith("num_batches_tracked") else torch.float32  # what the trainer saves
+        if value.dtype != want:
+            raise InputError(path, f"{key}: a {value.dtype} tensor; the official trainer writes {want}")
+        _finite(path, key, value)
         out[name] = value
     return out
+
+
+def _finite(path: Path, key: str, value: torch.Tensor) -> None:
+    """A trained weight is a number: NaN or inf in one is a damaged file (and every output would be NaN)."""
+    if not bool(torch.isfinite(value).all()):
+        raise InputError(path, f"{key}: holds NaN or infinite values; a trained network has none")
 
 
 def _scalars(path: Path, state: dict) -> dict:
@@ -210,9 +223,9 @@ def _scalars(path: Path, state: dict) -> dict:
         if type(value) is not kind:
             raise InputError(path, f"{key}: expected the trainer's {kind.__name__}, got {value!r}")
         values[key] = value
-    if values["height"] <= 0 or values["width"] <= 0 or values["height"] % 32 or values["width"] % 32:
+    if not all(32 <= values[k] <= MAX_SIDE and values[k] % 32 == 0 for k in ("height", "width")):
         raise InputError(path, f"height {values['height']}, width {values['width']}: the official decoder "
-                               "needs sizes that are positive multiples of 32")
+                               f"needs sizes that are multiples of 32 from 32 to {MAX_SIDE}")
     return values
 
 
@@ -222,6 +235,11 @@ def _release_config(path: Path, depth: dict, pose: dict) -> ModelConfig:
         weight = pose.get(f"pose.net.{i}.weight")
         if weight is None or weight.dim() != 4:
             raise InputError(path, f"vo_conv{i // 2 + 1}: missing or not a conv weight")
+    for i in (0, 2, 4, 6):  # the official PoseDecoder's convs are square and odd, 3 to 7 (released 7, 5, 5, 3)
+        h, w = pose[f"pose.net.{i}.weight"].shape[-2:]
+        if h != w or h % 2 == 0 or not 3 <= h <= 7:
+            raise InputError(path, f"vo_conv{i // 2 + 1}: a {h}x{w} kernel; the official pose decoder has square, "
+                                   "odd kernels of 3 to 7")
     kernels = tuple(int(pose[f"pose.net.{i}.weight"].shape[-1]) for i in (0, 2, 4, 6))
     scales = 4 if any(k.startswith("depth.extra.") for k in depth) else 1
     return ModelConfig(backbone="resnet50", pretrained=True, maskrcnn_weights=IN_CHECKPOINT, encoder=ENCODER,
@@ -277,10 +295,19 @@ def _save(out: Path, body: dict) -> None:
         raise
 
 
+def _check_out(out: Path, sources: list[Path]) -> None:
+    """--out is a file to write, and none of the files the import reads (it would replace its own source)."""
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a folder; give the file name to write")
+    if out.exists() and any(p.exists() and out.samefile(p) for p in sources):
+        raise UsageError(f"--out {out}: is a file this import reads; give another file name")
+
+
 def import_simvodis(folder: str | Path, out: str | Path) -> dict:
     """Write an official release folder as a checkpoint of this project; returns a summary."""
 
     folder, out = Path(folder).expanduser(), Path(out).expanduser()
+    _check_out(out, [folder / name for name in RELEASE_FILES])
     config, state, scalars = read_release(folder)
     with torch.device("meta"):  # every tensor comes from the release: nothing to initialise
         model = SimVODIS(config)

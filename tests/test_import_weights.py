@@ -440,3 +440,40 @@ def test_import_then_eval_infer_and_fine_tune(tmp_path):
     before, after = start.model.state_dict(), tuned.model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("maskrcnn."))  # frozen, kept
     assert not torch.equal(before["depth.head.1.weight"], after["depth.head.1.weight"])  # it trained
+
+
+@pytest.mark.slow
+def test_what_the_official_code_could_not_have_written_is_refused(release, tmp_path):
+    folder, files = release
+    out = tmp_path / "out.pt"
+
+    def variant(name: str, **changes) -> Path:
+        where = tmp_path / name
+        where.mkdir()
+        for part in ("encoder", "depth", "pose"):
+            if part in changes:
+                torch.save(dict(files[part], **changes[part]), where / f"{part}.pth")
+            else:  # unchanged: the release's own file (a 170 MB encoder written once)
+                (where / f"{part}.pth").symlink_to(folder / f"{part}.pth")
+        return where
+
+    depth_weight = next(k for k, _ in LAYOUT["depth"] if k.endswith("weight"))
+    cases = [
+        (variant("huge", encoder={"height": 32000000, "width": 32000000}), "encoder.pth", "from 32 to 8192"),
+        (variant("int64", depth={depth_weight: files["depth"][depth_weight].long()}), "depth.pth", "torch.int64"),
+        (variant("half", pose={"vo_conv2.0.weight": files["pose"]["vo_conv2.0.weight"].half()}), "pose.pth",
+         "torch.float16"),
+        (variant("nan", depth={depth_weight: torch.full_like(files["depth"][depth_weight], math.nan)}),
+         "depth.pth", "NaN"),
+        (variant("one", pose={"vo_conv2.0.weight": files["pose"]["vo_conv2.0.weight"][..., :1, :1].contiguous()}),
+         "pose.pth", "1x1 kernel"),
+    ]
+    for where, name, why in cases:
+        _refused(("simvodis", where), out, name, why)
+    # --out naming a folder, or one of the files the import reads: refused, the file unchanged
+    before = (folder / "encoder.pth").read_bytes()
+    for target, why in ((tmp_path, "is a folder"), (folder / "encoder.pth", "a file this import reads")):
+        res = cli("import-weights", "simvodis", folder, "--out", target)
+        lines = res.stderr.strip().splitlines()
+        assert res.exit_code == 2 and len(lines) == 1 and why in lines[0], res.output
+    assert (folder / "encoder.pth").read_bytes() == before
