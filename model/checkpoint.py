@@ -21,6 +21,8 @@ from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
 from ..core.errors import InputError, UsageError
 from ..core.run_folder import CHECKPOINTS, LAST, last_checkpoint, run_file, run_of
+
+MAX_SIDE = 8192  # the largest trained size a checkpoint may name, as ingest's --size: beyond it no input can run
 MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
                 "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
@@ -86,6 +88,7 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
     that are not such a checkpoint, or whose weights do not fit the configuration they name."""
     path = Path(path)
     state = _read(path)
+    size = _size(state, path)
     config = _config(path, state)
     _check_run_config(path, config)
     with torch.random.fork_rng(devices=[]):
@@ -93,7 +96,7 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
         model = SimVODIS(config.model_config())
     _load_weights(model, state["model"], path, config.maskrcnn_weights == IN_CHECKPOINT)
     model.to(device).eval()
-    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)), _size(state))
+    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)), size)
 
 
 def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> None:
@@ -110,9 +113,13 @@ def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> No
                                f"({', '.join(wrong[:3])})")
 
 
-def _size(state: dict) -> tuple[int, int] | None:
+def _size(state: dict, path: Path) -> tuple[int, int] | None:
+    """The size the network trained at; one beyond what the network can run (eval and infer would allocate
+    its input) is a damaged or hostile file."""
     size = state.get("size")
     if isinstance(size, (list, tuple)) and len(size) == 2 and all(type(v) is int and v > 0 for v in size):
+        if max(size) > MAX_SIDE:
+            raise InputError(path, f"trained size {size[0]}x{size[1]} is beyond {MAX_SIDE} pixels a side")
         return size[0], size[1]
     return None
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import init_config
+from .checkpoint import MAX_SIDE, init_config
 from .config import TrainConfig
 from .network import ANCHOR_SIZES, ANCHOR_STRIDES, ENCODERS, IN_CHECKPOINT, ModelConfig, SimVODIS, build_maskrcnn, detectron_cell_anchors, weights_encoder
 from ..core import durable
@@ -32,7 +32,6 @@ ENCODER = "maskrcnn-benchmark"
 INPUT_NORM = "simvodis"   # the official trainer's input (model/network.py, preprocess)
 RELEASE_FILES = ("encoder.pth", "depth.pth", "pose.pth")
 ENCODER_SCALARS = {"height": int, "width": int, "use_stereo": bool}
-MAX_SIDE = 8192  # the largest trained size taken, as ingest's --size: a network input beyond it cannot be run
 # COCO's category ids run 1..90 with these ten never used; maskrcnn-benchmark numbers the other 80 from 1 in order.
 UNUSED_COCO_IDS = (12, 26, 29, 30, 45, 66, 68, 69, 71, 83)
 COCO_IDS = tuple(i for i in range(1, 91) if i not in UNUSED_COCO_IDS)

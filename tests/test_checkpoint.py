@@ -73,3 +73,10 @@ def test_a_checkpoint_must_be_of_its_runs_model(run, tmp_path):
     (copy / "run.json").write_text(json.dumps(body))
     with pytest.raises(InputError, match="another model config than its run's run.json.*backbone"):
         load_trained(find_checkpoint(run=copy))
+
+
+def test_a_trained_size_beyond_what_the_network_runs_is_refused_before_building_it(tmp_path):
+    path = tmp_path / "huge.pt"
+    torch.save({"model": {}, "config": {"run_dir": ""}, "size": [32000000, 32000000]}, path)
+    with pytest.raises(InputError, match="32000000x32000000 is beyond 8192"):
+        load_trained(path)
