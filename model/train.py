@@ -422,8 +422,8 @@ def _stop_on_signals(run: _Run) -> Iterator[None]:
 
 def _epochs(run: _Run, factory: BatchesFactory, val_factory) -> None:
     cfg = run.cfg
-    if run.reached_max_steps():  # max_steps 0: the initialised network, saved (the untrained baseline of a run)
-        run.save()
+    if run.reached_max_steps() or run.epoch >= cfg.epochs and not os.path.exists(os.path.join(run.ckpt_dir, LAST)):
+        run.save()  # max_steps 0 or epochs 0: the initialised network (an untrained baseline), the checkpoint named
         return
     while run.epoch < cfg.epochs and not run.reached_max_steps():
         if not run.run_epoch(factory):

@@ -3,6 +3,7 @@ as plain data only (a damaged or hostile newest one gives way to an older one), 
 steps with a checkpoint, pad rows stay out of the step, and the `train` CLI's errors are one line."""
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -322,3 +323,79 @@ def test_min_depth_above_max_depth_is_one_line(mix32, tmp_path):
     res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--min-depth", "20", "--max-depth", "10", *TRAIN)
     _one_error_line(res, "--min-depth 20 must be below --max-depth 10")
     assert not (tmp_path / "run").exists()
+
+
+# --- the run folder: one writer, its own files only, the same mix (issue 37) --------------------------------------
+
+def test_train_into_a_folder_that_is_not_a_run_or_a_file_is_refused(mix32, tmp_path):
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    files = {"model.pt.tmp": "mine", "val.jsonl": '{"step": 9}\n', "metrics.jsonl": '{"step": 9}\n'}
+    for name, text in files.items():
+        (theirs / name).write_text(text)
+    (tmp_path / "file").write_text("mine")
+    for out, why in ((theirs, "not a training run's"), (tmp_path / "file", "not a folder")):
+        res = cli("train", "--mix", mix32, "--out", out, "--workers", "0", "--max-steps", "1", *TRAIN)
+        _one_error_line(res, str(out), why)
+    assert {p.name: p.read_text() for p in theirs.iterdir()} == files and (tmp_path / "file").read_text() == "mine"
+
+
+def test_a_second_train_into_a_run_folder_is_refused_while_one_writes(mix32, tmp_path):
+    from simvodis_data.pipeline.storage import lock
+    from simvodis_data.pipeline.storage.location import Folder
+
+    held = lock.acquire(Folder(str(tmp_path / "run")), "train")  # another train, still running
+    try:
+        res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--workers", "0", "--max-steps", "1", *TRAIN)
+        _one_error_line(res, "run.lock", "held by train")
+    finally:
+        lock.release(held)
+    assert not (tmp_path / "run").exists()
+
+
+def _checksummed(mix: Path) -> Path:
+    """mix.json with the checksums a built mix records (docs/FORMAT.md), of this mix's own pixels."""
+    info = json.loads((mix / "mix.json").read_text())
+    pixels = b"".join(p.read_bytes() for p in sorted((mix / "triplets.zarr").rglob("*")) if p.is_file())
+    info["checksums"] = {"rgb": "sha256:" + hashlib.sha256(pixels).hexdigest(), "K": "sha256:0"}
+    (mix / "mix.json").write_text(json.dumps(info))
+    return mix
+
+
+def test_resume_finds_the_mix_from_anywhere_and_refuses_another_mix_in_its_place(mix32, tmp_path, monkeypatch):
+    mix = _checksummed(shutil.copytree(mix32, tmp_path / "mixes" / "m"))
+    monkeypatch.chdir(tmp_path)
+    res = cli("train", "--mix", "mixes/m", "--out", "run", "--workers", "0", "--max-steps", "1", *TRAIN)
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["mix"] == str(mix)
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    res = cli("train", "--resume", tmp_path / "run", "--max-steps", "2", "--quiet")
+    assert res.exit_code == 0, res.output
+    shutil.rmtree(mix)
+    _checksummed(random_mix(mix, 8, 4, H=H, W=W, seed=1)[0])  # another mix of the same name and triplet count
+    before = (tmp_path / "run" / "run.json").read_text()
+    res = cli("train", "--resume", tmp_path / "run", "--max-steps", "3", "--quiet")
+    _one_error_line(res, "run.json", "another mix")
+    assert (tmp_path / "run" / "run.json").read_text() == before
+
+
+def test_a_refused_train_leaves_run_json_as_it_was(mix32, tmp_path):
+    run, mine = tmp_path / "run", _checksummed(shutil.copytree(mix32, tmp_path / "mine"))
+    assert cli("train", "--mix", mine, "--out", run, "--workers", "0", "--max-steps", "1", *TRAIN).exit_code == 0
+    before = (run / "run.json").read_text()
+    other = _checksummed(random_mix(tmp_path / "other", 48, 4, H=H, W=W, seed=2)[0])
+    res = cli("train", "--mix", other, "--out", run, "--workers", "0", "--max-steps", "2", *TRAIN)
+    _one_error_line(res, "another mix")
+    res = cli("train", "--mix", mine, "--out", run, "--workers", "0", "--max-steps", "2", "--seed", "5", *TRAIN)
+    assert res.exit_code == 2, res.output
+    assert (run / "run.json").read_text() == before
+    res = cli("train", "--resume", run, "--max-steps", "2", "--quiet")
+    assert res.exit_code == 0, res.output
+
+
+def test_zero_epochs_saves_the_checkpoint_it_names(mix32, tmp_path):
+    res = cli("train", "--mix", mix32, "--out", tmp_path / "run", "--workers", "0", *TRAIN[:-1], "0")
+    assert res.exit_code == 0, res.output
+    named = res.stdout.strip().rsplit("checkpoint ", 1)[-1]
+    assert Path(named).is_file() and find_checkpoint(tmp_path / "run") == Path(named)

@@ -10,14 +10,17 @@ import dataclasses
 import json
 import os
 import signal
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 import torch
 
 from ...core import durable
-from ...core.errors import InputError
+from ...core.errors import InputError, UsageError
 from ...core.run_folder import run_file
+from ..storage import location, lock
+from ..storage.location import Folder
 from ..stream.loader import ShardError, TripletStream
 
 if TYPE_CHECKING:
@@ -39,10 +42,63 @@ def _init_distributed() -> bool:
     return True
 
 
-def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, config: TrainConfig) -> None:
+def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, config: TrainConfig,
+             mix_checksums: dict | None = None) -> None:
+    """run.json; `mix_checksums` (mix.json's) let a resume tell the same mix from another at the same path."""
     Path(run_dir).mkdir(parents=True, exist_ok=True)
-    body = {"mix": mix, "val_mix": val_mix, "workers": workers, "config": dataclasses.asdict(config)}
+    body = {"mix": mix, "val_mix": val_mix, "workers": workers, "config": dataclasses.asdict(config),
+            "mix_checksums": mix_checksums}
     durable.write_text(run_file(run_dir), json.dumps(body, indent=1))
+
+
+def absolute(mix: str | None) -> str | None:
+    """A mix as run.json keeps it: a URL as it is, a local path absolute (a resume from another folder finds it)."""
+    if mix is None or location.is_url(mix):
+        return mix
+    return str(Path(mix).expanduser().resolve())
+
+
+def mix_checksums(mix: str, storage_options: dict | None) -> dict:
+    """mix.json's checksums of the mix's pixels and intrinsics: what makes it this mix."""
+    from ..storage.mix_folder import read_mix_json
+
+    sums = read_mix_json(mix, storage_options).get("checksums")
+    return sums if isinstance(sums, dict) else {}
+
+
+def check_run_folder(run_dir: str | Path, sums: dict) -> bool:
+    """Before anything is written: RUN is new, empty, or a run of this project on the same mix (the mix.json
+    checksums run.json recorded). True when it is an existing run. A file, a folder of other files, or a run of
+    another mix is refused: training there would replace what it holds."""
+    run = Path(run_dir)
+    if run.exists() and not run.is_dir():
+        raise UsageError(f"--out {run}: exists and is not a folder; give a run folder")
+    if not run.is_dir() or not any(run.iterdir()):
+        return False
+    if not run_file(run).is_file():
+        raise UsageError(f"--out {run}: holds files that are not a training run's (no {run_file(run).name}); give "
+                         "a new or empty folder")
+    try:
+        recorded = json.loads(run_file(run).read_text()).get("mix_checksums")
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        recorded = None  # load_run names an unreadable run.json on --resume; a new run may write it again
+    if isinstance(recorded, dict) and recorded and sums and recorded != sums:
+        raise InputError(run_file(run), "this run trained on another mix (its mix.json checksums differ from "
+                                        "this one's); give a new --out, or the run's own mix")
+    return True
+
+
+@contextmanager
+def one_writer(run_dir: str | Path, rank0: bool) -> Iterator[None]:
+    """The run folder's lock (`RUN.lock`, as a store's or a mix's): a second train into it stops at once."""
+    if not rank0:
+        yield
+        return
+    held = lock.acquire(Folder(str(Path(run_dir).expanduser().absolute())), "train")
+    try:
+        yield
+    finally:
+        lock.release(held)
 
 
 def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
@@ -90,34 +146,54 @@ def shard_error(exc: ShardError, mix: str) -> InputError:
 def train_from_mix(mix: str, config: TrainConfig, val_mix: str | None = None, workers: int = 2,
                    storage_options: dict | None = None) -> dict:
     """Train on the mix at `mix` (local path or fsspec URL); returns model.train.train's summary."""
-    from ...model.train import train
-
     started = _init_distributed()
+    rank0 = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0
+    mix, val_mix = absolute(mix), absolute(val_mix)
     try:
-        if not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0:
-            save_run(config.run_dir, mix, val_mix, workers, config)
-        stream = TripletStream(mix, shuffle=True, seed=config.seed, augment=True, batch_size=config.batch_size,
-                               storage_options=storage_options)
-
-        def batches(epoch: int, resume_state: dict | None):
-            stream.set_epoch(epoch)
-            if resume_state is not None:
-                stream.load_state_dict(resume_state)
-            return stream.loader(num_workers=workers, worker_init_fn=_quiet_worker if workers else None)
-
-        val, val_stream = None, None
-        if val_mix:
-            val_stream = TripletStream(val_mix, shuffle=False, augment=False, batch_size=config.batch_size,
-                                       rank=0, world_size=1, storage_options=storage_options)
-            val = lambda: val_stream.loader(num_workers=0)
-        try:
-            return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
-        except ShardError as exc:
-            raise shard_error(exc, mix) from None
-        finally:  # the loader's workers live across epochs: none may outlive the run, ended or failed
-            stream.close()
-            if val_stream is not None:
-                val_stream.close()
+        with one_writer(config.run_dir, rank0):
+            return _train(mix, config, val_mix, workers, storage_options, rank0)
     finally:
         if started:
             torch.distributed.destroy_process_group()
+
+
+def _train(mix: str, config: TrainConfig, val_mix: str | None, workers: int, storage_options: dict | None,
+           rank0: bool) -> dict:
+    from ...model.train import train
+
+    sums = mix_checksums(mix, storage_options)
+    # Check first, write after: a new run writes run.json at once (a run killed at any point resumes); an
+    # existing one only once its checkpoint's stream state fits this stream, so a refused run leaves it as it was.
+    pending = rank0
+
+    def save() -> None:
+        nonlocal pending
+        if pending:
+            save_run(config.run_dir, mix, val_mix, workers, config, sums)
+            pending = False
+
+    if rank0 and not check_run_folder(config.run_dir, sums):
+        save()
+    stream = TripletStream(mix, shuffle=True, seed=config.seed, augment=True, batch_size=config.batch_size,
+                           storage_options=storage_options)
+
+    def batches(epoch: int, resume_state: dict | None):
+        stream.set_epoch(epoch)
+        if resume_state is not None:
+            stream.load_state_dict(resume_state)
+        save()
+        return stream.loader(num_workers=workers, worker_init_fn=_quiet_worker if workers else None)
+
+    val, val_stream = None, None
+    if val_mix:
+        val_stream = TripletStream(val_mix, shuffle=False, augment=False, batch_size=config.batch_size,
+                                   rank=0, world_size=1, storage_options=storage_options)
+        val = lambda: val_stream.loader(num_workers=0)
+    try:
+        return train(config, batches, val, stream_state=lambda n: stream.state_dict(consumed=n))
+    except ShardError as exc:
+        raise shard_error(exc, mix) from None
+    finally:  # the loader's workers live across epochs: none may outlive the run, ended or failed
+        stream.close()
+        if val_stream is not None:
+            val_stream.close()
