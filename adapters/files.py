@@ -10,6 +10,7 @@ from typing import Callable, Iterable, Iterator
 
 from .. import manifests
 from ..core.errors import InputError
+from ..core.inputs import regular
 
 
 def input_folders(paths: list[Path]) -> Iterator[Path]:
@@ -76,6 +77,7 @@ def read_bytes(path: str, limit: int) -> bytes:
     `confined` folders)."""
     try:
         confine(path)
+        regular(path)  # a device or FIFO would never end or never open
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size > limit:

@@ -19,6 +19,7 @@ import yaml
 from .base import Camera, InputError, Option
 from .cameras import intrinsics_matrix, parse_intrinsics
 from ..core.errors import UsageError
+from ..core.inputs import regular
 
 TRIPLET_DT = {"outdoor": 0.1, "indoor": 1 / 3}  # KITTI's and TUM's steps: cars move fast, hands slowly
 DEFAULT_MIN_FLOW = 1.0  # stored pixels; measured in benchmarks/RESULTS.md (video)
@@ -124,9 +125,7 @@ def read_calibration(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | 
     same names or `K`, `dist`, `width`, `height`. K may be 3x3 or 9 numbers.
     """
     path = Path(path).expanduser()
-    if not path.is_file():
-        raise InputError(path, "file is missing")
-    if path.stat().st_size > MAX_CALIB_BYTES:
+    if regular(path, "calibration file").st_size > MAX_CALIB_BYTES:
         raise InputError(path, f"{path.stat().st_size} bytes is too large for a calibration file")
     values = _calib_json(path) if path.suffix.lower() == ".json" else _calib_filestorage(path)
     K = values.get("K")

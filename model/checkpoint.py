@@ -20,6 +20,7 @@ import torch
 from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
 from ..core.errors import InputError, UsageError
+from ..core.inputs import regular
 from ..core.run_folder import CHECKPOINTS, LAST, last_checkpoint, run_file, run_of
 
 MAX_SIDE = 8192  # the largest trained size a checkpoint may name, as ingest's --size: beyond it no input can run
@@ -142,6 +143,7 @@ def load_init(model: SimVODIS, path: str | Path) -> None:
 
 
 def _read(path: Path, mmap: bool = False) -> dict:
+    regular(path, "checkpoint file")
     # torch warns (4 lines) about a raw pickle's protocol before refusing it: held back, so a refusal is our one
     # line; a file that loads gets its warnings back
     with warnings.catch_warnings(record=True) as seen:

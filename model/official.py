@@ -27,6 +27,7 @@ from .config import TrainConfig
 from .network import ANCHOR_SIZES, ANCHOR_STRIDES, ENCODERS, IN_CHECKPOINT, ModelConfig, SimVODIS, build_maskrcnn, detectron_cell_anchors, weights_encoder
 from ..core import durable
 from ..core.errors import InputError, UsageError
+from ..core.inputs import regular
 
 ENCODER = "maskrcnn-benchmark"
 INPUT_NORM = "simvodis"   # the official trainer's input (model/network.py, preprocess)
@@ -81,8 +82,9 @@ def to_coco_rows(key: str, value: torch.Tensor) -> torch.Tensor:
 
 def load_plain(path: Path) -> dict:
     """A .pth file of plain data only (no pickled code), or an InputError naming it."""
-    if not path.is_file():
+    if not path.exists():
         raise InputError(path, "no such file")
+    regular(path, "weights file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch reports unpickling, truncation and zip errors with many types

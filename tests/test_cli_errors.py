@@ -48,3 +48,21 @@ def test_a_path_with_a_newline_stays_on_one_error_line(tmp_path):
         res = cli(*args)
         lines = res.stderr.strip().splitlines()
         assert res.exit_code == 2 and len(lines) == 1 and "a\\nb\\x1b[2J" in lines[0], res.stderr
+
+
+def test_inputs_read_whole_must_be_regular_files(tmp_path):
+    """A device never ends (its st_size is 0) and a FIFO blocks the open: both refused before a byte is read
+    (before the fix the FIFO hung this test and /dev/zero ran out of memory)."""
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    gt = tmp_path / "gt.txt"
+    gt.write_text("0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")
+    cases = [("eval", "trajectory", "/dev/zero", gt), ("eval", "trajectory", fifo, gt),
+             ("mix", "--recipe", fifo, "--data", tmp_path, "--out", tmp_path / "m"),
+             ("import-weights", "maskrcnn-benchmark", fifo, "--out", tmp_path / "w.pth")]
+    for args in cases:
+        res = cli(*args)
+        lines = res.stderr.strip().splitlines()
+        assert res.exit_code == 2 and len(lines) == 1 and "not a regular file" in lines[0], (args, res.output)

@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ...core.errors import InputError, UsageError
+from ...core.inputs import regular
 from . import metrics, report, resample, splits
 
 if TYPE_CHECKING:  # the network (and torch) load only when a run is evaluated
@@ -126,9 +127,7 @@ def read_npy(path: str | Path, expected: int, what: str, ndim: int, tail: tuple 
     """A .npy array (memory-mapped, no pickles) of `expected` rows of `ndim` dimensions (and shape `tail` after
     the first), or an InputError naming the file."""
     path = Path(path).expanduser()
-    if not path.is_file():
-        raise InputError(path, "file is missing")
-    if path.stat().st_size > MAX_NPY_BYTES:
+    if regular(path, "predictions array").st_size > MAX_NPY_BYTES:
         raise InputError(path, f"{path.stat().st_size} bytes: larger than any predictions array")
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ...adapters.texts import check_rotations, latest_per_stamp
 from ...core.errors import InputError
+from ...core.inputs import read_whole
 
 FORMATS = {"tum": 8, "kitti": 12}  # numbers per line
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| up to this is rounding in the file: normalized; beyond, refused
@@ -110,13 +111,7 @@ def _rows(path: str | Path):
     """(line number, fields) of each non-blank, non-comment line; commas count as spaces, as the TUM tools read them."""
     path = Path(path)
     try:
-        if path.stat().st_size > MAX_TRAJECTORY_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes: too large for a trajectory file")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a trajectory file") from None
+        text = read_whole(path, MAX_TRAJECTORY_BYTES, "trajectory file").decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(path, "not a text file") from None
     for n, line in enumerate(text.splitlines(), start=1):

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from ...core.errors import InputError, UsageError
+from ...core.inputs import read_whole
 from ..storage.location import is_name
 from ...manifests import ROOT as MANIFESTS
 
@@ -96,9 +97,7 @@ def load_recipe(path: str | Path) -> Recipe:
     or a [[source]] table gives one)."""
     path = Path(path).expanduser()
     try:
-        if path.stat().st_size > MAX_RECIPE_BYTES:
-            raise InputError(path, f"{path.stat().st_size} bytes is too large for a recipe")
-        text = path.read_bytes().decode("utf-8")  # bytes: line numbers count \n only, as editors do
+        text = read_whole(path, MAX_RECIPE_BYTES, "recipe file").decode("utf-8")  # bytes: line numbers count \n only, as editors do
         doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None

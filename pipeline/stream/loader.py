@@ -160,6 +160,8 @@ class TripletStream(IterableDataset):
         key = stream_workers.loader_key(num_workers, kwargs)
         if self._loader is None or key != self._loader_key:
             self.close()
+            if num_workers:  # no worker may outlive a killed trainer (workers.Detached)
+                kwargs["worker_init_fn"] = stream_workers.Detached(kwargs.get("worker_init_fn"))
             if self._pooled(num_workers, kwargs):
                 # one iterator at a time (persistent workers): two worker sets would claim the same buffers
                 pool = batch_pool.BatchPool(num_workers, (kwargs.get("prefetch_factor") or 2) + POOL_SPARE_SLOTS,

@@ -104,6 +104,33 @@ def _serve(listener_fd: int, alive_r: int, alive_w: int) -> None:
         os._exit(0)
 
 
+class Detached:
+    """A DataLoader worker's first act (then the caller's worker_init_fn): let go of the forkserver's liveness pipe.
+
+    CPython hands every process its forkserver forks a copy of the write end of the pipe by which the server
+    learns that its client died. A worker holding one keeps the server alive after a kill -9 of the trainer, and
+    the worker's own watchdog waits for its parent, the server: each waits for the other, for ever, with the
+    resource tracker and its semaphores. Closed here, the server sees the trainer's death, exits, and the
+    workers follow within torch's status interval (5 s)."""
+
+    def __init__(self, init=None):
+        self.init = init
+
+    def __call__(self, worker_id: int) -> None:
+        from multiprocessing import forkserver
+
+        server = getattr(forkserver, "_forkserver", None)
+        fd = getattr(server, "_forkserver_alive_fd", None)
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+            server._forkserver_alive_fd = None  # a worker never starts processes through the server itself
+        if self.init is not None:
+            self.init(worker_id)
+
+
 class EpochHandshake:
     """(epoch, start) in a shared-memory tensor: it travels to spawned and forked workers as the same pages."""
 
