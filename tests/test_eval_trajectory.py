@@ -550,3 +550,17 @@ def test_orb_slam2_on_kitti_00_gives_the_published_figures(real_samples, tmp_pat
     assert (tmp_path / "error_vs_length.png").stat().st_size > 1000 and (tmp_path / "error_vs_speed.png").is_file()
     res = cli("eval", "trajectory", est, gt)  # sim3 by default: said, with where the devkit's numbers are
     assert "after sim3 alignment (the devkit aligns nothing: --align none for its numbers)" in res.stdout
+
+
+@pytest.mark.parametrize("scale", [1e160, 1e-160])
+def test_sim3_of_the_ground_truth_scaled_far_out_of_range_is_exact(scale, tmp_path):
+    """Sums of squares of positions near 1e160 overflow (and near 1e-160 vanish): the fit runs in scaled frames."""
+    stamps = np.arange(40) / 10.0
+    gt = indoor_path(stamps)
+    est = gt.copy()
+    est[:, :3, 3] *= scale
+    write_tum(tmp_path / "gt.txt", stamps, gt)
+    write_tum(tmp_path / "est.txt", stamps, est)
+    with np.errstate(all="raise"):  # no overflow warning either
+        body = evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.txt", TrajectoryOptions(align="sim3"))
+    assert body["ape"]["rmse"] < 1e-6 and body["alignment"]["scale"] == pytest.approx(1 / scale, rel=1e-6)

@@ -302,14 +302,16 @@ def test_a_pinned_batch_is_a_copy_and_its_buffer_free_at_once(monkeypatch):
 KILLED_PARENT = """
 import sys, time
 from simvodis_data.pipeline.stream import workers
-if sys.argv[2] == "forked":
-    workers.worker_context(fork_here=True)  # as `simvodis-data train` starts its workers' server
-from simvodis_data.pipeline.stream.loader import TripletStream
-stream = TripletStream(sys.argv[1], shuffle=True, batch_size=2)
-batches = iter(stream.loader(num_workers=2))
-next(batches)
-print("ready", flush=True)
-time.sleep(600)
+
+if __name__ == "__main__":
+    if sys.argv[2] == "forked":
+        workers.worker_context(fork_here=True)  # as `simvodis-data train` starts its workers' server
+    from simvodis_data.pipeline.stream.loader import TripletStream
+    stream = TripletStream(sys.argv[1], shuffle=True, batch_size=2)
+    batches = iter(stream.loader(num_workers=2))
+    next(batches)
+    print("ready", flush=True)
+    time.sleep(600)
 """
 
 

@@ -72,15 +72,21 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray,
     (Umeyama 1991; evo's umeyama_alignment). ValueError when the points do not span a plane."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     mx, my = x.mean(0), y.mean(0)
-    var_x = np.sum((x - mx) ** 2) / len(x)
-    U, D, Vt = np.linalg.svd((y - my).T @ (x - mx) / len(x))
+    # Each side in its own scaled frame (its largest centred coordinate 1): the sums of squares of positions near
+    # 1e160 or 1e-160 would overflow or vanish, where the fit itself is well defined; c is scaled back at the end.
+    sx, sy = float(np.abs(x - mx).max(initial=0)), float(np.abs(y - my).max(initial=0))
+    if not (0 < sx < np.inf and 0 < sy < np.inf):
+        raise DegenerateTrajectory("degenerate trajectory: its positions do not span a plane, so no alignment exists")
+    xn, yn = (x - mx) / sx, (y - my) / sy
+    var_x = np.sum(xn ** 2) / len(x)
+    U, D, Vt = np.linalg.svd(yn.T @ xn / len(x))
     if np.count_nonzero(D > np.finfo(D.dtype).eps) < 2:
         raise DegenerateTrajectory("degenerate trajectory: its positions do not span a plane, so no alignment exists")
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1
     R = U @ S @ Vt
-    c = float(np.trace(np.diag(D) @ S) / var_x) if with_scale else 1.0
+    c = float(np.trace(np.diag(D) @ S) / var_x * (sy / sx)) if with_scale else 1.0
     return R, my - c * R @ mx, c
 
 
