@@ -114,6 +114,12 @@ def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> No
                                f"({', '.join(wrong[:3])})")
 
 
+def trained_size(path: Path) -> tuple[int, int] | None:
+    """The size a checkpoint says its network trained at (an imported release records it), read without
+    loading its weights; None when it records none."""
+    return _size(_read(path, mmap=True), path)
+
+
 def _size(state: dict, path: Path) -> tuple[int, int] | None:
     """The size the network trained at; one beyond what the network can run (eval and infer would allocate
     its input) is a damaged or hostile file."""

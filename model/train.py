@@ -38,9 +38,11 @@ trains on its own batches and only rank 0 writes files.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -67,6 +69,7 @@ from ..core.run_folder import CHECKPOINTS, LAST
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+FULL_BELOW = 1 << 20  # free bytes under which a failed checkpoint write is taken for a full disk
 RESUME_KEYS = ("model", "optimizer", "scheduler", "generator", "step", "epoch", "batches_in_epoch",
                "samples_in_epoch", "stream", "history", "val_history")
 
@@ -206,8 +209,11 @@ class _Run:
         try:
             torch.save(state, tmp)
             durable.replace(tmp, path)  # fsync, rename, fsync the folder: whole or absent, even after a power loss
-        except BaseException:
+        except BaseException as exc:
+            full = _full_disk(exc, self.ckpt_dir)  # measured before the partial temp file frees its space
             Path(tmp).unlink(missing_ok=True)
+            if full is not None:
+                raise InputError(path, full) from None
             raise
         return path
 
@@ -473,6 +479,17 @@ def _len_or_none(x) -> Optional[int]:
         return len(x)
     except TypeError:
         return None
+
+
+def _full_disk(exc: BaseException, folder: str) -> str | None:
+    """The one line for a checkpoint write that failed on a full disk (torch says only "enforce fail at
+    inline_container.cc"), or None for any other failure."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        pass
+    elif not isinstance(exc, (OSError, RuntimeError)) or shutil.disk_usage(folder).free > FULL_BELOW:
+        return None
+    return (f"no space left on the device ({shutil.disk_usage(folder).free / 1e6:.1f} MB free) for this checkpoint; "
+            "the previous one is kept: free some space and resume")
 
 
 def _remove_stale_temps(folder: str) -> None:

@@ -475,3 +475,16 @@ def test_an_ingested_sequence_refuses_camera_options(tmp_path, tum_store):
         open_source(tum_store, options={"fov": 60})
     with pytest.raises(InputError, match="no sequence 'nope'"):
         open_source(tum_store, "nope")
+
+
+def test_a_bare_checkpoint_gives_infer_its_trained_size(tmp_path):
+    """An imported release has no run.json: its checkpoint's own `size` is the default --size for a video."""
+    import torch
+
+    from simvodis_data.pipeline.infer.plan import trained_on
+
+    path = tmp_path / "simvodis.pt"
+    torch.save({"model": {}, "config": {"run_dir": ""}, "size": [320, 96]}, path)
+    assert trained_on(None, path) == {"size": (320, 96)}
+    torch.save({"model": {}, "config": {"run_dir": ""}}, path)
+    assert trained_on(None, path) == {}

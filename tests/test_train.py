@@ -187,3 +187,27 @@ def test_config_switches_reach_model_and_loss():
     assert (defaults.lr, defaults.batch_size, defaults.lr_step, defaults.lr_gamma,
             defaults.epochs) == (2e-5, 4, 15, 0.1, 25)
     assert defaults.pretrained and defaults.maskrcnn_weights == "coco"
+
+
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_keeps_the_old_one(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+    from pathlib import Path
+
+    from simvodis_data.core.errors import InputError
+    from simvodis_data.model import train as trainmod
+
+    train(_config(tmp_path, epochs=1, max_steps=1), lambda e, s: _batches(2))
+    last = tmp_path / "checkpoints" / "last.pt"
+    before = last.read_bytes()
+
+    def full(state, f):  # what torch does when the disk fills under its zip writer
+        Path(f).write_bytes(b"x" * 10)
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(trainmod.torch, "save", full)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 4096))
+    with pytest.raises(InputError, match="no space left on the device"):
+        train(_config(tmp_path, epochs=1, max_steps=2), lambda e, s: _batches(2))
+    assert last.read_bytes() == before and sorted(p.name for p in last.parent.iterdir()) == ["last.pt"]

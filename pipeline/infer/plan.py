@@ -93,8 +93,8 @@ def trained_on(run: str | Path | None, checkpoint: str | Path | None) -> dict:
     try:
         mix = Path(json.loads(run_file(folder).read_text())["mix"]).expanduser()
         info = json.loads((mix / "mix.json").read_text())
-    except (OSError, ValueError, KeyError, TypeError):  # a moved mix, a URL, a bare checkpoint: no defaults
-        return {}
+    except (OSError, ValueError, KeyError, TypeError):  # a moved mix, a URL, a bare checkpoint: no mix
+        return _checkpoint_size(checkpoint)
     found = {}
     if _pair(info.get("size")):
         found["size"] = tuple(int(v) for v in info["size"])
@@ -106,6 +106,16 @@ def trained_on(run: str | Path | None, checkpoint: str | Path | None) -> dict:
     if steps and max(steps) - min(steps) <= STEP_AGREEMENT * min(steps):
         found["triplet_dt"] = float(np.median(steps))
     return found
+
+
+def _checkpoint_size(checkpoint: str | Path | None) -> dict:
+    """{"size": (W, H)} from a bare checkpoint that records it (an imported release's trained size), else {}."""
+    if checkpoint is None:
+        return {}
+    from ...model.checkpoint import trained_size
+
+    size = trained_size(Path(checkpoint).expanduser())
+    return {} if size is None else {"size": size}
 
 
 def _pair(value) -> bool:
