@@ -110,11 +110,18 @@ def load_folder(folder: Path, name: str, images: list[Path], options: dict) -> S
         raise InputError(folder, f"holds {len(images)} image{'s' * (len(images) != 1)}: too few frames for a "
                                  f"triplet ({TRIPLET_FRAMES})")
     images, times, fps = timestamps(folder, images, options.get("fps"))
-    size = image_size(images[0])
-    for path in images[1:]:
-        other = image_size(path)
+    sizes, unreadable = {}, []
+    for path in images:
+        try:
+            sizes[path] = image_size(path)
+        except InputError as exc:  # left to the frame's read, where --on-error decides, as for every adapter
+            unreadable.append(exc)
+    if not sizes:
+        raise unreadable[0]
+    first, size = next(iter(sizes.items()))
+    for path, other in sizes.items():
         if other != size:
-            raise InputError(path, f"image of {other[0]}x{other[1]}, but {images[0].name} is {size[0]}x{size[1]}: "
+            raise InputError(path, f"image of {other[0]}x{other[1]}, but {first.name} is {size[0]}x{size[1]}: "
                                    "a sequence has one camera, so one size")
     camera = user_camera(size, options, folder)
     frames = [FrameRef(float(t), str(p)) for t, p in zip(times, images)]

@@ -68,3 +68,27 @@ def test_unknown_dataset_is_one_line():
     res = cli("ingest", "nope", ".")
     assert res.exit_code == 2 and res.stderr.strip().splitlines() == [
         f"error: unknown dataset 'nope'; known: {', '.join(adapters.names())}"]
+
+
+@pytest.mark.slow  # two ingests
+def test_folder_skips_an_unreadable_image_with_on_error_skip_as_tum_does(tmp_path):
+    import json
+
+    import cv2
+    import numpy as np
+
+    raw = tmp_path / "walk"
+    raw.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(12):
+        cv2.imwrite(str(raw / f"frame_{k:02d}.png"), rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    bad = raw / "frame_05.png"
+    bad.write_bytes(bad.read_bytes()[:40])  # truncated: its header cannot be read
+    args = ("ingest", "folder", raw, "--out", tmp_path / "data", "--fps", "10", "--fov", "60", "--size", "32x16",
+            "--triplet-dt", "0.1", "--scheduler", "threads", "--quiet")
+    res = cli(*args)
+    assert res.exit_code == 2 and "frame_05.png" in res.stderr, res.output
+    res = cli(*args, "--on-error", "skip")
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "data" / "folder" / "ingest.json").read_text())
+    assert info["counts"]["skipped_frames"] == 1 and info["counts"]["frames"] == 11
