@@ -462,6 +462,14 @@ def train(config: TrainConfig, train_batches_factory: BatchesFactory,
             run.flush()
             run.save()
         raise
+    except RuntimeError as exc:
+        if not (run.whole and "DataLoader worker" in str(exc)):
+            raise
+        run.flush()  # a worker died (killed, out of memory) while the trainer waited between two steps
+        last = run.save()
+        why = " ".join(str(exc).split())
+        raise InputError("", f"{why}; checkpointed at step {run.step} ({last}): continue with "
+                             f"`simvodis-data train --resume {config.run_dir}`") from None
     finally:
         if run.writer is not None:
             run.writer.close()

@@ -211,3 +211,17 @@ def test_a_full_disk_during_a_checkpoint_is_one_line_and_keeps_the_old_one(tmp_p
     with pytest.raises(InputError, match="no space left on the device"):
         train(_config(tmp_path, epochs=1, max_steps=2), lambda e, s: _batches(2))
     assert last.read_bytes() == before and sorted(p.name for p in last.parent.iterdir()) == ["last.pt"]
+
+
+def test_a_dataloader_worker_killed_between_steps_checkpoints_then_one_line(tmp_path):
+    from simvodis_data.core.errors import InputError
+    from simvodis_data.model.checkpoint import find_checkpoint
+
+    def batches(epoch, state):
+        yield from _batches(2)
+        raise RuntimeError("DataLoader worker (pid 4242) is killed by signal: Killed. ")  # torch's words
+
+    with pytest.raises(InputError, match=r"pid 4242.*checkpointed at step 2") as err:
+        train(_config(tmp_path, epochs=1), batches)
+    assert "\n" not in str(err.value)
+    assert torch.load(find_checkpoint(tmp_path), weights_only=True, mmap=True)["step"] == 2
