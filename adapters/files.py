@@ -10,6 +10,7 @@ from typing import Callable, Iterable, Iterator
 
 from .. import manifests
 from ..core.errors import InputError
+from ..core.inputs import regular
 from . import archives
 
 
@@ -51,6 +52,7 @@ def file_size(path: str | os.PathLike) -> int:
         return os.stat(confine(path)).st_size
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
+
 
 
 def input_folders(paths: list[Path]) -> Iterator[Path]:
@@ -133,6 +135,7 @@ def read_bytes(path: str, limit: int) -> bytes:
         return archives.read(path, limit)
     try:
         confine(path)
+        regular(path)  # a device or FIFO would never end or never open
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size > limit:

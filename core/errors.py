@@ -7,6 +7,7 @@ that each raises the same error without importing another stage's code.
 from __future__ import annotations
 
 import os
+import re
 import sys
 
 
@@ -64,3 +65,9 @@ def warn(path: str | os.PathLike, message: str, line: int | None = None) -> None
     """One `warning: file[:line]: message` line on stderr: input that is read, but not as it stands."""
     where = f"{path}:{line}" if line is not None else str(path)
     print(f"warning: {where}: {message}", file=sys.stderr)
+
+
+def one_line(text: str) -> str:
+    """An error line stays one line also when a path in it holds a newline or another control character:
+    those are escaped as Python writes them (\\n, \\x1b)."""
+    return re.sub(r"[\x00-\x1f\x7f]", lambda m: repr(m.group())[1:-1], text)

@@ -142,7 +142,7 @@ def read_kitti(path: str | Path) -> np.ndarray:
 
 def _rows(path: str | Path):
     """(line number, fields) of each non-blank, non-comment line; commas count as spaces, as the TUM tools read them."""
-    text = read_text_file(Path(path), MAX_TRAJECTORY_BYTES, "a trajectory file")
+    text = read_text_file(Path(path), MAX_TRAJECTORY_BYTES, "trajectory file")
     for n, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):

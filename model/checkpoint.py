@@ -20,7 +20,10 @@ import torch
 from .network import IN_CHECKPOINT, SimVODIS
 from .config import TrainConfig
 from ..core.errors import InputError, UsageError
+from ..core.inputs import regular
 from ..core.run_folder import CHECKPOINTS, LAST, last_checkpoint, run_file, run_of
+
+MAX_SIDE = 8192  # the largest trained size a checkpoint may name, as ingest's --size: beyond it no input can run
 MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
                 "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
@@ -86,6 +89,7 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
     that are not such a checkpoint, or whose weights do not fit the configuration they name."""
     path = Path(path)
     state = _read(path)
+    size = _size(state, path)
     config = _config(path, state)
     _check_run_config(path, config)
     with torch.random.fork_rng(devices=[]):
@@ -93,7 +97,7 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
         model = SimVODIS(config.model_config())
     _load_weights(model, state["model"], path, config.maskrcnn_weights == IN_CHECKPOINT)
     model.to(device).eval()
-    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)), _size(state))
+    return Trained(model, config, path, int(state.get("step", 0)), int(state.get("epoch", 0)), size)
 
 
 def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> None:
@@ -110,9 +114,19 @@ def _load_weights(model: SimVODIS, weights: dict, path: Path, whole: bool) -> No
                                f"({', '.join(wrong[:3])})")
 
 
-def _size(state: dict) -> tuple[int, int] | None:
+def trained_size(path: Path) -> tuple[int, int] | None:
+    """The size a checkpoint says its network trained at (an imported release records it), read without
+    loading its weights; None when it records none."""
+    return _size(_read(path, mmap=True), path)
+
+
+def _size(state: dict, path: Path) -> tuple[int, int] | None:
+    """The size the network trained at; one beyond what the network can run (eval and infer would allocate
+    its input) is a damaged or hostile file."""
     size = state.get("size")
     if isinstance(size, (list, tuple)) and len(size) == 2 and all(type(v) is int and v > 0 for v in size):
+        if max(size) > MAX_SIDE:
+            raise InputError(path, f"trained size {size[0]}x{size[1]} is beyond {MAX_SIDE} pixels a side")
         return size[0], size[1]
     return None
 
@@ -135,6 +149,7 @@ def load_init(model: SimVODIS, path: str | Path) -> None:
 
 
 def _read(path: Path, mmap: bool = False) -> dict:
+    regular(path, "checkpoint file")
     # torch warns (4 lines) about a raw pickle's protocol before refusing it: held back, so a refusal is our one
     # line; a file that loads gets its warnings back
     with warnings.catch_warnings(record=True) as seen:

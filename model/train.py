@@ -46,9 +46,11 @@ trains on its own batches and only rank 0 writes files.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -76,6 +78,7 @@ from ..core.run_folder import CHECKPOINTS, LAST
 
 BatchesFactory = Callable[[int, Optional[dict]], Iterable[dict]]
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+FULL_BELOW = 1 << 20  # free bytes under which a failed checkpoint write is taken for a full disk
 # No generator state: the tie-break noise of each step is seeded from (seed, rank, step) (`tie_break_seed`), so a
 # checkpoint resumes on any device kind and world size, each rank with its own noise.
 RESUME_KEYS = ("model", "optimizer", "scheduler", "step", "epoch", "batches_in_epoch",
@@ -259,8 +262,11 @@ class _Run:
         try:
             torch.save(state, tmp)
             durable.replace(tmp, path)  # fsync, rename, fsync the folder: whole or absent, even after a power loss
-        except BaseException:
+        except BaseException as exc:
+            full = _full_disk(exc, self.ckpt_dir)  # measured before the partial temp file frees its space
             Path(tmp).unlink(missing_ok=True)
+            if full is not None:
+                raise InputError(path, full) from None
             raise
         return path
 
@@ -478,8 +484,8 @@ def _stop_on_signals(run: _Run) -> Iterator[None]:
 
 def _epochs(run: _Run, factory: BatchesFactory, val_factory) -> None:
     cfg = run.cfg
-    if run.reached_max_steps():  # max_steps 0: the initialised network, saved (the untrained baseline of a run)
-        run.save()
+    if run.reached_max_steps() or run.epoch >= cfg.epochs and not os.path.exists(os.path.join(run.ckpt_dir, LAST)):
+        run.save()  # max_steps 0 or epochs 0: the initialised network (an untrained baseline), the checkpoint named
         return
     while run.epoch < cfg.epochs and not run.reached_max_steps():
         if not run.run_epoch(factory):
@@ -513,6 +519,14 @@ def train(config: TrainConfig, train_batches_factory: BatchesFactory,
             run.flush()
             run.save()
         raise
+    except RuntimeError as exc:
+        if not (run.whole and "DataLoader worker" in str(exc)):
+            raise
+        run.flush()  # a worker died (killed, out of memory) while the trainer waited between two steps
+        last = run.save()
+        why = " ".join(str(exc).split())
+        raise InputError("", f"{why}; checkpointed at step {run.step} ({last}): continue with "
+                             f"`simvodis-data train --resume {config.run_dir}`") from None
     finally:
         if run.writer is not None:
             run.writer.close()
@@ -530,6 +544,17 @@ def _len_or_none(x) -> Optional[int]:
         return len(x)
     except TypeError:
         return None
+
+
+def _full_disk(exc: BaseException, folder: str) -> str | None:
+    """The one line for a checkpoint write that failed on a full disk (torch says only "enforce fail at
+    inline_container.cc"), or None for any other failure."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        pass
+    elif not isinstance(exc, (OSError, RuntimeError)) or shutil.disk_usage(folder).free > FULL_BELOW:
+        return None
+    return (f"no space left on the device ({shutil.disk_usage(folder).free / 1e6:.1f} MB free) for this checkpoint; "
+            "the previous one is kept: free some space and resume")
 
 
 def _remove_stale_temps(folder: str) -> None:

@@ -289,3 +289,41 @@ def test_the_trainer_steps_on_exactly_the_batches_the_stream_yields(small_mix, t
             assert torch.allclose(batch["inv_K"][i], torch.linalg.inv(K), atol=1e-5)
             flipped += bool(K[0, 2] != reference[1 - epoch, row][1][0, 2])
     assert flipped > 0  # the flips differ from one epoch to the next: the comparison sees them
+
+
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_keeps_the_old_one(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+    from pathlib import Path
+
+    from simvodis_data.core.errors import InputError
+    from simvodis_data.model import train as trainmod
+
+    train(_config(tmp_path, epochs=1, max_steps=1), lambda e, s: _batches(2))
+    last = tmp_path / "checkpoints" / "last.pt"
+    before = last.read_bytes()
+
+    def full(state, f):  # what torch does when the disk fills under its zip writer
+        Path(f).write_bytes(b"x" * 10)
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(trainmod.torch, "save", full)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 4096))
+    with pytest.raises(InputError, match="no space left on the device"):
+        train(_config(tmp_path, epochs=1, max_steps=2), lambda e, s: _batches(2))
+    assert last.read_bytes() == before and sorted(p.name for p in last.parent.iterdir()) == ["last.pt"]
+
+
+def test_a_dataloader_worker_killed_between_steps_checkpoints_then_one_line(tmp_path):
+    from simvodis_data.core.errors import InputError
+    from simvodis_data.model.checkpoint import find_checkpoint
+
+    def batches(epoch, state):
+        yield from _batches(2)
+        raise RuntimeError("DataLoader worker (pid 4242) is killed by signal: Killed. ")  # torch's words
+
+    with pytest.raises(InputError, match=r"pid 4242.*checkpointed at step 2") as err:
+        train(_config(tmp_path, epochs=1), batches)
+    assert "\n" not in str(err.value)
+    assert torch.load(find_checkpoint(tmp_path), weights_only=True, mmap=True)["step"] == 2

@@ -5,7 +5,7 @@ from typing import NoReturn
 
 import typer
 
-from ...core.errors import InputError
+from ...core.errors import InputError, one_line
 
 # Subcommands inherit the help option names from their group's context; a command made alone names them itself.
 HELP = {"help_option_names": ["-h", "--help"]}
@@ -15,6 +15,6 @@ USER_ERRORS = (InputError,)
 
 
 def fail(error: InputError | str) -> NoReturn:
-    """`error: ...` on stderr and exit code 2."""
-    typer.echo(f"error: {error}", err=True)
+    """`error: ...` on stderr and exit code 2; one line also where a path in it holds a newline (escaped)."""
+    typer.echo(f"error: {one_line(str(error))}", err=True)
     raise typer.Exit(2)

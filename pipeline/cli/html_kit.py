@@ -19,10 +19,14 @@ STYLE = ("body{font-family:sans-serif;margin:24px;color:#222}table{border-collap
          "svg{background:#fafafa;border:1px solid #ddd;margin:4px 8px 4px 0}figure{margin:8px 0}")
 
 
+MARK = "written by simvodis-data inspect --html"  # what tells a page of ours from any other file (qa_page)
+
+
 def document(title: str, body: str, seconds: float) -> str:
-    """The whole page: its style, title and how long it took to write, around `body`."""
-    return (f"<!DOCTYPE html><html><head><meta charset=utf-8><title>{escape(title)}</title><style>{STYLE}</style>"
-            f"</head><body><h1>{escape(title)}</h1><p>written by simvodis-data inspect --html in {seconds:.2f} s</p>"
+    """The whole page: its style, title and how long it took to write, around `body`; MARK in its head."""
+    return (f"<!DOCTYPE html><html><head><meta charset=utf-8><meta name=generator content='{MARK}'>"
+            f"<title>{escape(title)}</title><style>{STYLE}</style>"
+            f"</head><body><h1>{escape(title)}</h1><p>{MARK} in {seconds:.2f} s</p>"
             f"{body}</body></html>\n")
 
 

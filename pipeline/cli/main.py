@@ -329,7 +329,10 @@ def demo(out: Optional[Path] = typer.Option(None, help="Folder to keep the demo 
     eval, then infer on a generated video clip."""
     from .demo import run_demo
 
-    run_demo(out, frames, echo=typer.echo, keep=keep)
+    try:
+        run_demo(out, frames, echo=typer.echo, keep=keep)
+    except USER_ERRORS as exc:
+        fail(exc)
 
 
 # `simvodis-data download DATASET [ITEMS...] --to DIR` (download.py)

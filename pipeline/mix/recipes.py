@@ -96,7 +96,7 @@ def load_recipe(path: str | Path) -> Recipe:
     """Parse and check a recipe file; every mistake is an InputError naming the file (and line, where TOML
     or a [[source]] table gives one)."""
     path = Path(path).expanduser()
-    text = read_text_file(path, MAX_RECIPE_BYTES, "a TOML recipe")
+    text = read_text_file(path, MAX_RECIPE_BYTES, "TOML recipe")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
