@@ -18,11 +18,10 @@ from typing import Callable
 import torch
 
 from .network import IN_CHECKPOINT, SimVODIS
-from .config import TrainConfig
+from .config import MODEL_FIELDS, NETWORK_FIELDS, TrainConfig
 from ..core.errors import InputError, UsageError
+from ..core.options import from_record
 from ..core.run_folder import CHECKPOINTS, LAST, last_checkpoint, run_file, run_of
-MODEL_FIELDS = ("backbone", "pretrained", "maskrcnn_weights", "encoder", "input_norm", "encoder_norm",
-                "finetune_encoder", "pose_kernels", "pose_level", "scales", "min_depth", "max_depth")
 
 
 @dataclass
@@ -118,12 +117,13 @@ def _size(state: dict) -> tuple[int, int] | None:
 
 
 def init_config(path: str | Path) -> dict:
-    """The network fields (MODEL_FIELDS) of the checkpoint `train --init` starts from."""
+    """The network fields (NETWORK_FIELDS: what changes the network's output) of the checkpoint `train --init`
+    starts from; the training-only ones (finetune_encoder) are the new run's own."""
     path = Path(path).expanduser()
     if not path.is_file():
         raise InputError(path, "no such checkpoint file")
     config = _config(path, _read(path, mmap=True))
-    return {k: getattr(config, k) for k in MODEL_FIELDS}
+    return {k: getattr(config, k) for k in NETWORK_FIELDS}
 
 
 def load_init(model: SimVODIS, path: str | Path) -> None:
@@ -159,20 +159,18 @@ def _why(exc: Exception) -> str:
 
 
 def _config(path: Path, state: dict) -> TrainConfig:
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    """The checkpoint's training configuration, each option checked as `train` checks it."""
     raw = state["config"]
     if not isinstance(raw, dict) or "run_dir" not in raw:
         raise InputError(path, "checkpoint without a training configuration")
-    try:
-        config = TrainConfig(**{k: v for k, v in raw.items() if k in fields})
-    except TypeError as exc:
-        raise InputError(path, f"checkpoint configuration unreadable: {exc}") from None
-    config.pose_kernels = tuple(config.pose_kernels)
+    config, bad = from_record(TrainConfig, raw)
+    if bad:
+        raise InputError(path, f"checkpoint configuration unreadable: {'; '.join(bad[:3])}")
     return config
 
 
 def _check_run_config(path: Path, config: TrainConfig) -> None:
-    """A checkpoint inside a run folder must be of the model that run.json describes."""
+    """A checkpoint inside a run folder must be of the network that run.json describes (its NETWORK_FIELDS)."""
     record = run_file(run_of(path))
     if path.parent.name != CHECKPOINTS or not record.is_file():
         return
@@ -181,7 +179,7 @@ def _check_run_config(path: Path, config: TrainConfig) -> None:
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(record, f"unreadable run file ({exc})") from None
     mine = dataclasses.asdict(config)
-    differ = [k for k in MODEL_FIELDS if k in run and _norm(run[k]) != _norm(mine[k])]
+    differ = [k for k in NETWORK_FIELDS if k in run and _norm(run[k]) != _norm(mine[k])]
     if differ:
         raise InputError(path, "checkpoint of another model config than its run's run.json "
                                f"({', '.join(f'{k}: {mine[k]!r} vs {run[k]!r}' for k in differ)})")

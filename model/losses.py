@@ -5,24 +5,11 @@ sources warped into it with the predicted depth and relative poses.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
+from .config import LossConfig
 from .geometry import disp_to_depth, warp
-
-
-@dataclass
-class LossConfig:
-    scales: int = 1                   # 1 = paper (input resolution only); 4 = monodepth2-style ablation
-    automask: bool = True
-    min_reprojection: bool = True     # False: average the two sources' errors instead
-    ssim: bool = True
-    ssim_weight: float = 0.85
-    smoothness_weight: float = 1e-3
-    min_depth: float = 0.1
-    max_depth: float = 100.0
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -41,7 +28,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 def photometric_error(pred: torch.Tensor, target: torch.Tensor, use_ssim: bool = True,
-                      ssim_weight: float = 0.85) -> torch.Tensor:
+                      ssim_weight: float = LossConfig.ssim_weight) -> torch.Tensor:
     """Per-pixel error (B, 1, H, W): 0.85 * (1 - SSIM) / 2 + 0.15 * L1, channel-averaged."""
     l1 = (pred - target).abs().mean(1, keepdim=True)
     if not use_ssim:
@@ -99,8 +86,8 @@ def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: 
     h, w = target.shape[-2:]
     sources = (prev, nxt)
     identity = None
-    if cfg.automask:
-        identity = torch.cat([photometric_error(s, target, cfg.ssim, cfg.ssim_weight)
+    if not cfg.no_automask:
+        identity = torch.cat([photometric_error(s, target, not cfg.no_ssim, cfg.ssim_weight)
                               for s in sources], 1)
     total = photometric_total = smooth_total = 0.0
     for scale, disp in enumerate(outputs["disp"][: cfg.scales]):
@@ -109,8 +96,8 @@ def compute_losses(images: torch.Tensor, outputs: dict, K: torch.Tensor, inv_K: 
         _, depth = disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)
         reproj = torch.cat(
             [photometric_error(warp(s, depth, outputs["T"][:, i], K, inv_K), target,
-                               cfg.ssim, cfg.ssim_weight) for i, s in enumerate(sources)], 1)
-        per_pixel, _ = combine_reprojection(reproj, identity, cfg.min_reprojection,
+                               not cfg.no_ssim, cfg.ssim_weight) for i, s in enumerate(sources)], 1)
+        per_pixel, _ = combine_reprojection(reproj, identity, not cfg.no_min_reprojection,
                                             generator)
         photometric = per_pixel.mean()
         color = F.interpolate(target, disp.shape[-2:], mode="area") if disp.shape[-2:] != (h, w) else target

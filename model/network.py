@@ -16,7 +16,6 @@ from __future__ import annotations
 import functools
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,35 +27,16 @@ from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 from torchvision.models.detection.image_list import ImageList
 from torchvision.ops.misc import FrozenBatchNorm2d
 
+from .config import ENCODERS, INPUT_NORMS, ModelConfig
 from .geometry import disp_to_depth, transformation_from_parameters
 from ..core.errors import MissingInput, UsageError
 
 FPN_LEVELS = ("0", "1", "2", "3", "pool")  # torchvision's names for P2, P3, P4, P5, P6
 COCO_URL = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
-ENCODERS = ("torchvision", "maskrcnn-benchmark")
-INPUT_NORMS = ("imagenet", "simvodis", "bgr255")
 # maskrcnn-benchmark's INPUT.PIXEL_MEAN (BGR order, 0..255 scale; PIXEL_STD is 1).
 CAFFE_BGR_MEAN = (102.9801, 115.9465, 122.7717)
 IN_CHECKPOINT = "checkpoint"  # maskrcnn_weights: the Mask R-CNN's weights travel inside the checkpoint
 ANCHOR_STRIDES, ANCHOR_SIZES = (4, 8, 16, 32, 64), (32, 64, 128, 256, 512)  # both libraries' FPN RPN
-
-
-@dataclass
-class ModelConfig:
-    backbone: str = "resnet50"              # "resnet18" only for fast tests (random weights)
-    pretrained: bool = True                 # False must be asked for explicitly: random Mask R-CNN
-    maskrcnn_weights: str = "coco"          # "coco" (torch.hub cache), a state-dict file path, or
-                                            # "checkpoint" (the caller loads them: imported models)
-    encoder: str = "torchvision"            # or "maskrcnn-benchmark": that code's ResNet/anchor semantics
-    input_norm: str = "imagenet"            # "simvodis": the official trainer's input; "bgr255": maskrcnn-benchmark's own
-    finetune_encoder: bool = False
-    encoder_norm: str = "frozen"            # "batch": BatchNorm2d in the backbone, for an encoder trained from random weights
-    pose_kernels: tuple[int, int, int, int] = (7, 5, 5, 3)  # released code; paper table: (7, 5, 3, 7)
-    pose_level: str = "p2"                  # "p3": 4x fewer pose-branch MACs
-    scales: int = 1                         # 4 adds disparity heads at 1/2, 1/4, 1/8
-    min_depth: float = 0.1
-    max_depth: float = 100.0
-    upsample: float = 2.0                   # encoder input scale (640x192 -> 1280x384)
 
 
 def coco_weights_path() -> str:

@@ -225,8 +225,7 @@ def _release_config(path: Path, depth: dict, pose: dict) -> ModelConfig:
     kernels = tuple(int(pose[f"pose.net.{i}.weight"].shape[-1]) for i in (0, 2, 4, 6))
     scales = 4 if any(k.startswith("depth.extra.") for k in depth) else 1
     return ModelConfig(backbone="resnet50", pretrained=True, maskrcnn_weights=IN_CHECKPOINT, encoder=ENCODER,
-                       input_norm=INPUT_NORM, pose_kernels=kernels, pose_level="p2", scales=scales,
-                       min_depth=0.1, max_depth=100.0)
+                       input_norm=INPUT_NORM, pose_kernels=kernels, pose_level="p2", scales=scales)
 
 
 def read_release(folder: Path) -> tuple[ModelConfig, dict, dict]:

@@ -85,9 +85,9 @@ def _true_outputs(batch, cfg, scales=1, shift=0.0):
     return {"disp": disps, "T": T}
 
 
-@pytest.mark.parametrize("cfg", [LossConfig(), LossConfig(automask=False),
-                                 LossConfig(min_reprojection=False, automask=False),
-                                 LossConfig(ssim=False), LossConfig(scales=4)],
+@pytest.mark.parametrize("cfg", [LossConfig(), LossConfig(no_automask=True),
+                                 LossConfig(no_min_reprojection=True, no_automask=True),
+                                 LossConfig(no_ssim=True), LossConfig(scales=4)],
                          ids=["default", "no_automask", "no_min", "no_ssim", "scales4"])
 def test_true_pose_gives_near_zero_loss_perturbed_clearly_larger(cfg):
     batch = plane_batch(2, 48, 96, motion=(0.15, 0.0, 0.4))

@@ -179,7 +179,7 @@ def test_config_switches_reach_model_and_loss():
     cfg = _config("unused", no_automask=True, no_min_reprojection=True, no_ssim=True, scales=4,
                   pose_level="p3", pose_kernels=(7, 5, 3, 7), finetune_encoder=True)
     loss, model = cfg.loss_config(), cfg.model_config()
-    assert (loss.automask, loss.min_reprojection, loss.ssim, loss.scales) == (False, False, False, 4)
+    assert (loss.no_automask, loss.no_min_reprojection, loss.no_ssim, loss.scales) == (True, True, True, 4)
     assert loss.smoothness_weight == 1e-3
     assert (model.scales, model.pose_level, model.pose_kernels) == (4, "p3", (7, 5, 3, 7))
     assert model.finetune_encoder and not model.pretrained

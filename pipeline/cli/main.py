@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+from inspect import Signature, signature
 from pathlib import Path
 from typing import List, Optional
 
@@ -9,7 +10,10 @@ import typer
 from typer.core import TyperOption
 
 from ...core.errors import InputError, UsageError
+from ...core.options import NETWORK, RUN, names, role_of
+from ...model.config import TrainConfig
 from .ingest import at_least, group as ingest_group
+from .options import check, flags, given, parameters
 
 # Subcommands inherit the help option names from this context, so -h works on every command.
 HELP = {"help_option_names": ["-h", "--help"]}
@@ -173,85 +177,47 @@ def verify_command(
         raise typer.Exit(2)
 
 
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
 def train(
     mix: Optional[str] = typer.Option(None, "--mix", help="Training mix folder (or fsspec URL)."),
     val_mix: Optional[str] = typer.Option(None, "--val-mix", help="Validation mix, evaluated every epoch."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder: checkpoints, metrics.jsonl, epoch PNGs."),
-    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this folder from its last checkpoint."),
-    epochs: int = typer.Option(25, help="Epochs (the paper's 25)."),
-    batch_size: int = typer.Option(4, help="Triplets per step and process."),
-    lr: float = typer.Option(2e-5, help="Adam learning rate (StepLR: times --lr-gamma every --lr-step epochs)."),
-    lr_step: int = typer.Option(15, min=1, help="Epochs between learning-rate steps (the paper: 15)."),
-    lr_gamma: float = typer.Option(0.1, min=0.0, max=1.0, help="Factor of each learning-rate step."),
-    max_steps: Optional[int] = typer.Option(None, min=0, help="Stop after this many steps (short runs); 0 saves the initialised network (an untrained baseline with the run's seed)."),
-    checkpoint_every: Optional[int] = typer.Option(None, min=1, help="Also checkpoint every N steps (default: epoch ends only)."),
-    log_every: Optional[int] = typer.Option(None, min=1, help="Log every N steps to metrics.jsonl (default 10; the last step of each epoch always)."),
-    seed: int = typer.Option(0, help="Seed of the stream order, augmentation and initialisation."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this folder from its last "
+                                          "checkpoint (it keeps run.json's options; the run's own, such as "
+                                          "--max-steps, may be given again)."),
     workers: int = typer.Option(2, help="DataLoader worker processes per training process.", callback=at_least(0)),
-    device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
-    backbone: str = typer.Option("resnet50", help="resnet50 (the paper's Mask R-CNN R50-FPN) or resnet18 (only for fast tests: random weights, no COCO weights exist for it)."),
-    maskrcnn_weights: str = typer.Option("coco", help="coco (torchvision's cache) or a state-dict file path (also one of `import-weights maskrcnn-benchmark`)."),
-    init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights and network (a run's, or an imported release: `import-weights`)."),
-    encoder: Optional[str] = typer.Option(None, help="Mask R-CNN semantics: torchvision or maskrcnn-benchmark (default: what --maskrcnn-weights holds)."),
-    input_norm: Optional[str] = typer.Option(None, help="Encoder input: imagenet (torchvision's weights), simvodis (the official trainer's; default for maskrcnn-benchmark's) or bgr255 (maskrcnn-benchmark's own)."),
-    no_pretrained: bool = typer.Option(False, "--no-pretrained", help="Random Mask R-CNN weights (tests, smoke runs)."),
-    finetune_encoder: bool = typer.Option(False, help="Train the Mask R-CNN backbone too (SimVODIS freezes it)."),
-    encoder_norm: str = typer.Option("frozen", help="frozen (Mask R-CNN's FrozenBatchNorm) or batch (trainable BatchNorm: "
-                                                    "for a backbone trained from random weights, with --no-pretrained "
-                                                    "--finetune-encoder)."),
-    pose_level: str = typer.Option("p2", help="FPN level of the pose branch: p2 (the paper) or p3 (cheaper)."),
-    pose_kernels: str = typer.Option("7,5,5,3", help="Pose branch kernel sizes. The default is what SimVODIS's released code uses; the paper's architecture table lists 7,5,3,7."),
-    scales: int = typer.Option(1, help="Loss scales: 1 (the paper) or 4 (ablation)."),
-    no_automask: bool = typer.Option(False, "--no-automask", help="Ablation: no auto-masking."),
-    no_min_reprojection: bool = typer.Option(False, "--no-min-reprojection", help="Ablation: average, not minimum."),
-    no_ssim: bool = typer.Option(False, "--no-ssim", help="Ablation: L1 only."),
-    min_depth: float = typer.Option(0.1, min=1e-3, help="Nearest depth the network can predict (metres, up to scale)."),
-    max_depth: float = typer.Option(100.0, min=1e-2, help="Farthest depth the network can predict (metres, up to scale)."),
-    smoothness_weight: float = typer.Option(1e-3, min=0.0, help="Weight of the edge-aware disparity smoothness."),
     storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for URL mixes."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    **values,
 ) -> None:
     """Train SimVODIS from a mix (CPU or CUDA; DDP under torchrun)."""
-    import json
-
-    if resume is None and (not mix or not out):  # before torch is imported: the error comes at once
-        fail(UsageError("give --mix MIX and --out RUN (or --resume RUN)"))
+    try:
+        if resume is None and (not mix or not out):  # before torch is imported: the error comes at once
+            raise UsageError("give --mix MIX and --out RUN (or --resume RUN)")
+        chosen, options = given(TrainConfig, values), _storage_options(storage_options)
+        check(TrainConfig(**chosen))  # each option given, before any work
+        if resume is not None and (fixed := [n for n in chosen if role_of(TrainConfig, n) != RUN]):
+            raise UsageError(f"--resume continues the run with its run.json's options: leave out "
+                             f"{flags(TrainConfig, fixed)} (a resume may change only the run's own: "
+                             f"{flags(TrainConfig, names(TrainConfig, RUN))})")
+    except USER_ERRORS as exc:
+        fail(exc)
     if resume is not None or workers:
         from ..stream import workers as stream_workers
 
         # the workers' server, forked before this process opens a store or runs cv2: it shares torch's memory
         stream_workers.worker_context(fork_here=True)
-    import dataclasses
-
-    from ...model.official import network_fields  # the network --init or the weights name
-    from ...model.train import Stopped, TrainConfig
+    from ...model.train import Stopped
     from .training import load_run, train_from_mix
 
     try:
         if resume is not None:
             mix_path, val_path, workers, config = load_run(  # run_dir: where run.json is, also if moved since
-                resume, run_dir=str(resume.expanduser()), resume=True, progress=not quiet, max_steps=max_steps,
-                checkpoint_every=checkpoint_every, log_every=log_every)
+                resume, run_dir=str(resume.expanduser()), resume=True, **chosen)
         else:
-            kernels = tuple(int(k) for k in pose_kernels.split(","))
-            if len(kernels) != 4:
-                raise UsageError(f"--pose-kernels wants 4 sizes, got {pose_kernels!r}")
-            if min_depth >= max_depth:
-                raise UsageError(f"--min-depth {min_depth:g} must be below --max-depth {max_depth:g}")
-            mix_path, val_path, config = mix, val_mix, TrainConfig(
-                run_dir=str(out.expanduser()), epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step,
-                lr_gamma=lr_gamma, max_steps=max_steps,
-                checkpoint_every=checkpoint_every, log_every=log_every or 10, seed=seed, device=device,
-                backbone=backbone, pretrained=not no_pretrained, maskrcnn_weights=maskrcnn_weights,
-                finetune_encoder=finetune_encoder, encoder_norm=encoder_norm, pose_kernels=kernels, pose_level=pose_level, scales=scales,
-                no_automask=no_automask, no_min_reprojection=no_min_reprojection, no_ssim=no_ssim,
-                min_depth=min_depth, max_depth=max_depth,
-                smoothness_weight=smoothness_weight, progress=not quiet)
-            # --init's checkpoint names the network (its fields replace the options'), else the weights' semantics
-            config = dataclasses.replace(config, **network_fields(init, maskrcnn_weights, encoder, input_norm))
-        result = train_from_mix(mix_path, config, val_path, workers=workers,
-                                storage_options=json.loads(storage_options) if storage_options else None)
+            mix_path, val_path = mix, val_mix
+            config = _fresh_config(str(out.expanduser()) if out else "", chosen)
+        check(config)
+        check_device(config.device)
+        result = train_from_mix(mix_path, config, val_path, workers=workers, storage_options=options)
     except USER_ERRORS as exc:
         fail(exc)
     except Stopped as stop:
@@ -259,6 +225,39 @@ def train(
         raise typer.Exit(128 + stop.signum)
     typer.echo(f"{result['run_dir']}: step {result['step']}, epoch {result['epoch']}, loss {result['loss']:.4f}; "
                f"checkpoint {result['checkpoint']}")
+
+
+def _fresh_config(run_dir: str, chosen: dict) -> TrainConfig:
+    """A new run's TrainConfig from the options given: --init's checkpoint names the network (then no network
+    option may be given), else the Mask R-CNN weights' semantics decide --encoder and --input-norm."""
+    import dataclasses
+
+    from ...model.official import network_fields
+
+    init = chosen.pop("init", None)
+    encoder, input_norm = chosen.pop("encoder", None), chosen.pop("input_norm", None)
+    if init is not None and (network := [n for n in chosen if role_of(TrainConfig, n) == NETWORK]):
+        raise UsageError(f"--init takes the network from its checkpoint: leave out {flags(TrainConfig, network)}")
+    config = TrainConfig(run_dir=run_dir, **chosen)
+    return dataclasses.replace(config, **network_fields(init, config.maskrcnn_weights, encoder, input_norm))
+
+
+def check_device(name: str) -> None:
+    """A CUDA device the machine has (torch would fail later with a traceback)."""
+    if not name.startswith("cuda"):
+        return
+    import torch
+
+    count, index = torch.cuda.device_count(), int(name.partition(":")[2] or 0)
+    if index >= count:
+        have = "no CUDA device" if count == 0 else f"{count} CUDA device{'s' if count > 1 else ''} (cuda:0..cuda:{count - 1})"
+        raise UsageError(f"--device {name}: this machine has {have}; give --device cpu or auto")
+
+
+# `train`'s signature: its own parameters, then one option per TrainConfig option (model/config.py)
+train.__signature__ = Signature(  # type: ignore[attr-defined]
+    [p for p in signature(train).parameters.values() if p.kind != p.VAR_KEYWORD] + parameters(TrainConfig))
+app.command(context_settings=HELP)(train)
 
 
 @app.command(name="import-weights")

@@ -17,6 +17,7 @@ import torch
 
 from ...core import durable
 from ...core.errors import InputError
+from ...core.options import from_record
 from ...core.run_folder import run_file
 from ..stream.loader import ShardError, TripletStream
 
@@ -46,7 +47,8 @@ def save_run(run_dir: str | Path, mix: str, val_mix: str | None, workers: int, c
 
 
 def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainConfig]:
-    """(mix, val_mix, workers, config) of a run folder; `overrides` that are not None replace config fields."""
+    """(mix, val_mix, workers, config) of a run folder, each option checked as `train` checks it; `overrides`
+    that are not None replace config fields."""
     from ...model.train import TrainConfig
 
     path = run_file(Path(run).expanduser())
@@ -54,14 +56,19 @@ def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainC
         raise InputError(path, "no such run to resume (start one with `simvodis-data train --mix MIX --out RUN`)")
     try:
         body = json.loads(path.read_text())
-        fields = {f.name for f in dataclasses.fields(TrainConfig)}
-        cfg = TrainConfig(**{k: v for k, v in body["config"].items() if k in fields})
-        cfg.pose_kernels = tuple(cfg.pose_kernels)
-        mix, val_mix, workers = str(body["mix"]), body["val_mix"], int(body["workers"])
+        mix, val_mix, workers = body["mix"], body["val_mix"], body["workers"]
+        cfg, bad = from_record(TrainConfig, body["config"])
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
         why = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
         raise InputError(path, f"unreadable run file ({why}); its checkpoints are kept: `simvodis-data train "
                                f"--mix MIX --out RUN` with the run's options writes it again and resumes") from None
+    if not isinstance(mix, str) or not (val_mix is None or isinstance(val_mix, str)):
+        bad.append("mix, val_mix: must be strings")
+    if type(workers) is not int or workers < 0:
+        bad.append(f"workers: must be an integer of at least 0, got {workers!r}")
+    if bad:
+        raise InputError(path, f"run file with bad options ({'; '.join(bad[:3])}); mend them or start the run "
+                               "again with `simvodis-data train --mix MIX --out RUN`")
     for name, value in overrides.items():
         if value is not None:
             setattr(cfg, name, value)
