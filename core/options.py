@@ -117,25 +117,26 @@ def conform(value: Any, hint: Any) -> tuple[bool, Any]:
     return False, value
 
 
-def problems(config: Any) -> list[tuple[dataclasses.Field, str]]:
-    """Each option of a dataclass instance whose value does not fit its type or its check, with the problem."""
+def problems(config: Any, name: Callable[[dataclasses.Field], str] = lambda f: f.name) -> list[str]:
+    """Each option of a dataclass instance whose value does not fit its type or its check, as "NAME problem",
+    then the config's `conflicts` (options wrong only together); `name` writes an option's name (a flag)."""
     found = []
     kinds = hints(config)
+    by_name = {f.name: f for f in dataclasses.fields(config)}
     for f, spec in declared(config):
         value = getattr(config, f.name)
         fits, _ = conform(value, kinds[f.name])
         if not fits:
-            found.append((f, f"must be {describe(kinds[f.name])}, got {value!r}"))
+            found.append(f"{name(f)} must be {describe(kinds[f.name])}, got {value!r}")
         elif spec.check is not None and value is not None and (problem := spec.check(value)):
-            found.append((f, f"{problem}, got {value!r}"))
-    if not found and hasattr(config, "conflicts"):  # options that only together are wrong (min below max)
-        by_name = {f.name: f for f in dataclasses.fields(config)}
-        found += [(by_name[name], problem) for name, problem in config.conflicts()]
+            found.append(f"{name(f)} {problem}, got {value!r}")
+    if not found and hasattr(config, "conflicts"):
+        found += config.conflicts(lambda field: name(by_name[field]))
     return found
 
 
 def from_record(cls: type, record: Any, *, fixed: dict | None = None) -> tuple[Any, list[str]]:
-    """(an instance of `cls` from a JSON object, the problems of its fields as "name: problem" lines). Options the
+    """(an instance of `cls` from a JSON object, the problems of its fields as "name problem" lines). Options the
     record lacks take their declared default (an older file); keys that are not options are passed over; `fixed`
     are non-option fields the caller sets."""
     if not isinstance(record, dict):
@@ -148,11 +149,11 @@ def from_record(cls: type, record: Any, *, fixed: dict | None = None) -> tuple[A
         if fits:
             values[f.name] = held
         else:
-            bad.append(f"{f.name}: must be {describe(kinds[f.name])}, got {record[f.name]!r}")
+            bad.append(f"{f.name} must be {describe(kinds[f.name])}, got {record[f.name]!r}")
     if bad:
         return None, bad
     config = cls(**values)
-    return config, [f"{f.name}: {problem}" for f, problem in problems(config)]
+    return config, problems(config)
 
 
 def describe(hint: Any) -> str:
@@ -182,8 +183,14 @@ def positive(value: float) -> str | None:
     return None if value > 0 else "must be above 0"
 
 
-def one_of(*choices: str) -> Check:
-    return lambda value: None if value in choices else f"must be one of {', '.join(choices)}"
+class one_of:
+    """The check of an option with a few allowed values (its `choices`)."""
+
+    def __init__(self, *choices: Any):
+        self.choices = choices
+
+    def __call__(self, value: Any) -> str | None:
+        return None if value in self.choices else f"must be one of {', '.join(map(str, self.choices))}"
 
 
 def all_at_least(least: int) -> Check:

@@ -8,7 +8,7 @@ at once, and model/checkpoint.py and model/train.py share it without importing e
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import Callable, ClassVar, Optional
 
 from ..core.options import (NETWORK, RUN, TRAINING, all_at_least, at_least, between, device_name, names, numbers,
                             one_of, option, positive)
@@ -26,16 +26,16 @@ class DepthOutputs:
     """What the depth branch outputs and the loss reads back: the part ModelConfig and LossConfig share."""
 
     scales: int = option(1, "Loss scales: 1 (the paper) or 4 (ablation: disparity heads at 1/2, 1/4, 1/8 too).",
-                         role=NETWORK, check=lambda v: None if v in (1, 4) else "must be 1 or 4")
+                         role=NETWORK, check=one_of(1, 4))
     min_depth: float = option(0.1, "Nearest depth the network can predict (metres, up to scale).", role=NETWORK,
                               check=at_least(1e-3))
     max_depth: float = option(100.0, "Farthest depth the network can predict (metres, up to scale).", role=NETWORK,
                               check=at_least(1e-2))
 
-    def conflicts(self) -> list[tuple[str, str]]:
-        """Problems of options together (core/options.py `problems` adds them to each option's own)."""
+    def conflicts(self, name: Callable[[str], str]) -> list[str]:
+        """Options wrong only together, each option named by `name` (core/options.py `problems`)."""
         if self.min_depth >= self.max_depth:
-            return [("min_depth", f"must be below max_depth ({self.max_depth:g})")]
+            return [f"{name('min_depth')} {self.min_depth:g} must be below {name('max_depth')} {self.max_depth:g}"]
         return []
 
 

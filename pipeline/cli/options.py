@@ -82,8 +82,8 @@ def given(cls: type, values: dict) -> dict:
 
 def check(config: Any) -> None:
     """A UsageError naming the flag of the first option of a built config that fails its check."""
-    for f, problem in problems(config):
-        raise UsageError(f"{flag_of(f)} {problem}")
+    for problem in problems(config, flag_of):
+        raise UsageError(problem)
 
 
 def flags(cls: type, fields: Iterable[str]) -> str:

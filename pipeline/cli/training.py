@@ -63,9 +63,9 @@ def load_run(run: str | Path, **overrides) -> tuple[str, str | None, int, TrainC
         raise InputError(path, f"unreadable run file ({why}); its checkpoints are kept: `simvodis-data train "
                                f"--mix MIX --out RUN` with the run's options writes it again and resumes") from None
     if not isinstance(mix, str) or not (val_mix is None or isinstance(val_mix, str)):
-        bad.append("mix, val_mix: must be strings")
+        bad.append("mix and val_mix must be strings")
     if type(workers) is not int or workers < 0:
-        bad.append(f"workers: must be an integer of at least 0, got {workers!r}")
+        bad.append(f"workers must be an integer of at least 0, got {workers!r}")
     if bad:
         raise InputError(path, f"run file with bad options ({'; '.join(bad[:3])}); mend them or start the run "
                                "again with `simvodis-data train --mix MIX --out RUN`")
