@@ -24,7 +24,7 @@ import numpy as np
 import simvodis_data.adapters.video as video
 import simvodis_data.pipeline.ingest.motion as motion
 from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
-from simvodis_data.pipeline.ingest.normalize import parse_size
+from simvodis_data.pipeline.ingest.options import parse_size
 from simvodis_data.pipeline.fixtures.video import make_clip, write_video
 from simvodis_data.pipeline.ingest.triplets import select_triplets
 

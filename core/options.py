@@ -35,13 +35,14 @@ class Spec:
     cli: bool = True          # False: the command sets it from its own arguments (run_dir from --out)
     parse: Callable[[str], Any] | None = None  # the command line's text to the value (sizes, lists)
     follows: str | None = None  # the command line leaves it unset (None): the command derives it from this
+    show: Callable[[Any], str] | None = None  # a value as the command line writes it, where not "a,b" or str()
 
 
 def option(default: Any, help: str, *, role: str | None = None, check: Check | None = None,
            flag: str | None = None, cli: bool = True, parse: Callable[[str], Any] | None = None,
-           follows: str | None = None) -> Any:
+           follows: str | None = None, show: Callable[[Any], str] | None = None) -> Any:
     """A dataclass field that is an option (see Spec); a list or dict default is copied for each instance."""
-    spec = Spec(help, role, check, flag, cli, parse, follows)
+    spec = Spec(help, role, check, flag, cli, parse, follows, show)
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata={"option": spec})
     return dataclasses.field(default=default, metadata={"option": spec})
@@ -102,8 +103,10 @@ def conform(value: Any, hint: Any) -> tuple[bool, Any]:
     if hint is float:
         fits = type(value) in (int, float) and math.isfinite(value)
         return fits, float(value) if fits else value
-    if hint in (str, Path):
+    if hint is str:
         return isinstance(value, str), value
+    if hint is Path:
+        return isinstance(value, (str, Path)), value
     if origin in (tuple, list) and isinstance(value, (list, tuple)):
         kinds = [args[0]] * len(value) if origin is list or (len(args) == 2 and args[1] is Ellipsis) else list(args)
         if len(kinds) != len(value):

@@ -62,8 +62,8 @@ class ModelConfig(DepthOutputs):
                                          "backbone trained from random weights, with --no-pretrained "
                                          "--finetune-encoder).", role=NETWORK, check=one_of("frozen", "batch"))
     pose_kernels: tuple[int, int, int, int] = option(
-        (7, 5, 5, 3), "Pose branch kernel sizes. The default is what SimVODIS's released code uses; the paper's "
-                      "architecture table lists 7,5,3,7.", role=NETWORK, check=all_at_least(1), parse=numbers(int, 4))
+        (7, 5, 5, 3), "Pose branch kernel sizes, by default those of SimVODIS's released code (the paper's "
+                      "architecture table lists 7,5,3,7).", role=NETWORK, check=all_at_least(1), parse=numbers(int, 4))
     pose_level: str = option("p2", "FPN level of the pose branch: p2 (the paper) or p3 (4x fewer MACs).",
                              role=NETWORK, check=one_of("p2", "p3"))
     upsample: ClassVar[float] = 2.0  # encoder input scale (640x192 -> 1280x384): the architecture's, not an option

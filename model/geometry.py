@@ -14,7 +14,7 @@ import torch.nn.functional as F
 _EPS = 1e-7
 
 
-def disp_to_depth(disp: torch.Tensor, min_depth: float = 0.1, max_depth: float = 100.0):
+def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float):
     """Map a sigmoid output in [0, 1] to (scaled disparity, depth) within [min_depth, max_depth]."""
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     scaled = min_disp + (max_disp - min_disp) * disp

@@ -5,60 +5,77 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 
 import pytest
 import torch
 import typer
 
 from conftest import cli
+from simvodis_data import adapters
 from simvodis_data.core.errors import InputError
-from simvodis_data.core.options import NETWORK, RUN, TRAINING, declared, flag_of, problems
+from simvodis_data.core.options import NETWORK, RUN, TRAINING, declared, default_of, flag_of, hints, problems
 from simvodis_data.model import checkpoint
 from simvodis_data.model.config import MODEL_FIELDS, NETWORK_FIELDS, LossConfig, ModelConfig, TrainConfig
 from simvodis_data.pipeline.cli.main import app
-from simvodis_data.pipeline.cli.options import _shown, given
+from simvodis_data.pipeline.cli.options import given, text
+from simvodis_data.pipeline.infer.plan import InferOptions, camera_options
+from simvodis_data.pipeline.ingest.options import IngestOptions, check_ingest_options
 from simvodis_data.pipeline.cli.training import load_run, save_run
 
 NOT_OPTIONS = {"resume"}  # set by the command: a fresh run continues where its folder has a checkpoint
 
 
-def _other(f: dataclasses.Field):
+def _other(cls: type, f: dataclasses.Field):
     """A value of option `f` that is not its default and passes its check (so the test needs no list of them)."""
-    default, spec = f.default, f.metadata["option"]
+    default, spec = default_of(f), f.metadata["option"]
     if isinstance(default, bool):
         return not default
-    choices = getattr(spec.check, "choices", None)
-    if choices:
-        return next(c for c in choices if c != default)
-    if isinstance(default, tuple):
-        return tuple(v + 2 for v in default)
-    if isinstance(default, (int, float)):
-        candidates = [default * 2 + 1, default + 1, default / 2] if isinstance(default, int) else [default * 2,
-                                                                                                default / 2]
+    if getattr(spec.check, "choices", None):
+        return next(c for c in spec.check.choices if c != default)
+    hint = hints(cls)[f.name]
+    kind = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+    kind = typing.get_origin(kind) or kind
+    if kind is int:
+        candidates = [3] if default is None else [default * 2 + 1, default + 1]
+    elif kind is float:
+        candidates = [0.25] if default is None else [default * 2, default / 2]
+    elif kind is tuple:
+        candidates = [(32, 32)] if default is None else [tuple(v + 2 for v in default)]
+    elif kind is list:
+        candidates = [["a", "b"]]
     else:
-        candidates = [3] if f.name.endswith(("steps", "every")) else ["cuda:1" if f.name == "device" else f"x-{f.name}"]
+        candidates = ["cuda:1" if f.name == "device" else f"x-{f.name}"]
     for value in candidates:
-        value = type(default)(value) if isinstance(default, (int, float)) else value
-        trial = dataclasses.replace(TrainConfig(), **{f.name: value})
-        if not problems(trial):
+        if not problems(dataclasses.replace(cls(), **{f.name: value})):
             return value
     raise AssertionError(f"no other value of {f.name} passes its check")
 
 
-def _train_params(args: list[str]) -> dict:
-    command = typer.main.get_command(app).get_command(None, "train")
-    return command.make_context("train", args).params
+def _flags_for(cls: type) -> tuple[list[str], dict]:
+    """Command-line arguments giving every option of `cls` a value other than its default, and those values."""
+    args, wanted = [], {}
+    for f, spec in declared(cls):
+        if spec.cli:
+            wanted[f.name] = _other(cls, f)
+            args += [flag_of(f)] if isinstance(f.default, bool) else [flag_of(f), text(f, wanted[f.name])]
+    return args, wanted
+
+
+def _params(path: list[str], args: list) -> dict:
+    """The values a command's options parse `args` into, without running it."""
+    command = typer.main.get_command(app)
+    for name in path:
+        command = command.get_command(None, name)
+    return command.make_context(path[-1], [str(a) for a in args]).params
 
 
 def test_every_train_option_is_a_flag_and_round_trips_through_run_json_resume_and_a_checkpoint(tmp_path):
     options = [f for f, spec in declared(TrainConfig) if spec.cli]
     assert {f.name for f in dataclasses.fields(TrainConfig)} - {f.name for f in options} == {"run_dir"} | NOT_OPTIONS
-    args, wanted = [], {}
-    for f in options:
-        wanted[f.name] = _other(f)
-        args += [flag_of(f)] if isinstance(f.default, bool) else [flag_of(f), _shown(wanted[f.name])]
-    chosen = given(TrainConfig, _train_params(args))
-    assert chosen == wanted  # each flag reaches its own field
+    args, wanted = _flags_for(TrainConfig)
+    chosen = given(TrainConfig, _params(["train"], args))
+    assert chosen == wanted and len(wanted) == len(options)  # each flag reaches its own field
     config = TrainConfig(run_dir=str(tmp_path), **chosen)
     assert problems(config) == []
     save_run(tmp_path, "/mixes/a", None, 3, config)
@@ -68,6 +85,21 @@ def test_every_train_option_is_a_flag_and_round_trips_through_run_json_resume_an
     assert checkpoint._config(path, torch.load(path, weights_only=True)) == config
     assert config.model_config() == ModelConfig(**{n: wanted[n] for n in MODEL_FIELDS})
     assert dataclasses.asdict(config.loss_config()) == {n: wanted[n] for n in dataclasses.asdict(LossConfig())}
+
+
+def test_every_ingest_and_infer_option_is_a_flag_of_its_command(tmp_path):
+    args, wanted = _flags_for(IngestOptions)
+    options = IngestOptions(**given(IngestOptions, _params(["ingest", "tum"], [tmp_path, *args])))
+    assert {f.name: getattr(options, f.name) for f, _ in declared(IngestOptions)} == wanted
+    check_ingest_options(adapters.get("tum"), options)
+    args, wanted = _flags_for(InferOptions)
+    camera = {o.name: o.kind(3) for o in camera_options()}  # the video and folder adapters' own
+    params = _params(["infer"], [tmp_path, "--out", tmp_path / "out", *args,
+                                 *[a for name, value in camera.items() for a in (f"--{name}", value)]])
+    assert {name: params.pop(name) for name in camera} == camera
+    assert given(InferOptions, params) == wanted
+    shown = cli("infer", "--help").stdout
+    assert all(flag_of(f) in shown for f, spec in declared(InferOptions) if spec.cli) and "--intrinsics" in shown
 
 
 def test_each_option_says_what_it_changes_and_has_help():
@@ -142,5 +174,5 @@ def test_resume_changes_only_run_options(tmp_path):
     res = cli("train", "--resume", tmp_path, "--lr", "1e-3", "--no-ssim")
     assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
     assert "leave out --no-ssim, --lr (a resume may change only the run's own: --max-steps," in res.stderr
-    _, _, _, config = load_run(tmp_path, **given(TrainConfig, _train_params(["--max-steps", "7", "--quiet"])))
+    _, _, _, config = load_run(tmp_path, **given(TrainConfig, _params(["train"], ["--max-steps", "7", "--quiet"])))
     assert (config.max_steps, config.progress, config.lr) == (7, False, TrainConfig.lr)

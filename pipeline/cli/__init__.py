@@ -2,6 +2,7 @@
 
 main.py      the commands (typer); each imports its stage only when it runs, so --help stays fast
 ingest.py    `ingest DATASET`, one command per adapter with the adapter's own options
+options.py   typer options built from declared ones (core/options.py): train's, ingest's and infer's flags
 training.py  `train`: a mix streamed into the trainer, the run folder's run.json
 inspect.py   `inspect`: the table and preview.png; qa_page.py and warp.py: `inspect --html`
 demo.py      `demo`: the whole pipeline on a generated sequence

@@ -14,7 +14,10 @@ import typer
 from typer.core import TyperGroup
 
 from ... import adapters
-from ..ingest.options import SIZE
+from ..ingest.options import IngestOptions
+from .options import parameters
+
+
 def at_least(least: int) -> Callable:
     """An option's callback (--workers of every command): a value under `least` is one line and exit code 2 as
     the option is read, before any work (click's own range check prints a six-line box)."""
@@ -38,44 +41,35 @@ def adapter_list() -> str:
     return "\n".join(lines)
 
 
-def _parameter(option, hidden: bool = False) -> inspect.Parameter:
+def adapter_option(option, hidden: bool = False, help_prefix: str = "") -> inspect.Parameter:
+    """A keyword-only parameter for an adapter's own option (adapters.base Option): typer makes it `--name`."""
     return inspect.Parameter(option.name, inspect.Parameter.KEYWORD_ONLY, annotation=Optional[option.kind],
-                             default=typer.Option(None, _flag(option.name), help=option.help, hidden=hidden))
+                             default=typer.Option(None, _flag(option.name), help=help_prefix + option.help,
+                                                  hidden=hidden))
 
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def _common(out: str = typer.Option("data", "--out", help="DATA folder (or fsspec URL); the store goes to DATA/<dataset>/."),
-            size: str = typer.Option("{}x{}".format(*SIZE), help="Stored WIDTHxHEIGHT (416x128 works too)."),
-            fit: str = typer.Option("crop", help="crop: centre-crop to the aspect, then resize; resize: squash."),
-            triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the adapter's)."),
-            split: str = typer.Option("train", help="Split of frames that no standard split list names."),
-            min_motion: str = typer.Option("0.01,0.5", help="Static filter: metres,degrees between centre and a neighbour."),
-            on_error: str = typer.Option("fail", help="fail: stop at the first bad frame; skip: skip bad frames, report them."),
-            max_skipped: float = typer.Option(0.5, help="With --on-error skip: fail a sequence if more than this fraction of its frames are bad (0-1)."),
-            allow_no_triplets: bool = typer.Option(False, help="Succeed even when no triplet is formed (a frames-only store, e.g. for depth evaluation)."),
-            overwrite: bool = typer.Option(False, help="Replace a complete store at the target."),
-            workers: int = typer.Option(2, help="Parallel workers (threads, or Dask workers).", callback=at_least(1)),
-            scheduler: Optional[str] = typer.Option(None, help="threads | processes (local Dask cluster) | a Dask scheduler address (default: a local cluster of --workers processes when there are several sequences and --workers is above 1, else threads in this process)."),
-            sequences: Optional[str] = typer.Option(None, help="Comma-separated sequence names to ingest (default: all)."),
-            storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for a URL --out."),
-            quiet: bool = typer.Option(False, "--quiet", help="No progress bar.")) -> None:
-    """The options every adapter's ingest takes (a signature only: `_command` copies its parameters)."""
+def _own(out: str = typer.Option("data", "--out", help="DATA folder (or fsspec URL); the store goes to DATA/<dataset>/."),
+         storage_options: Optional[str] = typer.Option(None, help="JSON of fsspec storage options for a URL --out."),
+         quiet: bool = typer.Option(False, "--quiet", help="No progress bar.")) -> None:
+    """The options of the command, not of the ingest (a signature only: `_command` copies its parameters)."""
 
 
 def _command(name: str, run: Callable[..., None]) -> Callable[..., None]:
-    """The function typer turns into `ingest NAME`: PATHS, the common options, then the adapter's own."""
+    """The function typer turns into `ingest NAME`: PATHS, the command's options, the options every ingest shares
+    (IngestOptions' declarations), then the adapter's own."""
     adapter = adapters.get(name)
     paths = inspect.Parameter("paths", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=List[Path],
                               default=typer.Argument(..., help="Dataset folders or files, as downloaded."))
     mine = {o.name for o in adapter.OPTIONS}
     # Other adapters' options are accepted, hidden, to say whose they are instead of "no such option".
     theirs = {o.name: o for other in adapters.names() for o in adapters.get(other).OPTIONS if o.name not in mine}
-    options = [_parameter(o) for o in adapter.OPTIONS] + [_parameter(o, hidden=True) for o in theirs.values()]
+    options = [adapter_option(o) for o in adapter.OPTIONS] + [adapter_option(o, hidden=True) for o in theirs.values()]
     common = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
-              for p in inspect.signature(_common, eval_str=True).parameters.values()]
+              for p in inspect.signature(_own, eval_str=True).parameters.values()] + parameters(IngestOptions)
 
     def command(paths: List[Path], **values) -> None:
         slips = [_flag(n) for n in theirs if values.pop(n) is not None]

@@ -1,13 +1,14 @@
 """The `simvodis-data` command line: thin wrappers over the Python API, one line of error on bad input."""
 from __future__ import annotations
 
+import functools
 import sys
 from inspect import Signature, signature
 from pathlib import Path
 from typing import List, Optional
 
 import typer
-from typer.core import TyperOption
+from typer.core import TyperGroup, TyperOption
 
 from ...core.errors import InputError, UsageError
 from ...core.options import NETWORK, RUN, names, role_of
@@ -17,7 +18,23 @@ from .options import check, flags, given, parameters
 
 # Subcommands inherit the help option names from this context, so -h works on every command.
 HELP = {"help_option_names": ["-h", "--help"]}
-app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings=HELP,
+
+
+class Commands(TyperGroup):
+    """The commands; `infer` is built when asked for (`_infer_command`): its camera options are the video and
+    folder adapters', and the other commands need not import those."""
+
+    def list_commands(self, ctx: typer.Context) -> list[str]:
+        names = super().list_commands(ctx)
+        return names if "infer" in names else [*names[:names.index("demo")], "infer", *names[names.index("demo"):]]
+
+    def get_command(self, ctx: typer.Context, name: str):
+        if name == "infer" and name not in self.commands:
+            self.add_command(typer.main.get_command(_infer_command()), name)
+        return super().get_command(ctx, name)
+
+
+app = typer.Typer(cls=Commands, add_completion=False, no_args_is_help=True, context_settings=HELP,
                   help="Ingest monocular video datasets into Zarr stores, mix them, stream them, train SimVODIS, run it on videos.")
 
 _type_label = TyperOption.display_type_rich
@@ -53,33 +70,14 @@ def _storage_options(text: str | None) -> dict | None:
     return options
 
 
-def _min_motion(text: str) -> tuple[float, float]:
-    import math
-
-    try:
-        trans, rot = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"--min-motion wants METRES,DEGREES (two numbers), got {text!r}") from None
-    if not (math.isfinite(trans) and math.isfinite(rot) and trans >= 0 and rot >= 0):
-        raise UsageError(f"--min-motion wants two numbers of at least 0, got {text!r}")
-    return trans, rot
-
-
-def run_ingest(dataset: str, paths: List[Path], *, out: str, size: str, fit: str, triplet_dt: Optional[float],
-               split: str, min_motion: str, on_error: str, max_skipped: float, allow_no_triplets: bool,
-               overwrite: bool, workers: int, scheduler: Optional[str],
-               sequences: Optional[str], storage_options: Optional[str], quiet: bool, extra: dict) -> None:
-    """`ingest DATASET PATHS...` (pipeline/cli/ingest.py builds one per adapter, with the adapter's options)."""
+def run_ingest(dataset: str, paths: List[Path], *, out: str, storage_options: Optional[str], quiet: bool,
+               extra: dict, **values) -> None:
+    """`ingest DATASET PATHS...` (pipeline/cli/ingest.py builds one per adapter: IngestOptions' options and the
+    adapter's own, `extra`)."""
     from ..ingest.run import IngestOptions, dataset_dir, ingest
-    from ..ingest.normalize import parse_size
 
     try:
-        trans, rot = _min_motion(min_motion)
-        options = IngestOptions(size=parse_size(size), fit=fit, triplet_dt=triplet_dt, split=split,
-                                min_motion=(trans, rot), on_error=on_error, max_skipped=max_skipped,
-                                allow_no_triplets=allow_no_triplets, overwrite=overwrite, workers=workers,
-                                scheduler=scheduler, sequences=sequences.split(",") if sequences else None,
-                                extra={k: v for k, v in extra.items() if v is not None})
+        options = IngestOptions(**given(IngestOptions, values), extra={k: v for k, v in extra.items() if v is not None})
         summary = ingest(dataset, paths, out, options, progress=not quiet,
                          storage_options=_storage_options(storage_options))
     except USER_ERRORS as exc:
@@ -139,7 +137,7 @@ def mix(
 ) -> None:
     """Mix ingested stores into one shuffled, sharded training set (MIX/: triplets.zarr, manifest.parquet, mix.json)."""
     from ..mix import mix as run_mix
-    from ..ingest.normalize import parse_size
+    from ..ingest.options import parse_size
     from ..mix.recipes import variant as shipped
 
     try:
@@ -255,7 +253,7 @@ def check_device(name: str) -> None:
 
 
 # `train`'s signature: its own parameters, then one option per TrainConfig option (model/config.py)
-train.__signature__ = Signature(  # type: ignore[attr-defined]
+train.__signature__ = Signature(
     [p for p in signature(train).parameters.values() if p.kind != p.VAR_KEYWORD] + parameters(TrainConfig))
 app.command(context_settings=HELP)(train)
 
@@ -283,39 +281,17 @@ def import_weights(
         fail(exc)
 
 
-@app.command(context_settings={"help_option_names": ["-h", "--help"]})
 def infer(
     source: Path = typer.Argument(..., help="A video file, an image folder, or an ingested DATA/<dataset> (with --sequence)."),
     out: Path = typer.Option(..., "--out", help="Output folder (written as OUT.partial, renamed when complete)."),
-    run: Optional[Path] = typer.Option(None, "--run", help="A training run folder: its last checkpoint."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A checkpoint file."),
-    sequence: Optional[str] = typer.Option(None, help="The sequence of an ingested DATA/<dataset>."),
-    intrinsics: Optional[str] = typer.Option(None, help="Video/folder: fx,fy,cx,cy in source pixels."),
-    calib: Optional[Path] = typer.Option(None, help="Video/folder: OpenCV YAML/XML or JSON calibration file."),
-    fov: Optional[float] = typer.Option(None, help="Video/folder: horizontal field of view in degrees (approximate K)."),
-    fps: Optional[float] = typer.Option(None, help="Folder: frame rate when file names are not times."),
-    triplet_dt: Optional[float] = typer.Option(None, help="Triplet step in seconds (default: the run's, else by --environment, or the store's)."),
-    environment: Optional[str] = typer.Option(None, help="Video/folder: indoor | outdoor (sets the default triplet step; default: the run's, else outdoor)."),
-    size: Optional[str] = typer.Option(None, help="Video/folder: WIDTHxHEIGHT the network sees (default: the size the run trained on, else 640x192)."),
-    fit: str = typer.Option("crop", help="Video/folder: crop (centre-crop to the aspect, then resize) or resize."),
-    score: float = typer.Option(0.7, help="Keep detections scoring at least this."),
-    max_detections: int = typer.Option(100, help="At most this many detections per frame (the best scoring)."),
-    device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda | cuda:N."),
-    batch_size: int = typer.Option(4, help="Frames per backbone call."),
-    rerun: Optional[Path] = typer.Option(None, "--rerun", help="Also write a Rerun recording (needs the `rerun` extra)."),
-    overwrite: bool = typer.Option(False, help="Replace an OUT (and --rerun file) that infer wrote before."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    **values,
 ) -> None:
     """Camera trajectory, depth, boxes, classes and masks of a video in one pass of a trained SimVODIS."""
-    from ..infer.plan import InferOptions, plan
-    from ..ingest.normalize import parse_size
+    from ..infer.plan import InferOptions, camera_options, plan
 
     try:
-        camera = {"intrinsics": intrinsics, "calib": calib, "fov": fov, "fps": fps, "environment": environment}
-        options = InferOptions(run=run, checkpoint=checkpoint, sequence=sequence, fit=fit, triplet_dt=triplet_dt,
-                               size=parse_size(size) if size else None, camera=camera, score=score,
-                               max_detections=max_detections, device=device, batch_size=batch_size, rerun=rerun,
-                               overwrite=overwrite, progress=not quiet)
+        camera = {o.name: values.pop(o.name) for o in camera_options()}
+        options = InferOptions(**given(InferOptions, values), camera=camera)
         # every usage error before torch and the model are imported (seconds on a small machine)
         prepared = plan(source, out, options, warn=lambda line: typer.echo(line, err=True))
         from ..infer.run import infer as run_infer
@@ -325,6 +301,24 @@ def infer(
         fail(exc)
     typer.echo(f"{out}: {summary['frames']} frames ({summary['triplets']} triplets), {summary['detections']} "
                f"detections, {summary['frames_per_s']:.2f} frames/s on {summary['device']}")
+
+
+@functools.cache  # infer's signature is set once: the root group is built anew by each CliRunner call
+def _infer_command() -> typer.Typer:
+    """`infer`, built when asked for: its options are InferOptions' and the camera options of the video and
+    folder adapters, whose modules (cv2, PIL) other commands need not import."""
+    from ..infer.plan import InferOptions, camera_options
+    from .ingest import adapter_option
+
+    camera = [adapter_option(o, help_prefix="Video/folder: ") for o in camera_options()]
+    own = parameters(InferOptions)
+    after = [p.name for p in own].index("sequence") + 1
+    infer.__signature__ = Signature(
+        [p for p in signature(infer).parameters.values() if p.kind != p.VAR_KEYWORD]
+        + own[:after] + camera + own[after:])
+    single = typer.Typer(add_completion=False)
+    single.command("infer", context_settings=HELP)(infer)
+    return single
 
 
 @app.command()

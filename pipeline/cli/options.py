@@ -26,7 +26,11 @@ def _own_order(cls: type) -> list[dataclasses.Field]:
     return [fields[n] for n in order]
 
 
-def _shown(value: Any) -> str:
+def text(f: dataclasses.Field, value: Any) -> str:
+    """A value of option `f` as its command line writes it."""
+    spec: Spec = f.metadata["option"]
+    if spec.show is not None:
+        return spec.show(value)
     if isinstance(value, (tuple, list)):
         return ",".join(str(v) for v in value)
     return f"{value:g}" if isinstance(value, float) else str(value)
@@ -43,19 +47,19 @@ def parameters(cls: type, skip: Iterable[str] = ()) -> list[inspect.Parameter]:
         spec: Spec = f.metadata["option"]
         if not spec.cli or f.name in skip:
             continue
-        help = spec.help
+        shown: bool | str = False  # typer shows "[default: ...]" from a string; the parsed default is None
         if _is_switch(f):
             annotation: Any = Optional[bool]
         else:
             default = default_of(f)
             if spec.follows is None and default is not None:
-                help += f" (default: {_shown(default)})"
+                shown = text(f, default)
             plain = kinds[f.name]
             args = [a for a in getattr(plain, "__args__", ()) if a is not type(None)]
             base = args[0] if len(args) == 1 and getattr(plain, "__origin__", None) is not tuple else plain
             annotation = Optional[str] if spec.parse or base not in (int, float, str) else Optional[base]
         out.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation,
-                                     default=typer.Option(None, flag_of(f), help=help, show_default=False)))
+                                     default=typer.Option(None, flag_of(f), help=spec.help, show_default=shown)))
     return out
 
 
@@ -74,6 +78,8 @@ def given(cls: type, values: dict) -> dict:
         elif spec.parse is not None:
             try:
                 value = spec.parse(value)
+            except UsageError:  # a parser that names the flag itself
+                raise
             except ValueError as exc:
                 raise UsageError(f"{flag_of(f)} {exc}") from None
         found[f.name] = value

@@ -12,31 +12,52 @@ from typing import Callable
 
 import numpy as np
 
+from ... import adapters
 from ...core.durable import local_folder
 from ...core.errors import ExistingOutput, InputError, MissingExtra, UsageError
+from ...core.options import at_least, between, device_name, flag_of, one_of, option, problems
 from ...core.run_folder import CHECKPOINTS, run_file, run_of
+from ..ingest.options import SIZE, parse_size, seconds, show_size
 from .source import Source, open_source
 
 TOOL = "simvodis-data infer"
 STEP_AGREEMENT = 0.01  # sequences whose triplet steps differ by less than this share have one step
+TRIPLET_FILTERS = {"min_flow"}  # video and folder options that only filter the triplets ingest stores
 
 
 @dataclass
 class InferOptions:
-    run: str | Path | None = None  # a run folder (its last checkpoint), or
-    checkpoint: str | Path | None = None  # a checkpoint file
-    sequence: str | None = None  # the sequence of an ingested DATA/<dataset>
-    size: tuple[int, int] | None = None  # stored W, H for videos and folders (default: the run's, else 640x192)
-    fit: str = "crop"
-    triplet_dt: float | None = None  # seconds (default: the run's, else by --environment or the store's step)
-    camera: dict = field(default_factory=dict)  # intrinsics, calib, fov, fps, environment: as ingest video|folder
-    score: float = 0.7  # detections below this score are dropped (SimVODIS's demo threshold)
-    max_detections: int = 100  # per frame (Mask R-CNN's own default)
-    device: str = "auto"
-    batch_size: int = 4  # frames per backbone call
-    rerun: str | Path | None = None  # also write a Rerun recording here
-    overwrite: bool = False
-    progress: bool = True
+    """`infer`'s options, one declaration each (core/options.py): its flags are built from them; the camera of a
+    video or folder comes from those adapters' own options, as `ingest video|folder` takes them."""
+
+    run: str | Path | None = option(None, "A training run folder: its last checkpoint.", flag="--run")
+    checkpoint: str | Path | None = option(None, "A checkpoint file.", flag="--checkpoint")
+    sequence: str | None = option(None, "The sequence of an ingested DATA/<dataset>.")
+    size: tuple[int, int] | None = option(None, "Video/folder: WIDTHxHEIGHT the network sees (default: the size the "
+                                                "run trained on, else {}).".format(show_size(SIZE)), parse=parse_size,
+                                          show=show_size)
+    fit: str = option("crop", "Video/folder: crop (centre-crop to the aspect, then resize) or resize.",
+                      check=one_of("crop", "resize"))
+    triplet_dt: float | None = option(None, "Triplet step in seconds (default: the run's, else by --environment, or "
+                                            "the store's).", check=seconds)
+    camera: dict = field(default_factory=dict)  # intrinsics, calib, fov, fps, environment: the video and folder
+    # adapters' own options (CAMERA), as `ingest video|folder` takes them
+    score: float = option(0.7, "Keep detections scoring at least this (SimVODIS's demo threshold).",
+                          check=between(0.0, 1.0))
+    max_detections: int = option(100, "At most this many detections per frame (the best scoring; Mask R-CNN's own "
+                                      "default).", check=at_least(1))
+    device: str = option("auto", "auto (CUDA when present) | cpu | cuda | cuda:N.", check=device_name)
+    batch_size: int = option(4, "Frames per backbone call.", check=at_least(1))
+    rerun: str | Path | None = option(None, "Also write a Rerun recording (needs the `rerun` extra).", flag="--rerun")
+    overwrite: bool = option(False, "Replace an OUT (and --rerun file) that infer wrote before.")
+    progress: bool = option(True, "No progress bar.", flag="--quiet")
+
+
+def camera_options() -> list:
+    """The camera options of videos and image folders: the video and folder adapters' own (their adapters.base
+    Option), less those that only filter the triplets ingest stores (infer uses every triplet)."""
+    options = {o.name: o for name in ("video", "folder") for o in adapters.get(name).OPTIONS}
+    return [o for name, o in options.items() if name not in TRIPLET_FILTERS]
 
 
 @dataclass
@@ -133,14 +154,9 @@ def checkpoint_path(run: str | Path | None, checkpoint: str | Path | None) -> No
 
 
 def check_infer_options(options: InferOptions) -> None:
-    if options.batch_size < 1:
-        raise UsageError(f"--batch-size must be 1 or more, got {options.batch_size}")
-    if not 0.0 <= options.score <= 1.0:
-        raise UsageError(f"--score must be between 0 and 1, got {options.score}")
-    if options.max_detections < 1:
-        raise UsageError(f"max_detections must be 1 or more, got {options.max_detections}")
-    if options.device not in ("auto", "cpu") and not str(options.device).startswith("cuda"):
-        raise UsageError(f"--device must be auto, cpu or cuda[:N], got {options.device!r}")
+    """Each option's declared check, named by its flag."""
+    for problem in problems(options, flag_of):
+        raise UsageError(problem)
 
 
 def import_rerun() -> None:

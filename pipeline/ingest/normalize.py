@@ -20,17 +20,6 @@ from ...adapters.images import reduced_camera
 from ...core.errors import UsageError
 from ...core.resize import resize_rgb
 
-def parse_size(text: str) -> tuple[int, int]:
-    """`640x192` -> (640, 192)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--size wants WIDTHxHEIGHT, e.g. 640x192; got {text!r}") from None
-    if w < 16 or h < 16 or w > 8192 or h > 8192:
-        raise UsageError(f"--size {text} is out of range (16 to 8192 pixels a side)")
-    return w, h
-
-
 @dataclass(frozen=True)
 class Plan:
     """How one native image becomes a stored one."""

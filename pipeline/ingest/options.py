@@ -6,26 +6,70 @@ import math
 from dataclasses import dataclass, field
 
 from ...core.errors import UsageError
+from ...core.options import at_least, flag_of, numbers, one_of, option, problems
 
 FRAME_SPLITS = ("train", "val", "test")  # the split a stored frame has (frames.parquet's `split`)
 SIZE = (640, 192)  # stored W, H by default (the paper's): ingest's --size and infer's for videos and folders
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """`640x192` -> (640, 192)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size wants WIDTHxHEIGHT, e.g. 640x192; got {text!r}") from None
+    if w < 16 or h < 16 or w > 8192 or h > 8192:
+        raise UsageError(f"--size {text} is out of range (16 to 8192 pixels a side)")
+    return w, h
+
+
+def show_size(size: tuple[int, int]) -> str:
+    return "{}x{}".format(*size)
+
+
+def _min_motion(text: str) -> tuple[float, float]:
+    try:
+        return numbers(float, 2)(text)
+    except ValueError:
+        raise UsageError(f"--min-motion wants METRES,DEGREES (two numbers), got {text!r}") from None
+
+
+def seconds(dt: float) -> str | None:
+    return None if math.isfinite(dt) and dt > 0 else "must be a positive number of seconds"
+
+
+def _motion(pair: tuple[float, float]) -> str | None:
+    return None if all(math.isfinite(v) and v >= 0 for v in pair) else "wants two numbers of at least 0"
+
+
 @dataclass
 class IngestOptions:
-    size: tuple[int, int] = SIZE
-    fit: str = "crop"
-    triplet_dt: float | None = None  # None: the adapter's default
-    split: str = "train"  # split of frames no standard list names
-    min_motion: tuple[float, float] = (0.01, 0.5)  # metres, degrees
-    on_error: str = "fail"  # or "skip"
-    max_skipped: float = 0.5  # with on_error="skip": the largest fraction of a sequence's frames that may be bad
-    allow_no_triplets: bool = False  # True: a store that gives no triplet (frames for evaluation only) is a success
-    overwrite: bool = False
-    workers: int = 2
-    scheduler: str | None = None  # None: pipeline/cluster.py scheduler_mode (README); "threads"; "processes"; an address
-    sequences: list[str] | None = None
-    extra: dict = field(default_factory=dict)  # adapter-specific options by name
+    """The options every ingest shares, one declaration each (core/options.py): `ingest DATASET`'s flags are built
+    from them (pipeline/cli/ingest.py) beside the adapter's own OPTIONS, which travel in `extra`."""
+
+    size: tuple[int, int] = option(SIZE, "Stored WIDTHxHEIGHT (416x128 works too).", parse=parse_size,
+                                   show=show_size)
+    fit: str = option("crop", "crop: centre-crop to the aspect, then resize; resize: squash.",
+                      check=one_of("crop", "resize"))
+    triplet_dt: float | None = option(None, "Triplet step in seconds (default: the adapter's).", check=seconds)
+    split: str = option("train", "Split of frames that no standard split list names.", check=one_of(*FRAME_SPLITS))
+    min_motion: tuple[float, float] = option((0.01, 0.5), "Static filter: metres,degrees between centre and a "
+                                                          "neighbour.", parse=_min_motion, check=_motion)
+    on_error: str = option("fail", "fail: stop at the first bad frame; skip: skip bad frames, report them.",
+                           check=one_of("fail", "skip"))
+    max_skipped: float = option(0.5, "With --on-error skip: fail a sequence if more than this fraction of its frames "
+                                     "are bad (0-1).", check=lambda v: None if 0 <= v <= 1 else "must be a fraction "
+                                                                                             "from 0 to 1")
+    allow_no_triplets: bool = option(False, "Succeed even when no triplet is formed (a frames-only store, e.g. for "
+                                            "depth evaluation).")
+    overwrite: bool = option(False, "Replace a complete store at the target.")
+    workers: int = option(2, "Parallel workers (threads, or Dask workers).", check=at_least(1))
+    scheduler: str | None = option(None, "threads | processes (local Dask cluster) | a Dask scheduler address "
+                                         "(default: a local cluster of --workers processes when there are several "
+                                         "sequences and --workers is above 1, else threads in this process).")
+    sequences: list[str] | None = option(None, "Comma-separated sequence names to ingest (default: all).",
+                                         parse=lambda text: [name for name in text.split(",") if name])
+    extra: dict = field(default_factory=dict)  # the adapter's own options by name (its OPTIONS), not declared here
 
 
 def check_adapter_options(adapter, extra: dict) -> None:
@@ -40,20 +84,12 @@ def check_adapter_options(adapter, extra: dict) -> None:
 
 
 def check_ingest_options(adapter, options: IngestOptions) -> None:
-    """The common options and the adapter's own, checked before any file is read."""
+    """The common options (their declared checks, named by flag) and the adapter's own, before any file is read."""
     check_adapter_options(adapter, options.extra)
-    if options.split not in FRAME_SPLITS:
-        raise UsageError(f"--split must be one of {', '.join(FRAME_SPLITS)}")
-    if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:
-        raise UsageError(f"--workers must be at least 1, got {options.workers!r}")
-    if options.on_error not in ("fail", "skip"):
-        raise UsageError("--on-error must be 'fail' or 'skip'")
-    if options.triplet_dt is not None:
-        check_dt(options.triplet_dt)
-    if not (isinstance(options.max_skipped, (int, float)) and 0 <= options.max_skipped <= 1):
-        raise UsageError(f"--max-skipped must be a fraction from 0 to 1, got {options.max_skipped}")
+    for problem in problems(options, flag_of):
+        raise UsageError(problem)
 
 
 def check_dt(dt: float) -> None:
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and seconds(dt) is None):
         raise UsageError(f"--triplet-dt must be a positive number of seconds, got {dt}")
