@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 
 import pytest
@@ -34,8 +35,9 @@ def _other(cls: type, f: dataclasses.Field):
     if getattr(spec.check, "choices", None):
         return next(c for c in spec.check.choices if c != default)
     hint = hints(cls)[f.name]
-    kind = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
-    kind = typing.get_origin(kind) or kind
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):  # the option's kind, not None
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    kind = typing.get_origin(hint) or hint
     if kind is int:
         candidates = [3] if default is None else [default * 2 + 1, default + 1]
     elif kind is float:
@@ -93,7 +95,7 @@ def test_every_ingest_and_infer_option_is_a_flag_of_its_command(tmp_path):
     assert {f.name: getattr(options, f.name) for f, _ in declared(IngestOptions)} == wanted
     check_ingest_options(adapters.get("tum"), options)
     args, wanted = _flags_for(InferOptions)
-    camera = {o.name: o.kind(3) for o in camera_options()}  # the video and folder adapters' own
+    camera = {o.name: o.kind("3") for o in camera_options()}  # the video and folder adapters' own
     params = _params(["infer"], [tmp_path, "--out", tmp_path / "out", *args,
                                  *[a for name, value in camera.items() for a in (f"--{name}", value)]])
     assert {name: params.pop(name) for name in camera} == camera
