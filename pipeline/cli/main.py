@@ -78,6 +78,7 @@ def run_ingest(dataset: str, paths: List[Path], *, out: str, storage_options: Op
 
     try:
         options = IngestOptions(**given(IngestOptions, values), extra={k: v for k, v in extra.items() if v is not None})
+        check(options)  # as each option is read: before the ingest takes its lock under --out
         summary = ingest(dataset, paths, out, options, progress=not quiet,
                          storage_options=_storage_options(storage_options))
     except USER_ERRORS as exc:
