@@ -101,7 +101,7 @@ def conform(value: Any, hint: Any) -> tuple[bool, Any]:
     if hint is int:
         return type(value) is int, value
     if hint is float:
-        fits = type(value) in (int, float) and math.isfinite(value)
+        fits = type(value) in (int, float)  # nan and inf fit: the checks refuse them, naming the option
         return fits, float(value) if fits else value
     if hint is str:
         return isinstance(value, str), value
@@ -175,15 +175,15 @@ def describe(hint: Any) -> str:
 
 # Checks: each returns the problem, or None.
 def at_least(least: float) -> Check:
-    return lambda value: None if value >= least else f"must be at least {least:g}"
+    return lambda value: None if math.isfinite(value) and value >= least else f"must be at least {least:g}"
 
 
 def between(low: float, high: float) -> Check:
-    return lambda value: None if low <= value <= high else f"must be from {low:g} to {high:g}"
+    return lambda value: None if math.isfinite(value) and low <= value <= high else f"must be from {low:g} to {high:g}"
 
 
 def positive(value: float) -> str | None:
-    return None if value > 0 else "must be above 0"
+    return None if math.isfinite(value) and value > 0 else "must be above 0"
 
 
 class one_of:
