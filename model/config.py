@@ -116,7 +116,7 @@ class TrainConfig(ModelConfig, LossConfig):
     # each checkpoint and validation they are recomputed over norm_batches training batches at the current weights;
     # between, they follow the weights with bn_momentum. The official decoder's 0.01 alone left a short run
     # evaluating on statistics ~100 steps older than its weights (benchmarks/RESULTS.md, Learning, round 4).
-    norm_batches: int = option(8, "Training batches over which the trainable BatchNorms' running statistics are "
+    norm_batches: int = option(4, "Training batches over which the trainable BatchNorms' running statistics are "
                                   "recomputed at the current weights before each checkpoint and validation (0: "
                                   "not).", role=TRAINING, check=at_least(0))
     bn_momentum: float = option(0.1, "Momentum of the trainable BatchNorms' running statistics between those "

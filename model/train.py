@@ -154,6 +154,7 @@ class _Run:
         self.cfg = cfg
         self.stream_state = stream_state
         self.norm_factory = norm_factory
+        self.norms_at: Optional[int] = None  # the step whose weights the statistics were recomputed for
         self.distributed = dist.is_available() and dist.is_initialized()
         self.rank = dist.get_rank() if self.distributed else 0
         self.world = dist.get_world_size() if self.distributed else 1
@@ -227,8 +228,9 @@ class _Run:
         """Recompute the trainable BatchNorms' running statistics at the current weights, a plain average over
         the norm factory's batches (train mode for the forward passes, no gradient); nothing without a factory."""
         norms = [m for m in self.core.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        if self.norm_factory is None or not self.cfg.norm_batches or not norms:
-            return
+        if self.norm_factory is None or not self.cfg.norm_batches or not norms or self.norms_at == self.step:
+            return  # (the weights of this step have their statistics already: validation, then the checkpoint)
+        self.norms_at = self.step
         for m in norms:
             m.reset_running_stats()
             m.momentum = None  # a cumulative average: every batch weighs the same
