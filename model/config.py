@@ -87,7 +87,8 @@ class LossConfig(DepthOutputs):
 @dataclass
 class TrainConfig(ModelConfig, LossConfig):
     run_dir: str = option("", "Run folder: checkpoints, metrics.jsonl, epoch PNGs.", cli=False)  # --out, --resume
-    epochs: int = option(25, "Epochs (the paper's 25).", role=TRAINING, check=at_least(1))
+    epochs: int = option(25, "Epochs (the paper's 25; 0 saves the initialised network).", role=TRAINING,
+                        check=at_least(0))
     batch_size: int = option(4, "Triplets per step and process.", role=TRAINING, check=at_least(1))
     lr: float = option(2e-5, "Adam learning rate (StepLR: times --lr-gamma every --lr-step epochs).",
                        role=TRAINING, check=positive)

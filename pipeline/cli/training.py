@@ -19,7 +19,7 @@ import torch
 from ...core import durable
 from ...core.errors import InputError, UsageError
 from ...core.options import from_record
-from ...core.run_folder import run_file
+from ...core.run_folder import RUN_FILE, run_file
 from ..storage import location, lock
 from ..storage.location import Folder
 from ..stream.loader import ShardError, TripletStream
@@ -76,7 +76,8 @@ def check_run_folder(run_dir: str | Path, sums: dict) -> bool:
     run = Path(run_dir)
     if run.exists() and not run.is_dir():
         raise UsageError(f"--out {run}: exists and is not a folder; give a run folder")
-    if not run.is_dir() or not any(run.iterdir()):
+    # a run.json a killed start left half written (its temp name) is this project's: the same command starts again
+    if not run.is_dir() or all(durable.temp_of(p.name) == RUN_FILE for p in run.iterdir()):
         return False
     if not run_file(run).is_file():
         raise UsageError(f"--out {run}: holds files that are not a training run's (no {run_file(run).name}); give "
