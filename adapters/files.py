@@ -10,7 +10,7 @@ from typing import Callable, Iterable, Iterator
 
 from .. import manifests
 from ..core.errors import InputError
-from ..core.inputs import regular
+from ..core.inputs import read_whole
 from . import archives
 
 
@@ -133,22 +133,8 @@ def read_bytes(path: str, limit: int) -> bytes:
     if archives.split(path):
         confine(path)
         return archives.read(path, limit)
-    try:
-        confine(path)
-        regular(path)  # a device or FIFO would never end or never open
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size > limit:
-                raise InputError(path, f"{size} bytes is larger than any such file may be ({limit})")
-            return f.read(limit + 1)
-    except FileNotFoundError:
-        raise InputError(path, "file is missing") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a file") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
-    except ValueError:  # a NUL byte in the name
-        raise InputError(path, "not a usable file name") from None
+    confine(path)
+    return read_whole(path, limit)  # a regular file only: a device or FIFO would never end or never open
 
 
 def inside(folder: Path, name: str, listing: str | os.PathLike, line: int | None = None) -> str:
