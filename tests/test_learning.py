@@ -6,7 +6,7 @@ included) into the trainer (issue 33's resnet18 recipe, `RECIPE` steps); a third
 another seed, ingested with `--split test` and scored by `eval depth --split tum`, as is the best constant depth
 after median scaling (`eval depth --predictions` of ones). The check: the held-out abs_rel at most 0.6x the
 constant's, and the predicted translations of the held-out triplets pointing the way the camera went (mean cosine
-with the true ones at least 0.2). benchmarks/RESULTS.md, Learning, round 4, has the figures: 0.51x and 0.46 here;
+with the true ones at least 0.2). benchmarks/RESULTS.md, Learning, round 4, has the figures: 0.41x and 0.38 here (0.51x and 0.46 with one torch thread);
 0.90x and -0.86 with the pose's sign flipped (its depth fails, and its motion points backwards), 10.6x and -0.26 with
 the sources swapped: the parametrised test runs each mutation and requires the check to fail.
 """
