@@ -25,16 +25,10 @@ from simvodis_data.pipeline.cli.training import load_run
 from test_stream import random_mix
 from test_train import H, W, _batches, _config, _metrics, _trainable
 
-pytestmark = pytest.mark.slow  # trains and resumes runs (the two-minute tier is `-m "not slow"`)
+pytestmark = [pytest.mark.slow,  # trains and resumes runs (the two-minute tier is `-m "not slow"`)
+              pytest.mark.usefixtures("one_thread")]  # conftest: tiny tensors, one intra-op thread
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors: a second intra-op thread only adds contention on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _state_step(path):
