@@ -43,5 +43,5 @@ def read_whole(path: str | os.PathLike, limit: int, what: str = "file") -> bytes
         if not stat.S_ISREG(st.st_mode):
             raise InputError(path, f"is not a regular file (a device, FIFO or socket), not a {what}")
         if st.st_size > limit:
-            raise InputError(Path(path), f"{st.st_size} bytes: too large for a {what}")
+            raise InputError(Path(path), f"{st.st_size} bytes is larger than any such {what} may be ({limit} bytes)")
         return f.read(limit + 1)
