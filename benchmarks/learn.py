@@ -73,6 +73,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr-gamma", type=float, default=0.1, help="rate factor at each --lr-step")
     p.add_argument("--max-depth", type=float, default=10.0, help="the network's farthest depth, up to scale (100:1 over --min-depth 0.1, "
                                                                      "the rooms' 1-14 m fit it; 100 let far regions run away)")
+    p.add_argument("--encoder-norm", choices=("batch", "frozen"), default="batch",
+                   help="the random resnet18's normalisation: batch (trainable BatchNorm, the default) or frozen (the "
+                        "identity FrozenBatchNorm of random weights: issue 33's and tests/test_learning.py's recipe)")
     p.add_argument("--workers", type=int, default=1, help="DataLoader workers of the training")
     p.add_argument("--train-args", default="", help="extra `simvodis-data train` options, one string")
     p.add_argument("--data-from", type=Path, default=None,
@@ -91,7 +94,7 @@ def network_args(args: argparse.Namespace) -> list[str]:
         return ["--backbone", "resnet50", *weights, "--device", args.device]
     # resnet18 has no COCO weights: fine-tuning its random encoder is what learns (a frozen random one cannot)
     # trainable BatchNorm: without it the random encoder's pose stays near zero motion for hundreds of steps
-    return ["--backbone", "resnet18", "--no-pretrained", "--finetune-encoder", "--encoder-norm", "batch",
+    return ["--backbone", "resnet18", "--no-pretrained", "--finetune-encoder", "--encoder-norm", args.encoder_norm,
             "--pose-level", "p3", "--pose-kernels", "3,3,3,3", "--device", args.device]
 
 
@@ -345,6 +348,7 @@ def main(argv=None) -> int:
             "rooms": args.rooms, "streets": args.streets, "device": args.device,
             "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
             "lr_step": args.lr_step, "lr_gamma": args.lr_gamma, "max_depth": args.max_depth,
+            "encoder_norm": args.encoder_norm,
             "trained": trained, "baselines": {"untrained": untrained, **base}, "goals": g, "met": met(g),
             "curve": curve, "checkpoint": str(checkpoint), "commands": run.ran,
             "figures": {"learning_curve": str(out / "learning_curve.png"), "depth_panel": str(out / "depth_panel.png")},
