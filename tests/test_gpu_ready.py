@@ -20,7 +20,8 @@ from conftest import cli
 from simvodis_data.core.errors import InputError, UsageError
 from simvodis_data.model import device as devices
 from simvodis_data.model import train as trainer
-from simvodis_data.model.network import PoseBranch, SimVODIS, _disp_head, fold_frozen_norms
+from simvodis_data.model.branches import PoseBranch, _disp_head
+from simvodis_data.model.network import SimVODIS, fold_frozen_norms
 from simvodis_data.model.train import tie_break_seed, train
 from simvodis_data.pipeline.cli import training
 from simvodis_data.pipeline.stream import pool
