@@ -1,6 +1,6 @@
 """Dataset adapters, found by name: pipeline/ finds an adapter through `get` and `names`, and imports what the
 adapters share directly: base.py's interface (frame and sequence types), the readers (files.py, images.py,
-texts.py, cameras.py, depth.py) and recording.py's camera options.
+texts.py, cameras.py, depth.py, archives.py over archive_formats.py) and recording.py's camera options.
 
 Each adapter is one module in this folder exposing the names of `adapters.base.Adapter` (NAME among them);
 adapters never import each other. Adding one means writing its module: the registry finds every module here
@@ -15,7 +15,8 @@ from types import ModuleType
 
 from ..core.errors import UnknownName
 
-_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives"}  # what the adapters share, not adapters
+# what the adapters share, not adapters
+_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives", "archive_formats"}
 
 
 @functools.cache
