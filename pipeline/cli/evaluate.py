@@ -1,8 +1,9 @@
 """`simvodis-data eval depth | pose | trajectory | table`: thin wrappers over pipeline/evaluate (docs/EVAL.md)."""
 from __future__ import annotations
 
+from inspect import Parameter, Signature, signature
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import typer
 
@@ -14,8 +15,20 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 # Options that the commands share, worded once (typer reads a default's OptionInfo; nothing mutates it).
 DEVICE = typer.Option("auto", help="auto | cpu | cuda | cuda:N.")
 QUIET = typer.Option(False, "--quiet", help="No progress bar.")
-FRAMES_STEP = typer.Option(1, help="tum / 7scenes: every Nth frame.")
-FRAMES_PER_CALL = typer.Option(8, "--batch-size", help="Frames per network call.")
+
+# The options of the commands that run the network over stored frames one at a time (depth, table), added to each
+# one's own parameters, which take them as `**network`.
+OVER_FRAMES = [Parameter(name, Parameter.KEYWORD_ONLY, annotation=kind, default=default) for name, kind, default in (
+    ("frames_step", int, typer.Option(1, help="tum / 7scenes: every Nth frame.")),
+    ("batch_size", int, typer.Option(8, "--batch-size", help="Frames per network call.")),
+    ("device", str, DEVICE), ("quiet", bool, QUIET))]
+
+
+def _over_frames(command: Callable) -> Callable:
+    """`command` registered with OVER_FRAMES after its own parameters."""
+    own = [p for p in signature(command).parameters.values() if p.kind != p.VAR_KEYWORD]
+    command.__signature__ = Signature(own + OVER_FRAMES)  # type: ignore[attr-defined]
+    return app.command(context_settings=HELP)(command)
 
 
 def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, device: str, batch_size: int):
@@ -27,7 +40,7 @@ def _predictor(run: Optional[Path], checkpoint: Optional[Path], predictions, dev
     return Predictor.load(run, checkpoint, device, batch_size) if predictions in (None, []) else None
 
 
-@app.command(context_settings=HELP)
+@_over_frames
 def depth(
     split: str = typer.Option(..., "--split", help="eigen (697 KITTI frames), eigen_benchmark (652), make3d (134), "
                                                    "nyu (654), tum, 7scenes (every frame of the test-split sequences)."),
@@ -48,20 +61,17 @@ def depth(
     partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found when some of the split's are not in DATA."),
     sequences: Optional[List[str]] = typer.Option(None, "--sequences", help="tum / 7scenes: test sequences to evaluate "
                                                                         "(comma-separated or repeated)."),
-    frames_step: int = FRAMES_STEP,
-    batch_size: int = FRAMES_PER_CALL,
-    device: str = DEVICE,
-    quiet: bool = QUIET,
+    **network,
 ) -> None:
     """Depth metrics of one split (abs_rel sq_rel rmse rmse_log a1 a2 a3, per image then averaged)."""
     from ..evaluate.depth import DepthOptions, evaluate_depth, format_result
 
     try:
-        predictor = _predictor(run, checkpoint, predictions, device, batch_size)
+        predictor = _predictor(run, checkpoint, predictions, network["device"], network["batch_size"])
         options = DepthOptions(split=split, data=data, out=out, cap=cap, protocol=protocol,
                                median_scaling=not no_median_scaling, scale_factor=scale_factor, partial=partial,
                                sequences=[n for s in sequences or [] for n in s.split(",") if n] or None,
-                               frames_step=frames_step, progress=not quiet)
+                               frames_step=network["frames_step"], progress=not network["quiet"])
         body = evaluate_depth(options, predictor, predictions, predictions_are)
     except USER_ERRORS as exc:
         fail(exc)
@@ -172,17 +182,14 @@ def trajectory(
     typer.echo(format_trajectory(body))
 
 
-@app.command(context_settings=HELP)
+@_over_frames
 def table(
     run: List[str] = typer.Option(..., "--run", help="LABEL=RUN_FOLDER, repeated: k, o, r, i, a (any subset)."),
     data: Path = typer.Option(..., "--data", help="DATA folder with kitti, make3d, tum and 7scenes stores."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for table.md, table.csv, table.json and each run's metrics."),
     cap: Optional[float] = typer.Option(None, help="Depth cap of the tum and 7scenes columns (default 80)."),
     partial: bool = typer.Option(False, "--partial", help="Evaluate the frames found where DATA lacks some."),
-    frames_step: int = FRAMES_STEP,
-    batch_size: int = FRAMES_PER_CALL,
-    device: str = DEVICE,
-    quiet: bool = QUIET,
+    **network,
 ) -> None:
     """The heterogeneity table: ARD, SRD and RMSE on KITTI, Make3D, RGB-D (TUM) and 7-Scenes per variant."""
     from ..evaluate.depth import DepthOptions
@@ -190,9 +197,9 @@ def table(
 
     try:
         runs = parse_runs(run)
-        options = DepthOptions(split="eigen", data=data, out=out, cap=cap, partial=partial, frames_step=frames_step,
-                               progress=not quiet)
-        result = heterogeneity_table(runs, options, device, batch_size)
+        options = DepthOptions(split="eigen", data=data, out=out, cap=cap, partial=partial,
+                               frames_step=network["frames_step"], progress=not network["quiet"])
+        result = heterogeneity_table(runs, options, network["device"], network["batch_size"])
     except USER_ERRORS as exc:
         fail(exc)
     typer.echo(markdown(result))
