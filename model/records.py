@@ -1,5 +1,5 @@
-"""What a training run leaves for people to read: metrics.jsonl and val.jsonl, TensorBoard events, and
-epoch_XXX.png (the loss curves above validation depth maps)."""
+"""What a training run leaves for people to read: metrics.jsonl (with the throughput of the steps logged
+together) and val.jsonl, TensorBoard events, and epoch_XXX.png (the loss curves above validation depth maps)."""
 from __future__ import annotations
 
 import json
@@ -12,6 +12,18 @@ import torch
 from ..core import pictures
 
 PANELS_PER_ROW = 2
+
+
+class Window:
+    """The steps logged together: their time, the part of it spent waiting for data, the examples they took."""
+
+    def __init__(self) -> None:
+        self.wait, self.time, self.examples = 0.0, 0.0, 0
+
+    def rates(self) -> dict[str, float]:
+        """metrics.jsonl's examples_per_s and data_wait_frac."""
+        return {"examples_per_s": self.examples / max(self.time, 1e-9),
+                "data_wait_frac": self.wait / max(self.time, 1e-9)}
 
 
 def append_jsonl(path: str, record: dict) -> None:

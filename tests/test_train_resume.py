@@ -19,7 +19,9 @@ import torch
 from conftest import cli
 from simvodis_data.model.checkpoint import find_checkpoint
 from simvodis_data.model.network import SimVODIS
-from simvodis_data.model.train import Stopped, drop_padding, loss_for_batch, train
+from simvodis_data.model.batches import drop_padding
+from simvodis_data.model.stopping import Stopped
+from simvodis_data.model.train import loss_for_batch, train
 from simvodis_data.core.errors import InputError
 from simvodis_data.pipeline.cli.training import load_run
 from test_stream import random_mix

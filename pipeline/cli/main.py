@@ -191,7 +191,7 @@ def train(
 
         # the workers' server, forked before this process opens a store or runs cv2: it shares torch's memory
         stream_workers.worker_context(fork_here=True)
-    from ...model.train import Stopped
+    from ...model.stopping import Stopped
     from .training import load_run, train_from_mix
 
     try:
