@@ -15,7 +15,8 @@ from types import ModuleType
 
 from ..core.errors import UnknownName
 
-_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives"}  # what the adapters share, not adapters
+# what the adapters share, not adapters
+_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives", "overlay"}
 
 
 @functools.cache

@@ -1,4 +1,6 @@
-"""KITTI odometry: the `dataset/` folder as unpacked from the odometry zips (colour, calibration, poses).
+"""KITTI odometry: the `dataset/` folder as unpacked from the odometry zips (colour, calibration, poses), or the
+zips themselves, given together: each holds its part of dataset/ and they are read as the one tree they unpack
+into (adapters/overlay.py).
 
 `sequences/XX/image_2/%06d.png` (and image_3), `sequences/XX/calib.txt` (`P0:` ... `P3:`, `Tr:`: 12 numbers
 each, rectified projections of the four cameras in camera 0's frame), `sequences/XX/times.txt` (seconds, one
@@ -20,8 +22,9 @@ import numpy as np
 from .. import manifests
 from .base import Camera, FrameData, FrameRef, InputError, Option, SequenceSource, fixed_triplet_dt
 from .cameras import parse_cameras
-from .files import check_frame_count, input_folders, is_dir, is_file, listdir
+from .files import check_frame_count, input_folders, is_dir, listdir
 from .images import read_rgb
+from .overlay import Overlay
 from ..core.trajectory import check_rotations
 from .texts import check_increasing, number_rows, parse_float, read_split_list, read_table
 
@@ -119,22 +122,24 @@ def held_out(seq: str) -> str | None:
     return None
 
 
-def load_sequence(folder: Path, cam: int) -> SequenceSource:
-    seq = folder.name
-    P = projection(folder / "calib.txt", cam)
+def load_sequence(seqs: Overlay, poses_dir: Overlay, seq: str, cam: int) -> SequenceSource:
+    """Sequence `seq` of the sequences/ folders `seqs` (one, or the zips' parts of it) with its poses from the
+    poses/ folders `poses_dir` (none for 11-21)."""
+    calib, times = seqs.file(f"{seq}/calib.txt"), seqs.file(f"{seq}/times.txt")
+    P = projection(calib, cam)
     offset = camera_offset(P)
-    stamps = read_times(folder / "times.txt")
-    image_dir = folder / f"image_{cam}"
-    check_frame_count(folder / "times.txt", len(stamps), image_dir, ".png")
+    stamps = read_times(times)
+    image_dir = seqs.only_folder(f"{seq}/image_{cam}")
+    check_frame_count(times, len(stamps), image_dir, ".png")
     files = [str(image_dir / f"{i:06d}.png") for i in range(len(stamps))]
     first = read_rgb(files[0])  # the calibration gives no image size; the first frame does
     size = (first.shape[1], first.shape[0])
-    pose_path = folder.parent.parent / "poses" / f"{seq}.txt"
     poses = None
-    if is_file(pose_path):
+    if poses_dir.is_file(f"{seq}.txt"):
+        pose_path = poses_dir.file(f"{seq}.txt")
         poses = read_poses(pose_path)
         if len(poses) != len(stamps):
-            raise InputError(pose_path, f"{len(poses)} poses for the {len(stamps)} frames of {folder / 'times.txt'}")
+            raise InputError(pose_path, f"{len(poses)} poses for the {len(stamps)} frames of {times}")
         poses = poses @ offset
     frames = [FrameRef(float(t), f, None if poses is None else poses[i]) for i, (t, f) in enumerate(zip(stamps, files))]
 
@@ -156,23 +161,43 @@ def load_sequence(folder: Path, cam: int) -> SequenceSource:
         test_scene=held_out(seq), derived_from=(f"kitti/{raw[0]}",) if raw else ())
 
 
-def find_sequences(paths: list[Path]) -> list[Path]:
-    """Each path is the dataset folder (holding sequences/), its sequences/ folder, or one sequence folder."""
-    found = []
-    for path in input_folders(paths):
-        if SEQUENCE.match(path.name) and path.parent.name == "sequences":
-            found.append(path)
-            continue
-        if not is_dir(path / "sequences") and is_dir(path / "dataset" / "sequences"):  # the zips hold dataset/
-            path = path / "dataset"
-        base = path / "sequences" if is_dir(path / "sequences") else path
-        seqs = sorted(p for p in listdir(base) if SEQUENCE.match(p.name) and is_dir(p))
-        if not seqs:
-            raise InputError(path, "no KITTI odometry sequence here (no sequences/XX folders)")
-        found.extend(seqs)
-    return sorted(set(found))
+def _parts(path: Path) -> tuple[list[Path], list[Path], set[str] | None]:
+    """(sequences/ folders, poses/ folders, the sequences it names or None for all) of one input: the dataset
+    folder, a folder holding dataset/ (a published zip's top), its sequences/ folder, or one sequence folder."""
+    if SEQUENCE.match(path.name) and path.parent.name == "sequences":
+        return [path.parent], [path.parent.parent / "poses"], {path.name}
+    if not is_dir(path / "sequences") and not is_dir(path / "poses") and is_dir(path / "dataset"):
+        path = path / "dataset"  # the zips hold dataset/
+    if is_dir(path / "sequences") or is_dir(path / "poses"):
+        return [p for p in (path / "sequences",) if is_dir(p)], [p for p in (path / "poses",) if is_dir(p)], None
+    if any(SEQUENCE.match(p.name) and is_dir(p) for p in listdir(path)):  # the sequences/ folder itself
+        return [path], [path.parent / "poses"], None
+    raise InputError(path, "no KITTI odometry sequence here (no sequences/XX folders)")
+
+
+def find_sequences(paths: list[Path]) -> tuple[Overlay, Overlay, list[str]]:
+    """The sequences/ and poses/ folders of the inputs, each read as one tree (KITTI publishes dataset/ as
+    several zips that unpack over one another: colour, grey, calibration, poses), and the sequences to read:
+    those named, and those whose images (an image_X folder) an input holds; the calibration zip's folders of
+    all 22 add what they hold to those, never a sequence of their own."""
+    seq_dirs, pose_dirs, names, bare = [], [], set(), False
+    inputs = list(input_folders(paths))
+    for path in inputs:
+        seqs, poses, only = _parts(path)
+        seq_dirs += seqs
+        pose_dirs += poses
+        for folder in (p for s in seqs for p in listdir(s) if SEQUENCE.match(p.name) and is_dir(p)):
+            if only is None or folder.name in only:
+                imaged = any(p.name.startswith("image_") and is_dir(p) for p in listdir(folder))
+                names |= {folder.name} if imaged or only is not None else set()
+                bare |= not imaged
+    if not names:
+        raise InputError(inputs[0], "no KITTI odometry sequence here (no sequences/XX folders" +
+                         (" with images: give the colour or grey zip too)" if bare else ")"))
+    return Overlay(seq_dirs), Overlay(pose_dirs), sorted(names)
 
 
 def discover(paths: list[Path], options: dict) -> list[SequenceSource]:
     cams = parse_cameras(options.get("cameras"))
-    return [load_sequence(folder, cam) for folder in find_sequences(paths) for cam in cams]
+    seqs, poses, names = find_sequences(paths)
+    return [load_sequence(seqs, poses, name, cam) for name in names for cam in cams]

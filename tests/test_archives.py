@@ -273,3 +273,63 @@ def test_other_adapters_read_their_archives(adapter, make, tmp_path):
     summary = ingest(adapter, packed, tmp_path / "packed", opts, progress=False)
     same_arrays(arrays(tmp_path / "packed", adapter), arrays(tmp_path / "folder", adapter))
     assert set(summary["archives"]) == {str(p) for p in packed}
+
+
+@pytest.fixture(scope="module")
+def odometry(tmp_path_factory):
+    """Two KITTI odometry sequences, their store from the unpacked dataset/, and the zips as KITTI publishes
+    them (colour, calibration, poses: each a part of dataset/)."""
+    from simvodis_data.pipeline.fixtures.kitti import write_kitti_odometry
+
+    root = tmp_path_factory.mktemp("odometry")
+    dataset = write_kitti_odometry(root / "raw", sequences=("00", "11"), frames=5, size=(248, 75), poses=False)
+    write_kitti_odometry(root / "raw", sequences=("00",), frames=5, size=(248, 75))  # poses for 00 only
+    opts = IngestOptions(size=(160, 48), triplet_dt=0.1, scheduler="threads")
+    ingest("kitti-odometry", [dataset], root / "folder", opts, progress=False)
+    (root / "dl").mkdir()
+    return {"dataset": dataset, "root": root, "folder": arrays(root / "folder", "kitti-odometry"),
+            "zips": packs.pack_kitti_odometry(root / "dl", dataset)}
+
+
+@pytest.mark.slow
+def test_kitti_odometry_zips_overlay_one_tree(odometry, tmp_path):
+    """`ingest kitti-odometry data_odometry_color.zip data_odometry_poses.zip data_odometry_calib.zip`: the
+    unpacked tree's arrays (poses from their own zip, calibration from its own, times.txt in two of them)."""
+    color, calib, poses = odometry["zips"]
+    res = invoke("ingest", "kitti-odometry", color, poses, calib, "--out", tmp_path, "--size", "160x48",
+                 "--triplet-dt", "0.1", "--scheduler", "threads", "--quiet")
+    assert res.exit_code == 0, res.output
+    same_arrays(arrays(tmp_path, "kitti-odometry"), odometry["folder"])
+    root = zarr.open_group(str(tmp_path / "kitti-odometry" / "store.zarr"), mode="r")
+    assert "pose" in root["00_image_2"] and "pose" not in root["11_image_2"]
+    assert set(json.loads((tmp_path / "kitti-odometry" / "ingest.json").read_text())["archives"]) == \
+        {str(z) for z in odometry["zips"]}
+
+
+def test_kitti_odometry_zips_that_disagree(odometry, tmp_path):
+    """A member two of the zips hold with different content: one line naming both archives, exit 2."""
+    color, calib, poses = odometry["zips"]
+    changed = tmp_path / calib.name
+    with zipfile.ZipFile(calib) as src, zipfile.ZipFile(changed, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            dst.writestr(info, data + b"1.0e+00\n" if info.filename == "dataset/sequences/00/times.txt" else data)
+    res = invoke("ingest", "kitti-odometry", color, poses, changed, "--out", tmp_path / "out", "--quiet",
+                 "--scheduler", "threads")
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and "sequences/00/times.txt" in err[0] and "differs from" in err[0], res.stderr
+    assert f"{color}:/" in err[0] and f"{changed}:/" in err[0]
+    assert not (tmp_path / "out" / "kitti-odometry" / "ingest.json").exists()
+
+
+def test_kitti_odometry_calibration_zip_alone(odometry, tmp_path):
+    """The calibration and poses zips alone hold no images: said so, not ingested as sequences without frames."""
+    _, calib, poses = odometry["zips"]
+    res = invoke("ingest", "kitti-odometry", calib, poses, "--out", tmp_path / "out", "--quiet")
+    assert res.exit_code == 2 and "give the colour or grey zip too" in res.stderr, res.output
+    color = odometry["zips"][0]
+    res = invoke("ingest", "kitti-odometry", color, poses, "--out", tmp_path / "out", "--quiet",
+                 "--scheduler", "threads")
+    assert res.exit_code == 2
+    assert f"{color}:/dataset/sequences/00/calib.txt: file is missing" in res.stderr, res.stderr

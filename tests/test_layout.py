@@ -24,7 +24,7 @@ PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fixtures": (("pipeline/fixtures/",), ()),
     # what the adapters share (the interface, the readers, recording's camera options) and the registry
     "adapter kit": (tuple(f"adapters/{name}.py" for name in ("__init__", "base", "files", "images", "texts", "cameras",
-                                                             "depth", "recording", "archives")), ("core", "manifests")),
+                                                             "depth", "recording", "archives", "overlay")), ("core", "manifests")),
     "adapters": (("adapters/",), ("core", "manifests", "adapter kit")),
     "model": (("model/",), ("core",)),
     # pipeline's own ground: where work runs, the one forkserver, the lazy __init__ names
