@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 from .. import manifests
-from ..core.errors import InputError
+from ..core.errors import InputError, MissingInput
 from ..core.inputs import read_whole
 from . import archives
 
@@ -53,6 +53,38 @@ def file_size(path: str | os.PathLike) -> int:
     except FileNotFoundError:
         raise InputError(path, "file is missing") from None
 
+
+
+def check_inputs(paths: list[Path]) -> None:
+    """Every input (mounted: an archive as `x.zip:`) is there, before any work starts: a mistyped path or URL,
+    an HTTP 404, an archive not downloaded yet or not readable as one stops the run in one line, with
+    nothing written. An archive is opened here (its member index, once per process: discovery does not pay
+    it again)."""
+    for path in paths:
+        parts = archives.split(path)
+        if parts is not None:
+            if parts[0].startswith(("http://", "https://")):
+                _http_status(parts[0])
+            archives.archive(parts[0])
+        elif not os.path.lexists(path):
+            what = "archive" if archives.is_archive_name(str(path)) else "file or folder"
+            raise MissingInput(path, f"no such {what}")
+
+
+def _http_status(url: str) -> None:
+    """A URL's answer to HEAD, as one line where it is an error (fsspec says "not found" for any failure);
+    a host that does not answer HEAD is left to the archive's own range requests."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(urllib.request.Request(url, method="HEAD"), timeout=60).close()
+    except urllib.error.HTTPError as exc:
+        if exc.code not in (405, 501):  # HEAD not allowed / not implemented
+            kind = MissingInput if exc.code in (404, 410) else InputError
+            raise kind(url, f"HTTP {exc.code} {exc.reason}") from None
+    except (urllib.error.URLError, OSError) as exc:
+        raise InputError(url, f"cannot connect: {getattr(exc, 'reason', exc)}") from None
 
 
 def input_folders(paths: list[Path]) -> Iterator[Path]:

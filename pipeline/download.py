@@ -2,10 +2,11 @@
 shipped in manifests/downloads/ (each names its source), fetched as they are published (ingest reads them
 in place, adapters/archives.py).
 
-Every archive is asked for (HEAD) before any is fetched, so a mistyped item or a missing archive stops the run
-before a byte lands. Each is written to `NAME.part` and renamed only once its length (and the checksum, where
-the list gives one) is right: a partial file is never taken for a complete one. An interrupted transfer resumes
-with an HTTP Range request, in this run (a dropped connection is retried) or the next.
+Every archive is asked for (HEAD, or one byte where a host refuses HEAD) before any is fetched, so a mistyped
+item, URL or mirror, or a missing archive, stops the run before a byte lands. Each is written to `NAME.part`
+and renamed only once its length (and the checksum, where the list gives one) is right: a partial file is
+never taken for a complete one. An interrupted transfer resumes with an HTTP Range request, in this run (a
+dropped connection is retried) or the next.
 """
 from __future__ import annotations
 
@@ -107,15 +108,18 @@ def _split_items(spec: dict, split: str) -> list[str]:
 # --- HTTP ------------------------------------------------------------------------------------------------
 
 
-def _request(url: str, method: str = "GET", start: int = 0):
+def _request(url: str, method: str = "GET", start: int = 0, end: int | None = None):
+    """The response (None where a host refuses HEAD); an HTTP error or no connection is an InputError."""
     req = urllib.request.Request(url, method=method, headers={"User-Agent": "simvodis-data"})
-    if start:
-        req.add_header("Range", f"bytes={start}-")
+    if start or end is not None:
+        req.add_header("Range", f"bytes={start}-{'' if end is None else end}")
     try:
         return urllib.request.urlopen(req, timeout=TIMEOUT)
     except urllib.error.HTTPError as exc:
         if exc.code == 416 and start:
             return exc  # the part already holds everything: the caller checks
+        if exc.code in (405, 501) and method == "HEAD":
+            return None  # HEAD not allowed (some hosts, signed URLs): the caller asks for one byte instead
         raise InputError(url, f"HTTP {exc.code} {exc.reason}") from None
     except (urllib.error.URLError, OSError, http.client.HTTPException) as exc:
         reason = getattr(exc, "reason", exc)
@@ -123,13 +127,24 @@ def _request(url: str, method: str = "GET", start: int = 0):
 
 
 def remote_size(archive: Archive) -> int | None:
-    """The archive's length as its host says (HEAD), checked against the list's."""
-    with _request(archive.url, "HEAD") as resp:
-        length = resp.headers.get("Content-Length")
-    size = int(length) if length and length.isdigit() else None
+    """The archive's length as its host says (HEAD, or a one-byte range request where HEAD is refused or
+    gives no length), checked against the list's."""
+    head = _request(archive.url, "HEAD")
+    size = None
+    if head is not None:
+        with head:
+            size = _digits(head.headers.get("Content-Length"))
+    if size is None:
+        with _request(archive.url, end=0) as resp:  # 206 "bytes 0-0/SIZE"; a host ignoring ranges says 200
+            whole = resp.headers.get("Content-Range", "").rpartition("/")[2]
+            size = _digits(whole) if resp.status == 206 else _digits(resp.headers.get("Content-Length"))
     if size is not None and archive.size is not None and size != archive.size:
         raise InputError(archive.url, f"is {size} bytes, the download list says {archive.size}")
     return size if size is not None else archive.size
+
+
+def _digits(text: str | None) -> int | None:
+    return int(text) if text and text.isdigit() else None
 
 
 def fetch(archive: Archive, folder: Path, size: int | None, progress: Callable[[int], None] = lambda n: None) -> Path:

@@ -106,6 +106,48 @@ def test_http_errors_one_line_before_any_fetch(host, tmp_path, fault, code):
     assert not [p for p, _ in faults.requests if p.endswith("b.tgz")]  # nothing fetched: a HEAD pass first
 
 
+def test_host_that_refuses_head(host, tmp_path):
+    """A host answering HEAD with 405 is asked for one byte instead; every archive is asked for before the first
+    is fetched, and a missing one stops the run before any."""
+    root, listing, want = host
+    faults = Faults(no_head={"a.tgz", "b.tgz"})
+    with serve(root, faults) as base:
+        res = run(base, listing, tmp_path / "dl")
+    assert res.exit_code == 0, res.output
+    assert [(tmp_path / "dl" / n).read_bytes() == d for n, d in want.items()] == [True, True]
+    probes = [i for i, (_, r) in enumerate(faults.requests) if r == "bytes=0-0"]
+    assert len(probes) == 2 and max(probes) < min(set(range(len(faults.requests))) - set(probes))
+    (root / "seq" / "b.tgz").unlink()
+    faults = Faults(no_head={"a.tgz", "b.tgz"})
+    with serve(root, faults) as base:
+        res = run(base, listing, tmp_path / "dl2")
+    assert res.exit_code == 2 and "HTTP 404" in res.stderr and "/seq/b.tgz" in res.stderr, res.output
+    assert all(r == "bytes=0-0" for _, r in faults.requests) and not (tmp_path / "dl2").exists()
+
+
+def test_ingest_of_a_missing_archive_starts_nothing(tmp_path):
+    """A mistyped URL (404), a failing host (500), no host, an archive not downloaded yet: one line, exit 2,
+    before the ingest takes --out (nothing is made there); then the same archive, once there, ingests."""
+    from simvodis_data.pipeline.fixtures.archives import pack
+    from simvodis_data.pipeline.fixtures.tum import write_tum
+
+    (tmp_path / "host").mkdir()
+    seq = write_tum(tmp_path / "raw", frames=6, freiburg=1, name="desk")
+    with serve(tmp_path / "host", Faults(error={"down.zip": 500})) as base:
+        for where, what in [(f"{base}/rgbd_dataset_freiburg1_dsk.zip", "HTTP 404"),
+                            (f"{base}/down.zip", "HTTP 500"), ("http://127.0.0.1:9/x.tgz", "cannot connect"),
+                            (tmp_path / "dl" / f"{seq.name}.tgz", "no such archive")]:
+            res = invoke("ingest", "tum", where, "--out", tmp_path / "out", "--quiet", "--scheduler", "threads")
+            err = res.stderr.strip().splitlines()
+            assert res.exit_code == 2 and len(err) == 1 and what in err[0] and str(where) in err[0], res.output
+            assert not (tmp_path / "out").exists()
+    (tmp_path / "dl").mkdir()
+    pack(tmp_path / "dl" / f"{seq.name}.tgz", seq.parent, [seq], "tgz")
+    res = invoke("ingest", "tum", tmp_path / "dl" / f"{seq.name}.tgz", "--out", tmp_path / "out", "--quiet",
+                 "--size", "160x48", "--triplet-dt", "0.1", "--scheduler", "threads")
+    assert res.exit_code == 0, res.output
+
+
 def test_dry_run_prints_urls_and_gb(host, tmp_path):
     root, listing, _ = host
     with serve(root) as base:

@@ -29,7 +29,7 @@ import zarr
 from ... import adapters
 from ...adapters import archives, base
 from ...adapters.base import InputError, SequenceSource
-from ...adapters.files import confined
+from ...adapters.files import check_inputs, confined
 from ...adapters.texts import recording_texts
 from ..storage import contents, location, lock, store, swap
 from . import motion
@@ -46,16 +46,23 @@ def dataset_dir(out: str | os.PathLike, dataset: str) -> str:
     return location.join(out if location.is_url(out) else os.path.expanduser(str(out)), dataset)
 
 
-@lock.exclusive("ingest", lambda a: Folder(dataset_dir(a["out"], a["dataset"]), a["storage_options"]))
 def ingest(dataset: str, paths: list[str | Path], out: str | os.PathLike, options: IngestOptions | None = None,
            progress: bool = True, storage_options: dict | None = None) -> dict:
     """Ingest `paths` with adapter `dataset` into out/<dataset>/ (a folder or an fsspec URL opened with
     `storage_options`); returns the ingest.json content."""
     options = options or IngestOptions()
-    adapter = adapters.get(dataset)
-    check_ingest_options(adapter, options)
+    check_ingest_options(adapters.get(dataset), options)
     if not is_name(dataset):
         raise UsageError(f"dataset name {dataset!r} is not a folder name ([A-Za-z0-9._-]+, not . or ..)")
+    # before the lock (which makes --out): a missing input or a mistyped URL leaves nothing under --out
+    check_inputs([archives.mount(Path(p).expanduser()) for p in paths])
+    return _ingest_locked(dataset, paths, out, options, progress, storage_options)
+
+
+@lock.exclusive("ingest", lambda a: Folder(dataset_dir(a["out"], a["dataset"]), a["storage_options"]))
+def _ingest_locked(dataset: str, paths: list[str | Path], out: str | os.PathLike, options: IngestOptions,
+                   progress: bool, storage_options: dict | None) -> dict:
+    adapter = adapters.get(dataset)
     target = Folder(dataset_dir(out, dataset), storage_options)
     inputs = [archives.mount(Path(p).expanduser()) for p in paths]  # an archive is read as the folder it holds
     if target.local:
