@@ -36,6 +36,7 @@ from ..core.errors import InputError
 
 SUFFIXES = (".zip", ".tgz", ".tar.gz", ".tar")
 MAX_MEMBERS = 5_000_000  # a KITTI drive holds ~10^4 files; refuses a central directory claiming absurd counts
+REMOTE_BLOCK, REMOTE_BLOCKS = 4 << 20, 16  # a remote archive's reads: 4 MiB ranges, at most 64 MiB kept
 MAX_NESTED_INFLATE = 1 << 30  # a compressed archive inside an archive is inflated into memory, at most this
 _MARK = re.compile(r"(?:\.zip|\.tgz|\.tar\.gz|\.tar):(?=/|$)", re.IGNORECASE)
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]+):/+")  # pathlib folds `s3://b` to `s3:/b`
@@ -202,6 +203,9 @@ class _Tar(Archive):
         raw = opener()
         compressed = not where.lower().endswith(".tar")
         self.stream: BinaryIO = _indexed_gzip(raw) if compressed else raw
+        # members are read from the unbuffered reader under the buffered one: after a seek the buffered one
+        # inflates its whole buffer (4 MiB) whatever the read's size, ~4x the bytes of a PNG member
+        self.reader: BinaryIO = getattr(self.stream, "raw", self.stream) if compressed else self.stream
         digest = hashlib.sha256(str(size).encode())
         try:
             with tarfile.open(fileobj=self.stream, mode="r:") as tar:
@@ -234,14 +238,26 @@ class _Tar(Archive):
         assert isinstance(info, tarfile.TarInfo)
         try:
             with self.lock:
-                self.stream.seek(info.offset_data)
-                return self.stream.read(min(info.size, limit + 1))
+                self.reader.seek(info.offset_data)
+                return _read_all(self.reader, min(info.size, limit + 1))
         except Exception as exc:
             raise InputError(f"{self.where}:{member.name}", f"cannot read the archive member ({exc})") from None
 
     def nested(self, name: str) -> Archive:
         data = self.read(name, MAX_NESTED_INFLATE)
         return _open_kind(f"{self.where}:{name}", lambda: io.BytesIO(data), len(data))
+
+
+def _read_all(f: BinaryIO, n: int) -> bytes:
+    """n bytes, or fewer at the end: an unbuffered reader may return less than asked."""
+    parts = []
+    while n > 0:
+        part = f.read(n)
+        if not part:
+            break
+        parts.append(part)
+        n -= len(part)
+    return b"".join(parts)
 
 
 def _indexed_gzip(raw: BinaryIO) -> BinaryIO:
@@ -333,7 +349,10 @@ def _outer(location: str) -> Archive:
             raise InputError(location, "no such archive") from None
         except OSError as exc:
             raise InputError(location, f"cannot read the archive: {exc}") from None
-        return _open_kind(location, lambda: fs.open(path, "rb"), size)
+        # fsspec's default cache keeps one range (s3fs: 50 MiB read ahead) and refetches on every backward seek,
+        # and ingest reads members in frame order, not the archive's: an LRU of blocks fetches each block once
+        return _open_kind(location, lambda: fs.open(path, "rb", block_size=REMOTE_BLOCK, cache_type="blockcache",
+                                                    cache_options={"maxblocks": REMOTE_BLOCKS}), size)
     if not os.path.isfile(location):
         raise InputError(location, "no such archive")
     return _open_kind(location, lambda: open(location, "rb"), os.path.getsize(location))

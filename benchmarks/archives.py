@@ -1,13 +1,19 @@
 """Ingest from archives against the same sequence unpacked, and the ways to read a .tgz's members.
 
-    python benchmarks/archives.py [--frames 120] [--repeat 2]
+    python benchmarks/archives.py [--frames 120] [--repeat 2] [--no-strategies]
 
 Each way runs in its own process (peak RSS is that process's) with TMPDIR pointing at an empty folder whose
 size is reported after the run (temporary disk). Ways: the unpacked folder; the .zip; the .tgz (indexed_gzip,
 what ingest uses); the .zip from a moto S3 server; the .zip over HTTP range requests on loopback. Then the
-three ways to read every frame of a .tgz in ingest's order (rgb i, depth i, rgb i+1, …): Python's tarfile
-over plain gzip (a backward seek inflates again from the start), tarfile over indexed_gzip, and one
-sequential pass over all members (tarfile's stream mode: the floor, but only in the archive's own order).
+ways to read every frame of a .tgz in ingest's order (rgb i, depth i, rgb i+1, …): Python's tarfile over
+plain gzip (a backward seek inflates again from the start), tarfile over indexed_gzip read through its
+buffered file (each read after a seek inflates the whole 4 MiB buffer) and through the unbuffered reader
+beneath it (what ingest does), and one sequential pass over all members (tarfile's stream mode: the floor,
+but only in the archive's own order). `--no-strategies` leaves those out (plain gzip is quadratic: minutes
+at 60 frames).
+
+CPU time is the child's own (the S3 and HTTP servers run in the parent): the figure to compare on a loaded
+machine, where wall-clock rates follow the load.
 """
 from __future__ import annotations
 
@@ -58,14 +64,15 @@ def _tgz_reads(way: str, path: str) -> dict:
         else:
             import indexed_gzip
             stream = indexed_gzip.IndexedGzipFile(fileobj=raw, spacing=1 << 20)
+        reader = stream.raw if way == "tar-indexed-gzip-raw" else stream
         with tarfile.open(fileobj=stream, mode="r:") as tar:
             members = {m.name: m for m in tar.getmembers() if m.isfile()}
             rgb = sorted(n for n in members if "/rgb/" in n)
             depth = sorted(n for n in members if "/depth/" in n)
             for a, b in zip(rgb, depth):
                 for name in (a, b):
-                    stream.seek(members[name].offset_data)
-                    total += len(stream.read(members[name].size))
+                    reader.seek(members[name].offset_data)
+                    total += len(reader.read(members[name].size))
     return {"way": way, "seconds": time.perf_counter() - t0, "cpu": time.process_time() - cpu0, "bytes": total,
             "rss_mb": _peak_rss_mb()}
 
@@ -83,6 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--no-strategies", action="store_true", help="leave out the .tgz read strategies")
     parser.add_argument("--child", nargs="*")
     args = parser.parse_args()
     if args.child:
@@ -94,6 +102,7 @@ def main() -> None:
     from simvodis_data.pipeline.fixtures.http import serve
     from simvodis_data.pipeline.fixtures.tum import write_tum
 
+    print(f"load average {os.getloadavg()[0]:.1f} at the start")
     work = Path(tempfile.mkdtemp(prefix="bench-archives-"))
     seq = write_tum(work / "raw", frames=args.frames, freiburg=1, name="bench")
     zpath = pack(work / f"{seq.name}.zip", seq.parent, [seq], "zip")
@@ -126,6 +135,7 @@ def main() -> None:
             for way, path, env in ways:
                 rows.setdefault(way, []).append(_child(["--child", "ingest", way, path, str(work / f"out{r}-{len(rows)}")], env))
     moto.stop()
+    print(f"load average {os.getloadavg()[0]:.1f} after the ingests")
     best = {way: min(runs, key=lambda x: x["seconds"]) for way, runs in rows.items()}
     floor = best["folder"]["frames"] / best["folder"]["seconds"]
     cpu_floor = best["folder"]["cpu"] / best["folder"]["frames"]
@@ -136,8 +146,10 @@ def main() -> None:
         print(f"{way:<20} {rate:8.1f}  {rate / floor:9.2f}  {cpu * 1e3:12.0f}  {cpu_floor / cpu:9.2f}  "
               f"{row['rss_mb']:11.0f}  {row['tmp_bytes']:11d}")
 
+    if args.no_strategies:
+        return
     print("\n.tgz member reads in ingest's order (rgb i, depth i, …)")
-    for way in ("tar-stream", "tar-gzip", "tar-indexed-gzip"):
+    for way in ("tar-stream", "tar-gzip", "tar-indexed-gzip", "tar-indexed-gzip-raw"):
         row = min((_child(["--child", "tgz", way, str(tpath)]) for _ in range(args.repeat)), key=lambda x: x["seconds"])
         print(f"{way:<20} {row['seconds']:7.2f} s  CPU {row['cpu']:6.2f} s  {row['bytes'] / row['cpu'] / 1e6:7.1f} MB per CPU s  "
               f"peak RSS {row['rss_mb']:.0f} MB  temp disk {row['tmp_bytes']} B")

@@ -222,6 +222,8 @@ def test_archives_over_http_ranges(tum, tmp_path):
     same_arrays(arrays(tmp_path / "tgz", "tum"), tum["folder"])
     zip_gets = [r for p, r in faults.requests if p.endswith(".zip")]
     assert zip_gets and all(r is not None for r in zip_gets)  # every request a range one
+    # in blocks kept in an LRU, each fetched once: not a request per member (ingest reads rgb i, depth i, …)
+    assert len(zip_gets) <= -(-tum["zip"].stat().st_size // archives.REMOTE_BLOCK) + 1, zip_gets
 
 
 def test_missing_remote_archive(tmp_path):
