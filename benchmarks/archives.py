@@ -28,13 +28,18 @@ from pathlib import Path
 
 
 def _ingest_once(way: str, path: str, out: str) -> dict:
+    from simvodis_data.adapters import archives
     from simvodis_data.pipeline.ingest.run import IngestOptions, ingest
 
     t0, cpu0 = time.perf_counter(), time.process_time()
+    parts = archives.split(archives.mount(path))
+    if parts:  # opened once per process: what ingest would pay on first use (the index, a remote client)
+        archives.archive(parts[0])
+    cpu_open = time.process_time() - cpu0
     summary = ingest("tum", [path], out, IngestOptions(scheduler="threads", workers=1), progress=False)
     seconds = time.perf_counter() - t0
     return {"way": way, "frames": summary["counts"]["frames"], "seconds": seconds,
-            "cpu": time.process_time() - cpu0, "rss_mb": _peak_rss_mb()}
+            "cpu": time.process_time() - cpu0, "cpu_open": cpu_open, "rss_mb": _peak_rss_mb()}
 
 
 def _peak_rss_mb() -> float:
@@ -140,11 +145,16 @@ def main() -> None:
     floor = best["folder"]["frames"] / best["folder"]["seconds"]
     cpu_floor = best["folder"]["cpu"] / best["folder"]["frames"]
     # CPU time per frame is the figure to compare on a loaded machine (wall-clock rates follow the load)
-    print("\nway                  frames/s  vs folder  CPU ms/frame  vs folder  peak RSS MB  temp disk B")
+    # opening an archive (its index; for S3 and HTTP the client's imports and set-up) is paid once per archive
+    # and process; the rest is what each frame costs
+    print("\nway                  frames/s  vs folder  CPU ms/frame  vs folder  open CPU s  after open ms/frame  "
+          "vs folder  peak RSS MB  temp disk B")
     for way, row in best.items():
         rate, cpu = row["frames"] / row["seconds"], row["cpu"] / row["frames"]
+        after = (row["cpu"] - row["cpu_open"]) / row["frames"]
         print(f"{way:<20} {rate:8.1f}  {rate / floor:9.2f}  {cpu * 1e3:12.0f}  {cpu_floor / cpu:9.2f}  "
-              f"{row['rss_mb']:11.0f}  {row['tmp_bytes']:11d}")
+              f"{row['cpu_open']:10.2f}  {after * 1e3:19.0f}  {cpu_floor / after:9.2f}  {row['rss_mb']:11.0f}  "
+              f"{row['tmp_bytes']:11d}")
 
     if args.no_strategies:
         return
