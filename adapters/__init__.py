@@ -16,7 +16,8 @@ from types import ModuleType
 from ..core.errors import UnknownName
 
 # what the adapters share, not adapters
-_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives", "archive_formats"}
+_SHARED = {"base", "files", "images", "texts", "cameras", "depth", "recording", "archives", "archive_formats",
+           "overlay"}
 
 
 @functools.cache

@@ -145,6 +145,9 @@ class _Tar(Archive):
         raw = opener()
         compressed = not where.lower().endswith(".tar")
         self.stream: BinaryIO = _indexed_gzip(raw) if compressed else raw
+        # members are read from the unbuffered reader under the buffered one: after a seek the buffered one
+        # inflates its whole buffer (4 MiB) whatever the read's size, ~4x the bytes of a PNG member
+        self.reader: BinaryIO = getattr(self.stream, "raw", self.stream) if compressed else self.stream
         digest = hashlib.sha256(str(size).encode())
         try:
             with tarfile.open(fileobj=self.stream, mode="r:") as tar:
@@ -177,14 +180,26 @@ class _Tar(Archive):
         assert isinstance(info, tarfile.TarInfo)
         try:
             with self.lock:
-                self.stream.seek(info.offset_data)
-                return self.stream.read(min(info.size, limit + 1))
+                self.reader.seek(info.offset_data)
+                return _read_all(self.reader, min(info.size, limit + 1))
         except Exception as exc:
             raise InputError(f"{self.where}:{member.name}", f"cannot read the archive member ({exc})") from None
 
     def nested(self, name: str) -> Archive:
         data = self.read(name, MAX_NESTED_INFLATE)
         return open_archive(f"{self.where}:{name}", lambda: io.BytesIO(data), len(data))
+
+
+def _read_all(f: BinaryIO, n: int) -> bytes:
+    """n bytes, or fewer at the end: an unbuffered reader may return less than asked."""
+    parts = []
+    while n > 0:
+        part = f.read(n)
+        if not part:
+            break
+        parts.append(part)
+        n -= len(part)
+    return b"".join(parts)
 
 
 def _indexed_gzip(raw: BinaryIO) -> BinaryIO:

@@ -24,6 +24,7 @@ from ..core.errors import InputError
 from .archive_formats import Archive, open_archive
 
 SUFFIXES = (".zip", ".tgz", ".tar.gz", ".tar")
+REMOTE_BLOCK, REMOTE_BLOCKS = 4 << 20, 16  # a remote archive's reads: 4 MiB ranges, at most 64 MiB kept
 _MARK = re.compile(r"(?:\.zip|\.tgz|\.tar\.gz|\.tar):(?=/|$)", re.IGNORECASE)
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]+):/+")  # pathlib folds `s3://b` to `s3:/b`
 
@@ -87,7 +88,10 @@ def _outer(location: str) -> Archive:
             raise InputError(location, "no such archive") from None
         except OSError as exc:
             raise InputError(location, f"cannot read the archive: {exc}") from None
-        return open_archive(location, lambda: fs.open(path, "rb"), size)
+        # fsspec's default cache keeps one range (s3fs: 50 MiB read ahead) and refetches on every backward seek,
+        # and ingest reads members in frame order, not the archive's: an LRU of blocks fetches each block once
+        return open_archive(location, lambda: fs.open(path, "rb", block_size=REMOTE_BLOCK, cache_type="blockcache",
+                                                      cache_options={"maxblocks": REMOTE_BLOCKS}), size)
     if not os.path.isfile(location):
         raise InputError(location, "no such archive")
     return open_archive(location, lambda: open(location, "rb"), os.path.getsize(location))
