@@ -11,7 +11,10 @@ folder and a full disk (small tmpfs mounts: root only, else that group is skippe
 SIGKILL at fixed times into an ingest and a mix, each followed by a rerun of the same command whose `files` record
 (size and sha256 of every file, pipeline/contents.py) must equal a clean run's.
 
-    python benchmarks/reliability.py [--workdir /tmp] [--faults]
+With --audit, the third outside audit's cases (issue 37) instead: benchmarks/reliability_audit.py, a table a group
+and a summary (cases tried, clean, not clean); --only TEXT runs the cases whose name holds TEXT.
+
+    python benchmarks/reliability.py [--workdir /tmp] [--faults | --audit [--only TEXT]]
 """
 from __future__ import annotations
 
@@ -35,7 +38,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()))
     ap.add_argument("--faults", action="store_true", help="faults of the machine instead of hostile files")
+    ap.add_argument("--audit", action="store_true", help="issue 37's audit cases instead of hostile files")
+    ap.add_argument("--only", help="with --audit: only the cases whose name holds this")
     args = ap.parse_args()
+    if args.audit:
+        from reliability_audit import run_audit  # beside this script
+
+        return run_audit(args.workdir, args.only)
     if args.faults:
         return fault_groups(args.workdir)
     work = Path(tempfile.mkdtemp(prefix="hostile_", dir=args.workdir))

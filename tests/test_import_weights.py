@@ -1,9 +1,10 @@
 """`import-weights`: the official SimVODIS release and maskrcnn-benchmark's COCO model, weight for weight.
 
-Fake releases hold random tensors in the official files' exact layout (tests/data/official/layouts.json, facts
-from the official code). What the imported network computes is checked against functional re-implementations of
-the official forward written here from the official definitions (maskrcnn-benchmark's Bottleneck and
-FrozenBatchNorm, SimVODIS's DepthDecoder and PoseDecoder, its input transform), not against our own modules.
+Fake releases (pipeline/fixtures/official.py) hold random tensors in the official files' exact layout
+(tests/data/official/layouts.json, facts from the official code). What the imported network computes is checked
+against functional re-implementations of the official forward written here from the official definitions
+(maskrcnn-benchmark's Bottleneck and FrozenBatchNorm, SimVODIS's DepthDecoder and PoseDecoder, its input
+transform), not against our own modules.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from PIL import Image
 from simvodis_data.model.checkpoint import find_checkpoint, load_trained
 from simvodis_data.model.network import ModelConfig, SimVODIS, build_maskrcnn, detectron_cell_anchors
 from simvodis_data.model.official import COCO_IDS, import_maskrcnn_benchmark, import_simvodis
+from simvodis_data.pipeline.fixtures import official
 
 from conftest import cli
 
@@ -28,50 +30,16 @@ LAYOUT = json.loads((Path(__file__).parent / "data" / "official" / "layouts.json
 WINNER = 12  # contiguous class row the e2e release makes win: COCO category 13 (stop sign)
 
 
-def _tensor(key: str, shape: list, gen: torch.Generator) -> torch.Tensor:
-    """Random but tame values (activations stay finite through 50 layers): BN near identity, convs ~ 1/sqrt(fan-in)."""
-    if key.endswith("num_batches_tracked"):
-        return torch.tensor(7)
-    if key in LAYOUT["maskrcnn_values"]:
-        return torch.tensor(LAYOUT["maskrcnn_values"][key])
-    if key.endswith("running_var"):
-        return torch.rand(shape, generator=gen) + 0.5
-    if key.endswith(("running_mean", "bias")):
-        return 0.1 * torch.randn(shape, generator=gen)
-    if len(shape) == 1:
-        return 1 + 0.1 * torch.randn(shape, generator=gen)
-    return torch.randn(shape, generator=gen) / math.sqrt(math.prod(shape[1:]))
-
-
 def fake_maskrcnn(seed: int = 0, winner: bool = False) -> dict:
-    gen = torch.Generator().manual_seed(seed)
-    tensors = {key: _tensor(key, shape, gen) for key, shape in LAYOUT["maskrcnn"]}
-    if winner:  # every box scores one class; boxes stay where the proposals are
-        tensors["roi_heads.box.predictor.cls_score.weight"].zero_()
-        tensors["roi_heads.box.predictor.cls_score.bias"].zero_()[WINNER] = 8.0
-        tensors["roi_heads.box.predictor.bbox_pred.weight"].zero_()
-    return tensors
+    return official.fake_maskrcnn(LAYOUT, seed, WINNER if winner else None)
 
 
 def fake_release(folder: Path, seed: int = 0, height: int = 192, width: int = 640, winner: bool = False) -> dict:
-    """encoder.pth, depth.pth, pose.pth as the official trainer's save_model writes them; returns their contents."""
-    gen = torch.Generator().manual_seed(seed + 1)
-    folder.mkdir(parents=True, exist_ok=True)
-    encoder = {"maskrcnn." + k: v for k, v in fake_maskrcnn(seed, winner).items()}
-    encoder.update(height=height, width=width, use_stereo=False)
-    files = {"encoder": encoder,
-             "depth": {key: _tensor(key, shape, gen) for key, shape in LAYOUT["depth"]},
-             "pose": {key: _tensor(key, shape, gen) for key, shape in LAYOUT["pose"]}}
-    for name, body in files.items():
-        torch.save(body, folder / f"{name}.pth")
-    return files
+    return official.fake_release(LAYOUT, folder, seed, height, width, WINNER if winner else None)
 
 
 def fake_coco(path: Path, seed: int = 0) -> dict:
-    tensors = fake_maskrcnn(seed)
-    torch.save({"model": {"module." + k: v for k, v in tensors.items()}, "optimizer": {"state": {}},
-                "scheduler": {"last_epoch": 90000}, "iteration": 90000}, path)
-    return tensors
+    return official.fake_coco(LAYOUT, path, seed)
 
 
 @pytest.fixture(scope="module")
