@@ -12,7 +12,7 @@ SIGKILL at fixed times into an ingest and a mix, each followed by a rerun of the
 (size and sha256 of every file, pipeline/contents.py) must equal a clean run's.
 
 With --audit, the third outside audit's cases (issue 37) instead: benchmarks/reliability_audit.py, a table a group
-and a summary (cases tried, clean, not clean); --only TEXT runs the cases whose name holds TEXT.
+and a summary (cases tried, clean, not clean); --only TEXT,... runs the groups or cases whose name holds one of them.
 
     python benchmarks/reliability.py [--workdir /tmp] [--faults | --audit [--only TEXT]]
 """
@@ -39,7 +39,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()))
     ap.add_argument("--faults", action="store_true", help="faults of the machine instead of hostile files")
     ap.add_argument("--audit", action="store_true", help="issue 37's audit cases instead of hostile files")
-    ap.add_argument("--only", help="with --audit: only the cases whose name holds this")
+    ap.add_argument("--only", help="with --audit: only the groups or cases whose name holds one of these (comma-separated)")
     args = ap.parse_args()
     if args.audit:
         from reliability_audit import run_audit  # beside this script

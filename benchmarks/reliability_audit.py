@@ -390,7 +390,9 @@ def _unreadable_tum(inp: Inputs) -> Path:
 def _ingest_cut(dataset: str, skip: bool) -> Callable[[Inputs], list[str]]:
     def case(inp: Inputs) -> list[str]:
         if dataset == "folder":
-            raw, extra, name = _unreadable_folder(inp), ("--fps", "10", "--fov", "60", "--size", "32x16"), "frame_05"
+            # --intrinsics, not --fov: with --fov ingest warns that K is approximate (a second line, by design)
+            raw, name = _unreadable_folder(inp), "frame_05"
+            extra = ("--fps", "10", "--intrinsics", "50,50,32,24", "--size", "32x16")
         else:
             raw, extra, name = _unreadable_tum(inp), ("--size", "64x32"), ".png"
         out = inp.work / f"cut_{dataset}_{skip}"
@@ -472,8 +474,8 @@ def _overwrite_from(source: Callable[[Inputs], Path], what: str) -> Callable[[In
     def case(inp: Inputs) -> list[str]:
         data = inp.work / f"keep_{what}"
         shutil.copytree(inp.data, data)
-        raw = source(inp)
-        return _kept(data, lambda: (cli("ingest", "tum", raw, "--out", data, "--size", "64x32", "--triplet-dt", "0.1",
+        raw = source(inp)  # the old store compared (README: the new one is built in DATA/.tum.new, resumable)
+        return _kept(data / "tum", lambda: (cli("ingest", "tum", raw, "--out", data, "--size", "64x32", "--triplet-dt", "0.1",
                                         "--overwrite", quiet=True), raw.name if what == "missing" else ".png"))
     return case
 
@@ -630,7 +632,8 @@ GROUPS: list[tuple[str, list[Case]]] = [
 
 
 def run_audit(workdir: Path, only: str | None = None) -> None:
-    """Every case, a table a group and the summary; `only` picks the cases whose name holds it."""
+    """Every case, a table a group and the summary; `only` (TEXT,TEXT,...) picks the groups or cases whose name
+    holds one of them."""
     import tempfile
 
     work = Path(tempfile.mkdtemp(prefix="audit_", dir=workdir))
@@ -641,7 +644,8 @@ def run_audit(workdir: Path, only: str | None = None) -> None:
         print(f"inputs made in {time.perf_counter() - start:.0f} s\n")
         summary = []
         for group, cases in GROUPS:
-            cases = [c for c in cases if only is None or only in c[0]]
+            picks = None if only is None else only.split(",")
+            cases = [c for c in cases if picks is None or any(p in group or p in c[0] for p in picks)]
             if not cases:
                 continue
             print(f"#### {group}\n\n| case | verdict | s |\n| --- | --- | ---: |")
