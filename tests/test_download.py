@@ -136,7 +136,8 @@ def test_ingest_of_a_missing_archive_starts_nothing(tmp_path):
     with serve(tmp_path / "host", Faults(error={"down.zip": 500})) as base:
         for where, what in [(f"{base}/rgbd_dataset_freiburg1_dsk.zip", "HTTP 404"),
                             (f"{base}/down.zip", "HTTP 500"), ("http://127.0.0.1:9/x.tgz", "cannot connect"),
-                            (tmp_path / "dl" / f"{seq.name}.tgz", "no such archive")]:
+                            (tmp_path / "dl" / f"{seq.name}.tgz", "no such archive"),
+                            (tmp_path / "raw" / "rgbd_dataset_freiburg1_dsk", "no such file or folder")]:
             res = invoke("ingest", "tum", where, "--out", tmp_path / "out", "--quiet", "--scheduler", "threads")
             err = res.stderr.strip().splitlines()
             assert res.exit_code == 2 and len(err) == 1 and what in err[0] and str(where) in err[0], res.output
