@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from simvodis_data.pipeline.fixtures import processes
+
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = ROOT / "tests" / "data" / "official" / "layouts.json"  # the official files' keys and shapes (facts)
 TRAIN = ("--backbone", "resnet18", "--no-pretrained", "--pose-kernels", "3,3,3,3", "--workers", "0",
@@ -77,44 +79,6 @@ def tree(folder: Path) -> dict[str, str]:
 
 def temps(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.rglob("*") if p.name.endswith((".tmp", ".partial")) or ".tmp" in p.name)
-
-
-def family(pid: int) -> tuple[set[int], dict[int, int]]:
-    """`pid`'s descendants, and every process's parent, from /proc."""
-    parents = {}
-    for entry in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            with open(f"/proc/{entry}/stat", "rb") as f:
-                parents[int(entry)] = int(f.read().rsplit(b")", 1)[1].split()[1])
-        except (OSError, IndexError):
-            continue
-    found, todo = set(), [pid]
-    while todo:
-        parent = todo.pop()
-        kids = {p for p, pp in parents.items() if pp == parent} - found
-        found |= kids
-        todo += kids
-    return found, parents
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except OSError:
-        return False
-
-
-def semaphores(pids: set[int]) -> set[str]:
-    """The /dev/shm names these processes have mapped (multiprocessing's semaphores)."""
-    names = set()
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/maps") as f:
-                names |= {line.split()[-1] for line in f if "/dev/shm/" in line}
-        except OSError:
-            continue
-    return {n for n in names if not n.endswith("(deleted)")}
 
 
 def steps_logged(run: Path) -> int:
@@ -251,9 +215,9 @@ def _ended(proc: subprocess.Popen, log: Path, timeout: float = 300) -> Ran:
 
 def _gone(pids: set[int], names: set[str], within: float = 20.0) -> list[str]:
     deadline = time.monotonic() + within
-    while time.monotonic() < deadline and (any(map(alive, pids)) or any(map(os.path.exists, names))):
+    while time.monotonic() < deadline and (any(map(processes.alive, pids)) or any(map(os.path.exists, names))):
         time.sleep(0.2)
-    left = [p for p in pids if alive(p)]
+    left = [p for p in pids if processes.alive(p)]
     return ([f"{len(left)} processes alive {within:g} s on"] if left else []) + \
         ([f"{len(names)} /dev/shm entries left"] if any(map(os.path.exists, names)) else [])
 
@@ -264,7 +228,8 @@ def _worker_killed(inp: Inputs) -> list[str]:
 
     run = inp.work / "run_worker"
     proc = _train_until(inp, run, 2, workers=1)
-    kids, parents = family(proc.pid)
+    parents = processes.parents()
+    kids = processes.descendants(proc.pid, parents)
     workers = {p for p in kids if parents.get(p) != proc.pid}  # grandchildren: forked by the workers' server
     if proc.poll() is not None or not workers:
         proc.kill()
@@ -520,8 +485,8 @@ def _killed_parent(inp: Inputs) -> list[str]:
     """kill -9 of `train --workers 2` after step 2: its workers' server, workers and tracker end with it."""
     run = inp.work / "run_killed"
     proc = _train_until(inp, run, 2, workers=2)
-    kids, _ = family(proc.pid)
-    names = semaphores(kids | {proc.pid})
+    kids = processes.descendants(proc.pid)
+    names = processes.shared_memory(kids | {proc.pid})
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     if len(kids) < 3:

@@ -11,6 +11,7 @@ import pytest
 
 from simvodis_data.pipeline.cli.training import WORKER_GRACE_S
 from simvodis_data.core.errors import InputError
+from simvodis_data.pipeline.fixtures import processes
 from simvodis_data.pipeline.stream.loader import TripletStream
 from test_stream import loader_order, random_mix
 
@@ -315,45 +316,6 @@ if __name__ == "__main__":
 """
 
 
-def _family(pid: int) -> set[int]:
-    """`pid`'s descendants, from /proc."""
-    parents = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat", "rb") as f:
-                    parents[int(entry)] = int(f.read().rsplit(b")", 1)[1].split()[1])
-            except (OSError, IndexError):
-                continue
-    found, todo = set(), [pid]
-    while todo:
-        parent = todo.pop()
-        kids = {p for p, pp in parents.items() if pp == parent} - found
-        found |= kids
-        todo += kids
-    return found
-
-
-def _running(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except OSError:
-        return False
-
-
-def _shm(pids: set[int]) -> set[str]:
-    """The /dev/shm names (multiprocessing's semaphores) these processes have mapped."""
-    names = set()
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/maps") as f:
-                names |= {line.split()[-1] for line in f if "/dev/shm/" in line}
-        except OSError:
-            continue
-    return {n for n in names if not n.endswith("(deleted)")}
-
-
 @pytest.mark.slow  # a fresh interpreter importing torch, then the workers' server and two workers
 @pytest.mark.parametrize("server", ["forked", "fresh"])
 def test_a_kill_9_of_the_parent_leaves_no_worker_server_or_semaphore(mix, server, tmp_path):
@@ -367,14 +329,14 @@ def test_a_kill_9_of_the_parent_leaves_no_worker_server_or_semaphore(mix, server
     parent = subprocess.Popen([sys.executable, str(script), str(mix[0]), server], stdout=subprocess.PIPE, text=True)
     try:
         assert parent.stdout.readline().strip() == "ready"
-        family = _family(parent.pid)
-        semaphores = _shm(family | {parent.pid})
+        family = processes.descendants(parent.pid)
+        semaphores = processes.shared_memory(family | {parent.pid})
         assert len(family) >= 3 and semaphores, (family, semaphores)  # the server, two workers (and the tracker)
     finally:
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
     deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and (any(_running(p) for p in family) or any(map(os.path.exists, semaphores))):
+    while time.monotonic() < deadline and (any(map(processes.alive, family)) or any(map(os.path.exists, semaphores))):
         time.sleep(0.2)
-    assert not [p for p in family if _running(p)], "children outlived the killed parent"
+    assert not [p for p in family if processes.alive(p)], "children outlived the killed parent"
     assert not [s for s in semaphores if os.path.exists(s)], "semaphores left in /dev/shm"
