@@ -8,7 +8,9 @@ after median scaling (`eval depth --predictions` of ones). The check: the held-o
 constant's, and the predicted translations of the held-out triplets pointing the way the camera went (mean cosine
 with the true ones at least 0.2). benchmarks/RESULTS.md, Learning, round 4, has the figures: 0.41x and 0.38 here (0.51x and 0.46 with one torch thread);
 0.90x and -0.86 with the pose's sign flipped (its depth fails, and its motion points backwards), 10.6x and -0.26 with
-the sources swapped: the parametrised test runs each mutation and requires the check to fail.
+the sources swapped: the parametrised test runs each mutation and requires the check to fail. The recipe at
+seeds 1 and 2 gives 0.42x and 4.61x (round 6: seed 2 learns the motion, not the depth), so a failure of this test on
+another CPU may be that run's trajectory rather than a broken trainer: rerun with `train --seed 1` to tell.
 """
 from __future__ import annotations
 
