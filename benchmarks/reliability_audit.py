@@ -214,12 +214,9 @@ def _ended(proc: subprocess.Popen, log: Path, timeout: float = 300) -> Ran:
 
 
 def _gone(pids: set[int], names: set[str], within: float = 20.0) -> list[str]:
-    deadline = time.monotonic() + within
-    while time.monotonic() < deadline and (any(map(processes.alive, pids)) or any(map(os.path.exists, names))):
-        time.sleep(0.2)
-    left = [p for p in pids if processes.alive(p)]
+    left, shm = processes.outlived(pids, names, within)
     return ([f"{len(left)} processes alive {within:g} s on"] if left else []) + \
-        ([f"{len(names)} /dev/shm entries left"] if any(map(os.path.exists, names)) else [])
+        ([f"{len(names)} /dev/shm entries left"] if shm else [])
 
 
 def _worker_killed(inp: Inputs) -> list[str]:

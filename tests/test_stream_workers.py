@@ -322,7 +322,6 @@ def test_a_kill_9_of_the_parent_leaves_no_worker_server_or_semaphore(mix, server
     import signal
     import subprocess
     import sys
-    import time
 
     script = tmp_path / "parent.py"
     script.write_text(KILLED_PARENT)
@@ -335,8 +334,6 @@ def test_a_kill_9_of_the_parent_leaves_no_worker_server_or_semaphore(mix, server
     finally:
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and (any(map(processes.alive, family)) or any(map(os.path.exists, semaphores))):
-        time.sleep(0.2)
-    assert not [p for p in family if processes.alive(p)], "children outlived the killed parent"
-    assert not [s for s in semaphores if os.path.exists(s)], "semaphores left in /dev/shm"
+    left, shm = processes.outlived(family, semaphores, within=20)
+    assert not left, "children outlived the killed parent"
+    assert not shm, "semaphores left in /dev/shm"
